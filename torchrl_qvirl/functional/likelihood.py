@@ -1,0 +1,54 @@
+"""Boltzmann likelihood of an action under a Gaussian posterior over Q-values (Eq. 9)."""
+from __future__ import annotations
+
+import math
+
+import torch
+
+__all__ = ["meanfield_log_prob", "PROBIT_CONSTANT"]
+
+#: 3 / pi^2: the variance scaling of Lu et al. (2021)'s mean-field softmax approximation.
+PROBIT_CONSTANT = 3.0 / math.pi**2
+
+
+def meanfield_log_prob(
+    loc: torch.Tensor,
+    scale: torch.Tensor,
+    corr: torch.Tensor,
+    alpha: float = 1.0,
+) -> torch.Tensor:
+    """log p(a | s) for every action a under Q(s, ·) ~ N(loc, diag(scale) corr diag(scale)).
+
+    Eq. 9 (mean-field approximation of Lu et al., 2021)::
+
+        p(a|s) ≈ [ Σ_a' exp( -α (μ_a - μ_a') / sqrt(1 + 3π⁻² α² v_aa') ) ]⁻¹
+        v_aa' = σ_a² + σ_a'² - 2 σ_a σ_a' k_aa'
+
+    computed as ``-logsumexp`` over a'. ``v`` is evaluated as
+    ``(σ_a - σ_a')² + 2 σ_a σ_a' (1 - k_aa')`` so it stays non-negative without
+    cancellation when σ → 0 or k → 1.
+
+    Args:
+        loc: μ_Q, ``[..., A]``.
+        scale: σ_Q > 0, ``[..., A]``.
+        corr: kernel correlations k(e_a, e_a'), ``[..., A, A]`` (diagonal 1).
+        alpha: Boltzmann rationality α > 0.
+
+    Returns:
+        ``[..., A]`` log-probabilities of every action; they sum (in prob space)
+        to ≈ 1 but not exactly, as the approximation is not normalised.
+    """
+    if loc.shape != scale.shape:
+        raise ValueError(f"loc {tuple(loc.shape)} and scale {tuple(scale.shape)} must match")
+    if corr.shape[-2:] != loc.shape[-1:] * 2:
+        raise ValueError(
+            f"corr must be [..., A, A] with A={loc.shape[-1]}, got {tuple(corr.shape)}"
+        )
+    if alpha <= 0:
+        raise ValueError(f"alpha must be positive, got {alpha}")
+    mu_diff = loc.unsqueeze(-1) - loc.unsqueeze(-2)  # [..., a, a'] = μ_a - μ_a'
+    s_a, s_b = scale.unsqueeze(-1), scale.unsqueeze(-2)
+    one_minus_k = (1.0 - corr).clamp_min(0.0)
+    pair_var = (s_a - s_b).pow(2) + 2.0 * s_a * s_b * one_minus_k
+    denom = torch.sqrt(1.0 + PROBIT_CONSTANT * alpha**2 * pair_var)
+    return -torch.logsumexp(-alpha * mu_diff / denom, dim=-1)

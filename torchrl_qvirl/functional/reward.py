@@ -1,0 +1,154 @@
+"""Reward posterior implied by the Q posterior through the linearised inverse Bellman map (Lemma 1).
+
+Eq. 6 replaces max_a' Q(s', a') by Q(s', â') with â' = argmax_a' μ_Q(s', a'). The reward is then a
+linear map of jointly Gaussian Q-values, R = A Q (App. A, Eq. 12-14), so R is Gaussian with
+mean A μ_Q and covariance A Σ_Q Aᵀ. (Eq. 8 as printed is garbled; these are derived from App. A.)
+"""
+from __future__ import annotations
+
+import torch
+
+__all__ = [
+    "reward_moments",
+    "transition_reward_covariance",
+    "tabular_reward_moments",
+    "greedy_next_index",
+    "VARIANCE_EPS",
+]
+
+#: Floor on the implied reward variance: Var R = σ² - 2γσσ'k + γ²σ'² can reach 0 exactly when
+#: k = 1 and σ = γσ', where log σ_R (in the KL) would be -inf.
+VARIANCE_EPS = 1e-8
+
+
+def _continuation(gamma: float, terminated: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    """γ·(1 - terminated), shaped like ``like``."""
+    terminated = torch.as_tensor(terminated, device=like.device)
+    if terminated.shape != like.shape:
+        raise ValueError(
+            f"terminated has shape {tuple(terminated.shape)}, expected {tuple(like.shape)}"
+        )
+    return gamma * (~terminated.bool()).to(like.dtype)
+
+
+def reward_moments(
+    q_loc: torch.Tensor,
+    q_scale: torch.Tensor,
+    next_q_loc: torch.Tensor,
+    next_q_scale: torch.Tensor,
+    cross_corr: torch.Tensor,
+    gamma: float,
+    terminated: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Moments of R(s, a) ≈ Q(s, a) - γ Q(s', â') for sampled transitions (Eq. 15, Lemma 1, App. B.1).
+
+    With c = γ·(1 - terminated) (a terminated transition has R = Q(s, a))::
+
+        μ_R  = μ_Q(s, a) - c μ_Q(s', â')
+        σ_R² = σ² - 2 c σ σ' k + c² σ'²        (A Σ Aᵀ with A = [1, -c])
+
+    evaluated as ``(σ - cσ')² + 2cσσ'(1 - k)`` (non-negative, no cancellation) and floored at
+    :data:`VARIANCE_EPS`.
+
+    Args:
+        q_loc, q_scale: μ_Q(s, a), σ_Q(s, a) of the taken action, ``[...]``.
+        next_q_loc, next_q_scale: μ_Q(s', â'), σ_Q(s', â') at the greedy next action, ``[...]``.
+        cross_corr: k(e(s, a), e(s', â')), ``[...]``.
+        gamma: discount γ.
+        terminated: bool ``[...]``.
+
+    Returns:
+        ``(r_loc, r_scale)``, each ``[...]``.
+    """
+    c = _continuation(gamma, terminated, q_loc)
+    r_loc = q_loc - c * next_q_loc
+    one_minus_k = (1.0 - cross_corr).clamp_min(0.0)
+    var = (q_scale - c * next_q_scale).pow(2) + 2.0 * c * q_scale * next_q_scale * one_minus_k
+    return r_loc, var.clamp_min(VARIANCE_EPS).sqrt()
+
+
+def transition_reward_covariance(
+    q_scale: torch.Tensor,
+    next_q_scale: torch.Tensor,
+    joint_corr: torch.Tensor,
+    gamma: float,
+    terminated: torch.Tensor,
+) -> torch.Tensor:
+    """Full covariance of the rewards of a batch of B transitions (App. A applied to a batch).
+
+    Q = [Q(s_i, a_i)]_i ⊕ [Q(s'_i, â'_i)]_i is 2B-dimensional Gaussian with covariance
+    Σ = σσᵀ ⊙ K, and R = A Q with A = [I_B, -diag(c)], c_i = γ(1 - terminated_i).
+
+    Args:
+        q_scale, next_q_scale: ``[B]``.
+        joint_corr: ``[2B, 2B]`` kernel matrix over the embeddings of (s_i, a_i) then (s'_i, â'_i).
+        gamma: discount γ.
+        terminated: bool ``[B]``.
+
+    Returns:
+        ``[B, B]`` covariance of R.
+    """
+    c = _continuation(gamma, terminated, q_scale)
+    a_mat = torch.cat([torch.diag_embed(torch.ones_like(c)), torch.diag_embed(-c)], dim=-1)
+    scale = torch.cat([q_scale, next_q_scale], dim=-1)
+    cov_q = scale.unsqueeze(-1) * scale.unsqueeze(-2) * joint_corr
+    return a_mat @ cov_q @ a_mat.transpose(-2, -1)
+
+
+def greedy_next_index(q_loc: torch.Tensor) -> torch.Tensor:
+    """Flat (s·A + â(s)) index of the greedy action â(s) = argmax_a μ_Q(s, a) of every state, ``[S]``."""
+    num_states, num_actions = q_loc.shape
+    arange = torch.arange(num_states, device=q_loc.device)
+    return arange * num_actions + q_loc.argmax(-1)
+
+
+def tabular_reward_moments(
+    q_loc: torch.Tensor,
+    q_scale: torch.Tensor,
+    corr: torch.Tensor,
+    transition: torch.Tensor,
+    gamma: float,
+    terminal: torch.Tensor,
+    return_cov: bool = False,
+):
+    """Lemma 1 with known dynamics for a finite MDP (Eq. 6-8, App. A).
+
+    R(s, a) = Q(s, a) - γ (1 - terminal(s)) Σ_s' P(s'|s, a) Q(s', π̂(s')), i.e. R = A Q over the
+    flattened S·A vector with A = I - γ diag(1 - terminal) P Sel, Sel selecting (s', π̂(s')).
+
+    Args:
+        q_loc, q_scale: ``[S, A]``.
+        corr: ``[S·A, S·A]`` kernel correlations of all (s, a) pairs (row-major s·A + a).
+        transition: P[s, a, s'], ``[S, A, S]``.
+        gamma: discount γ.
+        terminal: bool ``[S]``; a terminal state has R(s, a) = Q(s, a).
+        return_cov: also return the ``[S·A, S·A]`` covariance A Σ_Q Aᵀ.
+
+    Returns:
+        ``(r_loc [S, A], r_scale [S, A])`` or ``(r_loc, r_scale, r_cov)``.
+    """
+    num_states, num_actions = q_loc.shape
+    n = num_states * num_actions
+    if transition.shape != (num_states, num_actions, num_states):
+        raise ValueError(
+            f"transition must be [S, A, S] = {(num_states, num_actions, num_states)}, "
+            f"got {tuple(transition.shape)}"
+        )
+    if corr.shape != (n, n):
+        raise ValueError(f"corr must be [S·A, S·A] = {(n, n)}, got {tuple(corr.shape)}")
+    if terminal.shape != (num_states,):
+        raise ValueError(f"terminal must be [S] = ({num_states},), got {tuple(terminal.shape)}")
+    cont = gamma * (~terminal.bool()).to(q_loc.dtype)  # [S]
+    p_flat = transition.to(q_loc.dtype).reshape(n, num_states) * cont.repeat_interleave(num_actions).unsqueeze(-1)
+    select = torch.nn.functional.one_hot(greedy_next_index(q_loc.detach()), n).to(q_loc.dtype)
+    a_mat = torch.eye(n, dtype=q_loc.dtype, device=q_loc.device) - p_flat @ select
+    q_flat = q_loc.reshape(n)
+    s_flat = q_scale.reshape(n)
+    r_loc = a_mat @ q_flat
+    cov_q = s_flat.unsqueeze(-1) * s_flat.unsqueeze(-2) * corr
+    a_cov = a_mat @ cov_q
+    var = (a_cov * a_mat).sum(-1).clamp_min(VARIANCE_EPS)
+    out = (r_loc.reshape(num_states, num_actions), var.sqrt().reshape(num_states, num_actions))
+    if return_cov:
+        return out + (a_cov @ a_mat.T,)
+    return out

@@ -1,0 +1,14 @@
+"""Modules: the Q-posterior encoder, kernels and apprentice actors."""
+from torchrl_qvirl.modules.actor import QVIRLActor, RiskAverseSelector, risk_coefficient
+from torchrl_qvirl.modules.encoder import QPosteriorMLP, QVIRLEncoder, TabularQPosterior
+from torchrl_qvirl.modules.kernels import RBFKernel
+
+__all__ = [
+    "QPosteriorMLP",
+    "QVIRLActor",
+    "QVIRLEncoder",
+    "RBFKernel",
+    "RiskAverseSelector",
+    "TabularQPosterior",
+    "risk_coefficient",
+]

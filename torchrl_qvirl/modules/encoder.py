@@ -1,0 +1,227 @@
+"""Encoders of the Gaussian Q-value posterior q_θ (Sec. 3.1, Eq. 3, Fig. 1).
+
+For each state-action pair an encoder produces μ_Q(s, a), σ_Q(s, a) and an embedding e(s, a);
+a kernel over embeddings gives the correlations, so Σ_Q = σσᵀ ⊙ k(e, e').
+
+Output shapes (discrete actions, one head per action): ``q_loc [*B, A]``, ``q_scale [*B, A]``,
+``q_embedding [*B, A, E]``. Continuous actions (the encoder reads the (s, a) pair):
+``q_loc [*B]``, ``q_scale [*B]``, ``q_embedding [*B, E]``.
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from tensordict.nn import TensorDictModule
+from tensordict.utils import NestedKey
+from torch import nn
+from torchrl.modules import MLP
+
+__all__ = [
+    "QVIRLEncoder",
+    "QPosteriorMLP",
+    "TabularQPosterior",
+    "LOG_SCALE_MIN",
+    "LOG_SCALE_MAX",
+    "DEFAULT_OUT_KEYS",
+]
+
+#: Bounds on log σ_Q: keep σ_Q in [4.5e-5, 2.2e4] so that exp never under/overflows in float32.
+LOG_SCALE_MIN = -10.0
+LOG_SCALE_MAX = 10.0
+DEFAULT_OUT_KEYS = ("q_loc", "q_scale", "q_embedding")
+
+_ACTIVATIONS = {"elu": nn.ELU, "relu": nn.ReLU, "tanh": nn.Tanh, "silu": nn.SiLU}
+
+
+def _scale_from_log(log_scale: torch.Tensor) -> torch.Tensor:
+    return log_scale.clamp(LOG_SCALE_MIN, LOG_SCALE_MAX).exp()
+
+
+class QPosteriorMLP(nn.Module):
+    """MLP head: input features ``[*B, in_features]`` → (μ_Q, σ_Q, e) for ``num_actions`` heads.
+
+    ``num_actions=None`` is the continuous-action form: the input is the concatenated (s, a) and a
+    single head is produced (outputs without the action dimension).
+
+    Args:
+        in_features: observation size (discrete) or observation + action size (continuous).
+        num_actions: number of discrete actions A, or ``None``.
+        embedding_dim: E (paper: 4).
+        num_cells: hidden sizes (paper: (64, 64) classic control, (128, 128) MuJoCo/Safety).
+        activation: ``"elu"`` (classic control) or ``"relu"`` (MuJoCo/Safety), or an ``nn.Module`` class.
+        init_scale: initial σ_Q (bias of the log σ head).
+    """
+
+    def __init__(
+        self,
+        in_features: int,
+        num_actions: int | None,
+        embedding_dim: int = 4,
+        num_cells: Sequence[int] = (64, 64),
+        activation: str | type[nn.Module] = "elu",
+        init_scale: float = 1.0,
+    ):
+        super().__init__()
+        if isinstance(activation, str):
+            if activation not in _ACTIVATIONS:
+                raise ValueError(f"activation must be one of {sorted(_ACTIVATIONS)}, got {activation!r}")
+            activation = _ACTIVATIONS[activation]
+        if init_scale <= 0:
+            raise ValueError(f"init_scale must be positive, got {init_scale}")
+        self.num_actions = num_actions
+        self.embedding_dim = embedding_dim
+        heads = 1 if num_actions is None else num_actions
+        self.body = MLP(
+            in_features=in_features,
+            out_features=heads * (2 + embedding_dim),
+            num_cells=list(num_cells),
+            activation_class=activation,
+        )
+        last = self.body[-1]
+        with torch.no_grad():
+            bias = last.bias.view(heads, 2 + embedding_dim)
+            bias[:, 1] = math.log(init_scale)
+
+    def forward(self, features: torch.Tensor):
+        heads = 1 if self.num_actions is None else self.num_actions
+        out = self.body(features).unflatten(-1, (heads, 2 + self.embedding_dim))
+        loc, log_scale, emb = out[..., 0], out[..., 1], out[..., 2:]
+        if self.num_actions is None:
+            loc, log_scale, emb = loc.squeeze(-1), log_scale.squeeze(-1), emb.squeeze(-2)
+        return loc, _scale_from_log(log_scale), emb
+
+
+class TabularQPosterior(nn.Module):
+    """Free parameters μ_Q(s, a), log σ_Q(s, a), e(s, a) for a finite MDP (App. D).
+
+    Input: one-hot states ``[*B, S]`` (float or bool) or integer states ``[*B]``.
+    Output: ``[*B, A]``, ``[*B, A]``, ``[*B, A, E]``.
+    """
+
+    def __init__(
+        self,
+        num_states: int,
+        num_actions: int,
+        embedding_dim: int = 4,
+        init_scale: float = 1.0,
+        embedding_init_std: float = 1.0,
+        generator: torch.Generator | None = None,
+    ):
+        super().__init__()
+        if init_scale <= 0:
+            raise ValueError(f"init_scale must be positive, got {init_scale}")
+        self.num_states, self.num_actions, self.embedding_dim = num_states, num_actions, embedding_dim
+        self.loc = nn.Parameter(torch.zeros(num_states, num_actions))
+        self.log_scale = nn.Parameter(torch.full((num_states, num_actions), math.log(init_scale)))
+        emb = torch.randn(num_states, num_actions, embedding_dim, generator=generator)
+        self.embedding = nn.Parameter(embedding_init_std * emb)
+
+    def forward(self, state: torch.Tensor):
+        if state.is_floating_point() or state.dtype == torch.bool:
+            if state.shape[-1] != self.num_states:
+                raise ValueError(
+                    f"one-hot state must have last dim {self.num_states}, got {tuple(state.shape)}"
+                )
+            index = state.argmax(-1)
+        else:
+            index = state
+            if index.shape[-1:] == (1,):
+                index = index.squeeze(-1)
+        return self.loc[index], _scale_from_log(self.log_scale[index]), self.embedding[index]
+
+    def table(self):
+        """(μ_Q [S, A], σ_Q [S, A], e [S, A, E]) for every state."""
+        return self.loc, _scale_from_log(self.log_scale), self.embedding
+
+
+class QVIRLEncoder(TensorDictModule):
+    """The Q-value posterior encoder as a :class:`~tensordict.nn.TensorDictModule`.
+
+    Reads ``in_keys`` (default ``["observation"]``, plus ``"action"`` for continuous actions) and
+    writes ``q_loc``, ``q_scale``, ``q_embedding`` (shapes in the module docstring).
+
+    Build it with :meth:`mlp` or :meth:`tabular`, or wrap any module returning the triple.
+
+    Examples:
+        >>> enc = QVIRLEncoder.mlp(obs_dim=4, num_actions=2)
+        >>> td = enc(TensorDict(observation=torch.randn(8, 4), batch_size=[8]))
+        >>> td["q_loc"].shape, td["q_embedding"].shape
+        (torch.Size([8, 2]), torch.Size([8, 2, 4]))
+    """
+
+    def __init__(
+        self,
+        module: nn.Module,
+        in_keys: Sequence[NestedKey] = ("observation",),
+        out_keys: Sequence[NestedKey] = DEFAULT_OUT_KEYS,
+        num_actions: int | None = None,
+    ):
+        if len(out_keys) != 3:
+            raise ValueError(f"out_keys must be (loc, scale, embedding) keys, got {out_keys}")
+        super().__init__(module, in_keys=list(in_keys), out_keys=list(out_keys))
+        self.num_actions = num_actions if num_actions is not None else getattr(module, "num_actions", None)
+
+    @property
+    def continuous(self) -> bool:
+        """True when the encoder scores (s, a) pairs (continuous actions) rather than all actions."""
+        return self.num_actions is None
+
+    @classmethod
+    def mlp(
+        cls,
+        obs_dim: int,
+        num_actions: int | None,
+        *,
+        action_dim: int | None = None,
+        embedding_dim: int = 4,
+        num_cells: Sequence[int] = (64, 64),
+        activation: str | type[nn.Module] = "elu",
+        init_scale: float = 1.0,
+        observation_key: NestedKey = "observation",
+        action_key: NestedKey = "action",
+    ) -> QVIRLEncoder:
+        """MLP encoder. Discrete: ``num_actions`` heads over the observation. Continuous
+        (``num_actions=None``, ``action_dim`` given): one head over ``cat(observation, action)``."""
+        if num_actions is None:
+            if action_dim is None:
+                raise ValueError("continuous encoder (num_actions=None) needs action_dim")
+            net = QPosteriorMLP(obs_dim + action_dim, None, embedding_dim, num_cells, activation, init_scale)
+            return cls(_ConcatInputs(net), in_keys=(observation_key, action_key), num_actions=None)
+        net = QPosteriorMLP(obs_dim, num_actions, embedding_dim, num_cells, activation, init_scale)
+        return cls(net, in_keys=(observation_key,), num_actions=num_actions)
+
+    @classmethod
+    def tabular(
+        cls,
+        num_states: int,
+        num_actions: int,
+        *,
+        embedding_dim: int = 4,
+        init_scale: float = 1.0,
+        embedding_init_std: float = 1.0,
+        generator: torch.Generator | None = None,
+        observation_key: NestedKey = "observation",
+    ) -> QVIRLEncoder:
+        """Tabular encoder with free parameters per (s, a) for a finite MDP."""
+        net = TabularQPosterior(num_states, num_actions, embedding_dim, init_scale, embedding_init_std, generator)
+        return cls(net, in_keys=(observation_key,), num_actions=num_actions)
+
+
+class _ConcatInputs(nn.Module):
+    """Concatenate (observation, action) along the feature dim before the wrapped module."""
+
+    def __init__(self, module: nn.Module):
+        super().__init__()
+        self.module = module
+        self.num_actions = None
+
+    def forward(self, observation: torch.Tensor, action: torch.Tensor):
+        # Candidate actions [*B, N, act] score against one observation [*B, obs].
+        while observation.ndim < action.ndim:
+            observation = observation.unsqueeze(-2)
+        batch = torch.broadcast_shapes(observation.shape[:-1], action.shape[:-1])
+        observation = observation.expand(*batch, observation.shape[-1])
+        action = action.expand(*batch, action.shape[-1]).to(observation.dtype)
+        return self.module(torch.cat([observation, action], dim=-1))

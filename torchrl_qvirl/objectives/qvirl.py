@@ -1,0 +1,368 @@
+"""QVIRL loss: the negative ELBO of Eq. 4/10 over TensorDicts."""
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+from tensordict import TensorDict, TensorDictBase, TensorDictParams
+from tensordict.nn import TensorDictModule, dispatch
+from tensordict.utils import NestedKey
+from torch import nn
+from torchrl.objectives.common import LossModule
+
+from torchrl_qvirl.functional import (
+    gaussian_kl,
+    gaussian_kl_full,
+    meanfield_log_prob,
+    reward_moments,
+    tabular_reward_moments,
+    transition_reward_covariance,
+)
+from torchrl_qvirl.modules.kernels import RBFKernel
+
+__all__ = ["QVIRLLoss", "PriorValue"]
+
+#: A prior moment: a number, a tensor broadcastable to the KL points, or a callable mapping the
+#: KL-point TensorDict (with observation and action entries) to a ``[*B]`` tensor.
+PriorValue = float | torch.Tensor | Callable[[TensorDictBase], torch.Tensor]
+
+#: Weight of the identity mixed into kernel matrices used as full covariances: keeps Σ_Q
+#: positive definite when embeddings coincide, while keeping a unit diagonal.
+KERNEL_NUGGET = 1e-4
+
+
+class QVIRLLoss(LossModule):
+    r"""Negative ELBO of Q-based Variational IRL (Eq. 4, 10; Eq. 15 for sampled transitions).
+
+    The ELBO over a demonstration set D (size N_E) and a KL set D_KL (size N_KL) is::
+
+        ELBO = Σ_{(s,a)∈D} log p(a|s)  -  Σ_{(s,a)∈D_KL} KL( N(μ_R, σ_R²) || p(R(s,a)) )
+
+    with log p(a|s) from Eq. 9 and the reward moments from Lemma 1 (transition form, Eq. 15, or
+    known dynamics when ``transition`` is given). Minibatch estimates are unbiased:
+    ``loss_likelihood = -mean_batch log p(a|s)`` and ``loss_kl = (N_KL / N_E) · mean_batch KL``,
+    so ``loss_likelihood + loss_kl = -ELBO / N_E``.
+
+    Input TensorDict (keys configurable with :meth:`set_keys`):
+
+    * ``"expert"``: expert transitions ``[B_E]`` (``observation``, ``action``, ``("next", ...)``).
+      A TensorDict without an ``"expert"`` entry is itself taken as the expert batch.
+    * ``"kl"`` (optional): KL transitions ``[B_KL]`` (any mix of expert, unlabelled and online
+      transitions; only the state, action, next state and ``terminated`` are read). Absent or empty:
+      the KL runs over the expert batch (strictly-batch setting, App. B.1). An optional
+      ``"kl_weight"`` entry gives per-row importance weights w_i with Σ_i w_i KL_i an unbiased
+      estimate of the KL sum (as written by a mixing replay buffer); it replaces N_KL / B_KL.
+
+    With known dynamics (``transition`` [S, A, S], ``terminal`` [S], ``state_observations``
+    [S, *obs]), the KL runs exactly over every (s, a) of the finite MDP (Eq. 10) and the ``"kl"``
+    entry is ignored.
+
+    Args:
+        encoder: a :class:`~torchrl_qvirl.modules.QVIRLEncoder` (discrete actions) writing
+            ``q_loc [*B, A]``, ``q_scale [*B, A]``, ``q_embedding [*B, A, E]``.
+
+    Keyword Args:
+        kernel: correlation kernel over embeddings (default :class:`RBFKernel` ℓ = 1).
+        alpha: Boltzmann rationality α (default 1).
+        gamma: discount γ (default 0.99).
+        prior_loc, prior_scale: reward prior N(loc, scale²) per KL point (default N(0, 1)); see
+            :data:`PriorValue`.
+        prior_covariance: for ``kl="full"`` only, a callable mapping the KL-point TensorDict
+            ``[N]`` to an ``[N, N]`` prior covariance (default ``diag(prior_scale²)``).
+        kl: ``"meanfield"`` (Eq. 10) or ``"full"`` (joint Gaussian KL over the batch, or over all
+            S·A pairs with known dynamics). With sampled transitions the full KL of a minibatch is
+            scaled like the mean-field one; this ignores the correlations across minibatches.
+        num_expert: N_E, the number of demonstration transitions (``None``: the expert batch is the
+            whole set).
+        num_kl: N_KL, the size of the KL set (``None``: the KL batch is the whole set).
+        action_space: ``"categorical"`` (integer ``[*B]`` or ``[*B, 1]``) or ``"one_hot"``
+            (``[*B, A]``); ``None`` infers it from the action's shape.
+        transition, terminal, state_observations: known finite dynamics (see above).
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Configurable keys.
+
+        Attributes:
+            expert: sub-TensorDict of expert transitions. Defaults to ``"expert"``.
+            kl: sub-TensorDict of KL transitions. Defaults to ``"kl"``.
+            kl_weight: optional per-row weight inside the KL batch. Defaults to ``"kl_weight"``.
+            action: the taken action. Defaults to ``"action"``.
+            terminated: the termination flag, read under ``"next"``. Defaults to ``"terminated"``.
+            q_loc, q_scale, q_embedding: the encoder's outputs.
+        """
+
+        expert: NestedKey = "expert"
+        kl: NestedKey = "kl"
+        kl_weight: NestedKey = "kl_weight"
+        action: NestedKey = "action"
+        terminated: NestedKey = "terminated"
+        q_loc: NestedKey = "q_loc"
+        q_scale: NestedKey = "q_scale"
+        q_embedding: NestedKey = "q_embedding"
+
+    tensor_keys: _AcceptedKeys
+    default_keys = _AcceptedKeys
+    out_keys = [
+        "loss_likelihood",
+        "loss_kl",
+        "log_likelihood",
+        "expert_accuracy",
+        "q_scale_mean",
+        "reward_loc_mean",
+        "reward_scale_mean",
+    ]
+
+    encoder_network: TensorDictModule
+    encoder_network_params: TensorDictParams
+    target_encoder_network_params: TensorDictParams
+
+    def __init__(
+        self,
+        encoder: TensorDictModule,
+        *,
+        kernel: nn.Module | None = None,
+        alpha: float = 1.0,
+        gamma: float = 0.99,
+        prior_loc: PriorValue = 0.0,
+        prior_scale: PriorValue = 1.0,
+        prior_covariance: Callable[[TensorDictBase], torch.Tensor] | None = None,
+        kl: Literal["meanfield", "full"] = "meanfield",
+        num_expert: int | None = None,
+        num_kl: int | None = None,
+        action_space: Literal["categorical", "one_hot"] | None = None,
+        transition: torch.Tensor | None = None,
+        terminal: torch.Tensor | None = None,
+        state_observations: torch.Tensor | None = None,
+    ):
+        super().__init__()
+        if getattr(encoder, "num_actions", 0) is None:
+            raise ValueError(
+                "QVIRLLoss handles discrete actions (an encoder with one head per action); "
+                "this encoder scores (s, a) pairs (continuous actions)"
+            )
+        if alpha <= 0:
+            raise ValueError(f"alpha must be positive, got {alpha}")
+        if not 0.0 <= gamma < 1.0:
+            raise ValueError(f"gamma must be in [0, 1), got {gamma}")
+        if kl not in ("meanfield", "full"):
+            raise ValueError(f"kl must be 'meanfield' or 'full', got {kl!r}")
+        if action_space not in (None, "categorical", "one_hot"):
+            raise ValueError(f"action_space must be 'categorical', 'one_hot' or None, got {action_space!r}")
+        if prior_covariance is not None and kl != "full":
+            raise ValueError("prior_covariance needs kl='full' (a mean-field KL has no covariance)")
+        for name, value in (("num_expert", num_expert), ("num_kl", num_kl)):
+            if value is not None and value <= 0:
+                raise ValueError(f"{name} must be a positive dataset size, got {value}")
+        if not callable(prior_scale) and bool((torch.as_tensor(prior_scale) <= 0).any()):
+            raise ValueError("prior_scale must be positive")
+        self.convert_to_functional(encoder, "encoder_network")
+        self.kernel = kernel if kernel is not None else RBFKernel()
+        self.alpha = float(alpha)
+        self.gamma = float(gamma)
+        self.prior_loc = prior_loc
+        self.prior_scale = prior_scale
+        self.prior_covariance = prior_covariance
+        self.kl = kl
+        self.num_expert = num_expert
+        self.num_kl = num_kl
+        self.action_space = action_space
+        dyn = (transition, terminal, state_observations)
+        if any(x is not None for x in dyn) and not all(x is not None for x in dyn):
+            raise ValueError("known dynamics need all of transition, terminal and state_observations")
+        self.known_dynamics = transition is not None
+        if self.known_dynamics:
+            if transition.ndim != 3 or transition.shape[0] != transition.shape[2]:
+                raise ValueError(f"transition must be [S, A, S], got {tuple(transition.shape)}")
+            if terminal.shape != transition.shape[:1]:
+                raise ValueError(f"terminal must be [S]={tuple(transition.shape[:1])}, got {tuple(terminal.shape)}")
+            if state_observations.shape[0] != transition.shape[0]:
+                raise ValueError(
+                    f"state_observations must have S={transition.shape[0]} rows, got {state_observations.shape[0]}"
+                )
+            self.register_buffer("transition", transition.float())
+            self.register_buffer("terminal", terminal.bool())
+            self.register_buffer("state_observations", state_observations)
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        pass
+
+    @property
+    def in_keys(self):
+        obs_keys = list(self.encoder_network.in_keys)
+        keys = [(self.tensor_keys.expert, k) for k in obs_keys]
+        keys.append((self.tensor_keys.expert, self.tensor_keys.action))
+        keys += [(self.tensor_keys.expert, "next", k) for k in obs_keys]
+        keys.append((self.tensor_keys.expert, "next", self.tensor_keys.terminated))
+        return keys
+
+    # ------------------------------------------------------------------ encoder calls
+    def _posterior(self, td: TensorDictBase):
+        """(μ_Q, σ_Q, e) of the encoder at ``td``'s observation: ``[*B, A]``, ``[*B, A]``, ``[*B, A, E]``."""
+        td = td.select(*self.encoder_network.in_keys, strict=False).copy()
+        missing = [k for k in self.encoder_network.in_keys if k not in td.keys(True)]
+        if missing:
+            raise KeyError(f"QVIRLLoss: input is missing the encoder's in_keys {missing}")
+        with self.encoder_network_params.to_module(self.encoder_network):
+            td = self.encoder_network(td)
+        keys = self.tensor_keys
+        return td.get(keys.q_loc), td.get(keys.q_scale), td.get(keys.q_embedding)
+
+    def _action_index(self, action: torch.Tensor, num_actions: int, batch_shape) -> torch.Tensor:
+        space = self.action_space
+        if space is None:
+            space = "one_hot" if action.shape == (*batch_shape, num_actions) and num_actions > 1 else "categorical"
+        if space == "one_hot":
+            if action.shape != (*batch_shape, num_actions):
+                raise ValueError(f"one-hot action must be {(*batch_shape, num_actions)}, got {tuple(action.shape)}")
+            return action.argmax(-1)
+        if action.shape == (*batch_shape, 1):
+            action = action.squeeze(-1)
+        if action.shape != tuple(batch_shape):
+            raise ValueError(f"categorical action must be {tuple(batch_shape)} or [..., 1], got {tuple(action.shape)}")
+        if action.is_floating_point():
+            raise ValueError(f"categorical action must be an integer tensor, got {action.dtype}")
+        return action.long()
+
+    def _prior_moments(self, points: TensorDictBase, like: torch.Tensor):
+        def resolve(value):
+            if callable(value):
+                out = value(points)
+            else:
+                out = torch.as_tensor(value, dtype=like.dtype, device=like.device)
+            return out.to(like.dtype).expand_as(like)
+
+        return resolve(self.prior_loc), resolve(self.prior_scale)
+
+    # ------------------------------------------------------------------ KL terms
+    def _transition_rewards(self, td: TensorDictBase):
+        """Reward moments (Eq. 15) of the transitions in ``td`` ``[B]``: (μ_R, σ_R, cov_R or None)."""
+        loc, scale, emb = self._posterior(td)
+        idx = self._action_index(td.get(self.tensor_keys.action), loc.shape[-1], td.batch_size)
+        next_td = td.get("next")
+        next_loc, next_scale, next_emb = self._posterior(next_td)
+        next_idx = next_loc.detach().argmax(-1)  # â' = argmax μ_Q(s', ·) (Eq. 6)
+        take = lambda x, i: x.gather(-1, i.unsqueeze(-1)).squeeze(-1)  # noqa: E731
+        q_loc, q_scale = take(loc, idx), take(scale, idx)
+        n_loc, n_scale = take(next_loc, next_idx), take(next_scale, next_idx)
+        e = emb.gather(-2, idx[..., None, None].expand(*idx.shape, 1, emb.shape[-1])).squeeze(-2)
+        n_e = next_emb.gather(-2, next_idx[..., None, None].expand(*next_idx.shape, 1, emb.shape[-1])).squeeze(-2)
+        terminated = next_td.get(self.tensor_keys.terminated)
+        if terminated.shape == (*td.batch_size, 1):
+            terminated = terminated.squeeze(-1)
+        cross = self.kernel(e.unsqueeze(-2), n_e.unsqueeze(-2)).squeeze(-1).squeeze(-1)
+        r_loc, r_scale = reward_moments(q_loc, q_scale, n_loc, n_scale, cross, self.gamma, terminated)
+        r_cov = None
+        if self.kl == "full":
+            joint = torch.cat([e, n_e], dim=-2)
+            corr = self._nugget(self.kernel(joint, joint))
+            r_cov = transition_reward_covariance(q_scale, n_scale, corr, self.gamma, terminated)
+        points = TensorDict(
+            {k: td.get(k) for k in self.encoder_network.in_keys} | {"action": idx},
+            batch_size=td.batch_size,
+        )
+        return points, r_loc, r_scale, r_cov
+
+    @staticmethod
+    def _nugget(corr: torch.Tensor) -> torch.Tensor:
+        eye = torch.eye(corr.shape[-1], dtype=corr.dtype, device=corr.device)
+        return (1.0 - KERNEL_NUGGET) * corr + KERNEL_NUGGET * eye
+
+    def tabular_rewards(self):
+        """Reward posterior of every (s, a) under known dynamics (Lemma 1):
+        ``(points [S·A], r_loc [S, A], r_scale [S, A], r_cov [S·A, S·A])``."""
+        if not self.known_dynamics:
+            raise RuntimeError("tabular_rewards needs known dynamics (transition=...)")
+        obs = self.state_observations
+        td = TensorDict({self.encoder_network.in_keys[0]: obs}, batch_size=obs.shape[:1])
+        loc, scale, emb = self._posterior(td)
+        num_states, num_actions = loc.shape
+        flat_emb = emb.reshape(num_states * num_actions, -1)
+        corr = self._nugget(self.kernel(flat_emb, flat_emb))
+        r_loc, r_scale, r_cov = tabular_reward_moments(
+            loc, scale, corr, self.transition, self.gamma, self.terminal, return_cov=True
+        )
+        points = TensorDict(
+            {
+                self.encoder_network.in_keys[0]: obs.repeat_interleave(num_actions, dim=0),
+                "action": torch.arange(num_actions, device=obs.device).repeat(num_states),
+            },
+            batch_size=[num_states * num_actions],
+        )
+        return points, r_loc, r_scale, r_cov
+
+    def _kl_sum(self, points, r_loc, r_scale, r_cov, weight=None):
+        """Σ_i KL_i (mean-field; Σ_i w_i KL_i with weights) or the joint KL (full; times mean w)."""
+        prior_loc, prior_scale = self._prior_moments(points, r_loc)
+        if self.kl == "meanfield":
+            kl = gaussian_kl(r_loc, r_scale, prior_loc, prior_scale)
+            return (kl * weight).sum() if weight is not None else kl.sum()
+        if self.prior_covariance is not None:
+            prior_cov = self.prior_covariance(points).to(r_cov.dtype)
+        else:
+            prior_cov = torch.diag_embed(prior_scale.pow(2))
+        kl = gaussian_kl_full(r_loc, r_cov, prior_loc, prior_cov)
+        if weight is not None:
+            kl = kl * weight.mean()
+        return kl
+
+    # ------------------------------------------------------------------ forward
+    @dispatch
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        keys = self.tensor_keys
+        expert = tensordict.get(keys.expert, default=None)
+        if expert is None:
+            expert = tensordict
+        if expert.batch_dims != 1:
+            raise ValueError(f"expert batch must have one batch dim, got batch_size={tuple(expert.batch_size)}")
+        batch_e = expert.batch_size[0]
+        if batch_e == 0:
+            raise ValueError("the expert batch is empty: the likelihood needs at least one demonstration")
+        n_expert = self.num_expert if self.num_expert is not None else batch_e
+
+        # Likelihood (Eq. 9) at the expert actions.
+        loc, scale, emb = self._posterior(expert)
+        num_actions = loc.shape[-1]
+        idx = self._action_index(expert.get(keys.action), num_actions, expert.batch_size)
+        corr = self.kernel(emb, emb)
+        log_p = meanfield_log_prob(loc, scale, corr, self.alpha)
+        log_lik = log_p.gather(-1, idx.unsqueeze(-1)).squeeze(-1)
+        loss_likelihood = -log_lik.mean()
+
+        # KL to the reward prior (Eq. 10).
+        if self.known_dynamics:
+            points, r_loc, r_scale, r_cov = self.tabular_rewards()
+            r_loc, r_scale = r_loc.reshape(-1), r_scale.reshape(-1)
+            kl_total = self._kl_sum(points, r_loc, r_scale, r_cov)
+        else:
+            kl_td = tensordict.get(keys.kl, default=None) if expert is not tensordict else None
+            if kl_td is None or kl_td.numel() == 0:
+                kl_td, n_kl = expert, n_expert
+            else:
+                n_kl = self.num_kl if self.num_kl is not None else kl_td.batch_size[0]
+            weight = kl_td.get(keys.kl_weight, default=None)
+            points, r_loc, r_scale, r_cov = self._transition_rewards(kl_td)
+            if weight is not None:
+                weight = weight.reshape(r_loc.shape).to(r_loc.dtype)
+                kl_total = self._kl_sum(points, r_loc, r_scale, r_cov, weight)
+            else:
+                kl_total = self._kl_sum(points, r_loc, r_scale, r_cov) * (n_kl / r_loc.shape[0])
+        loss_kl = kl_total / n_expert
+
+        with torch.no_grad():
+            accuracy = (loc.argmax(-1) == idx).float().mean()
+        return TensorDict(
+            {
+                "loss_likelihood": loss_likelihood,
+                "loss_kl": loss_kl,
+                "log_likelihood": log_lik.detach().mean(),
+                "expert_accuracy": accuracy,
+                "q_scale_mean": scale.detach().mean(),
+                "reward_loc_mean": r_loc.detach().mean(),
+                "reward_scale_mean": r_scale.detach().mean(),
+            },
+            batch_size=[],
+        )
