@@ -69,8 +69,10 @@ class RiskAverseSelector(TensorDictModuleBase):
         self.in_keys = [q_loc_key, q_scale_key]
         self.out_keys = [action_key, "action_score", "chosen_q_loc", "chosen_q_scale"]
         self.spec = Composite({key: None for key in self.out_keys})
+        self.action_dtype = None
         if spec is not None:
             self.spec[action_key] = spec
+            self.action_dtype = spec.dtype
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         loc = tensordict.get(self.in_keys[0])
@@ -80,6 +82,8 @@ class RiskAverseSelector(TensorDictModuleBase):
         take = lambda x: x.gather(-1, index.unsqueeze(-1))  # noqa: E731
         if self.action_space == "one_hot":
             action = torch.nn.functional.one_hot(index, loc.shape[-1])
+            if self.action_dtype is not None:
+                action = action.to(self.action_dtype)
         else:
             action = index
         tensordict.set(self.action_key, action)
@@ -108,7 +112,12 @@ class _CandidateSelector(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         batch = tensordict.batch_size
         low, high = self.action_spec.space.low, self.action_spec.space.high
-        u = torch.rand(*batch, self.num_candidates, *low.shape, device=low.device)
+        # A batched env's spec is [*B, act]: keep only the event dims, broadcast over the batch.
+        lead = len(batch) if tuple(low.shape[: len(batch)]) == tuple(batch) else 0
+        event = low.shape[lead:]
+        low = low.expand(*batch, *event).unsqueeze(len(batch))
+        high = high.expand(*batch, *event).unsqueeze(len(batch))
+        u = torch.rand(*batch, self.num_candidates, *event, device=low.device)
         candidates = low + (high - low) * u  # [*B, N, act]
         td = tensordict.select(*self.in_keys).unsqueeze(-1).expand(*batch, self.num_candidates).clone(False)
         td.set(self.action_key, candidates)

@@ -96,7 +96,8 @@ class QPosteriorMLP(nn.Module):
 class TabularQPosterior(nn.Module):
     """Free parameters μ_Q(s, a), log σ_Q(s, a), e(s, a) for a finite MDP (App. D).
 
-    Input: one-hot states ``[*B, S]`` (float or bool) or integer states ``[*B]``.
+    Input: one-hot states ``[*B, S]`` (float or bool) or integer state indices ``[*B]`` / ``[*B, 1]``
+    (an integer one-hot cannot be told from indices: cast it to float or bool first).
     Output: ``[*B, A]``, ``[*B, A]``, ``[*B, A, E]``.
     """
 
@@ -124,7 +125,7 @@ class TabularQPosterior(nn.Module):
                 raise ValueError(
                     f"one-hot state must have last dim {self.num_states}, got {tuple(state.shape)}"
                 )
-            index = state.argmax(-1)
+            index = (state.to(torch.uint8) if state.dtype == torch.bool else state).argmax(-1)
         else:
             index = state
             if index.shape[-1:] == (1,):

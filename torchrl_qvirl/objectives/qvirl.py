@@ -28,6 +28,14 @@ __all__ = ["QVIRLLoss", "PriorValue"]
 #: KL-point TensorDict (with observation and action entries) to a ``[*B]`` tensor.
 PriorValue = float | torch.Tensor | Callable[[TensorDictBase], torch.Tensor]
 
+def _get(td: TensorDictBase, key: NestedKey, what: str) -> torch.Tensor:
+    """``td[key]``, or a KeyError that names the missing key (tensordict returns None)."""
+    value = td.get(key, default=None)
+    if value is None:
+        raise KeyError(f"QVIRLLoss: the {what} batch has no entry {key!r} (keys: {list(td.keys(True, True))})")
+    return value
+
+
 #: Weight of the identity mixed into kernel matrices used as full covariances: keeps Σ_Q
 #: positive definite when embeddings coincide, while keeping a unit diagonal.
 KERNEL_NUGGET = 1e-4
@@ -209,7 +217,7 @@ class QVIRLLoss(LossModule):
         with self.encoder_network_params.to_module(self.encoder_network):
             td = self.encoder_network(td)
         keys = self.tensor_keys
-        return td.get(keys.q_loc), td.get(keys.q_scale), td.get(keys.q_embedding)
+        return tuple(_get(td, k, "encoder output") for k in (keys.q_loc, keys.q_scale, keys.q_embedding))
 
     def _action_index(self, action: torch.Tensor, num_actions: int, batch_shape) -> torch.Tensor:
         space = self.action_space
@@ -218,7 +226,7 @@ class QVIRLLoss(LossModule):
         if space == "one_hot":
             if action.shape != (*batch_shape, num_actions):
                 raise ValueError(f"one-hot action must be {(*batch_shape, num_actions)}, got {tuple(action.shape)}")
-            return action.argmax(-1)
+            return (action.to(torch.uint8) if action.dtype == torch.bool else action).argmax(-1)
         if action.shape == (*batch_shape, 1):
             action = action.squeeze(-1)
         if action.shape != tuple(batch_shape):
@@ -241,8 +249,8 @@ class QVIRLLoss(LossModule):
     def _transition_rewards(self, td: TensorDictBase):
         """Reward moments (Eq. 15) of the transitions in ``td`` ``[B]``: (μ_R, σ_R, cov_R or None)."""
         loc, scale, emb = self._posterior(td)
-        idx = self._action_index(td.get(self.tensor_keys.action), loc.shape[-1], td.batch_size)
-        next_td = td.get("next")
+        idx = self._action_index(_get(td, self.tensor_keys.action, "KL"), loc.shape[-1], td.batch_size)
+        next_td = _get(td, "next", "KL")
         next_loc, next_scale, next_emb = self._posterior(next_td)
         next_idx = next_loc.detach().argmax(-1)  # â' = argmax μ_Q(s', ·) (Eq. 6)
         take = lambda x, i: x.gather(-1, i.unsqueeze(-1)).squeeze(-1)  # noqa: E731
@@ -250,7 +258,7 @@ class QVIRLLoss(LossModule):
         n_loc, n_scale = take(next_loc, next_idx), take(next_scale, next_idx)
         e = emb.gather(-2, idx[..., None, None].expand(*idx.shape, 1, emb.shape[-1])).squeeze(-2)
         n_e = next_emb.gather(-2, next_idx[..., None, None].expand(*next_idx.shape, 1, emb.shape[-1])).squeeze(-2)
-        terminated = next_td.get(self.tensor_keys.terminated)
+        terminated = _get(next_td, self.tensor_keys.terminated, "KL ('next')")
         if terminated.shape == (*td.batch_size, 1):
             terminated = terminated.squeeze(-1)
         cross = self.kernel(e.unsqueeze(-2), n_e.unsqueeze(-2)).squeeze(-1).squeeze(-1)
@@ -317,7 +325,12 @@ class QVIRLLoss(LossModule):
         if expert is None:
             expert = tensordict
         if expert.batch_dims != 1:
-            raise ValueError(f"expert batch must have one batch dim, got batch_size={tuple(expert.batch_size)}")
+            raise ValueError(
+                f"expert batch must have one batch dim, got batch_size={tuple(expert.batch_size)} "
+                f"(no {keys.expert!r} entry was found, so the input itself was taken as the expert batch)"
+                if expert is tensordict
+                else f"expert batch must have one batch dim, got batch_size={tuple(expert.batch_size)}"
+            )
         batch_e = expert.batch_size[0]
         if batch_e == 0:
             raise ValueError("the expert batch is empty: the likelihood needs at least one demonstration")
@@ -326,7 +339,7 @@ class QVIRLLoss(LossModule):
         # Likelihood (Eq. 9) at the expert actions.
         loc, scale, emb = self._posterior(expert)
         num_actions = loc.shape[-1]
-        idx = self._action_index(expert.get(keys.action), num_actions, expert.batch_size)
+        idx = self._action_index(_get(expert, keys.action, "expert"), num_actions, expert.batch_size)
         corr = self.kernel(emb, emb)
         log_p = meanfield_log_prob(loc, scale, corr, self.alpha)
         log_lik = log_p.gather(-1, idx.unsqueeze(-1)).squeeze(-1)
@@ -339,7 +352,7 @@ class QVIRLLoss(LossModule):
             kl_total = self._kl_sum(points, r_loc, r_scale, r_cov)
         else:
             kl_td = tensordict.get(keys.kl, default=None) if expert is not tensordict else None
-            if kl_td is None or kl_td.numel() == 0:
+            if kl_td is None or kl_td.batch_size.numel() == 0:
                 kl_td, n_kl = expert, n_expert
             else:
                 n_kl = self.num_kl if self.num_kl is not None else kl_td.batch_size[0]

@@ -1,0 +1,288 @@
+"""Demonstrations as TensorDicts of transitions in TorchRL's layout: save, load, validate, draw.
+
+Layout (``N`` transitions, rows of one trajectory contiguous and in time order)::
+
+    observation            [N, *obs]      action                 [N, *act]
+    ("next", "observation") [N, *obs]      ("next", "reward")      [N, 1]
+    ("next", "terminated") [N, 1] bool     ("next", "truncated")   [N, 1] bool
+    ("next", "done")       [N, 1] bool     traj_id [N] int64       step [N] int64
+
+Saved with tensordict's memmap (:meth:`TensorDict.memmap`), so a pool is read lazily.
+Plain ``.npz`` files are accepted with the keys of :data:`NPZ_KEYS`.
+"""
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.data.tensor_specs import Bounded, Categorical, OneHot, TensorSpec
+
+__all__ = [
+    "DemonstrationError",
+    "concat_rollouts",
+    "NPZ_KEYS",
+    "REQUIRED_KEYS",
+    "load_demonstrations",
+    "sample_trajectories",
+    "save_demonstrations",
+    "trajectory_ids",
+    "validate_demonstrations",
+]
+
+REQUIRED_KEYS: tuple[NestedKey, ...] = (
+    "observation",
+    "action",
+    ("next", "observation"),
+    ("next", "reward"),
+    ("next", "terminated"),
+    ("next", "truncated"),
+    ("next", "done"),
+    "traj_id",
+    "step",
+)
+
+#: ``.npz`` key -> TensorDict key. ``done`` and ``step`` are optional in the file
+#: (``done = terminated | truncated``; ``step`` counts from 0 within each ``traj_id``).
+NPZ_KEYS: dict[str, NestedKey] = {
+    "observation": "observation",
+    "action": "action",
+    "next_observation": ("next", "observation"),
+    "reward": ("next", "reward"),
+    "terminated": ("next", "terminated"),
+    "truncated": ("next", "truncated"),
+    "done": ("next", "done"),
+    "traj_id": "traj_id",
+    "step": "step",
+}
+_NPZ_OPTIONAL = ("done", "step")
+_FLAG_KEYS = (("next", "terminated"), ("next", "truncated"), ("next", "done"))
+
+
+class DemonstrationError(ValueError):
+    """A demonstration set failed validation; the message names the key and the offending row."""
+
+
+def _key_name(key: NestedKey) -> str:
+    return key if isinstance(key, str) else ".".join(key)
+
+
+def _first_index(mask: torch.Tensor) -> int:
+    """First row (dim 0) where ``mask`` (any trailing dims) holds."""
+    rows = mask.reshape(mask.shape[0], -1).any(-1)
+    return int(rows.nonzero()[0, 0])
+
+
+def trajectory_ids(td: TensorDictBase) -> torch.Tensor:
+    """Distinct ``traj_id`` values in order of first appearance."""
+    ids = td.get("traj_id")
+    uniq, first = np.unique(ids.numpy(), return_index=True)
+    return torch.as_tensor(uniq[np.argsort(first)])
+
+
+def _steps_from_traj(traj_id: torch.Tensor) -> torch.Tensor:
+    step = torch.zeros_like(traj_id)
+    for i in range(1, traj_id.shape[0]):
+        step[i] = step[i - 1] + 1 if traj_id[i] == traj_id[i - 1] else 0
+    return step
+
+
+def validate_demonstrations(
+    td: TensorDictBase,
+    *,
+    observation_spec: TensorSpec | None = None,
+    action_spec: TensorSpec | None = None,
+    observation_key: NestedKey = "observation",
+    action_key: NestedKey = "action",
+) -> TensorDictBase:
+    """Check a demonstration set; raise :class:`DemonstrationError` naming the key and row.
+
+    Checks: non-empty; the keys of :data:`REQUIRED_KEYS`; one batch dim; finite floats; boolean
+    flags with ``done = terminated | truncated``; observations (and next observations) of the
+    spec's shape and dtype; actions of the spec's shape, dtype and range (number of actions for
+    ``Categorical``/``OneHot``, bounds for ``Bounded``); trajectories contiguous (a ``traj_id``
+    never reappears after another one started) with ``step`` increasing by one.
+
+    Returns ``td`` unchanged, for chaining.
+    """
+    if td.batch_dims != 1:
+        raise DemonstrationError(f"demonstrations must have one batch dim [N], got batch_size={tuple(td.batch_size)}")
+    if td.batch_size[0] == 0:
+        raise DemonstrationError("demonstrations are empty (0 transitions)")
+    required = [observation_key if k == "observation" else action_key if k == "action" else k for k in REQUIRED_KEYS]
+    required = [("next", observation_key) if k == ("next", "observation") else k for k in required]
+    keys = set(td.keys(True, True))
+    missing = [_key_name(k) for k in required if k not in keys]
+    if missing:
+        raise DemonstrationError(f"demonstrations are missing the keys {missing}")
+    for key, value in td.items(True, True):
+        if value.is_floating_point():
+            bad = ~torch.isfinite(value)
+            if bad.any():
+                raise DemonstrationError(f"'{_key_name(key)}' has a NaN/inf at row {_first_index(bad)}")
+    for key in _FLAG_KEYS:
+        flag = td.get(key)
+        if flag.dtype != torch.bool:
+            raise DemonstrationError(f"'{_key_name(key)}' must be bool, got {flag.dtype}")
+        if flag.shape != (td.batch_size[0], 1):
+            raise DemonstrationError(f"'{_key_name(key)}' must be [N, 1], got {tuple(flag.shape)}")
+    done_mismatch = td.get(("next", "done")) != (td.get(("next", "terminated")) | td.get(("next", "truncated")))
+    if done_mismatch.any():
+        raise DemonstrationError(f"'next.done' != terminated | truncated at row {_first_index(done_mismatch)}")
+    reward = td.get(("next", "reward"))
+    if reward.shape != (td.batch_size[0], 1):
+        raise DemonstrationError(f"'next.reward' must be [N, 1], got {tuple(reward.shape)}")
+    if observation_spec is not None:
+        for key in (observation_key, ("next", observation_key)):
+            _check_against_spec(td.get(key), observation_spec, _key_name(key))
+    if action_spec is not None:
+        _check_against_spec(td.get(action_key), action_spec, _key_name(action_key))
+    _check_trajectories(td)
+    return td
+
+
+def _check_against_spec(value: torch.Tensor, spec: TensorSpec, name: str) -> None:
+    expected = tuple(spec.shape)
+    if tuple(value.shape[1:]) != expected:
+        raise DemonstrationError(f"'{name}' rows have shape {tuple(value.shape[1:])}, the spec expects {expected}")
+    if value.dtype != spec.dtype:
+        raise DemonstrationError(f"'{name}' has dtype {value.dtype}, the spec expects {spec.dtype}")
+    if isinstance(spec, OneHot):
+        bad = value.long().sum(-1) != 1
+        if bad.any():
+            raise DemonstrationError(f"'{name}' is not one-hot at row {_first_index(bad)}")
+    elif isinstance(spec, Categorical):
+        n = spec.space.n
+        bad = (value < 0) | (value >= n)
+        if bad.any():
+            i = _first_index(bad)
+            raise DemonstrationError(
+                f"'{name}' at row {i} is {value[i].tolist()}, outside the {n} actions [0, {n - 1}]"
+            )
+    elif isinstance(spec, Bounded):
+        low, high = spec.space.low, spec.space.high
+        bad = (value < low) | (value > high)
+        if bad.any():
+            i = _first_index(bad)
+            raise DemonstrationError(f"'{name}' at row {i} is outside the spec bounds [{low.tolist()}, {high.tolist()}]")
+
+
+def _check_trajectories(td: TensorDictBase) -> None:
+    traj = td.get("traj_id").reshape(-1)
+    step = td.get("step").reshape(-1)
+    if traj.is_floating_point() or step.is_floating_point():
+        raise DemonstrationError("'traj_id' and 'step' must be integer tensors")
+    change = torch.ones_like(traj, dtype=torch.bool)
+    change[1:] = traj[1:] != traj[:-1]
+    starts = traj[change]
+    if starts.unique().numel() != starts.numel():
+        seen = set()
+        for i in change.nonzero().reshape(-1).tolist():
+            t = int(traj[i])
+            if t in seen:
+                raise DemonstrationError(f"'traj_id' {t} reappears at row {i}: its rows are not contiguous")
+            seen.add(t)
+    expected = torch.zeros_like(step)
+    expected[1:] = torch.where(change[1:], step[1:], step[:-1] + 1)
+    expected[0] = step[0]
+    bad = step != expected
+    if bad.any():
+        i = _first_index(bad)
+        raise DemonstrationError(
+            f"'step' jumps from {int(step[i - 1])} to {int(step[i])} at row {i} inside traj_id {int(traj[i])} (a gap)"
+        )
+
+
+def save_demonstrations(td: TensorDictBase, path: str | Path, **validate_kwargs) -> Path:
+    """Validate and write ``td`` as a tensordict memmap directory at ``path``."""
+    validate_demonstrations(td, **validate_kwargs)
+    path = Path(path)
+    td.memmap(prefix=str(path), num_threads=0)
+    return path
+
+
+def _from_npz(path: Path) -> TensorDict:
+    with np.load(path) as data:
+        files = set(data.files)
+        missing = [k for k in NPZ_KEYS if k not in files and k not in _NPZ_OPTIONAL]
+        if missing:
+            raise DemonstrationError(f"{path}: the .npz file is missing the keys {missing} (see NPZ_KEYS)")
+        arrays = {k: torch.as_tensor(data[k]) for k in NPZ_KEYS if k in files}
+    n = arrays["observation"].shape[0]
+    for k, v in arrays.items():
+        if v.shape[:1] != (n,):
+            raise DemonstrationError(f"{path}: '{k}' has {v.shape[0] if v.ndim else 0} rows, 'observation' has {n}")
+    for k in ("reward", "terminated", "truncated", "done"):
+        if k in arrays and arrays[k].ndim == 1:
+            arrays[k] = arrays[k].unsqueeze(-1)
+    for k in ("terminated", "truncated", "done"):
+        if k in arrays:
+            arrays[k] = arrays[k].bool()
+    if "done" not in arrays:
+        arrays["done"] = arrays["terminated"] | arrays["truncated"]
+    arrays["traj_id"] = arrays["traj_id"].long().reshape(-1)
+    if "step" not in arrays:
+        arrays["step"] = _steps_from_traj(arrays["traj_id"])
+    td = TensorDict({}, batch_size=[n])
+    for k, v in arrays.items():
+        td.set(NPZ_KEYS[k], v)
+    return td
+
+
+def load_demonstrations(
+    path: str | Path,
+    *,
+    observation_spec: TensorSpec | None = None,
+    action_spec: TensorSpec | None = None,
+    observation_key: NestedKey = "observation",
+    action_key: NestedKey = "action",
+) -> TensorDictBase:
+    """Load and validate a demonstration set: a tensordict memmap directory or an ``.npz`` file.
+
+    Raises:
+        FileNotFoundError: nothing at ``path``.
+        DemonstrationError: the data fails :func:`validate_demonstrations`.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"no demonstrations at {path}")
+    if path.is_dir():
+        td = TensorDict.load_memmap(str(path))
+    elif path.suffix == ".npz":
+        td = _from_npz(path)
+    else:
+        raise DemonstrationError(f"{path}: expected a tensordict memmap directory or an .npz file")
+    return validate_demonstrations(
+        td, observation_spec=observation_spec, action_spec=action_spec,
+        observation_key=observation_key, action_key=action_key,
+    )
+
+
+def sample_trajectories(td: TensorDictBase, num_trajectories: int, seed: int) -> TensorDictBase:
+    """Draw ``num_trajectories`` distinct trajectories uniformly without replacement (seeded), as
+    the paper draws 1, 3, 7, 10, 15 trajectories from a pool. Rows keep their original order."""
+    ids = trajectory_ids(td)
+    if not 1 <= num_trajectories <= ids.numel():
+        raise DemonstrationError(
+            f"cannot draw {num_trajectories} trajectories from a pool of {ids.numel()}"
+        )
+    generator = torch.Generator().manual_seed(seed)
+    chosen = ids[torch.randperm(ids.numel(), generator=generator)[:num_trajectories]]
+    mask = torch.isin(td.get("traj_id").reshape(-1), chosen)
+    return td[mask]
+
+
+def concat_rollouts(rollouts: Sequence[TensorDictBase], start_traj_id: int = 0) -> TensorDict:
+    """Concatenate single-trajectory rollouts ``[T_i]`` into the demonstration layout, numbering
+    ``traj_id`` from ``start_traj_id`` and ``step`` from 0."""
+    out = []
+    for i, r in enumerate(rollouts):
+        r = r.clone(False)
+        t = r.batch_size[0]
+        r.set("traj_id", torch.full((t,), start_traj_id + i, dtype=torch.long))
+        r.set("step", torch.arange(t))
+        out.append(r)
+    return torch.cat(out, 0)

@@ -1,0 +1,155 @@
+"""Replay buffers feeding :class:`~torchrl_qvirl.objectives.QVIRLLoss`: an expert buffer for the
+likelihood and a KL buffer that mixes expert, unlabelled and online transitions (App. B.1, B.2).
+
+The same object covers the strictly-batch setting (KL on expert data only), unlabelled data
+(Lyu et al. 2024) and the online setting (Sec. 4.3, apprentice rollouts added while training):
+only the storages and the proportions differ.
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
+
+__all__ = ["QVIRLReplay", "SOURCES"]
+
+#: KL sources, in the order of the ``source`` ids written into sampled KL rows.
+SOURCES = ("expert", "unlabelled", "online")
+
+
+def _buffer(capacity: int, memmap: bool, generator: torch.Generator, scratch_dir=None):
+    storage = LazyMemmapStorage(capacity, scratch_dir=scratch_dir) if memmap else LazyTensorStorage(capacity)
+    return TensorDictReplayBuffer(storage=storage, generator=generator)
+
+
+class QVIRLReplay:
+    """Expert and KL replay buffers built on TorchRL's :class:`TensorDictReplayBuffer`.
+
+    :meth:`sample` returns ``TensorDict(expert=[B_E], kl=[B_KL])``: the input of
+    :class:`QVIRLLoss`. The KL batch is stratified: ``round(p_i · B_KL)`` rows from each non-empty
+    source i (proportions renormalised over the non-empty ones), each row tagged with
+    ``source`` (index into :data:`SOURCES`) and ``kl_weight = N_i / B_i``, so that
+    ``Σ_rows kl_weight · KL`` is an unbiased estimate of the KL summed over the whole KL set.
+
+    Args:
+        expert: demonstration transitions ``[N_E]``.
+
+    Keyword Args:
+        unlabelled: transitions of an unknown policy ``[N_U]`` (App. B.2), or ``None``.
+        online_capacity: capacity of the online storage (apprentice rollouts); 0 disables it.
+        batch_size: B_E, expert rows per sample (paper: 64).
+        kl_batch_size: B_KL (default ``batch_size``).
+        proportions: mapping source -> weight for the KL batch (default: expert only when there is
+            nothing else, else equal weights over the configured sources).
+        seed: seeds the buffers' sampling generator.
+        memmap: store on disk with :class:`LazyMemmapStorage` instead of memory.
+    """
+
+    def __init__(
+        self,
+        expert: TensorDictBase,
+        *,
+        unlabelled: TensorDictBase | None = None,
+        online_capacity: int = 0,
+        batch_size: int = 64,
+        kl_batch_size: int | None = None,
+        proportions: Mapping[str, float] | None = None,
+        seed: int = 0,
+        memmap: bool = False,
+        scratch_dir: str | None = None,
+    ):
+        if expert.batch_dims != 1 or expert.numel() == 0:
+            raise ValueError(f"expert transitions must be a non-empty [N] TensorDict, got batch_size={tuple(expert.batch_size)}")
+        if batch_size <= 0:
+            raise ValueError(f"batch_size must be positive, got {batch_size}")
+        if online_capacity < 0:
+            raise ValueError(f"online_capacity must be >= 0, got {online_capacity}")
+        self.batch_size = batch_size
+        self.kl_batch_size = kl_batch_size or batch_size
+        self.generator = torch.Generator().manual_seed(seed)
+        self.expert = _buffer(expert.numel(), memmap, self.generator, scratch_dir)
+        self.expert.extend(expert)
+        self.sources: dict[str, TensorDictReplayBuffer] = {"expert": self.expert}
+        if unlabelled is not None:
+            if unlabelled.numel() == 0:
+                raise ValueError("unlabelled transitions are empty: pass None to disable the source")
+            self.sources["unlabelled"] = _buffer(unlabelled.numel(), memmap, self.generator, scratch_dir)
+            self.sources["unlabelled"].extend(unlabelled)
+        if online_capacity:
+            self.sources["online"] = _buffer(online_capacity, memmap, self.generator, scratch_dir)
+        if proportions is None:
+            proportions = {name: 1.0 for name in self.sources}
+        unknown = set(proportions) - set(self.sources)
+        if unknown:
+            raise ValueError(f"proportions name sources {sorted(unknown)} that are not configured ({list(self.sources)})")
+        if any(p < 0 for p in proportions.values()) or not any(p > 0 for p in proportions.values()):
+            raise ValueError(f"proportions must be non-negative with a positive one, got {dict(proportions)}")
+        self.proportions = {name: float(proportions.get(name, 0.0)) for name in self.sources}
+
+    @property
+    def num_expert(self) -> int:
+        """N_E: demonstration transitions (the likelihood's dataset size)."""
+        return len(self.expert)
+
+    @property
+    def num_kl(self) -> int:
+        """N_KL: transitions in the KL set (sources with a positive proportion)."""
+        return sum(len(rb) for name, rb in self.sources.items() if self.proportions[name] > 0)
+
+    def sizes(self) -> dict[str, int]:
+        return {name: len(rb) for name, rb in self.sources.items()}
+
+    def extend_online(self, transitions: TensorDictBase) -> None:
+        """Add apprentice transitions (``[*B]``, flattened) to the online storage."""
+        if "online" not in self.sources:
+            raise RuntimeError("this QVIRLReplay has no online storage (online_capacity=0)")
+        self.sources["online"].extend(transitions.reshape(-1))
+
+    def _kl_counts(self) -> dict[str, int]:
+        active = {n: p for n, p in self.proportions.items() if p > 0 and len(self.sources[n]) > 0}
+        total = sum(active.values())
+        counts, assigned = {}, 0
+        names = list(active)
+        for i, name in enumerate(names):
+            if i == len(names) - 1:
+                counts[name] = self.kl_batch_size - assigned
+            else:
+                counts[name] = max(1, math.floor(self.kl_batch_size * active[name] / total + 0.5))
+            assigned += counts[name]
+        return {n: c for n, c in counts.items() if c > 0}
+
+    def sample_kl(self) -> TensorDict:
+        """A stratified KL batch ``[B_KL]`` with ``source`` and ``kl_weight`` entries."""
+        parts = []
+        for name, count in self._kl_counts().items():
+            rb = self.sources[name]
+            rows = rb.sample(count).exclude("index", "_weight")
+            rows.set("source", torch.full((count,), SOURCES.index(name), dtype=torch.long))
+            rows.set("kl_weight", torch.full((count,), len(rb) / count))
+            parts.append(rows)
+        keys = set.intersection(*(set(p.keys(True, True)) for p in parts))
+        return torch.cat([p.select(*keys) for p in parts], 0)
+
+    def sample(self) -> TensorDict:
+        """``TensorDict(expert=[B_E], kl=[B_KL])`` for :class:`QVIRLLoss`."""
+        expert = self.expert.sample(self.batch_size).exclude("index", "_weight")
+        return TensorDict(expert=expert, kl=self.sample_kl(), batch_size=[])
+
+    def state_dict(self) -> dict:
+        """Everything needed to resume sampling: buffer contents, writer state, the RNG state."""
+        return {
+            "sources": {name: rb.state_dict() for name, rb in self.sources.items()},
+            "generator": self.generator.get_state(),
+            "proportions": dict(self.proportions),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        if set(state["sources"]) != set(self.sources):
+            raise ValueError(f"checkpoint sources {sorted(state['sources'])} != configured {sorted(self.sources)}")
+        for name, rb in self.sources.items():
+            rb.load_state_dict(state["sources"][name])
+        self.generator.set_state(state["generator"])
+        self.proportions = dict(state["proportions"])

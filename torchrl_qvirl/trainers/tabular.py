@@ -1,0 +1,222 @@
+"""Fitting tabular QVIRL on a finite MDP with known dynamics (App. D)."""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Literal
+
+import torch
+from tensordict import TensorDictBase
+
+from torchrl_qvirl.envs.tabular import value_iteration
+from torchrl_qvirl.modules.encoder import QVIRLEncoder
+from torchrl_qvirl.objectives.qvirl import QVIRLLoss
+
+__all__ = ["TabularFit", "fit_tabular_qvirl", "state_prior", "tied_state_prior_covariance"]
+
+RewardParameterization = Literal["state", "state_action"]
+
+
+@dataclass
+class TabularFit:
+    """Posterior of a tabular QVIRL fit. Shapes: ``[S, A]`` for Q/reward tables, ``[S]`` per state.
+
+    Per-state summaries are taken at the greedy action a*(s) = argmax_a μ_Q(s, a):
+    V(s) = Q(s, a*(s)), and ``reward_loc``/``reward_scale`` are μ_R(s, a*(s)), σ_R(s, a*(s)).
+    """
+
+    q_loc: torch.Tensor
+    q_scale: torch.Tensor
+    reward_sa_loc: torch.Tensor
+    reward_sa_scale: torch.Tensor
+    reward_parameterization: str
+    kl: str
+    loss: QVIRLLoss
+    history: list[dict] = field(default_factory=list)
+    seconds: float = 0.0
+
+    @property
+    def greedy_action(self) -> torch.Tensor:
+        return self.q_loc.argmax(-1)
+
+    def _at_greedy(self, table: torch.Tensor) -> torch.Tensor:
+        return table.gather(-1, self.greedy_action.unsqueeze(-1)).squeeze(-1)
+
+    @property
+    def value_loc(self) -> torch.Tensor:
+        return self._at_greedy(self.q_loc)
+
+    @property
+    def value_scale(self) -> torch.Tensor:
+        return self._at_greedy(self.q_scale)
+
+    @property
+    def reward_loc(self) -> torch.Tensor:
+        return self._at_greedy(self.reward_sa_loc)
+
+    @property
+    def reward_scale(self) -> torch.Tensor:
+        return self._at_greedy(self.reward_sa_scale)
+
+    def planned_q(self, kappa: float = 0.0) -> torch.Tensor:
+        """Optimal Q ``[S, A]`` under the reward μ_R - κ σ_R (value iteration with the known dynamics).
+
+        κ = 0 is the mean-reward apprentice; κ = 2 the risk-averse "mean - 2 std" one of App. D.1.
+        """
+        reward = self.reward_sa_loc - kappa * self.reward_sa_scale
+        return value_iteration(self.loss.transition, reward, self.loss.terminal, self.loss.gamma)
+
+    def summary(self) -> dict:
+        """JSON-ready summary (the schema of ``recipes/gridworld.py``)."""
+        tolist = lambda t: [round(float(x), 6) for x in t.reshape(-1)]  # noqa: E731
+        num_actions = self.q_loc.shape[-1]
+        table = lambda t: [tolist(row) for row in t.reshape(-1, num_actions)]  # noqa: E731
+        return {
+            "reward_parameterization": self.reward_parameterization,
+            "kl": self.kl,
+            "reward_loc": tolist(self.reward_loc),
+            "reward_scale": tolist(self.reward_scale),
+            "value_loc": tolist(self.value_loc),
+            "value_scale": tolist(self.value_scale),
+            "q_loc": table(self.q_loc),
+            "q_scale": table(self.q_scale),
+            "reward_sa_loc": table(self.reward_sa_loc),
+            "reward_sa_scale": table(self.reward_sa_scale),
+            "train_seconds": round(self.seconds, 3),
+        }
+
+
+def _state_index(points: TensorDictBase, key="observation") -> torch.Tensor:
+    return points.get(key).argmax(-1)
+
+
+def state_prior(values: torch.Tensor):
+    """Per-(s, a) prior moment from a per-state tensor ``[S]`` (a callable for :class:`QVIRLLoss`)."""
+
+    def prior(points: TensorDictBase) -> torch.Tensor:
+        return values.to(points.get("observation").device)[_state_index(points)]
+
+    return prior
+
+
+def tied_state_prior_covariance(prior_scale: torch.Tensor, tie_scale: float):
+    """Prior covariance of R(s, a) for a state-only reward R(s) ~ N(·, prior_scale[s]²).
+
+    R(s, a) = R(s) + ε(s, a) with ε ~ N(0, tie_scale²): Cov = σ_s² [s = s'] + tie² [(s,a) = (s',a')].
+    ``tie_scale → 0`` recovers the exact state-only model (a degenerate Gaussian over S·A).
+    """
+
+    def cov(points: TensorDictBase) -> torch.Tensor:
+        s = _state_index(points)
+        same_state = (s.unsqueeze(-1) == s.unsqueeze(-2)).to(prior_scale.dtype)
+        scale = prior_scale.to(s.device)[s]
+        eye = torch.eye(s.shape[0], dtype=prior_scale.dtype, device=s.device)
+        return same_state * scale.unsqueeze(-1) * scale.unsqueeze(-2) + tie_scale**2 * eye
+
+    return cov
+
+
+def fit_tabular_qvirl(
+    transition: torch.Tensor,
+    terminal: torch.Tensor,
+    gamma: float,
+    demonstrations: TensorDictBase,
+    prior_loc: torch.Tensor,
+    prior_scale: torch.Tensor,
+    *,
+    alpha: float = 1.0,
+    kl: Literal["meanfield", "full"] = "meanfield",
+    reward_parameterization: RewardParameterization = "state_action",
+    tie_scale: float = 1.0,
+    embedding_dim: int = 4,
+    iterations: int = 10_000,
+    lr: float = 0.1,
+    final_lr_fraction: float = 0.01,
+    seed: int = 0,
+    log_every: int = 500,
+) -> TabularFit:
+    """Fit tabular QVIRL with known dynamics by full-batch Adam on -ELBO (Eq. 10).
+
+    Args:
+        transition: P[s, a, s'] ``[S, A, S]``; terminal: bool ``[S]``; gamma: γ.
+        demonstrations: expert transitions ``[N]`` with one-hot ``observation`` ``[N, S]``,
+            ``action`` ``[N]`` and ``("next", "terminated")``.
+        prior_loc, prior_scale: state-only reward prior ``[S]``.
+        reward_parameterization: how the state-only prior enters the S·A KL of Eq. 10:
+            ``"state_action"``: every R(s, a) gets the independent prior N(loc[s], scale[s]²);
+            ``"state"``: R(s, a) are tied within a state (:func:`tied_state_prior_covariance`),
+            which needs ``kl="full"``.
+        tie_scale: std of the within-state deviations for ``"state"``.
+        iterations, lr, final_lr_fraction: Adam steps with a cosine decay to ``lr · final_lr_fraction``.
+    """
+    if reward_parameterization not in ("state", "state_action"):
+        raise ValueError(f"reward_parameterization must be 'state' or 'state_action', got {reward_parameterization!r}")
+    if reward_parameterization == "state" and kl != "full":
+        raise ValueError("reward_parameterization='state' ties R(s, ·) through a prior covariance: it needs kl='full'")
+    if demonstrations.numel() == 0:
+        raise ValueError("demonstrations are empty")
+    num_states, num_actions = transition.shape[:2]
+    generator = torch.Generator().manual_seed(seed)
+    encoder = QVIRLEncoder.tabular(
+        num_states, num_actions, embedding_dim=embedding_dim,
+        init_scale=float(prior_scale.mean()), generator=generator,
+    )
+    observations = torch.eye(num_states)
+    loss = QVIRLLoss(
+        encoder,
+        alpha=alpha,
+        gamma=gamma,
+        prior_loc=state_prior(prior_loc.float()),
+        prior_scale=state_prior(prior_scale.float()),
+        prior_covariance=tied_state_prior_covariance(prior_scale.float(), tie_scale)
+        if reward_parameterization == "state"
+        else None,
+        kl=kl,
+        transition=transition,
+        terminal=terminal,
+        state_observations=observations,
+    )
+    optimizer = torch.optim.Adam(loss.parameters(), lr=lr)
+    scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, iterations, eta_min=lr * final_lr_fraction)
+    history = []
+    start = time.perf_counter()
+    threads = torch.get_num_threads()
+    # Small LAPACK calls (the full-covariance KL's Cholesky) are ~500x slower with several
+    # OpenMP threads than with one on this stack (7.9 ms vs 0.015 ms for 36x36).
+    torch.set_num_threads(1)
+    try:
+        history = _optimise(loss, optimizer, scheduler, demonstrations, iterations, log_every)
+    finally:
+        torch.set_num_threads(threads)
+    seconds = time.perf_counter() - start
+    with torch.no_grad():
+        _, r_loc, r_scale, _ = loss.tabular_rewards()
+    with loss.encoder_network_params.to_module(loss.encoder_network), torch.no_grad():
+        q_loc, q_scale, _ = loss.encoder_network.module.table()
+    return TabularFit(
+        q_loc=q_loc.detach().clone(),
+        q_scale=q_scale.detach().clone(),
+        reward_sa_loc=r_loc.detach(),
+        reward_sa_scale=r_scale.detach(),
+        reward_parameterization=reward_parameterization,
+        kl=kl,
+        loss=loss,
+        history=history,
+        seconds=seconds,
+    )
+
+
+def _optimise(loss, optimizer, scheduler, demonstrations, iterations, log_every) -> list[dict]:
+    history = []
+    for it in range(iterations):
+        out = loss(demonstrations)
+        total = out["loss_likelihood"] + out["loss_kl"]
+        optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        optimizer.step()
+        scheduler.step()
+        if it % log_every == 0 or it == iterations - 1:
+            history.append(
+                {"iteration": it, "loss": total.item(), "expert_accuracy": out["expert_accuracy"].item()}
+            )
+    return history
