@@ -1,4 +1,5 @@
 """Losses (TorchRL :class:`~torchrl.objectives.LossModule` subclasses)."""
+from torchrl_qvirl.objectives.avril import AVRILLoss, add_next_action
 from torchrl_qvirl.objectives.qvirl import QVIRLLoss
 
-__all__ = ["QVIRLLoss"]
+__all__ = ["AVRILLoss", "QVIRLLoss", "add_next_action"]

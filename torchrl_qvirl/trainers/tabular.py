@@ -129,6 +129,7 @@ def fit_tabular_qvirl(
     reward_parameterization: RewardParameterization = "state_action",
     tie_scale: float = 1.0,
     embedding_dim: int = 4,
+    embedding_init_std: float = 1.0,
     iterations: int = 10_000,
     lr: float = 0.1,
     final_lr_fraction: float = 0.01,
@@ -147,6 +148,7 @@ def fit_tabular_qvirl(
             ``"state"``: R(s, a) are tied within a state (:func:`tied_state_prior_covariance`),
             which needs ``kl="full"``.
         tie_scale: std of the within-state deviations for ``"state"``.
+        embedding_init_std: std of the initial embeddings (small: all Q-values start highly correlated).
         iterations, lr, final_lr_fraction: Adam steps with a cosine decay to ``lr · final_lr_fraction``.
     """
     if reward_parameterization not in ("state", "state_action"):
@@ -158,7 +160,7 @@ def fit_tabular_qvirl(
     num_states, num_actions = transition.shape[:2]
     generator = torch.Generator().manual_seed(seed)
     encoder = QVIRLEncoder.tabular(
-        num_states, num_actions, embedding_dim=embedding_dim,
+        num_states, num_actions, embedding_dim=embedding_dim, embedding_init_std=embedding_init_std,
         init_scale=float(prior_scale.mean()), generator=generator,
     )
     observations = torch.eye(num_states)

@@ -1,0 +1,197 @@
+"""AVRIL (Chan & van der Schaar, 2021) as a TorchRL loss: the closest prior method (Sec. 2.1)."""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+from tensordict import TensorDict, TensorDictBase, TensorDictParams
+from tensordict.nn import TensorDictModule, dispatch
+from tensordict.utils import NestedKey
+from torchrl.objectives.common import LossModule
+
+from torchrl_qvirl.functional import gaussian_kl
+
+__all__ = ["AVRILLoss", "add_next_action"]
+
+_HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
+
+
+def add_next_action(td: TensorDictBase, action_key: NestedKey = "action") -> TensorDictBase:
+    """Write ``("next", action_key)``: the demonstrated action of the following row of the same
+    trajectory (``traj_id``), and ``("next", "has_action")`` (False on each trajectory's last row,
+    where the next action is unknown; the row keeps its own action as a placeholder)."""
+    traj = td.get("traj_id").reshape(-1)
+    action = td.get(action_key)
+    same = torch.zeros_like(traj, dtype=torch.bool)
+    same[:-1] = traj[1:] == traj[:-1]
+    nxt = action.clone()
+    nxt[:-1][same[:-1]] = action[1:][same[:-1]]
+    td.set(("next", action_key), nxt)
+    td.set(("next", "has_action"), same.unsqueeze(-1))
+    return td
+
+
+class AVRILLoss(LossModule):
+    r"""Approximate Variational Reward Imitation Learning.
+
+    A reward encoder q_φ(R | s) = N(μ_φ, σ_φ²) and a Q-network Q_θ are trained jointly on::
+
+        L = -mean log softmax(Q_θ(s, ·))[a]                              (action NLL)
+            + mean KL(q_φ(R(s, a)) || N(0, prior_scale²))                (KL to the prior)
+            + λ · -mean log q_φ(R = Q_θ(s, a) - γ Q_θ(s', a'))           (TD consistency)
+
+    Defaults follow the reference code (XanderJC/scalable-birl, ``sbirl/models.py``): no discount
+    in the TD term (γ = 1), λ = 1, prior N(0, 1), and a' the *demonstrated* next action (rows
+    need ``("next", "action")``, see :func:`add_next_action`; rows without one use argmax Q).
+    The paper's variant is ``gamma=0.99`` (and ``next_action="max"`` for a' = argmax_a' Q(s', a')).
+    Terminated transitions use R = Q(s, a).
+
+    AVRIL-online / dynamics-aware (App. D.3): pass a ``"kl"`` batch (expert + online transitions)
+    and the TD and KL terms are evaluated there with a' = argmax Q(s', ·) (no demonstrated next
+    action exists for those rows); the action NLL stays on the expert batch.
+
+    Args:
+        q_network: writes ``action_value [*B, A]`` from the observation.
+        reward_network: writes ``reward_loc`` and ``reward_log_scale``, each ``[*B, 1]`` (a
+            state-only reward, the code's default) or ``[*B, A]`` (state-action reward).
+
+    Keyword Args:
+        gamma: discount in the TD term (default 1.0, the code's; the paper writes γ).
+        lambda_td: weight λ of the TD term (default 1.0).
+        prior_scale: std of the N(0, prior_scale²) reward prior (default 1.0).
+        next_action: ``"demonstrated"`` (default) or ``"max"``.
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Configurable keys: ``expert``, ``kl`` sub-TensorDicts; ``action``; ``terminated`` and
+        ``has_action`` (read under ``"next"``); the networks' outputs."""
+
+        expert: NestedKey = "expert"
+        kl: NestedKey = "kl"
+        action: NestedKey = "action"
+        terminated: NestedKey = "terminated"
+        has_action: NestedKey = "has_action"
+        action_value: NestedKey = "action_value"
+        reward_loc: NestedKey = "reward_loc"
+        reward_log_scale: NestedKey = "reward_log_scale"
+
+    tensor_keys: _AcceptedKeys
+    default_keys = _AcceptedKeys
+    out_keys = ["loss_likelihood", "loss_kl", "loss_td", "expert_accuracy", "reward_loc_mean", "reward_scale_mean"]
+
+    q_network: TensorDictModule
+    q_network_params: TensorDictParams
+    target_q_network_params: TensorDictParams
+    reward_network: TensorDictModule
+    reward_network_params: TensorDictParams
+    target_reward_network_params: TensorDictParams
+
+    def __init__(
+        self,
+        q_network: TensorDictModule,
+        reward_network: TensorDictModule,
+        *,
+        gamma: float = 1.0,
+        lambda_td: float = 1.0,
+        prior_scale: float = 1.0,
+        next_action: Literal["demonstrated", "max"] = "demonstrated",
+    ):
+        super().__init__()
+        if not 0.0 <= gamma <= 1.0:
+            raise ValueError(f"gamma must be in [0, 1], got {gamma}")
+        if lambda_td < 0:
+            raise ValueError(f"lambda_td must be >= 0, got {lambda_td}")
+        if prior_scale <= 0:
+            raise ValueError(f"prior_scale must be positive, got {prior_scale}")
+        if next_action not in ("demonstrated", "max"):
+            raise ValueError(f"next_action must be 'demonstrated' or 'max', got {next_action!r}")
+        self.convert_to_functional(q_network, "q_network")
+        self.convert_to_functional(reward_network, "reward_network")
+        self.gamma, self.lambda_td, self.prior_scale = float(gamma), float(lambda_td), float(prior_scale)
+        self.next_action = next_action
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        pass
+
+    @property
+    def in_keys(self):
+        obs = list(self.q_network.in_keys)
+        return obs + [self.tensor_keys.action] + [("next", k) for k in obs] + [("next", self.tensor_keys.terminated)]
+
+    def _q(self, td: TensorDictBase) -> torch.Tensor:
+        td = td.select(*self.q_network.in_keys).copy()
+        with self.q_network_params.to_module(self.q_network):
+            return self.q_network(td).get(self.tensor_keys.action_value)
+
+    def _reward(self, td: TensorDictBase, action: torch.Tensor):
+        td = td.select(*self.reward_network.in_keys).copy()
+        with self.reward_network_params.to_module(self.reward_network):
+            td = self.reward_network(td)
+        loc, log_scale = td.get(self.tensor_keys.reward_loc), td.get(self.tensor_keys.reward_log_scale)
+        if loc.shape[-1] != 1:  # state-action reward
+            loc, log_scale = loc.gather(-1, action.unsqueeze(-1)), log_scale.gather(-1, action.unsqueeze(-1))
+        return loc.squeeze(-1), log_scale.squeeze(-1)
+
+    def _action(self, td: TensorDictBase, key) -> torch.Tensor:
+        action = td.get(key, default=None)
+        if action is None:
+            raise KeyError(f"AVRILLoss: batch has no entry {key!r}")
+        if action.shape == (*td.batch_size, 1):
+            action = action.squeeze(-1)
+        if action.is_floating_point() or action.shape != td.batch_size:
+            raise ValueError(f"AVRILLoss needs categorical integer actions [B], got {action.dtype} {tuple(action.shape)}")
+        return action.long()
+
+    def _td_and_kl(self, td: TensorDictBase, use_demonstrated: bool):
+        keys = self.tensor_keys
+        action = self._action(td, keys.action)
+        q = self._q(td)
+        q_sa = q.gather(-1, action.unsqueeze(-1)).squeeze(-1)
+        next_td = td.get("next")
+        q_next = self._q(next_td)
+        next_a = q_next.detach().argmax(-1)
+        if use_demonstrated:
+            has = next_td.get(keys.has_action, default=None)
+            if next_td.get(keys.action, default=None) is None or has is None:
+                raise KeyError("next_action='demonstrated' needs ('next', 'action') and ('next', 'has_action'): call add_next_action")
+            next_a = torch.where(has.reshape(next_a.shape), self._action(next_td, keys.action), next_a)
+        q_next_a = q_next.gather(-1, next_a.unsqueeze(-1)).squeeze(-1)
+        terminated = next_td.get(keys.terminated).reshape(q_sa.shape)
+        reward_sample = q_sa - self.gamma * (~terminated).to(q_sa.dtype) * q_next_a
+        loc, log_scale = self._reward(td, action)
+        log_q = -0.5 * ((reward_sample - loc) / log_scale.exp()).pow(2) - log_scale - _HALF_LOG_2PI
+        kl = gaussian_kl(loc, log_scale.exp(), 0.0, self.prior_scale)
+        return -log_q.mean(), kl.mean(), loc, log_scale.exp()
+
+    @dispatch
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        keys = self.tensor_keys
+        expert = tensordict.get(keys.expert, default=None)
+        if expert is None:
+            expert = tensordict
+        if expert.batch_dims != 1 or expert.batch_size[0] == 0:
+            raise ValueError(f"expert batch must be a non-empty [B] TensorDict, got batch_size={tuple(expert.batch_size)}")
+        action = self._action(expert, keys.action)
+        q = self._q(expert)
+        nll = -torch.log_softmax(q, -1).gather(-1, action.unsqueeze(-1)).squeeze(-1).mean()
+        kl_td = tensordict.get(keys.kl, default=None) if expert is not tensordict else None
+        if kl_td is not None and kl_td.batch_size.numel() > 0:  # AVRIL-online (App. D.3)
+            td_term, kl, loc, scale = self._td_and_kl(kl_td, use_demonstrated=False)
+        else:
+            td_term, kl, loc, scale = self._td_and_kl(expert, use_demonstrated=self.next_action == "demonstrated")
+        with torch.no_grad():
+            accuracy = (q.argmax(-1) == action).float().mean()
+        return TensorDict(
+            {
+                "loss_likelihood": nll,
+                "loss_kl": kl,
+                "loss_td": self.lambda_td * td_term,
+                "expert_accuracy": accuracy,
+                "reward_loc_mean": loc.detach().mean(),
+                "reward_scale_mean": scale.detach().mean(),
+            },
+            batch_size=[],
+        )
