@@ -175,8 +175,13 @@ class QVIRLLoss(LossModule):
         self.prior_scale = prior_scale
         self.prior_covariance = prior_covariance
         self.kl = kl
-        self.num_expert = num_expert
-        self.num_kl = num_kl
+        # Dataset sizes live in a buffer (not Python numbers) so that stacked copies of the loss
+        # with different datasets (e.g. seeds under torch.vmap) each use their own.
+        self._has_num_expert = num_expert is not None
+        self._has_num_kl = num_kl is not None
+        self.register_buffer(
+            "dataset_sizes", torch.tensor([float(num_expert or 0), float(num_kl or 0)]), persistent=True
+        )
         self.action_space = action_space
         dyn = (transition, terminal, state_observations)
         if any(x is not None for x in dyn) and not all(x is not None for x in dyn):
@@ -197,6 +202,25 @@ class QVIRLLoss(LossModule):
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
+
+    @property
+    def num_expert(self) -> int | None:
+        """N_E, or ``None`` when the expert batch is taken as the whole set."""
+        return int(self.dataset_sizes[0]) if self._has_num_expert else None
+
+    @property
+    def num_kl(self) -> int | None:
+        """N_KL, or ``None`` when the KL batch is taken as the whole set."""
+        return int(self.dataset_sizes[1]) if self._has_num_kl else None
+
+    def set_dataset_sizes(self, num_expert: int | None = None, num_kl: int | None = None) -> None:
+        """Update N_E / N_KL (e.g. as the online storage grows)."""
+        if num_expert is not None:
+            self._has_num_expert = True
+            self.dataset_sizes[0] = float(num_expert)
+        if num_kl is not None:
+            self._has_num_kl = True
+            self.dataset_sizes[1] = float(num_kl)
 
     @property
     def in_keys(self):
@@ -334,7 +358,7 @@ class QVIRLLoss(LossModule):
         batch_e = expert.batch_size[0]
         if batch_e == 0:
             raise ValueError("the expert batch is empty: the likelihood needs at least one demonstration")
-        n_expert = self.num_expert if self.num_expert is not None else batch_e
+        n_expert = self.dataset_sizes[0] if self._has_num_expert else batch_e
 
         # Likelihood (Eq. 9) at the expert actions.
         loc, scale, emb = self._posterior(expert)
@@ -355,7 +379,7 @@ class QVIRLLoss(LossModule):
             if kl_td is None or kl_td.batch_size.numel() == 0:
                 kl_td, n_kl = expert, n_expert
             else:
-                n_kl = self.num_kl if self.num_kl is not None else kl_td.batch_size[0]
+                n_kl = self.dataset_sizes[1] if self._has_num_kl else kl_td.batch_size[0]
             weight = kl_td.get(keys.kl_weight, default=None)
             points, r_loc, r_scale, r_cov = self._transition_rewards(kl_td)
             if weight is not None:

@@ -1,0 +1,67 @@
+"""Classic-control strictly-batch imitation (Sec. 4.1, Fig. 2): QVIRL, AVRIL and BC.
+
+    python recipes/classic_control.py envs=[CartPole-v1] num_trajectories=[1,3] seeds=10 train.iterations=5000
+"""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import hydra
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from torchrl_qvirl.data import load_demonstrations, sample_trajectories
+from torchrl_qvirl.data.experts import evaluate_policy
+from torchrl_qvirl.envs.classic_control import check_classic_env_name, make_classic_env
+from torchrl_qvirl.record.classic_control import PAPER_TARGETS, plot_classic_control
+from torchrl_qvirl.trainers.offline import OfflineConfig, apprentice_actor, train_offline
+
+
+@hydra.main(config_path="config", config_name="classic_control", version_base="1.3")
+def main(cfg: DictConfig) -> dict:
+    torch.set_num_threads(cfg.threads)
+    records, runs = [], []
+    for env_name in cfg.envs:
+        info = check_classic_env_name(env_name)
+        env = make_classic_env(env_name)
+        pool = load_demonstrations(Path(cfg.demo_dir) / env_name, observation_spec=env.observation_spec["observation"],
+                                   action_spec=env.action_spec)
+        train_cfg = OfflineConfig(**{**OmegaConf.to_container(cfg.train), "prior_scale": info.prior_scale})
+        train_cfg.num_cells = tuple(train_cfg.num_cells)
+        for n_traj in cfg.num_trajectories:
+            demos = [sample_trajectories(pool, n_traj, seed=s) for s in range(cfg.seeds)]
+            for method in cfg.methods:
+                members, stats = train_offline(method, demos, info.obs_dim, info.num_actions, train_cfg,
+                                               seed=n_traj, progress=cfg.progress)
+                runs.append({"env": env_name, "method": method, "n_traj": n_traj, **{k: stats[k] for k in ("seconds", "iterations_per_second")}})
+                for seed, member in enumerate(members):
+                    start = time.perf_counter()
+                    ev = evaluate_policy(env_name, apprentice_actor(method, member, spec=env.action_spec),
+                                         cfg.eval_episodes, seed=cfg.eval_seed + 1000 * seed)
+                    records.append({
+                        "env": env_name, "method": method, "n_traj": n_traj, "seed": seed,
+                        "mean_return": ev["mean"], "returns": ev["returns"],
+                        "train_seconds": stats["seconds"] / len(members), "eval_seconds": time.perf_counter() - start,
+                    })
+                means = [r["mean_return"] for r in records[-len(members):]]
+                print(f"{env_name} {method} n_traj={n_traj}: mean return {sum(means) / len(means):.1f} "
+                      f"({stats['iterations_per_second']:.0f} vmapped it/s over {len(members)} seeds)")
+    out = {
+        "config": OmegaConf.to_container(cfg, resolve=True),
+        "references": {name: check_classic_env_name(name).to_dict() for name in cfg.envs},
+        "paper_targets": PAPER_TARGETS,
+        "runs": runs,
+        "records": records,
+    }
+    path = Path(cfg.results_path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(out))
+    plot_classic_control(out, cfg.plot_path)
+    print(f"wrote {path} and {cfg.plot_path}")
+    return out
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,40 @@
+"""Roll trained experts out into demonstration pools.
+
+    python recipes/make_demos.py envs=[CartPole-v1] num_trajectories=100 seed=0
+"""
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import hydra
+from omegaconf import DictConfig
+
+from torchrl_qvirl.data import save_demonstrations
+from torchrl_qvirl.data.experts import load_expert
+from torchrl_qvirl.data.rollouts import collect_demonstrations
+from torchrl_qvirl.envs.classic_control import check_classic_env_name, make_classic_env
+
+
+@hydra.main(config_path="config", config_name="make_demos", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    for name in cfg.envs:
+        info = check_classic_env_name(name)
+        policy = load_expert(Path(cfg.expert_dir) / f"{name}.pt")
+        pool, stats = collect_demonstrations(
+            lambda: make_classic_env(name), policy, cfg.num_trajectories,
+            seed=cfg.seed, max_steps=info.max_episode_steps,
+        )
+        out = Path(cfg.out_dir) / name
+        if out.exists():
+            shutil.rmtree(out)
+        env = make_classic_env(name)
+        save_demonstrations(pool, out, observation_spec=env.observation_spec["observation"], action_spec=env.action_spec)
+        stats |= {"env": name, "transitions": pool.batch_size[0], "seed": cfg.seed, "path": str(out)}
+        (out.parent / f"{name}.json").write_text(json.dumps(stats, indent=1))
+        print(json.dumps(stats))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,67 @@
+"""Roll a policy out into a demonstration pool (the layout of :mod:`torchrl_qvirl.data.demonstrations`)."""
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.envs import EnvBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from tqdm.auto import tqdm
+
+from torchrl_qvirl.data.demonstrations import REQUIRED_KEYS, concat_rollouts
+
+__all__ = ["collect_demonstrations"]
+
+
+@torch.no_grad()
+def collect_demonstrations(
+    make_env: Callable[[], EnvBase],
+    policy,
+    num_trajectories: int,
+    *,
+    seed: int = 0,
+    max_steps: int = 1000,
+    keep: Callable[[TensorDictBase], bool] | None = None,
+    extra_keys: tuple = (),
+    max_attempts: int | None = None,
+    progress: bool = True,
+) -> tuple[TensorDictBase, dict]:
+    """Roll ``policy`` (greedy) out for ``num_trajectories`` kept episodes.
+
+    Episode i is reset with seed ``seed + i``. ``keep(rollout)`` filters episodes (e.g. zero safety
+    cost); at most ``max_attempts`` episodes are tried (default 4× the target). Only the keys of
+    :data:`REQUIRED_KEYS` (plus ``extra_keys``) are stored.
+
+    Returns ``(pool [N], stats)`` with per-episode returns of the kept and tried episodes.
+    """
+    env = make_env()
+    attempts = max_attempts or 4 * num_trajectories
+    kept, returns, tried_returns = [], [], []
+    keys = [k for k in REQUIRED_KEYS if k not in ("traj_id", "step")] + list(extra_keys)
+    bar = tqdm(total=num_trajectories, desc="demonstrations", disable=not progress)
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        for i in range(attempts):
+            if len(kept) == num_trajectories:
+                break
+            env.set_seed(seed + i)
+            rollout = env.rollout(max_steps, policy, break_when_any_done=True)
+            ret = float(rollout["next", "reward"].sum())
+            tried_returns.append(ret)
+            if keep is None or keep(rollout):
+                kept.append(rollout.select(*keys))
+                returns.append(ret)
+                bar.update(1)
+    bar.close()
+    env.close()
+    if len(kept) < num_trajectories:
+        raise RuntimeError(f"only {len(kept)} of {num_trajectories} episodes passed the filter in {attempts} tries")
+    stats = {
+        "num_trajectories": len(kept),
+        "episodes_tried": len(tried_returns),
+        "fraction_kept": len(kept) / len(tried_returns),
+        "mean_return": float(torch.tensor(returns).mean()),
+        "std_return": float(torch.tensor(returns).std(unbiased=False)),
+        "mean_return_tried": float(torch.tensor(tried_returns).mean()),
+    }
+    return concat_rollouts(kept), stats

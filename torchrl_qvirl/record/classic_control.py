@@ -1,0 +1,58 @@
+"""Fig. 2-like report of the classic-control sweep."""
+from __future__ import annotations
+
+from collections import defaultdict
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+from torchrl_qvirl.record.stats import nested_bootstrap_ci  # noqa: E402
+
+__all__ = ["PAPER_TARGETS", "summarise_classic_control", "plot_classic_control"]
+
+#: Mean returns at 1/3/7/10/15 trajectories quoted in the issue from the paper's Fig. 2 and
+#: ValueWalk's notebook (None: no number quoted).
+PAPER_TARGETS = {
+    "CartPole-v1": {"valuewalk": [467, 493, 500, 500, 495], "bc": [175, 311, 412, 466, 499], "qvirl": "≈ expert (500) from 1 trajectory"},
+    "Acrobot-v1": {"valuewalk": "≈ -88..-85", "bc": [-157, -93, -92, -90, -85], "qvirl": "≈ expert from 1 trajectory"},
+    "LunarLander-v2": {"bc": [-35, 174, 227, 242, 241], "qvirl": "≥ AVRIL, comparable to BC"},
+}
+
+
+def summarise_classic_control(results: dict, level: float = 0.9) -> dict:
+    """{env: {method: [(n_traj, mean, low, high), ...]}} with nested-bootstrap intervals."""
+    groups = defaultdict(list)
+    for r in results["records"]:
+        groups[(r["env"], r["method"], r["n_traj"])].append(r["returns"])
+    summary: dict = defaultdict(lambda: defaultdict(list))
+    for (env, method, n), returns in sorted(groups.items()):
+        summary[env][method].append((n, *nested_bootstrap_ci(returns, level=level)))
+    return {env: dict(methods) for env, methods in summary.items()}
+
+
+def plot_classic_control(results: dict, path: str | Path) -> Path:
+    summary = summarise_classic_control(results)
+    envs = list(summary)
+    fig, axes = plt.subplots(1, len(envs), figsize=(5 * len(envs), 4), squeeze=False)
+    for ax, env in zip(axes[0], envs):
+        for method, rows in summary[env].items():
+            n, mean, low, high = zip(*rows)
+            ax.plot(n, mean, marker="o", label=method.upper())
+            ax.fill_between(n, low, high, alpha=0.2)
+        ref = results["references"][env]
+        for key, style in (("expert_return", "k--"), ("random_return", "k:")):
+            if ref.get(key) == ref.get(key):  # not NaN
+                ax.axhline(ref[key], color="k", linestyle=style[1:], linewidth=1, label=key.split("_")[0])
+        ax.set_title(env)
+        ax.set_xlabel("demonstration trajectories")
+        ax.set_ylabel("mean return (90% nested bootstrap)")
+    axes[0][0].legend(fontsize=8)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -1,0 +1,126 @@
+"""Strictly-batch training of QVIRL and the baselines (BC, AVRIL) for K seeds at once (App. B.1).
+
+Each member k has its own demonstrations (its own draw of trajectories), replay buffer, network
+initialisation and sampling RNG; the K updates run as one vmapped step (:class:`VmappedLoss`).
+"""
+from __future__ import annotations
+
+import copy
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+from torchrl.objectives import BCLoss
+from tqdm.auto import tqdm
+
+from torchrl_qvirl.data.replay import QVIRLReplay
+from torchrl_qvirl.modules.actor import QVIRLActor
+from torchrl_qvirl.modules.baselines import greedy_actor, make_avril_networks, make_bc_network
+from torchrl_qvirl.modules.encoder import QVIRLEncoder
+from torchrl_qvirl.objectives.avril import AVRILLoss, add_next_action
+from torchrl_qvirl.objectives.qvirl import QVIRLLoss
+from torchrl_qvirl.trainers.ensemble import VmappedLoss
+
+__all__ = ["OfflineConfig", "make_offline_loss", "train_offline", "apprentice_actor", "METHODS"]
+
+METHODS = ("qvirl", "avril", "bc")
+Method = Literal["qvirl", "avril", "bc"]
+
+
+@dataclass
+class OfflineConfig:
+    """Hyper-parameters (defaults: the paper's classic-control settings, App. C.2)."""
+
+    iterations: int = 200_000
+    batch_size: int = 64
+    lr: float = 1e-3
+    weight_decay: float = 1e-3
+    num_cells: tuple[int, ...] = (64, 64)
+    activation: str = "elu"
+    embedding_dim: int = 4
+    alpha: float = 1.0
+    gamma: float = 0.99
+    prior_scale: float = 1.0
+    avril_gamma: float = 1.0
+    avril_lambda: float = 1.0
+    avril_lr: float | None = None  # None: lr
+
+
+def make_offline_loss(method: Method, obs_dim: int, num_actions: int, cfg: OfflineConfig, num_expert: int) -> nn.Module:
+    """The loss module of ``method`` with fresh networks."""
+    if method == "qvirl":
+        encoder = QVIRLEncoder.mlp(obs_dim, num_actions, embedding_dim=cfg.embedding_dim,
+                                   num_cells=cfg.num_cells, activation=cfg.activation)
+        return QVIRLLoss(encoder, alpha=cfg.alpha, gamma=cfg.gamma, prior_loc=0.0,
+                         prior_scale=cfg.prior_scale, num_expert=num_expert)
+    if method == "avril":
+        q_net, r_net = make_avril_networks(obs_dim, num_actions, num_cells=cfg.num_cells, activation=cfg.activation)
+        return AVRILLoss(q_net, r_net, gamma=cfg.avril_gamma, lambda_td=cfg.avril_lambda, prior_scale=cfg.prior_scale)
+    if method == "bc":
+        return BCLoss(make_bc_network(obs_dim, num_actions, num_cells=cfg.num_cells, activation=cfg.activation),
+                      loss_function="cross_entropy")
+    raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+
+
+def _total(out: TensorDictBase) -> torch.Tensor:
+    return sum(v for k, v in out.items() if k.startswith("loss_"))
+
+
+def apprentice_actor(method: Method, loss: nn.Module, *, mode: str = "mean", spec=None, **actor_kwargs) -> nn.Module:
+    """The greedy apprentice of a trained loss module: QVIRL's :class:`QVIRLActor` (``mode``
+    mean/lcb/quantile/cvar), argmax of AVRIL's Q-network, argmax of BC's logits."""
+    name = {"qvirl": "encoder_network", "avril": "q_network", "bc": "actor_network"}[method]
+    network = copy.deepcopy(getattr(loss, name))
+    getattr(loss, f"{name}_params").detach().clone().to_module(network)
+    if method == "qvirl":
+        return QVIRLActor(network, mode=mode, spec=spec, **actor_kwargs)
+    return greedy_actor(network, spec=spec)
+
+
+def train_offline(
+    method: Method,
+    demonstrations: Sequence[TensorDictBase],
+    obs_dim: int,
+    num_actions: int,
+    cfg: OfflineConfig,
+    *,
+    seed: int = 0,
+    progress: bool = True,
+    log_every: int = 1000,
+) -> tuple[list[nn.Module], dict]:
+    """Train one member per demonstration set with one vmapped update per iteration.
+
+    Returns the K trained loss modules and ``{"seconds", "iterations_per_second", "history"}``.
+    """
+    if len(demonstrations) == 0:
+        raise ValueError("train_offline needs at least one demonstration set")
+    torch.manual_seed(seed)
+    demos = [add_next_action(d.clone()) if method == "avril" else d for d in demonstrations]
+    losses = [make_offline_loss(method, obs_dim, num_actions, cfg, d.batch_size[0]) for d in demos]
+    replays = [QVIRLReplay(d, batch_size=cfg.batch_size, seed=seed * 1000 + k) for k, d in enumerate(demos)]
+    vloss = VmappedLoss(losses)
+    lr = cfg.avril_lr if (method == "avril" and cfg.avril_lr) else cfg.lr
+    optimizer = torch.optim.Adam(vloss.params.values(True, True), lr=lr, weight_decay=cfg.weight_decay)
+    history = []
+    start = time.perf_counter()
+    for it in tqdm(range(cfg.iterations), desc=f"{method} x{len(demos)}", disable=not progress, mininterval=2):
+        batch = torch.stack([r.sample() for r in replays])
+        if method != "qvirl":
+            batch = batch.get("expert")
+        out = vloss(batch)
+        loss = _total(out).sum()
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        if it % log_every == 0 or it == cfg.iterations - 1:
+            history.append({"iteration": it, **{k: v.detach().mean().item() for k, v in out.items()}})
+    seconds = time.perf_counter() - start
+    return [vloss.member(k) for k in range(len(demos))], {
+        "seconds": seconds,
+        "iterations_per_second": cfg.iterations / seconds,
+        "history": history,
+    }
