@@ -10,6 +10,7 @@ from tensordict import TensorDict, TensorDictBase, TensorDictParams
 from tensordict.nn import TensorDictModule, dispatch
 from tensordict.utils import NestedKey
 from torch import nn
+from torchrl.data.tensor_specs import Bounded
 from torchrl.objectives.common import LossModule
 
 from torchrl_qvirl.functional import (
@@ -88,6 +89,10 @@ class QVIRLLoss(LossModule):
         action_space: ``"categorical"`` (integer ``[*B]`` or ``[*B, 1]``) or ``"one_hot"``
             (``[*B, A]``); ``None`` infers it from the action's shape.
         transition, terminal, state_observations: known finite dynamics (see above).
+        action_spec, num_contrast_actions: continuous actions (App. B.3), for an encoder over
+            (s, a) pairs: Eq. 9 runs over the expert action plus ``num_contrast_actions`` actions
+            drawn uniformly from the ``Bounded`` spec, and the next-state argmax of Eq. 6 over as
+            many uniform candidates (the paper uses 100).
     """
 
     @dataclass
@@ -145,13 +150,21 @@ class QVIRLLoss(LossModule):
         transition: torch.Tensor | None = None,
         terminal: torch.Tensor | None = None,
         state_observations: torch.Tensor | None = None,
+        action_spec: Bounded | None = None,
+        num_contrast_actions: int = 100,
     ):
         super().__init__()
-        if getattr(encoder, "num_actions", 0) is None:
-            raise ValueError(
-                "QVIRLLoss handles discrete actions (an encoder with one head per action); "
-                "this encoder scores (s, a) pairs (continuous actions)"
-            )
+        self.continuous = getattr(encoder, "num_actions", 0) is None
+        if self.continuous:
+            if not isinstance(action_spec, Bounded):
+                raise ValueError(
+                    "a continuous-action encoder (scoring (s, a) pairs) needs action_spec=Bounded(...) "
+                    "to draw the contrast actions of App. B.3"
+                )
+            if num_contrast_actions < 1:
+                raise ValueError(f"num_contrast_actions must be >= 1, got {num_contrast_actions}")
+            if transition is not None:
+                raise ValueError("known tabular dynamics need a discrete-action encoder")
         if alpha <= 0:
             raise ValueError(f"alpha must be positive, got {alpha}")
         if not 0.0 <= gamma < 1.0:
@@ -168,6 +181,11 @@ class QVIRLLoss(LossModule):
         if not callable(prior_scale) and bool((torch.as_tensor(prior_scale) <= 0).any()):
             raise ValueError("prior_scale must be positive")
         self.convert_to_functional(encoder, "encoder_network")
+        self.num_contrast_actions = int(num_contrast_actions)
+        if self.continuous:
+            # the spec of one action (batched-env specs are [*B, act]: keep the last dim)
+            self.register_buffer("action_low", action_spec.space.low.reshape(-1, action_spec.shape[-1])[0].float())
+            self.register_buffer("action_high", action_spec.space.high.reshape(-1, action_spec.shape[-1])[0].float())
         self.kernel = kernel if kernel is not None else RBFKernel()
         self.alpha = float(alpha)
         self.gamma = float(gamma)
@@ -243,6 +261,21 @@ class QVIRLLoss(LossModule):
         keys = self.tensor_keys
         return tuple(_get(td, k, "encoder output") for k in (keys.q_loc, keys.q_scale, keys.q_embedding))
 
+    def _uniform_actions(self, batch_shape) -> torch.Tensor:
+        """``[*B, N, act]`` actions drawn uniformly from the action box (App. B.3)."""
+        u = torch.rand(*batch_shape, self.num_contrast_actions, self.action_low.shape[-1], device=self.action_low.device)
+        return self.action_low + (self.action_high - self.action_low) * u
+
+    def _candidate_posterior(self, td: TensorDictBase, actions: torch.Tensor):
+        """Continuous actions: (μ_Q, σ_Q, e) at (s, a_n) for candidates ``actions [*B, N, act]``:
+        ``[*B, N]``, ``[*B, N]``, ``[*B, N, E]``."""
+        action_key = self.tensor_keys.action
+        obs_keys = [k for k in self.encoder_network.in_keys if k != action_key]
+        n = actions.shape[-2]
+        cand = td.select(*obs_keys).unsqueeze(-1).expand(*td.batch_size, n).clone(False)
+        cand.set(action_key, actions)
+        return self._posterior(cand)
+
     def _action_index(self, action: torch.Tensor, num_actions: int, batch_shape) -> torch.Tensor:
         space = self.action_space
         if space is None:
@@ -272,16 +305,21 @@ class QVIRLLoss(LossModule):
     # ------------------------------------------------------------------ KL terms
     def _transition_rewards(self, td: TensorDictBase):
         """Reward moments (Eq. 15) of the transitions in ``td`` ``[B]``: (μ_R, σ_R, cov_R or None)."""
-        loc, scale, emb = self._posterior(td)
-        idx = self._action_index(_get(td, self.tensor_keys.action, "KL"), loc.shape[-1], td.batch_size)
-        next_td = _get(td, "next", "KL")
-        next_loc, next_scale, next_emb = self._posterior(next_td)
-        next_idx = next_loc.detach().argmax(-1)  # â' = argmax μ_Q(s', ·) (Eq. 6)
         take = lambda x, i: x.gather(-1, i.unsqueeze(-1)).squeeze(-1)  # noqa: E731
-        q_loc, q_scale = take(loc, idx), take(scale, idx)
-        n_loc, n_scale = take(next_loc, next_idx), take(next_scale, next_idx)
-        e = emb.gather(-2, idx[..., None, None].expand(*idx.shape, 1, emb.shape[-1])).squeeze(-2)
-        n_e = next_emb.gather(-2, next_idx[..., None, None].expand(*next_idx.shape, 1, emb.shape[-1])).squeeze(-2)
+        take_emb = lambda x, i: x.gather(-2, i[..., None, None].expand(*i.shape, 1, x.shape[-1])).squeeze(-2)  # noqa: E731
+        next_td = _get(td, "next", "KL")
+        if self.continuous:
+            action = _get(td, self.tensor_keys.action, "KL")
+            q_loc, q_scale, e = self._posterior(td)
+            next_loc, next_scale, next_emb = self._candidate_posterior(next_td, self._uniform_actions(td.batch_size))
+            idx = action
+        else:
+            loc, scale, emb = self._posterior(td)
+            idx = self._action_index(_get(td, self.tensor_keys.action, "KL"), loc.shape[-1], td.batch_size)
+            q_loc, q_scale, e = take(loc, idx), take(scale, idx), take_emb(emb, idx)
+            next_loc, next_scale, next_emb = self._posterior(next_td)
+        next_idx = next_loc.detach().argmax(-1)  # â' = argmax μ_Q(s', ·) (Eq. 6)
+        n_loc, n_scale, n_e = take(next_loc, next_idx), take(next_scale, next_idx), take_emb(next_emb, next_idx)
         terminated = _get(next_td, self.tensor_keys.terminated, "KL ('next')")
         if terminated.shape == (*td.batch_size, 1):
             terminated = terminated.squeeze(-1)
@@ -361,9 +399,14 @@ class QVIRLLoss(LossModule):
         n_expert = self.dataset_sizes[0] if self._has_num_expert else batch_e
 
         # Likelihood (Eq. 9) at the expert actions.
-        loc, scale, emb = self._posterior(expert)
-        num_actions = loc.shape[-1]
-        idx = self._action_index(_get(expert, keys.action, "expert"), num_actions, expert.batch_size)
+        if self.continuous:  # Eq. 9 over the expert action and uniform contrast actions (App. B.3)
+            action = _get(expert, keys.action, "expert")
+            candidates = torch.cat([action.unsqueeze(-2).to(self.action_low.dtype), self._uniform_actions(expert.batch_size)], -2)
+            loc, scale, emb = self._candidate_posterior(expert, candidates)
+            idx = torch.zeros(expert.batch_size, dtype=torch.long, device=loc.device)
+        else:
+            loc, scale, emb = self._posterior(expert)
+            idx = self._action_index(_get(expert, keys.action, "expert"), loc.shape[-1], expert.batch_size)
         corr = self.kernel(emb, emb)
         log_p = meanfield_log_prob(loc, scale, corr, self.alpha)
         log_lik = log_p.gather(-1, idx.unsqueeze(-1)).squeeze(-1)
