@@ -1,0 +1,87 @@
+"""Online QVIRL (App. B.2, Sec. 4.3): the KL term also runs on transitions collected by the current
+apprentice and Gaussian perturbations of it; those transitions never enter the likelihood."""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import torch
+from tensordict.nn import TensorDictSequential
+from torchrl.collectors import Collector
+from torchrl.envs.utils import ExplorationType
+from torchrl.modules import AdditiveGaussianModule
+from tqdm.auto import tqdm
+
+from torchrl_qvirl.data.demonstrations import REQUIRED_KEYS
+from torchrl_qvirl.data.replay import QVIRLReplay
+
+__all__ = ["OnlineConfig", "train_online", "exploration_policy"]
+
+_TRANSITION_KEYS = [k for k in REQUIRED_KEYS if k not in ("traj_id", "step")]
+
+
+@dataclass
+class OnlineConfig:
+    """Online QVIRL settings (paper Safety Gymnasium settings where it gives them, App. C.2)."""
+
+    iterations: int = 200_000
+    lr: float = 1e-3
+    weight_decay: float = 1e-3
+    collect_every: int = 2000      # gradient steps between two collections
+    frames_per_collect: int = 1000  # env steps per collection (one Safety Gymnasium episode)
+    action_noise: float = 0.3      # std of the Gaussian perturbation of the apprentice's action
+    log_every: int = 500
+
+
+def exploration_policy(actor, action_spec, sigma: float):
+    """The apprentice followed by a fixed-σ Gaussian action perturbation (projected onto the spec)."""
+    noise = AdditiveGaussianModule(action_spec, sigma_init=sigma, sigma_end=sigma, annealing_num_steps=1, safe=True)
+    return TensorDictSequential(actor, noise)
+
+
+def train_online(
+    loss: torch.nn.Module,
+    replay: QVIRLReplay,
+    make_env,
+    actor,
+    cfg: OnlineConfig,
+    *,
+    logger=None,
+    progress: bool = True,
+) -> dict:
+    """Alternate ``cfg.collect_every`` Adam steps on ``loss(replay.sample())`` with one collection of
+    ``cfg.frames_per_collect`` frames by the perturbed apprentice (a TorchRL :class:`Collector`) into
+    the replay's online storage. Returns ``{"seconds", "history", "online_frames"}``."""
+    if "online" not in replay.sources:
+        raise ValueError("train_online needs a QVIRLReplay with an online storage (online_capacity > 0)")
+    env = make_env()
+    policy = exploration_policy(actor, env.action_spec, cfg.action_noise)
+    env.close()
+    collector = Collector(make_env, policy, frames_per_batch=cfg.frames_per_collect, total_frames=-1,
+                          exploration_type=ExplorationType.RANDOM)
+    batches = iter(collector)
+    optimizer = torch.optim.Adam(loss.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    history, frames = [], 0
+    start = time.perf_counter()
+    try:
+        for it in tqdm(range(cfg.iterations), desc="online QVIRL", disable=not progress, mininterval=2):
+            if it % cfg.collect_every == 0:
+                with torch.no_grad():
+                    data = next(batches)
+                replay.extend_online(data.reshape(-1).select(*_TRANSITION_KEYS))
+                frames += data.numel()
+            out = loss(replay.sample())
+            total = out["loss_likelihood"] + out["loss_kl"]
+            optimizer.zero_grad(set_to_none=True)
+            total.backward()
+            optimizer.step()
+            if it % cfg.log_every == 0 or it == cfg.iterations - 1:
+                row = {"iteration": it, "online_frames": frames, **{k: v.item() for k, v in out.items()}}
+                history.append(row)
+                if logger is not None:
+                    for k, v in row.items():
+                        if k != "iteration":
+                            logger.log_scalar(f"train/{k}", v, step=it)
+    finally:
+        collector.shutdown()
+    return {"seconds": time.perf_counter() - start, "history": history, "online_frames": frames}
