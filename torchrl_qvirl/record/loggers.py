@@ -1,0 +1,38 @@
+"""Experiment loggers from a recipe's ``logger`` config, through :mod:`torchrl.record.loggers`."""
+from __future__ import annotations
+
+from pathlib import Path
+
+from torchrl.record.loggers import Logger, get_logger
+
+__all__ = ["make_logger", "LOGGER_BACKENDS"]
+
+LOGGER_BACKENDS = ("wandb", "csv", "tensorboard", "none")
+
+
+def make_logger(
+    backend: str,
+    experiment_name: str,
+    *,
+    log_dir: str | Path = "logs",
+    project: str = "torchrl-qvirl",
+    mode: str = "offline",
+    config: dict | None = None,
+) -> Logger | None:
+    """A TorchRL logger. ``backend="wandb"`` runs in ``mode="offline"`` by default (no account or
+    network; the run directory lands under ``log_dir/wandb``); ``mode="online"`` uploads.
+    ``"none"`` returns ``None``."""
+    if backend not in LOGGER_BACKENDS:
+        raise ValueError(f"logger backend must be one of {LOGGER_BACKENDS}, got {backend!r}")
+    if backend == "none":
+        return None
+    log_dir = Path(log_dir)
+    log_dir.mkdir(parents=True, exist_ok=True)
+    if backend == "wandb":
+        if mode not in ("offline", "online", "disabled"):
+            raise ValueError(f"wandb mode must be offline, online or disabled, got {mode!r}")
+        # mode goes to wandb.init directly: WandbLogger(offline=True) sets it too late when wandb
+        # was imported earlier in the process (see ENVIRONMENT.md).
+        return get_logger("wandb", logger_name=str(log_dir), experiment_name=experiment_name,
+                          wandb_kwargs={"mode": mode, "project": project, "config": config or {}, "dir": str(log_dir)})
+    return get_logger(backend, logger_name=str(log_dir), experiment_name=experiment_name)
