@@ -50,7 +50,8 @@ def main(cfg: DictConfig) -> dict:
                       f"({stats['iterations_per_second']:.0f} vmapped it/s over {len(members)} seeds)")
     out = {
         "config": OmegaConf.to_container(cfg, resolve=True),
-        "references": {name: check_classic_env_name(name).to_dict() for name in cfg.envs},
+        "references": {name: {k: (None if v != v else v) for k, v in check_classic_env_name(name).to_dict().items()}
+                       for name in cfg.envs},
         "paper_targets": PAPER_TARGETS,
         "runs": runs,
         "records": records,

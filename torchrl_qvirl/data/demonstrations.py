@@ -151,7 +151,7 @@ def _check_against_spec(value: torch.Tensor, spec: TensorSpec, name: str) -> Non
     if value.dtype != spec.dtype:
         raise DemonstrationError(f"'{name}' has dtype {value.dtype}, the spec expects {spec.dtype}")
     if isinstance(spec, OneHot):
-        bad = value.long().sum(-1) != 1
+        bad = ((value != 0) & (value != 1)).any(-1) | (value.long().sum(-1) != 1)
         if bad.any():
             raise DemonstrationError(f"'{name}' is not one-hot at row {_first_index(bad)}")
     elif isinstance(spec, Categorical):

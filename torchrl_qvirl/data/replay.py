@@ -29,8 +29,8 @@ class QVIRLReplay:
     """Expert and KL replay buffers built on TorchRL's :class:`TensorDictReplayBuffer`.
 
     :meth:`sample` returns ``TensorDict(expert=[B_E], kl=[B_KL])``: the input of
-    :class:`QVIRLLoss`. The KL batch is stratified: ``round(p_i · B_KL)`` rows from each non-empty
-    source i (proportions renormalised over the non-empty ones), each row tagged with
+    :class:`QVIRLLoss`. The KL batch is stratified: about ``p_i · B_KL`` rows (at least one) from each
+    non-empty source i (proportions renormalised over the non-empty ones), each row tagged with
     ``source`` (index into :data:`SOURCES`) and ``kl_weight = N_i / B_i``, so that
     ``Σ_rows kl_weight · KL`` is an unbiased estimate of the KL summed over the whole KL set.
 
@@ -61,7 +61,7 @@ class QVIRLReplay:
         memmap: bool = False,
         scratch_dir: str | None = None,
     ):
-        if expert.batch_dims != 1 or expert.numel() == 0:
+        if expert.batch_dims != 1 or expert.batch_size.numel() == 0:
             raise ValueError(f"expert transitions must be a non-empty [N] TensorDict, got batch_size={tuple(expert.batch_size)}")
         if batch_size <= 0:
             raise ValueError(f"batch_size must be positive, got {batch_size}")
@@ -74,7 +74,7 @@ class QVIRLReplay:
         self.expert.extend(expert)
         self.sources: dict[str, TensorDictReplayBuffer] = {"expert": self.expert}
         if unlabelled is not None:
-            if unlabelled.numel() == 0:
+            if unlabelled.batch_size.numel() == 0:
                 raise ValueError("unlabelled transitions are empty: pass None to disable the source")
             self.sources["unlabelled"] = _buffer(unlabelled.numel(), memmap, self.generator, scratch_dir)
             self.sources["unlabelled"].extend(unlabelled)
@@ -109,17 +109,20 @@ class QVIRLReplay:
         self.sources["online"].extend(transitions.reshape(-1))
 
     def _kl_counts(self) -> dict[str, int]:
+        """Rows per non-empty source: p_i · B_KL rounded by largest remainder, at least one each."""
         active = {n: p for n, p in self.proportions.items() if p > 0 and len(self.sources[n]) > 0}
+        if self.kl_batch_size < len(active):
+            raise ValueError(f"kl_batch_size={self.kl_batch_size} is smaller than the {len(active)} active KL sources")
         total = sum(active.values())
-        counts, assigned = {}, 0
-        names = list(active)
-        for i, name in enumerate(names):
-            if i == len(names) - 1:
-                counts[name] = self.kl_batch_size - assigned
-            else:
-                counts[name] = max(1, math.floor(self.kl_batch_size * active[name] / total + 0.5))
-            assigned += counts[name]
-        return {n: c for n, c in counts.items() if c > 0}
+        shares = {n: self.kl_batch_size * p / total for n, p in active.items()}
+        counts = {n: math.floor(v) for n, v in shares.items()}
+        left = self.kl_batch_size - sum(counts.values())
+        for name in sorted(shares, key=lambda n: shares[n] - counts[n], reverse=True)[:left]:
+            counts[name] += 1
+        for name in [n for n, c in counts.items() if c == 0]:  # every active source is sampled
+            counts[max(counts, key=counts.get)] -= 1
+            counts[name] = 1
+        return counts
 
     def sample_kl(self) -> TensorDict:
         """A stratified KL batch ``[B_KL]`` with ``source`` and ``kl_weight`` entries."""
@@ -151,5 +154,8 @@ class QVIRLReplay:
             raise ValueError(f"checkpoint sources {sorted(state['sources'])} != configured {sorted(self.sources)}")
         for name, rb in self.sources.items():
             rb.load_state_dict(state["sources"][name])
+        # TorchRL's load_state_dict gives each buffer a generator of its own: share ours again.
         self.generator.set_state(state["generator"])
+        for rb in self.sources.values():
+            rb.set_rng(self.generator)
         self.proportions = dict(state["proportions"])

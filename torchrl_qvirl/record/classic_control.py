@@ -44,7 +44,7 @@ def plot_classic_control(results: dict, path: str | Path) -> Path:
             ax.fill_between(n, low, high, alpha=0.2)
         ref = results["references"][env]
         for key, style in (("expert_return", "k--"), ("random_return", "k:")):
-            if ref.get(key) == ref.get(key):  # not NaN
+            if ref.get(key) is not None and ref[key] == ref[key]:  # known, not NaN
                 ax.axhline(ref[key], color="k", linestyle=style[1:], linewidth=1, label=key.split("_")[0])
         ax.set_title(env)
         ax.set_xlabel("demonstration trajectories")

@@ -1,0 +1,109 @@
+"""End-to-end: the classic-control recipe (a tiny sweep in a subprocess, checking the JSON schema
+and the plot) and QVIRL imitating the CartPole expert from a single demonstration."""
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from torchrl_qvirl.data import load_demonstrations, sample_trajectories, trajectory_ids
+from torchrl_qvirl.data.experts import evaluate_policy
+from torchrl_qvirl.envs.classic_control import make_classic_env
+from torchrl_qvirl.modules.actor import QVIRLActor
+from torchrl_qvirl.objectives import QVIRLLoss
+from torchrl_qvirl.trainers.offline import METHODS, OfflineConfig, apprentice_actor, train_offline
+
+ROOT = Path(__file__).resolve().parents[1]
+VENV_PYTHON = ROOT / ".venv" / "bin" / "python"
+EVAL_SEED = 1_000_000  # disjoint from the demonstration seeds, as in the recipe
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def test_classic_control_recipe_tiny_sweep(tmp_path):
+    results, plot = tmp_path / "cc.json", tmp_path / "cc.png"
+    python = str(VENV_PYTHON) if VENV_PYTHON.exists() else sys.executable
+    cmd = [
+        python, "recipes/classic_control.py",
+        "envs=[CartPole-v1]", "methods=[qvirl,avril,bc]", "num_trajectories=[1]", "seeds=2",
+        "train.iterations=100", "eval_episodes=3", "progress=false",
+        f"results_path={results}", f"plot_path={plot}",
+    ]
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300,
+                          env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert f"wrote {results}" in proc.stdout
+    for method in METHODS:
+        assert f"CartPole-v1 {method} n_traj=1: mean return" in proc.stdout
+
+    out = json.loads(results.read_text())
+    assert set(out) == {"config", "references", "paper_targets", "runs", "records"}
+    assert out["config"]["train"]["iterations"] == 100 and out["config"]["seeds"] == 2
+
+    records = out["records"]
+    assert len(records) == 3 * 2
+    assert {(r["method"], r["seed"]) for r in records} == {(m, s) for m in METHODS for s in range(2)}
+    for r in records:
+        assert {"env", "method", "n_traj", "seed", "mean_return", "returns", "train_seconds"} <= set(r)
+        assert r["env"] == "CartPole-v1" and r["n_traj"] == 1
+        assert isinstance(r["mean_return"], float) and math.isfinite(r["mean_return"])
+        assert len(r["returns"]) == 3 and all(1.0 <= x <= 500.0 for x in r["returns"])
+        assert r["mean_return"] == pytest.approx(sum(r["returns"]) / 3)
+        assert isinstance(r["train_seconds"], float) and r["train_seconds"] > 0
+
+    runs = out["runs"]
+    assert [(r["env"], r["method"], r["n_traj"]) for r in runs] == [("CartPole-v1", m, 1) for m in METHODS]
+    for r in runs:
+        assert r["seconds"] > 0
+        assert r["iterations_per_second"] == pytest.approx(100 / r["seconds"])
+
+    ref = out["references"]["CartPole-v1"]
+    assert ref["obs_dim"] == 4 and ref["num_actions"] == 2 and ref["max_episode_steps"] == 500
+    assert ref["prior_loc"] == 0.0 and ref["prior_scale"] == 1.0 and ref["target_return"] == 500.0
+    assert {"expert_return", "random_return"} <= set(ref)
+    targets = out["paper_targets"]
+    assert set(targets) >= {"CartPole-v1", "Acrobot-v1", "LunarLander-v2"}
+    assert targets["CartPole-v1"]["bc"] == [175, 311, 412, 466, 499]
+
+    data = plot.read_bytes()
+    assert len(data) > 1000 and data[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_qvirl_imitates_cartpole_expert_from_one_trajectory():
+    """QVIRL from a single 500-step expert trajectory (paper Sec. 4.1: ≈ expert level).
+
+    Measured here (demo draw seed 0, train seed 0, 1500 iterations, 5 evaluation episodes from
+    seed 1e6): mean return 486 (returns 500, 500, 500, 500, 430); draws 1 and 2 gave 500."""
+    env = make_classic_env("CartPole-v1")
+    pool = load_demonstrations(ROOT / "demos" / "CartPole-v1", observation_spec=env.observation_spec["observation"],
+                               action_spec=env.action_spec)
+    demo = sample_trajectories(pool, 1, seed=0)
+    assert trajectory_ids(demo).numel() == 1 and demo.batch_size == (500,)
+    cfg = OfflineConfig(iterations=1500)
+    members, stats = train_offline("qvirl", [demo], 4, 2, cfg, seed=0, progress=False, log_every=500)
+    assert len(members) == 1 and isinstance(members[0], QVIRLLoss)
+    assert members[0].num_expert == 500
+    assert [h["iteration"] for h in stats["history"]] == [0, 500, 1000, 1499]
+    assert stats["iterations_per_second"] == pytest.approx(1500 / stats["seconds"])
+    first, last = stats["history"][0], stats["history"][-1]
+    assert last["loss_likelihood"] < first["loss_likelihood"]
+
+    actor = apprentice_actor("qvirl", members[0], spec=env.action_spec)
+    assert isinstance(actor, QVIRLActor)
+    ev = evaluate_policy("CartPole-v1", actor, 5, seed=EVAL_SEED)
+    env.close()
+    print(f"QVIRL CartPole 1 trajectory: mean return {ev['mean']:.1f} {ev['returns']}")
+    assert ev["num_episodes"] == 5
+    assert ev["mean"] >= 400.0, ev["returns"]
