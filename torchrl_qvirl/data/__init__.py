@@ -10,7 +10,9 @@ from torchrl_qvirl.data.demonstrations import (
     trajectory_ids,
     validate_demonstrations,
 )
+from torchrl_qvirl.data.experts import UniformRandomPolicy, evaluate_policy, load_expert, make_expert_policy, save_expert
 from torchrl_qvirl.data.replay import SOURCES, QVIRLReplay
+from torchrl_qvirl.data.rollouts import collect_demonstrations
 
 __all__ = [
     "NPZ_KEYS",
@@ -18,6 +20,12 @@ __all__ = [
     "SOURCES",
     "DemonstrationError",
     "QVIRLReplay",
+    "UniformRandomPolicy",
+    "collect_demonstrations",
+    "evaluate_policy",
+    "load_expert",
+    "make_expert_policy",
+    "save_expert",
     "concat_rollouts",
     "load_demonstrations",
     "sample_trajectories",
