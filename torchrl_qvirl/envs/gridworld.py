@@ -1,0 +1,438 @@
+"""3x3 gridworlds of the paper's appendix D.1 / D.2 as TorchRL environments.
+
+Layout (fixed): state ``s = 3 * row + col`` with row 0 at the top::
+
+    0 1 2
+    3 4 5
+    6 7 8
+
+Actions: 0 up, 1 right, 2 down, 3 left; a move off the grid stays in place.
+The reward ``R(s)`` is collected in the state acted from, and acting from a
+terminal state ends the episode, so ``Q(terminal, a) = R(terminal)`` as in
+:func:`torchrl_qvirl.envs.tabular.value_iteration`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torch import Tensor
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from torchrl_qvirl.envs.tabular import TabularMDP
+
+__all__ = [
+    "GRID_SIZE",
+    "NUM_GRID_STATES",
+    "NUM_GRID_ACTIONS",
+    "UP",
+    "RIGHT",
+    "DOWN",
+    "LEFT",
+    "GridworldEnv",
+    "GridworldExperiment",
+    "gridworld_transition",
+    "gridworld_d1",
+    "gridworld_d2",
+    "demonstrations_from_runs",
+]
+
+GRID_SIZE = 3
+NUM_GRID_STATES = GRID_SIZE * GRID_SIZE
+UP, RIGHT, DOWN, LEFT = 0, 1, 2, 3
+NUM_GRID_ACTIONS = 4
+#: (d_row, d_col) of each action.
+ACTION_DELTAS = ((-1, 0), (0, 1), (1, 0), (0, -1))
+#: Number of equally likely outcomes of a slip: the 4 moves or staying put.
+NUM_SLIP_OUTCOMES = 5
+#: Default episode length limit of :class:`GridworldEnv` (``truncated`` after it).
+DEFAULT_MAX_STEPS = 50
+
+GOAL_STATE = 2  # top right, terminal in both experiments
+D2_SLIP = 0.1
+D2_GAMMA = 0.8
+D2_GOAL_REWARD = 100.0
+D2_OBSTACLE_STATE = 1
+D2_OBSTACLE_REWARD = -30.0
+D2_PRIOR_SCALE = 66.0
+
+D1_GAMMA = 0.8
+D1_UNKNOWN_STATE = 5
+D1_GOAL_REWARD = 30.0
+D1_STEP_REWARD = -1.0
+D1_HAZARD_STATE = 1
+D1_HAZARD_REWARD = -9.0
+D1_UNKNOWN_TRUE_REWARD = -12.0
+D1_KNOWN_PRIOR_SCALE = 0.1
+D1_UNKNOWN_PRIOR_LOC = -1.0
+D1_UNKNOWN_PRIOR_SCALE = 10.0
+D1_START_STATE = 6
+
+
+def _move(state: int, action: int) -> int:
+    row, col = divmod(state, GRID_SIZE)
+    d_row, d_col = ACTION_DELTAS[action]
+    new_row, new_col = row + d_row, col + d_col
+    if 0 <= new_row < GRID_SIZE and 0 <= new_col < GRID_SIZE:
+        return GRID_SIZE * new_row + new_col
+    return state
+
+
+def gridworld_transition(slip: float = 0.0) -> Tensor:
+    """``[9, 4, 9]`` float32 transition tensor of the 3x3 grid.
+
+    With probability ``1 - slip`` the intended move happens; with probability
+    ``slip`` one of 5 outcomes (the 4 moves or staying) is drawn uniformly, so
+    the intended move has total probability ``1 - slip + slip / 5``. Moves off
+    the grid stay in place. Terminal rows are ordinary rows here; the
+    terminal mask lives in :class:`TabularMDP`.
+    """
+    if not 0.0 <= slip <= 1.0:
+        raise ValueError(f"slip must be in [0, 1], got {slip}")
+    transition = torch.zeros(NUM_GRID_STATES, NUM_GRID_ACTIONS, NUM_GRID_STATES, dtype=torch.float64)
+    for state in range(NUM_GRID_STATES):
+        stay_and_moves = [state] + [_move(state, a) for a in range(NUM_GRID_ACTIONS)]
+        for action in range(NUM_GRID_ACTIONS):
+            transition[state, action, _move(state, action)] += 1.0 - slip
+            for outcome in stay_and_moves:
+                transition[state, action, outcome] += slip / NUM_SLIP_OUTCOMES
+    return transition.to(torch.float32)
+
+
+class GridworldEnv(EnvBase):
+    """TorchRL environment simulating a :class:`TabularMDP` with one-hot observations.
+
+    Specs (batch size ``()``):
+        ``"observation"``: ``[S]`` float32 one-hot of the current state.
+        ``"action"``: ``Categorical(A)``, int64, shape ``()``.
+        ``"reward"``: ``[1]`` float32, ``R(s)`` of the state acted from.
+        ``"terminated"`` / ``"truncated"`` / ``"done"``: ``[1]`` bool;
+        terminated when acting from a terminal state (its reward is collected
+        once), truncated after ``max_steps`` steps (``None``: never).
+
+    ``reset(TensorDict({"observation": one_hot}), set_state=True)`` starts
+    from the given state instead of ``mdp.initial_state``. Next states are
+    drawn with a ``torch.Generator`` seeded by :meth:`set_seed`.
+    """
+
+    _supports_set_state = True
+
+    def __init__(
+        self,
+        mdp: TabularMDP,
+        max_steps: int | None = DEFAULT_MAX_STEPS,
+        seed: int | None = None,
+        device: torch.device | str | None = None,
+    ) -> None:
+        if max_steps is not None and max_steps < 1:
+            raise ValueError(f"max_steps must be a positive int or None, got {max_steps}")
+        super().__init__(device=device, batch_size=torch.Size([]))
+        self.mdp = mdp
+        self.max_steps = max_steps
+        num_states, num_actions = mdp.num_states, mdp.num_actions
+        self._transition = mdp.transition.to(torch.float64).cpu()
+        self._reward = mdp.reward.to(torch.float32)
+        self._terminal = mdp.terminal.to(torch.bool)
+        self._observations = mdp.observations()
+        self.observation_spec = Composite(
+            observation=Bounded(low=0.0, high=1.0, shape=(num_states,), dtype=torch.float32, device=self.device),
+            shape=(),
+            device=self.device,
+        )
+        self.action_spec = Categorical(n=num_actions, shape=(), dtype=torch.int64, device=self.device)
+        self.reward_spec = Unbounded(shape=(1,), dtype=torch.float32, device=self.device)
+        done_leaf = Categorical(n=2, shape=(1,), dtype=torch.bool, device=self.device)
+        self.done_spec = Composite(
+            done=done_leaf, terminated=done_leaf.clone(), truncated=done_leaf.clone(), shape=(), device=self.device
+        )
+        self._state = mdp.initial_state
+        self._elapsed_steps = 0
+        self._rng: torch.Generator | None = None
+        if seed is None:
+            seed = int(torch.empty((), dtype=torch.int64).random_().item())
+        self.set_seed(seed)
+
+    @property
+    def current_state(self) -> int:
+        """Index of the state the agent is in."""
+        return self._state
+
+    def _observation(self, state: int) -> Tensor:
+        return self._observations[state].to(self.device)
+
+    def _flag(self, value: bool) -> Tensor:
+        return torch.tensor([value], dtype=torch.bool, device=self.device)
+
+    def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDictBase:
+        state = self.mdp.initial_state
+        if kwargs.get("set_state") and tensordict is not None and "observation" in tensordict.keys():
+            obs = tensordict.get("observation").reshape(-1).cpu()
+            one_hot = torch.zeros_like(obs)
+            one_hot[obs.argmax()] = 1.0
+            if obs.shape != (self.mdp.num_states,) or not torch.equal(obs, one_hot):
+                raise ValueError(
+                    f"reset(set_state=True) needs a one-hot 'observation' of shape [{self.mdp.num_states}], got {obs}"
+                )
+            state = int(obs.argmax())
+        self._state = state
+        self._elapsed_steps = 0
+        return TensorDict(
+            {
+                "observation": self._observation(state),
+                "done": self._flag(False),
+                "terminated": self._flag(False),
+                "truncated": self._flag(False),
+            },
+            batch_size=self.batch_size,
+            device=self.device,
+        )
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = int(tensordict.get("action").reshape(()))
+        if not 0 <= action < self.mdp.num_actions:
+            raise ValueError(f"action must be in [0, {self.mdp.num_actions}), got {action}")
+        state = self._state
+        reward = self._reward[state].reshape(1)
+        terminated = bool(self._terminal[state])
+        next_state = int(torch.multinomial(self._transition[state, action], 1, generator=self._rng))
+        self._state = next_state
+        self._elapsed_steps += 1
+        truncated = (
+            not terminated and self.max_steps is not None and self._elapsed_steps >= self.max_steps
+        )
+        return TensorDict(
+            {
+                "observation": self._observation(next_state),
+                "reward": reward.to(self.device),
+                "done": self._flag(terminated or truncated),
+                "terminated": self._flag(terminated),
+                "truncated": self._flag(truncated),
+            },
+            batch_size=self.batch_size,
+            device=self.device,
+        )
+
+    def _set_seed(self, seed: int | None) -> None:
+        rng = torch.Generator()
+        if seed is None:
+            rng.seed()
+        else:
+            rng.manual_seed(int(seed))
+        self._rng = rng
+
+
+def demonstrations_from_runs(
+    mdp: TabularMDP, runs: list[list[tuple[int, int, int]]]
+) -> TensorDict:
+    """Pack demonstration runs into a TorchRL transition TensorDict.
+
+    Args:
+        mdp: the MDP (for the true reward, terminal flags and encoding).
+        runs: one list of ``(state, action, next_state)`` per run.
+
+    Returns:
+        ``[N]`` TensorDict with ``observation`` ``[N, S]``, ``action`` ``[N]``,
+        ``("next", "observation")``, ``("next", "reward")`` ``[N, 1]`` (``R(s)``),
+        ``("next", "terminated" | "truncated" | "done")`` ``[N, 1]``, ``traj_id``
+        and ``step`` ``[N]``. ``terminated`` is set when acting from a terminal
+        state; a run that stops without acting from a terminal state gets
+        ``truncated = done = True`` on its last step (the recording ended).
+    """
+    observations = mdp.observations()
+    rows = []
+    for traj_id, run in enumerate(runs):
+        if not run:
+            raise ValueError(f"run {traj_id} is empty")
+        for step, (state, action, next_state) in enumerate(run):
+            if step + 1 < len(run) and run[step + 1][0] != next_state:
+                raise ValueError(f"run {traj_id} step {step}: next_state {next_state} != next run state")
+            if float(mdp.transition[state, action, next_state]) <= 0.0:
+                raise ValueError(f"run {traj_id} step {step}: P({next_state}|{state},{action}) = 0")
+            terminated = bool(mdp.terminal[state])
+            truncated = step == len(run) - 1 and not terminated
+            rows.append((state, action, next_state, terminated, truncated, traj_id, step))
+    states, actions, next_states, terminated, truncated, traj_ids, steps = map(list, zip(*rows))
+    num = len(rows)
+    terminated_t = torch.tensor(terminated, dtype=torch.bool).reshape(num, 1)
+    truncated_t = torch.tensor(truncated, dtype=torch.bool).reshape(num, 1)
+    states_t = torch.tensor(states, dtype=torch.int64)
+    return TensorDict(
+        {
+            "observation": observations[states_t],
+            "action": torch.tensor(actions, dtype=torch.int64),
+            "traj_id": torch.tensor(traj_ids, dtype=torch.int64),
+            "step": torch.tensor(steps, dtype=torch.int64),
+            "next": {
+                "observation": observations[torch.tensor(next_states, dtype=torch.int64)],
+                "reward": mdp.reward.to(torch.float32)[states_t].reshape(num, 1),
+                "terminated": terminated_t,
+                "truncated": truncated_t,
+                "done": terminated_t | truncated_t,
+            },
+        },
+        batch_size=[num],
+    )
+
+
+@dataclass
+class GridworldExperiment:
+    """A gridworld IRL problem: MDP, expert demonstrations and reward prior.
+
+    Attributes:
+        name: short identifier (``"d1"``, ``"d2"``).
+        mdp: the MDP with the true (state-only) reward.
+        demonstrations: ``[N]`` transition TensorDict (see :func:`demonstrations_from_runs`).
+        prior_loc: ``[S]`` mean of the independent normal prior on ``R(s)``.
+        prior_scale: ``[S]`` std of that prior.
+        alpha: Boltzmann rationality coefficient of the expert (Eq. 1).
+        description: the modelling choices, in words.
+    """
+
+    name: str
+    mdp: TabularMDP
+    demonstrations: TensorDict
+    prior_loc: Tensor
+    prior_scale: Tensor
+    alpha: float = 1.0
+    description: str = ""
+
+    @property
+    def states(self) -> Tensor:
+        """``[N]`` int64 demonstrated states."""
+        return self.demonstrations.get("observation").argmax(-1)
+
+    @property
+    def actions(self) -> Tensor:
+        """``[N]`` int64 demonstrated actions."""
+        return self.demonstrations.get("action")
+
+    @property
+    def next_states(self) -> Tensor:
+        """``[N]`` int64 demonstrated successor states."""
+        return self.demonstrations.get(("next", "observation")).argmax(-1)
+
+    def make_env(self, max_steps: int | None = DEFAULT_MAX_STEPS, seed: int | None = None) -> GridworldEnv:
+        """A :class:`GridworldEnv` simulating :attr:`mdp`."""
+        return GridworldEnv(self.mdp, max_steps=max_steps, seed=seed)
+
+
+def _terminal_mask(*states: int) -> Tensor:
+    terminal = torch.zeros(NUM_GRID_STATES, dtype=torch.bool)
+    terminal[list(states)] = True
+    return terminal
+
+
+def _deterministic_run(start: int, actions: list[int]) -> list[tuple[int, int, int]]:
+    run, state = [], start
+    for action in actions:
+        next_state = _move(state, action)
+        run.append((state, action, next_state))
+        state = next_state
+    return run
+
+
+def gridworld_d2() -> GridworldExperiment:
+    """Appendix D.2: slippery 3x3 gridworld, all 9 rewards unknown.
+
+    Slip 0.1, gamma 0.8, state 2 terminal; true rewards 100 at state 2, -30 at
+    state 1 (obstacle), 0 elsewhere; prior ``N(0, 66^2)`` on every ``R(s)``;
+    alpha 1. Five runs from state 0: ``0 -down-> 3 -right-> 4 -right-> 5 -up-> 2``;
+    the third run slips once from 5 to 8 and recovers
+    (``... 5 -up-> 8 -up-> 5 -up-> 2``). No step from the terminal state is
+    recorded (the expert's action there is not observed).
+    """
+    reward = torch.zeros(NUM_GRID_STATES)
+    reward[GOAL_STATE] = D2_GOAL_REWARD
+    reward[D2_OBSTACLE_STATE] = D2_OBSTACLE_REWARD
+    mdp = TabularMDP(
+        transition=gridworld_transition(D2_SLIP),
+        reward=reward,
+        terminal=_terminal_mask(GOAL_STATE),
+        gamma=D2_GAMMA,
+        initial_state=0,
+    )
+    nominal = [(0, DOWN, 3), (3, RIGHT, 4), (4, RIGHT, 5), (5, UP, 2)]
+    slipped = [(0, DOWN, 3), (3, RIGHT, 4), (4, RIGHT, 5), (5, UP, 8), (8, UP, 5), (5, UP, 2)]
+    runs = [nominal, nominal, slipped, nominal, nominal]
+    description = (
+        "Appendix D.2 3x3 gridworld. Slip prob 0.1 (slip = uniform over 4 moves + stay), gamma 0.8, "
+        "top-right state 2 terminal. True R: 100 at state 2, -30 at state 1 (obstacle), 0 elsewhere. "
+        "Prior N(0, 66^2) independently on each R(s); alpha = 1. Demonstrations: 5 runs from state 0 "
+        "along 0-down->3-right->4-right->5-up->2; run 3 (traj_id 2) slips once 5-up->8 and goes 8-up->5-up->2. "
+        "22 (s, a) pairs; no action in the terminal state is recorded, so each run's last step is "
+        "marked truncated (terminated=False)."
+    )
+    return GridworldExperiment(
+        name="d2",
+        mdp=mdp,
+        demonstrations=demonstrations_from_runs(mdp, runs),
+        prior_loc=torch.zeros(NUM_GRID_STATES),
+        prior_scale=torch.full((NUM_GRID_STATES,), D2_PRIOR_SCALE),
+        alpha=1.0,
+        description=description,
+    )
+
+
+def gridworld_d1() -> GridworldExperiment:
+    """Appendix D.1: deterministic 3x3 gridworld with one unknown reward (state 5).
+
+    The paper's Figure 3 is not available, so the rewards and the demonstration
+    are our choice, made so that the exact posterior reproduces the paper's
+    qualitative result (and its mean-reward Q-values):
+
+    * true R: goal 30 at state 2 (terminal), hazard -9 at state 1 (top
+      middle, the only other entrance to the goal), -12 at the unknown state 5,
+      step cost -1 elsewhere; gamma 0.8, alpha 1, deterministic moves.
+    * prior: ``N(R_true(s), 0.1^2)`` for ``s != 5``, ``N(-1, 10^2)`` for ``R(5)``.
+    * one demonstration from the bottom-left corner, around the left edge:
+      ``6 -up-> 3 -up-> 0 -right-> 1 -right-> 2`` (does not visit 5 or 8). It
+      is optimal under the true reward (ties at 6 and 3 with routes through the
+      centre) and tells only that entering the goal through 5 is not better
+      than through the hazard 1, i.e. a soft upper bound ``R(5) <~ -9``; it is
+      consistent with both cutting through 5 and going around from state 8.
+
+    Exact posterior (NUTS, ``scripts/make_gridworld_reference.py``, 2000
+    samples): ``R(5)`` mean -12.7, std 5.3 (1-D grid integration: -12.75, 5.34).
+    Apprentice decisions at state 8: under the posterior-mean reward
+    Q(8, up) = 8.0 > Q(8, left) = 5.2 (goes through 5; paper: 8.0 vs 5.2);
+    under mean - 2 std Q(8, up) = -0.9 < Q(8, left) = 4.6 (goes around; paper:
+    Q(8, up) drops to 2.7 -- our posterior on R(5) is wider, 5.3 vs ~3.1
+    implied by the paper's numbers, because the single demonstration only
+    bounds R(5) from above).
+    """
+    reward = torch.full((NUM_GRID_STATES,), D1_STEP_REWARD)
+    reward[GOAL_STATE] = D1_GOAL_REWARD
+    reward[D1_HAZARD_STATE] = D1_HAZARD_REWARD
+    reward[D1_UNKNOWN_STATE] = D1_UNKNOWN_TRUE_REWARD
+    mdp = TabularMDP(
+        transition=gridworld_transition(0.0),
+        reward=reward,
+        terminal=_terminal_mask(GOAL_STATE),
+        gamma=D1_GAMMA,
+        initial_state=D1_START_STATE,
+    )
+    prior_loc = reward.clone()
+    prior_loc[D1_UNKNOWN_STATE] = D1_UNKNOWN_PRIOR_LOC
+    prior_scale = torch.full((NUM_GRID_STATES,), D1_KNOWN_PRIOR_SCALE)
+    prior_scale[D1_UNKNOWN_STATE] = D1_UNKNOWN_PRIOR_SCALE
+    runs = [_deterministic_run(D1_START_STATE, [UP, UP, RIGHT, RIGHT])]
+    description = (
+        "Appendix D.1 illustrative 3x3 gridworld (rewards/demo chosen by us; Figure 3 unavailable). "
+        "Deterministic moves, gamma 0.8, alpha 1, state 2 terminal. True R: 30 at goal 2, -9 at hazard 1, "
+        "-12 at the unknown right-middle state 5, -1 elsewhere. Prior N(R_true, 0.1^2) except R(5) ~ N(-1, 10^2). "
+        "One demonstration 6-up->3-up->0-right->1-right->2 (never visits 5 or 8; optimal under the true R). "
+        "Exact posterior (NUTS): R(5) mean -12.7, std 5.3. At state 8 the mean-reward apprentice goes up "
+        "(Q(8,up)=8.0 vs Q(8,left)=5.2) and the mean-2std apprentice goes left (Q(8,up)=-0.9 vs Q(8,left)=4.6)."
+    )
+    return GridworldExperiment(
+        name="d1",
+        mdp=mdp,
+        demonstrations=demonstrations_from_runs(mdp, runs),
+        prior_loc=prior_loc,
+        prior_scale=prior_scale,
+        alpha=1.0,
+        description=description,
+    )
