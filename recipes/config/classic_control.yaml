@@ -3,6 +3,10 @@
 # alpha 1, gamma 0.99, prior N(0,1) (LunarLander N(0,5^2), from the env table), ~200k iterations,
 # 10 demo draws, 300 test episodes.
 #   python recipes/classic_control.py envs=[CartPole-v1] methods=[qvirl] num_trajectories=[1] seeds=2 train.iterations=300 eval_episodes=5
+defaults:
+  - _self_
+  - override hydra/job_logging: stdout   # no <recipe>.log file in the working dir
+
 envs: [CartPole-v1, Acrobot-v1, LunarLander-v2]
 methods: [qvirl, avril, bc]
 num_trajectories: [1, 3, 7, 10, 15]

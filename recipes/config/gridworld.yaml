@@ -1,5 +1,9 @@
 # Exact gridworlds of App. D: tabular QVIRL with known dynamics vs an MCMC reference.
 # Overrides, e.g.:  python recipes/gridworld.py experiment=d2 kl=meanfield results_path=out.json
+defaults:
+  - _self_
+  - override hydra/job_logging: stdout   # no <recipe>.log file in the working dir
+
 experiment: d2                     # d1 (single unknown state) | d2 (3x3 with slip)
 kl: full                           # meanfield (Eq. 10) | full (joint Gaussian KL over S·A)
 reward_parameterization: state_action  # state_action: prior on every R(s,a) | state: R(s,·) tied (needs kl=full)
