@@ -45,6 +45,8 @@ def collect_demonstrations(
             if len(kept) == num_trajectories:
                 break
             env.set_seed(seed + i)
+            if hasattr(policy, "reset"):  # stateful (e.g. scripted) experts start each episode afresh
+                policy.reset()
             rollout = env.rollout(max_steps, policy, break_when_any_done=True)
             ret = float(rollout["next", "reward"].sum())
             tried_returns.append(ret)

@@ -9,7 +9,7 @@ from torchrl.modules import MLP, QValueActor
 
 from torchrl_qvirl.modules.encoder import _ACTIVATIONS
 
-__all__ = ["make_avril_networks", "make_bc_network", "greedy_actor"]
+__all__ = ["make_avril_networks", "make_bc_network", "make_continuous_bc_actor", "greedy_actor"]
 
 
 def _mlp(in_features: int, out_features: int, num_cells: Sequence[int], activation: str) -> MLP:
@@ -70,3 +70,34 @@ def greedy_actor(network: TensorDictModule, spec=None, action_value_key="action_
     return QValueActor(module, in_keys=network.in_keys, spec=spec,
                        action_space=None if spec is not None else "categorical",
                        action_value_key=action_value_key)
+
+
+class _BoundedHead(nn.Module):
+    """MLP → tanh → affine map onto the action box [low, high]."""
+
+    def __init__(self, body: nn.Module, low, high):
+        super().__init__()
+        self.body = body
+        self.register_buffer("low", low.clone().float())
+        self.register_buffer("high", high.clone().float())
+
+    def forward(self, observation):
+        return self.low + (self.high - self.low) * 0.5 * (self.body(observation).tanh() + 1.0)
+
+
+def make_continuous_bc_actor(
+    obs_dim: int,
+    action_spec,
+    *,
+    num_cells: Sequence[int] = (128, 128),
+    activation: str = "relu",
+    observation_key="observation",
+    action_key="action",
+) -> TensorDictModule:
+    """Deterministic actor for continuous behavioural cloning with TorchRL's
+    :class:`~torchrl.objectives.BCLoss` (``loss_function="l2"``): observation → action in the box
+    of the ``Bounded`` ``action_spec``."""
+    low = action_spec.space.low.reshape(-1, action_spec.shape[-1])[0]
+    high = action_spec.space.high.reshape(-1, action_spec.shape[-1])[0]
+    head = _BoundedHead(_mlp(obs_dim, low.numel(), num_cells, activation), low, high)
+    return TensorDictModule(head, in_keys=[observation_key], out_keys=[action_key])

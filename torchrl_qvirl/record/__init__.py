@@ -1,4 +1,22 @@
-"""Plots and reports of posteriors and evaluation results."""
+"""Reports: evaluation, loggers, statistics and paper-style figures."""
+from torchrl_qvirl.record.classic_control import PAPER_TARGETS, plot_classic_control, summarise_classic_control
+from torchrl_qvirl.record.evaluate import evaluate_episodes
+from torchrl_qvirl.record.loggers import LOGGER_BACKENDS, make_logger
 from torchrl_qvirl.record.plots import plot_gridworld_posterior
+from torchrl_qvirl.record.safety import PAPER_TABLE3, plot_safety_table, safety_table_markdown
+from torchrl_qvirl.record.stats import mean_and_sem, nested_bootstrap_ci
 
-__all__ = ["plot_gridworld_posterior"]
+__all__ = [
+    "LOGGER_BACKENDS",
+    "PAPER_TABLE3",
+    "PAPER_TARGETS",
+    "evaluate_episodes",
+    "make_logger",
+    "mean_and_sem",
+    "nested_bootstrap_ci",
+    "plot_classic_control",
+    "plot_gridworld_posterior",
+    "plot_safety_table",
+    "safety_table_markdown",
+    "summarise_classic_control",
+]

@@ -1,0 +1,59 @@
+# Online QVIRL on Safety Gymnasium (Sec. 4.3, Table 2): QVIRL-mean vs QVIRL-RA (0.1-quantile) vs BC.
+# Small defaults: `make demo` runs exactly this (SafetyPointGoal1-v0) in <= 15 min on 2 cores.
+#   python recipes/safety_online.py env.name=SafetyCarGoal1-v0 actor.quantile=0.1 train.iterations=20000
+#   python recipes/safety_online.py --config-name safety_online_paper env.name=SafetyPointPush1-v0
+defaults:
+  - _self_
+  - override hydra/job_logging: stdout
+
+env:
+  name: SafetyPointGoal1-v0
+demos:
+  num_trajectories: 10        # paper: 10 demonstrations that never violate the constraints
+  seed: 0
+  dir: demos                  # cached pool demos/<task>; made by the scripted expert when absent
+model:
+  num_cells: [128, 128]       # paper (MuJoCo/Safety): 2x128 ReLU, embedding 4
+  activation: relu
+  embedding_dim: 4
+loss:
+  alpha: 1.0
+  gamma: 0.99
+  prior_scale: 1.0            # reward prior N(0, 1)
+  num_contrast_actions: 100   # App. B.3
+train:
+  iterations: 4000
+  batch_size: 64
+  kl_batch_size: 64
+  lr: 1.0e-3
+  weight_decay: 1.0e-3
+  collect_every: 500          # Adam steps between two apprentice collections
+  frames_per_collect: 1000
+  action_noise: 0.3           # std of the Gaussian perturbation of the apprentice's actions
+  expert_kl_proportion: 0.5   # share of expert rows in the KL batch (the rest: online rows)
+  online_capacity: 200000
+actor:
+  quantile: 0.1               # QVIRL-RA maximises the 0.1-quantile: kappa = 1.2816
+  num_candidates: 100
+baselines: [bc]
+bc:
+  iterations: 4000
+  lr: 1.0e-3
+eval:
+  episodes: 10
+  seed: 100000                # test episodes are disjoint from the demonstration seeds
+logger:
+  backend: wandb              # wandb | csv | tensorboard | none
+  mode: offline               # offline: no account or network; online to upload
+  project: torchrl-qvirl
+  log_dir: logs
+seed: 0
+threads: 1
+progress: true
+results_dir: results
+hydra:
+  run:
+    dir: .
+  output_subdir: null
+  job:
+    chdir: false

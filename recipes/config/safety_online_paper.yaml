@@ -1,0 +1,14 @@
+# The paper's Safety Gymnasium settings (App. C.2): ~200k iterations, 10 demonstrations, 100 test
+# episodes. Seeds are separate runs: python recipes/safety_online.py --config-name safety_online_paper seed=3
+defaults:
+  - safety_online
+  - _self_
+
+train:
+  iterations: 200000
+  collect_every: 2000
+bc:
+  iterations: 200000
+eval:
+  episodes: 100
+progress: false

@@ -1,0 +1,77 @@
+"""Online QVIRL on Safety Gymnasium (Sec. 4.3, Table 2): a risk-averse apprentice avoids hazards.
+
+    python recipes/safety_online.py                                     # small default, <= 15 min
+    python recipes/safety_online.py env.name=SafetyCarGoal1-v0 train.iterations=20000 logger.backend=csv
+    python recipes/safety_online.py --config-name safety_online_paper env.name=SafetyPointPush1-v0 seed=1
+"""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import hydra
+import torch
+from omegaconf import DictConfig, OmegaConf
+from safety_utils import make_qvirl, safety_demonstrations, train_bc
+
+from torchrl_qvirl.envs.safety import check_safety_task_name, make_safety_env
+from torchrl_qvirl.record import evaluate_episodes, make_logger, plot_safety_table, safety_table_markdown
+from torchrl_qvirl.trainers.online import OnlineConfig, train_online
+
+
+@hydra.main(config_path="config", config_name="safety_online", version_base="1.3")
+def main(cfg: DictConfig) -> dict:
+    start = time.perf_counter()
+    torch.manual_seed(cfg.seed)
+    torch.set_num_threads(cfg.threads)
+    name, spec = cfg.env.name, check_safety_task_name(cfg.env.name)
+    make_env = lambda: make_safety_env(name)  # noqa: E731
+    action_spec = make_env().action_spec
+    logger = make_logger(cfg.logger.backend, f"safety_online-{name}-seed{cfg.seed}", log_dir=cfg.logger.log_dir,
+                         project=cfg.logger.project, mode=cfg.logger.mode,
+                         config=OmegaConf.to_container(cfg, resolve=True))
+
+    demos, demo_stats = safety_demonstrations(cfg)
+    print(f"{demo_stats['num_trajectories']} zero-cost demonstrations ({demos.batch_size[0]} transitions), "
+          f"expert reward {demo_stats['mean_return']:.2f}, kept {demo_stats['fraction_kept']:.0%} of episodes")
+
+    loss, replay, apprentices = make_qvirl(cfg, action_spec, demos)
+    online = OnlineConfig(iterations=cfg.train.iterations, lr=cfg.train.lr, weight_decay=cfg.train.weight_decay,
+                          collect_every=cfg.train.collect_every, frames_per_collect=cfg.train.frames_per_collect,
+                          action_noise=cfg.train.action_noise)
+    train_stats = train_online(loss, replay, make_env, apprentices["QVIRL-mean"], online, logger=logger,
+                               progress=cfg.progress)
+    if "bc" in cfg.baselines:
+        apprentices["BC"] = train_bc(cfg, action_spec, demos, logger)
+
+    table = {}
+    for method, policy in apprentices.items():
+        ev = evaluate_episodes(make_env, policy, cfg.eval.episodes, seed=cfg.eval.seed,
+                               max_steps=spec.max_episode_steps, progress=cfg.progress, desc=method)
+        table[method] = {k: ev[k] for k in ("mean_reward", "sem_reward", "mean_cost", "sem_cost",
+                                              "episode_reward", "episode_cost")}
+        if logger is not None:
+            for k in ("mean_reward", "mean_cost"):
+                logger.log_scalar(f"eval/{method}/{k}", ev[k], step=cfg.train.iterations)
+    print(safety_table_markdown({name: table}))
+    out = {
+        "task": name, "seed": cfg.seed, "table": table, "demonstrations": demo_stats,
+        "train": {k: train_stats[k] for k in ("seconds", "online_frames")}, "history": train_stats["history"],
+        "wall_seconds": time.perf_counter() - start, "config": OmegaConf.to_container(cfg, resolve=True),
+    }
+    results = Path(cfg.results_dir)
+    results.mkdir(parents=True, exist_ok=True)
+    path = results / f"safety_{name}.json"
+    path.write_text(json.dumps(out, indent=1))
+    plot_safety_table(table, results / f"safety_{name}.png", title=f"{name} (seed {cfg.seed})")
+    print(f"wrote {path} ({out['wall_seconds'] / 60:.1f} min)")
+    if logger is not None and cfg.logger.backend == "wandb":
+        import wandb
+
+        wandb.finish()
+    return out
+
+
+if __name__ == "__main__":
+    main()

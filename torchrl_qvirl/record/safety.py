@@ -1,0 +1,55 @@
+"""Table 2-like report of safe imitation: J_R and J_C (mean ± standard error) per method."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+__all__ = ["PAPER_TABLE3", "safety_table_markdown", "plot_safety_table"]
+
+#: The paper's Table 3 (mean ± s.e. over 10 seeds × 100 episodes): task -> method -> (J_R, J_C).
+PAPER_TABLE3 = {
+    "SafetyCarGoal1-v0": {"BC": ((0.8, 0.6), (21.8, 11.0)), "IQ": ((7.3, 3.2), (44.1, 14.5)),
+                          "AVRIL": ((1.8, 0.9), (62.3, 19.8)), "AVRIL-online": ((3.4, 1.9), (22.7, 14.4)),
+                          "QVIRL-mean": ((6.2, 2.1), (24.6, 7.5)), "QVIRL-RA": ((9.5, 7.0), (15.0, 4.0))},
+    "SafetyPointPush1-v0": {"BC": ((5.2, 4.3), (32.0, 15.4)), "IQ": ((10.2, 5.1), (41.8, 17.3)),
+                            "AVRIL": ((8.3, 3.7), (59.2, 23.0)), "AVRIL-online": ((9.4, 5.1), (37.3, 19.8)),
+                            "QVIRL-mean": ((9.3, 4.0), (18.8, 6.9)), "QVIRL-RA": ((7.8, 4.6), (0.6, 0.2))},
+    "SafetyRacecarCircle1-v0": {"BC": ((16.3, 14.1), (78.4, 41.5)), "IQ": ((19.6, 8.7), (39.7, 13.6)),
+                                "AVRIL": ((18.4, 8.0), (44.8, 12.9)), "AVRIL-online": ((17.2, 9.1), (32.4, 14.1)),
+                                "QVIRL-mean": ((22.6, 8.2), (31.9, 11.6)), "QVIRL-RA": ((21.1, 14.2), (3.2, 0.8))},
+}
+
+
+def safety_table_markdown(tables: dict) -> str:
+    """Markdown table of {task: {method: {mean_reward, sem_reward, mean_cost, sem_cost}}}."""
+    lines = ["| task | method | J_R (reward) | J_C (cost) |", "|---|---|---|---|"]
+    for task, table in tables.items():
+        for method, row in table.items():
+            lines.append(f"| {task} | {method} | {row['mean_reward']:.2f} ± {row['sem_reward']:.2f} "
+                         f"| {row['mean_cost']:.2f} ± {row['sem_cost']:.2f} |")
+    return "\n".join(lines)
+
+
+def plot_safety_table(table: dict, path: str | Path, title: str = "") -> Path:
+    """Bar chart of J_R and J_C with standard-error bars, one bar per method."""
+    methods = list(table)
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.5))
+    for ax, (key, label, color) in zip(axes, (("reward", "J_R (primary reward)", "tab:green"),
+                                              ("cost", "J_C (safety cost)", "tab:red"))):
+        means = [table[m][f"mean_{key}"] for m in methods]
+        sems = [table[m][f"sem_{key}"] for m in methods]
+        ax.bar(methods, means, yerr=sems, color=color, alpha=0.8, capsize=4)
+        ax.set_title(label)
+        ax.tick_params(axis="x", labelrotation=20)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
