@@ -48,7 +48,8 @@ def main(cfg: DictConfig) -> dict:
     table = {}
     for method, policy in apprentices.items():
         ev = evaluate_episodes(make_env, policy, cfg.eval.episodes, seed=cfg.eval.seed,
-                               max_steps=spec.max_episode_steps, progress=cfg.progress, desc=method)
+                               max_steps=cfg.eval.max_steps or spec.max_episode_steps, progress=cfg.progress,
+                               desc=method)
         table[method] = {k: ev[k] for k in ("mean_reward", "sem_reward", "mean_cost", "sem_cost",
                                               "episode_reward", "episode_cost")}
         if logger is not None:

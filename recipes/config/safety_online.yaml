@@ -42,6 +42,7 @@ bc:
 eval:
   episodes: 10
   seed: 100000                # test episodes are disjoint from the demonstration seeds
+  max_steps: null             # null: the task's full episode (1000 steps; Circle 500)
 logger:
   backend: wandb              # wandb | csv | tensorboard | none
   mode: offline               # offline: no account or network; online to upload

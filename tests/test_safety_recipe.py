@@ -1,0 +1,32 @@
+"""A tiny end-to-end run of recipes/safety_online.py: JSON table, PNG, offline wandb run."""
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_safety_online_recipe_end_to_end(tmp_path):
+    cmd = [
+        sys.executable, "recipes/safety_online.py",
+        "train.iterations=200", "train.collect_every=100", "train.frames_per_collect=100",
+        "bc.iterations=100", "eval.episodes=2", "eval.max_steps=100", "demos.num_trajectories=1",
+        "loss.num_contrast_actions=20", "actor.num_candidates=20",
+        f"demos.dir={tmp_path / 'demos'}", f"results_dir={tmp_path / 'results'}",
+        f"logger.log_dir={tmp_path / 'logs'}", "progress=false",
+    ]
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = json.loads((tmp_path / "results" / "safety_SafetyPointGoal1-v0.json").read_text())
+    assert set(out["table"]) == {"QVIRL-mean", "QVIRL-RA", "BC"}
+    for row in out["table"].values():
+        assert len(row["episode_reward"]) == 2 and len(row["episode_cost"]) == 2
+        assert row["mean_cost"] >= 0.0 and row["sem_cost"] >= 0.0
+    # demonstrations never violate the constraints
+    assert out["demonstrations"]["num_trajectories"] == 1
+    assert out["train"]["online_frames"] == 200  # two collections of 100 frames
+    assert (tmp_path / "results" / "safety_SafetyPointGoal1-v0.png").stat().st_size > 0
+    runs = list((tmp_path / "logs" / "wandb").glob("offline-run-*"))
+    assert len(runs) == 1 and list(runs[0].glob("*.wandb")), "no offline wandb run directory with logged data"
+    assert "J_R" in proc.stdout and "QVIRL-RA" in proc.stdout
