@@ -19,7 +19,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(PY) recipes/gridworld.py
+	$(PY) recipes/safety_online.py
 
 test: $(STAMP)
 	$(PY) -m pytest -q
