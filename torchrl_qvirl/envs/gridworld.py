@@ -37,6 +37,7 @@ __all__ = [
     "gridworld_transition",
     "gridworld_d1",
     "gridworld_d2",
+    "gridworld_experiment",
     "demonstrations_from_runs",
 ]
 
@@ -64,12 +65,13 @@ D1_UNKNOWN_STATE = 5
 D1_GOAL_REWARD = 30.0
 D1_STEP_REWARD = -1.0
 D1_HAZARD_STATE = 1
-D1_HAZARD_REWARD = -9.0
+D1_HAZARD_REWARD = -3.0
 D1_UNKNOWN_TRUE_REWARD = -12.0
 D1_KNOWN_PRIOR_SCALE = 0.1
 D1_UNKNOWN_PRIOR_LOC = -1.0
 D1_UNKNOWN_PRIOR_SCALE = 10.0
-D1_START_STATE = 6
+D1_START_STATE = 4
+D1_DECISION_STATE = 8  # bottom right: cut through 5 (up) or go around (left)?
 
 
 def _move(state: int, action: int) -> int:
@@ -289,6 +291,8 @@ class GridworldExperiment:
         prior_scale: ``[S]`` std of that prior.
         alpha: Boltzmann rationality coefficient of the expert (Eq. 1).
         description: the modelling choices, in words.
+        decision_state: state whose apprentice decision the experiment is
+            about (D.1: 8, cut through the unknown state 5 or go around), or None.
     """
 
     name: str
@@ -298,6 +302,7 @@ class GridworldExperiment:
     prior_scale: Tensor
     alpha: float = 1.0
     description: str = ""
+    decision_state: int | None = None
 
     @property
     def states(self) -> Tensor:
@@ -379,29 +384,25 @@ def gridworld_d2() -> GridworldExperiment:
 def gridworld_d1() -> GridworldExperiment:
     """Appendix D.1: deterministic 3x3 gridworld with one unknown reward (state 5).
 
-    The paper's Figure 3 is not available, so the rewards and the demonstration
-    are our choice, made so that the exact posterior reproduces the paper's
-    qualitative result (and its mean-reward Q-values):
+    The paper's Figure 3 is not available, so the rewards and the demonstration are our choice:
 
-    * true R: goal 30 at state 2 (terminal), hazard -9 at state 1 (top
-      middle, the only other entrance to the goal), -12 at the unknown state 5,
-      step cost -1 elsewhere; gamma 0.8, alpha 1, deterministic moves.
+    * true R: goal 30 at state 2 (terminal), hazard -3 at state 1 (top middle), -12 at the unknown
+      state 5 (right middle), step cost -1 elsewhere; gamma 0.8, alpha 1, deterministic moves.
     * prior: ``N(R_true(s), 0.1^2)`` for ``s != 5``, ``N(-1, 10^2)`` for ``R(5)``.
-    * one demonstration from the bottom-left corner, around the left edge:
-      ``6 -up-> 3 -up-> 0 -right-> 1 -right-> 2`` (does not visit 5 or 8). It
-      is optimal under the true reward (ties at 6 and 3 with routes through the
-      centre) and tells only that entering the goal through 5 is not better
-      than through the hazard 1, i.e. a soft upper bound ``R(5) <~ -9``; it is
-      consistent with both cutting through 5 and going around from state 8.
+    * one demonstration ``4 -up-> 1 -right-> 2``: from the centre, the expert enters the goal through
+      the hazard rather than through 5 (both two steps), a soft upper bound ``R(5) <~ R(1)``. It does
+      not visit 8 and is consistent with both cutting through 5 and going around from 8.
 
-    Exact posterior (NUTS, ``scripts/make_gridworld_reference.py``, 2000
-    samples): ``R(5)`` mean -12.7, std 5.3 (1-D grid integration: -12.75, 5.34).
-    Apprentice decisions at state 8: under the posterior-mean reward
-    Q(8, up) = 8.0 > Q(8, left) = 5.2 (goes through 5; paper: 8.0 vs 5.2);
-    under mean - 2 std Q(8, up) = -0.9 < Q(8, left) = 4.6 (goes around; paper:
-    Q(8, up) drops to 2.7 -- our posterior on R(5) is wider, 5.3 vs ~3.1
-    implied by the paper's numbers, because the single demonstration only
-    bounds R(5) from above).
+    Exact posterior of R(5) (1-D grid integration, the known rewards at their prior means): mean
+    -10.0, std 6.0. At state 8, value iteration under the posterior-mean reward goes up
+    (Q(8, up) = 10.2 > Q(8, left) = 8.3, paper: 8.0 vs 5.2) and under mean - 2 std goes left
+    (Q(8, up) = 0.3 < Q(8, left) = 7.6, paper: 2.7 vs 5.2).
+
+    A first design (demonstration 6-up->3-up->0-right->1-right->2, hazard -9) informed R(5) only
+    through the greedy action at state 4 of Eq. 6: QVIRL's max-mean approximation then puts
+    R(5) at the point where that argmax switches (-9.0 +- 1.1 vs exact -12.7 +- 5.3) and both of its
+    apprentices cut through 5. The demonstration above informs R(5) through the likelihood at
+    state 4 directly, which the Gaussian posterior represents.
     """
     reward = torch.full((NUM_GRID_STATES,), D1_STEP_REWARD)
     reward[GOAL_STATE] = D1_GOAL_REWARD
@@ -418,14 +419,17 @@ def gridworld_d1() -> GridworldExperiment:
     prior_loc[D1_UNKNOWN_STATE] = D1_UNKNOWN_PRIOR_LOC
     prior_scale = torch.full((NUM_GRID_STATES,), D1_KNOWN_PRIOR_SCALE)
     prior_scale[D1_UNKNOWN_STATE] = D1_UNKNOWN_PRIOR_SCALE
-    runs = [_deterministic_run(D1_START_STATE, [UP, UP, RIGHT, RIGHT])]
+    runs = [_deterministic_run(D1_START_STATE, [UP, RIGHT])]
     description = (
         "Appendix D.1 illustrative 3x3 gridworld (rewards/demo chosen by us; Figure 3 unavailable). "
-        "Deterministic moves, gamma 0.8, alpha 1, state 2 terminal. True R: 30 at goal 2, -9 at hazard 1, "
+        "Deterministic moves, gamma 0.8, alpha 1, state 2 terminal. True R: 30 at goal 2, -3 at the hazard 1, "
         "-12 at the unknown right-middle state 5, -1 elsewhere. Prior N(R_true, 0.1^2) except R(5) ~ N(-1, 10^2). "
-        "One demonstration 6-up->3-up->0-right->1-right->2 (never visits 5 or 8; optimal under the true R). "
-        "Exact posterior (NUTS): R(5) mean -12.7, std 5.3. At state 8 the mean-reward apprentice goes up "
-        "(Q(8,up)=8.0 vs Q(8,left)=5.2) and the mean-2std apprentice goes left (Q(8,up)=-0.9 vs Q(8,left)=4.6)."
+        "One demonstration 4-up->1-right->2: from the centre the expert enters the goal through the hazard 1 "
+        "rather than through 5 (equally short), a soft upper bound R(5) <~ R(1); it never visits 8, and it is "
+        "consistent with both cutting through 5 and going around from state 8. Exact posterior (1-D grid "
+        "integration over R(5), the other rewards at their prior means): R(5) mean -10.0, std 6.0; at state 8 "
+        "the mean-reward apprentice goes up (Q(8,up)=10.2 vs Q(8,left)=8.3) and the mean-2std apprentice goes "
+        "left (Q(8,up)=0.3 vs Q(8,left)=7.6)."
     )
     return GridworldExperiment(
         name="d1",
@@ -435,4 +439,16 @@ def gridworld_d1() -> GridworldExperiment:
         prior_scale=prior_scale,
         alpha=1.0,
         description=description,
+        decision_state=D1_DECISION_STATE,
     )
+
+
+#: Experiment factories by name (``gridworld_experiment``).
+GRIDWORLD_EXPERIMENTS = {"d1": gridworld_d1, "d2": gridworld_d2}
+
+
+def gridworld_experiment(name: str) -> GridworldExperiment:
+    """The appendix-D experiment ``"d1"`` or ``"d2"``."""
+    if name not in GRIDWORLD_EXPERIMENTS:
+        raise ValueError(f"unknown gridworld experiment {name!r}; choose from {sorted(GRIDWORLD_EXPERIMENTS)}")
+    return GRIDWORLD_EXPERIMENTS[name]()

@@ -1,0 +1,40 @@
+"""Tabular QVIRL on the exact gridworlds of App. D (Fig. 3, Fig. 4)."""
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from torchrl_qvirl.envs import gridworld_d1, gridworld_d2
+from torchrl_qvirl.reference import compare_to_reference
+from torchrl_qvirl.trainers import fit_tabular_qvirl
+
+ROOT = Path(__file__).resolve().parents[1]
+UP, LEFT = 0, 3
+
+
+def _fit(exp, **kwargs):
+    mdp = exp.mdp
+    return fit_tabular_qvirl(mdp.transition, mdp.terminal, mdp.gamma, exp.demonstrations, exp.prior_loc,
+                             exp.prior_scale, alpha=exp.alpha, iterations=20_000, lr=0.1, **kwargs)
+
+
+def test_d1_reproduces_the_two_decisions():
+    """Mean-reward apprentice cuts through the unknown state 5 (up from 8); mean - 2 std goes around."""
+    exp = gridworld_d1()
+    fit = _fit(exp, kl="meanfield")
+    assert fit.history[-1]["expert_accuracy"] == 1.0
+    s = exp.decision_state
+    q_mean, q_risk = fit.planned_q(0.0)[s], fit.planned_q(2.0)[s]
+    assert int(q_mean.argmax()) == UP, q_mean
+    assert int(q_risk.argmax()) == LEFT, q_risk
+    # the unknown reward is uncertain, the known ones stay at their tight priors
+    r5 = fit.reward_sa_scale[5, UP]
+    assert r5 > 3.0 and bool((fit.reward_scale[[0, 1, 3, 4, 6, 7]] < 0.3).all())
+
+
+def test_tabular_fit_rejects_state_parameterization_with_meanfield_kl():
+    exp = gridworld_d2()
+    with pytest.raises(ValueError, match="needs kl='full'"):
+        fit_tabular_qvirl(exp.mdp.transition, exp.mdp.terminal, 0.8, exp.demonstrations, exp.prior_loc,
+                          exp.prior_scale, kl="meanfield", reward_parameterization="state", iterations=1)
