@@ -21,14 +21,6 @@ OBS, ACT = 3, 3
 OUT_KEYS = {"loss_likelihood", "loss_kl", "loss_td", "expert_accuracy", "reward_loc_mean", "reward_scale_mean"}
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def demo_batch(traj=(0, 0, 0, 1, 1, 2, 2, 2), seed=0, terminated_rows=(2, 4)):
     gen = torch.Generator().manual_seed(seed)
     n = len(traj)

@@ -20,14 +20,6 @@ NUM_EXPERT = (30, 45, 70)  # a different dataset size per member
 TOL = dict(atol=1e-5, rtol=1e-5)
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def demos(n, seed):
     gen = torch.Generator().manual_seed(seed)
     obs = torch.randn(n, OBS, generator=gen)

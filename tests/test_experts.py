@@ -25,14 +25,6 @@ ENV_NAMES = ["CartPole-v1", "Acrobot-v1", "LunarLander-v2"]
 EXPERT_CHECKS = [("CartPole-v1", 5, 450.0), ("Acrobot-v1", 5, -110.0), ("LunarLander-v2", 5, 150.0)]
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def test_supported_envs_table():
     assert set(CLASSIC_CONTROL_ENVS) == set(ENV_NAMES)
     assert CLASSIC_CONTROL_ENVS["CartPole-v1"].prior_scale == 1.0

@@ -3,7 +3,6 @@ import json
 from pathlib import Path
 
 import pytest
-import torch
 
 from torchrl_qvirl.envs import gridworld_d1, gridworld_d2
 from torchrl_qvirl.reference import compare_to_reference
@@ -31,6 +30,25 @@ def test_d1_reproduces_the_two_decisions():
     # the unknown reward is uncertain, the known ones stay at their tight priors
     r5 = fit.reward_sa_scale[5, UP]
     assert r5 > 3.0 and bool((fit.reward_scale[[0, 1, 3, 4, 6, 7]] < 0.3).all())
+
+
+def test_d2_full_kl_posterior_close_to_the_nuts_reference():
+    """D.2 with the prior N(0, 66^2) on every R(s, a) and the full-covariance KL, against Pyro NUTS
+    (results/gridworld_reference_d2.json, made by scripts/make_gridworld_reference.py).
+
+    Measured (20k Adam steps): reward at the greedy action within 0.34 reference stds on average
+    (max 0.69), std ratio exp(0.23); values within 1.07 stds on average (max 1.51), std ratio
+    exp(0.53): the values are biased low and too narrow (Eq. 6 replaces max_a Q by Q at the
+    max-mean action, App. E.1). The state_action reference chains mix poorly (r_hat 1.19)."""
+    reference = json.loads((ROOT / "results" / "gridworld_reference_d2.json").read_text())
+    fit = _fit(gridworld_d2(), kl="full", reward_parameterization="state_action")
+    cmp = compare_to_reference(fit.summary(), reference, "state_action")
+    assert cmp["reference_parameterization"] == "state_action"
+    reward, value = cmp["summary"]["reward_vs_reward"], cmp["summary"]["value_vs_value"]
+    assert reward["mean_abs_standardized_error"] < 0.5 and reward["max_abs_standardized_error"] < 1.0, reward
+    assert reward["mean_abs_log_scale_ratio"] < 0.4, reward
+    assert value["mean_abs_standardized_error"] < 1.3 and value["max_abs_standardized_error"] < 2.0, value
+    assert value["mean_abs_log_scale_ratio"] < 0.8, value
 
 
 def test_tabular_fit_rejects_state_parameterization_with_meanfield_kl():

@@ -10,7 +10,6 @@ import sys
 from pathlib import Path
 
 import pytest
-import torch
 
 from torchrl_qvirl.data import load_demonstrations, sample_trajectories, trajectory_ids
 from torchrl_qvirl.data.experts import evaluate_policy
@@ -22,14 +21,6 @@ from torchrl_qvirl.trainers.offline import METHODS, OfflineConfig, apprentice_ac
 ROOT = Path(__file__).resolve().parents[1]
 VENV_PYTHON = ROOT / ".venv" / "bin" / "python"
 EVAL_SEED = 1_000_000  # disjoint from the demonstration seeds, as in the recipe
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def test_classic_control_recipe_tiny_sweep(tmp_path):
