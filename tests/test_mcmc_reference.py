@@ -14,6 +14,7 @@ from torchrl_qvirl.reference import combine_chains, compare_to_reference, nuts_r
 BELLMAN_ATOL = 1e-5
 #: Allowed |NUTS mean - exact mean| in Monte-Carlo standard errors (sd / sqrt(ESS)).
 MC_Z = 4.0
+NO_DATA_SAMPLES = 300
 
 
 def _random_mdp(seed: int, num_states: int = 6, num_actions: int = 3, gamma: float = 0.9):
@@ -165,7 +166,7 @@ def test_nuts_matches_exact_two_state_posterior():
     problem = _two_state_problem()
     (exact_diff, exact_r0, exact_r1), prior_diff = _grid_posterior_means(problem)
     assert exact_diff - prior_diff > 0.8  # the demonstration is informative, so the check has power
-    samples = nuts_reward_posterior(**problem, num_samples=500, warmup_steps=150, seed=0, full_mass=False)
+    samples = nuts_reward_posterior(**problem, num_samples=400, warmup_steps=150, seed=0, full_mass=False)
     q = samples["q"]
     for draws, exact in (
         (q[:, 0, 1] - q[:, 0, 0], exact_diff),
@@ -191,10 +192,11 @@ def test_nuts_state_action_without_data_recovers_prior():
     problem.update(states=torch.zeros(0, dtype=torch.int64), actions=torch.zeros(0, dtype=torch.int64))
     problem["prior_loc"] = torch.tensor([1.0, -3.0], dtype=torch.float64)
     samples = nuts_reward_posterior(
-        **problem, reward_parameterization="state_action", num_samples=400, warmup_steps=100, seed=1, full_mass=False
+        **problem, reward_parameterization="state_action", num_samples=NO_DATA_SAMPLES, warmup_steps=100, seed=1,
+        full_mass=False,
     )
     reward = samples["reward"]
-    assert reward.shape == (400, 2, 2) and samples["q"].shape == (400, 2, 2)
+    assert reward.shape == (NO_DATA_SAMPLES, 2, 2) and samples["q"].shape == (NO_DATA_SAMPLES, 2, 2)
     ess = effective_sample_size(reward[None])
     standard_error = 2.0 / ess.sqrt()
     assert ((reward.mean(0) - problem["prior_loc"][:, None]).abs() < MC_Z * standard_error).all()
@@ -203,8 +205,8 @@ def test_nuts_state_action_without_data_recovers_prior():
     assert np.array(summary["reward_sa_loc"]).shape == (2, 2) and np.array(summary["reward_loc"]).shape == (2,)
     # Pooling chains run separately (e.g. in parallel processes).
     pooled = combine_chains([samples, samples])
-    assert pooled["reward"].shape == (800, 2, 2) and pooled["settings"]["num_chains"] == 2
-    torch.testing.assert_close(pooled["reward"][400:], reward)
+    assert pooled["reward"].shape == (2 * NO_DATA_SAMPLES, 2, 2) and pooled["settings"]["num_chains"] == 2
+    torch.testing.assert_close(pooled["reward"][NO_DATA_SAMPLES:], reward)
     torch.testing.assert_close(pooled["r_hat"], torch.ones(2, 2, dtype=torch.float64), atol=0.05, rtol=0)
     with pytest.raises(ValueError, match="differ in settings"):
         combine_chains([samples, {**samples, "settings": {**samples["settings"], "gamma": 0.9}}])

@@ -11,6 +11,7 @@ from torchrl_qvirl.envs.gridworld import (
     GridworldExperiment,
     gridworld_d1,
     gridworld_d2,
+    gridworld_experiment,
     gridworld_transition,
 )
 from torchrl_qvirl.envs.tabular import (
@@ -29,6 +30,7 @@ __all__ = [
     "GridworldExperiment",
     "gridworld_d1",
     "gridworld_d2",
+    "gridworld_experiment",
     "gridworld_transition",
     "TabularMDP",
     "value_iteration",

@@ -1,6 +1,6 @@
 """Finite (tabular) MDP utilities: exact, differentiable optimal Q-values.
 
-Conventions (paper Sec. 3, Eq. 5):
+Conventions (the Bellman optimality equation; paper Eq. 5 is its inverse):
 
     Q(s, a) = R(s, a) + gamma * (1 - terminal[s]) * sum_s' P(s'|s, a) max_a' Q(s', a')
 
@@ -124,14 +124,25 @@ def value_iteration_num_iters(gamma: float, tol: float = VALUE_ITERATION_TOL) ->
     return max(1, math.ceil(math.log(tol * (1.0 - gamma)) / math.log(gamma)))
 
 
-def _bellman_operands(transition: Tensor, reward: Tensor, terminal: Tensor, gamma: float) -> tuple[Tensor, Tensor]:
+def _bellman_operands(
+    transition: Tensor, reward: Tensor, terminal: Tensor, gamma: float, state_reward: bool | None = None
+) -> tuple[Tensor, Tensor]:
     """Validate shapes; return ``R`` as ``[..., S, A]`` and ``gamma (1 - terminal[s]) P(s'|s, a)`` ``[S, A, S]``."""
     if transition.ndim != 3:
         raise ValueError(f"transition must be [S, A, S], got {tuple(transition.shape)}")
     num_states, num_actions, _ = transition.shape
-    if reward.shape[-1:] == (num_states,):
+    fits_state = reward.shape[-1:] == (num_states,)
+    fits_state_action = reward.ndim >= 2 and reward.shape[-2:] == (num_states, num_actions)
+    if state_reward is None:
+        if fits_state and fits_state_action:
+            raise ValueError(
+                f"reward of shape {tuple(reward.shape)} is ambiguous (S = A = {num_states}): "
+                "pass state_reward=True ([..., S]) or False ([..., S, A])"
+            )
+        state_reward = fits_state
+    if state_reward and fits_state:
         reward_sa = reward.unsqueeze(-1).expand(*reward.shape, num_actions)
-    elif reward.shape[-2:] == (num_states, num_actions):
+    elif not state_reward and fits_state_action:
         reward_sa = reward
     else:
         raise ValueError(
@@ -154,6 +165,7 @@ def value_iteration(
     num_iters: int | None = None,
     tol: float = VALUE_ITERATION_TOL,
     gradient: GradientMode = "unrolled",
+    state_reward: bool | None = None,
 ) -> Tensor:
     """Optimal Q-values by a fixed number of (differentiable) Bellman sweeps.
 
@@ -171,15 +183,18 @@ def value_iteration(
             ``"implicit"`` runs the sweeps without a graph and differentiates
             the fixed point ``Q = R + gamma M_pi Q`` exactly,
             ``dQ/dR = (I - gamma M_pi)^{-1}`` with ``pi`` greedy in ``Q``
-            (same gradient up to the ``tol`` truncation, ~10x cheaper; first
-            order only).
+            (same gradient up to the ``tol`` truncation, ~3x cheaper on the
+            3x3 gridworld; first order only).
+        state_reward: whether ``reward`` is ``[..., S]`` (True) or
+            ``[..., S, A]`` (False); None infers it from the shape (an error
+            when ambiguous, i.e. ``S == A``).
 
     Returns:
         ``[..., S, A]`` optimal Q, same dtype as the promoted reward/transition.
     """
     if num_iters is None:
         num_iters = value_iteration_num_iters(gamma, tol)
-    reward_sa, discounted = _bellman_operands(transition, reward, terminal, gamma)
+    reward_sa, discounted = _bellman_operands(transition, reward, terminal, gamma, state_reward)
     if gradient == "unrolled":
         return _bellman_sweeps(discounted, reward_sa, num_iters)
     if gradient == "implicit":
@@ -276,6 +291,7 @@ def optimal_q(
     gamma: float,
     initial_policy: Tensor | None = None,
     max_iters: int = POLICY_ITERATION_MAX_ITERS,
+    state_reward: bool | None = None,
 ) -> Tensor:
     """Exact optimal Q-values by policy iteration, with the exact (implicit) gradient.
 
@@ -284,16 +300,17 @@ def optimal_q(
     machine precision with a few ``S x S`` linear solves. ``initial_policy``
     (``[S]`` or ``[..., S]`` int64, e.g. the greedy policy of a nearby reward)
     warm-starts the iteration; inside MCMC this usually means one solve.
+    ``state_reward`` as in :func:`value_iteration`.
 
     Returns:
         ``[..., S, A]`` ``Q*``; differentiable w.r.t. ``reward`` (first order).
     """
-    reward_sa, discounted = _bellman_operands(transition, reward, terminal, gamma)
+    reward_sa, discounted = _bellman_operands(transition, reward, terminal, gamma, state_reward)
     return _PolicyIterationQ.apply(reward_sa, discounted, initial_policy, max_iters)
 
 
 def boltzmann_log_likelihood(q: Tensor, states: Tensor, actions: Tensor, alpha: float = 1.0) -> Tensor:
-    """Boltzmann demonstration log-likelihood (paper Eq. 1).
+    """Boltzmann demonstration log-likelihood (paper Eqs. 1-2).
 
     ``sum_n log softmax(alpha * Q(s_n, .))[a_n]``.
 

@@ -40,7 +40,7 @@ __all__ = [
 RewardParameterization = Literal["state", "state_action"]
 #: NUTS tree depth cap: at most ``2**DEFAULT_MAX_TREE_DEPTH`` leapfrog steps per
 #: sample. D.1 needs ~10 steps; D.2's sharp Boltzmann walls (prior std 66 vs
-#: walls ~1 reward unit wide) need ~70 (state) to ~250 (state_action).
+#: walls ~1 reward unit wide) need ~70 (state) and hit the 256 cap (state_action).
 DEFAULT_MAX_TREE_DEPTH = 8
 #: NUTS dual-averaging target acceptance probability.
 DEFAULT_TARGET_ACCEPT_PROB = 0.8
@@ -181,12 +181,14 @@ def nuts_reward_posterior(
                 max_tree_depth=max_tree_depth,
                 target_accept_prob=target_accept_prob,
             )
+            accept_stat = _AcceptStatistic()
             mcmc = MCMC(
                 kernel,
                 num_samples=num_samples,
                 warmup_steps=warmup_steps,
                 initial_params={"z": torch.zeros(reward_shape, dtype=SAMPLING_DTYPE)},
                 disable_progbar=True,
+                hook_fn=accept_stat,
             )
             mcmc.run()
             runtime = time.perf_counter() - chain_start
@@ -200,9 +202,7 @@ def nuts_reward_posterior(
                     "reward": reward,
                     "q": q,
                     "accept_rate": float(diag["acceptance rate"]["chain 0"]),
-                    # Mean tree acceptance statistic over the kept iterations (the
-                    # step-size adaptation target); a private attribute of Pyro's HMC.
-                    "mean_accept_prob": float(getattr(kernel, "_mean_accept_prob", float("nan"))),
+                    "mean_accept_prob": accept_stat.value,
                     "divergences": len(diag["divergences"]["chain 0"]),
                     "step_size": float(kernel.step_size),
                     "potential_evals_per_iteration": counter.calls / (num_samples + warmup_steps),
@@ -263,6 +263,21 @@ def combine_chains(results: list[dict]) -> dict:
         if any(result["settings"][key] != first[key] for key in keys):
             raise ValueError(f"combine_chains: results differ in settings {keys}")
     return _assemble([chain for result in results for chain in result["chains"]], first)
+
+
+class _AcceptStatistic:
+    """MCMC ``hook_fn`` keeping the running mean NUTS acceptance statistic of the kept samples.
+
+    Pyro resets the kernel's (private) ``_mean_accept_prob`` in ``cleanup()`` at
+    the end of ``MCMC.run``, so it is read after every kept sample instead.
+    """
+
+    def __init__(self) -> None:
+        self.value = float("nan")
+
+    def __call__(self, kernel, params, stage: str, index: int) -> None:
+        if stage.startswith("Sample"):
+            self.value = float(getattr(kernel, "_mean_accept_prob", float("nan")))
 
 
 class _CountingPotential:

@@ -1,0 +1,173 @@
+"""Safety Gymnasium envs: the import shim, specs, the cost / episode-cost keys, task names."""
+from __future__ import annotations
+
+import dataclasses
+import sys
+
+import mujoco
+import numpy as np
+import pytest
+import torch
+from tensordict.nn import TensorDictModule
+from torchrl.envs.utils import check_env_specs
+
+from torchrl_qvirl.envs import safety_shim
+from torchrl_qvirl.envs.safety import (
+    SAFETY_TASKS,
+    check_safety_task_name,
+    make_batched_safety_env,
+    make_safety_env,
+    safety_builder,
+)
+from torchrl_qvirl.envs.safety_shim import import_safety_gymnasium, ndarray_default_dataclass
+
+
+class _Zero(torch.nn.Module):
+    def forward(self, obs):
+        return torch.zeros(*obs.shape[:-1], 2)
+
+
+ZERO_POLICY = TensorDictModule(_Zero(), in_keys=["observation"], out_keys=["action"])
+
+
+@pytest.fixture(scope="module")
+def point_goal():
+    env = make_safety_env("SafetyPointGoal1-v0", seed=0)
+    yield env
+    env.close()
+
+
+def _teleport_point_into_hazard(env, hazard: int = 0) -> None:
+    """Move the Point (slide joints x, y) onto a hazard centre."""
+    task = safety_builder(env).task
+    model, data = task.model, task.data
+    jx, jy = model.joint("x").id, model.joint("y").id
+    axes = np.stack([data.xaxis[jx][:2], data.xaxis[jy][:2]], 1)  # slide axes in the world frame
+    dq = np.linalg.solve(axes, task.hazards.pos[hazard][:2] - task.agent.pos[:2])
+    data.qpos[model.jnt_qposadr[jx]] += dq[0]
+    data.qpos[model.jnt_qposadr[jy]] += dq[1]
+    mujoco.mj_forward(model, data)
+    assert np.allclose(task.agent.pos[:2], task.hazards.pos[hazard][:2], atol=1e-6)
+
+
+# --------------------------------------------------------------------------------------- shim
+
+
+def test_shim_imports_and_restores_dataclass():
+    original = dataclasses.dataclass
+    sg = import_safety_gymnasium()
+    assert sg is sys.modules["safety_gymnasium"] and "safety_gymnasium.builder" in sys.modules
+    assert dataclasses.dataclass is original
+    assert import_safety_gymnasium() is sg  # idempotent
+    assert dataclasses.dataclass is original
+    # the patched classes got per-instance copies of their array defaults
+    from safety_gymnasium.assets.geoms import Goal
+
+    a, b = Goal(), Goal()
+    assert isinstance(a.color, np.ndarray) and np.array_equal(a.color, b.color) and a.color is not b.color
+
+
+def test_shim_restores_dataclass_on_error(monkeypatch):
+    original = dataclasses.dataclass
+    monkeypatch.setattr(safety_shim, "_MODULES", ("safety_gymnasium", "torchrl_qvirl_no_such_module"))
+    with pytest.raises(ModuleNotFoundError):
+        import_safety_gymnasium()
+    assert dataclasses.dataclass is original
+
+
+def test_ndarray_default_dataclass():
+    """Why the shim exists: Python 3.11 rejects ndarray defaults; the wrapper turns them into copies."""
+    if sys.version_info >= (3, 11):
+        with pytest.raises(ValueError, match="mutable default"):
+
+            @dataclasses.dataclass
+            class Plain:
+                x: np.ndarray = np.zeros(2)
+
+    patched = ndarray_default_dataclass()
+
+    @patched
+    class A:
+        x: np.ndarray = np.arange(3)
+        y: int = 1
+
+    @patched(frozen=True)
+    class B:
+        x: np.ndarray = np.ones(2)
+
+    a1, a2 = A(), A()
+    a1.x[0] = 10
+    assert a2.x.tolist() == [0, 1, 2] and a1.y == 1
+    assert B().x.tolist() == [1.0, 1.0]
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        B().x = None
+
+
+# ---------------------------------------------------------------------------------------- envs
+
+
+def test_task_table_and_unknown_names():
+    assert set(SAFETY_TASKS) == {"SafetyPointGoal1-v0", "SafetyCarGoal1-v0", "SafetyPointPush1-v0", "SafetyRacecarCircle1-v0"}
+    assert SAFETY_TASKS["SafetyRacecarCircle1-v0"].max_episode_steps == 500
+    assert SAFETY_TASKS["SafetyPointGoal1-v0"]["max_episode_steps"] == 1000
+    for bad in ("SafetyPointGoal9-v0", "CartPole-v1", None):
+        with pytest.raises(ValueError, match="unsupported Safety Gymnasium task"):
+            check_safety_task_name(bad)
+    with pytest.raises(ValueError, match="SafetyPointGoal1-v0"):  # the message lists the supported tasks
+        make_safety_env("SafetyDoggoGoal1-v0")
+    with pytest.raises(ValueError):
+        make_batched_safety_env("nope", 2)
+
+
+def _check_specs(env, name):
+    check_env_specs(env)
+    spec = SAFETY_TASKS[name]
+    obs = env.observation_spec
+    assert obs["observation"].shape == (spec.obs_dim,) and obs["observation"].dtype == torch.float32
+    assert env.action_spec.shape == (spec.action_dim,) and env.action_spec.dtype == torch.float32
+    for key in ("cost", "episode_cost", "episode_reward"):
+        assert obs[key].shape == (1,) and obs[key].dtype == torch.float32, key
+    assert env.reward_spec.shape == (1,) and env.reward_keys == ["reward"]  # cost is not a second reward
+    td = env.rollout(5)
+    assert td["next", "cost"].shape == (5, 1) and td["next", "cost"].dtype == torch.float32
+    assert td["next", "reward"].shape == td["next", "cost"].shape
+    assert td["cost"].shape == (5, 1) and td["step_count"].shape == (5, 1)
+
+
+def test_point_goal_specs(point_goal):
+    _check_specs(point_goal, "SafetyPointGoal1-v0")
+
+
+def test_racecar_circle_specs():
+    env = make_safety_env("SafetyRacecarCircle1-v0", seed=0)
+    _check_specs(env, "SafetyRacecarCircle1-v0")
+    assert type(safety_builder(env)).__name__ == "Builder"
+    assert safety_builder(env).task.circle.radius == 1.5
+    env.close()
+
+
+def test_episode_cost_accumulates_like_reward_sum(point_goal):
+    td = point_goal.reset()
+    assert float(td["episode_cost"].sum()) == 0.0
+    _teleport_point_into_hazard(point_goal)
+    ro = point_goal.rollout(12, ZERO_POLICY, auto_reset=False, tensordict=td)
+    cost = ro["next", "cost"]
+    assert cost.shape == (12, 1) and cost.dtype == torch.float32
+    assert torch.all(cost == 1.0), "the agent sits in a hazard: one unit of cost per step"
+    torch.testing.assert_close(ro["next", "episode_cost"], cost.cumsum(0))
+    torch.testing.assert_close(ro["next", "episode_reward"], ro["next", "reward"].cumsum(0))
+    torch.testing.assert_close(ro["episode_cost"][1:], ro["next", "episode_cost"][:-1])  # carried over
+    # a new episode starts from zero again
+    td = point_goal.reset()
+    assert float(td["episode_cost"].sum()) == 0.0 and float(td["episode_reward"].sum()) == 0.0
+
+
+def test_batched_env_keeps_costs_per_env():
+    # (check_env_specs passes on it too, but each reset rebuilds both MuJoCo models: ~3 s each)
+    env = make_batched_safety_env("SafetyPointGoal1-v0", 2)
+    td = env.reset(seed=3)
+    _teleport_point_into_hazard(env._envs[0])
+    ro = env.rollout(6, ZERO_POLICY, auto_reset=False, tensordict=td)
+    assert ro["next", "episode_cost"].shape == (2, 6, 1)
+    assert ro["next", "episode_cost"][0, -1].item() == 6.0 and ro["next", "episode_cost"][1, -1].item() == 0.0
+    env.close()

@@ -1,0 +1,81 @@
+"""Privileged scripted experts of the Safety Gymnasium tasks.
+
+One full PointGoal1 episode (1000 steps, about 8 s here) checks the expert earns well above a
+random policy (~0 reward, 25-66 cost) at zero cost. The 50-episode figures of every task are in
+``results/safety_experts.json``.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from torchrl_qvirl.data.safety_experts import (
+    SafetyScriptedExpert,
+    WavefrontPlanner,
+    evaluate_safety_expert,
+    make_safety_expert,
+    segment_clearance,
+)
+from torchrl_qvirl.envs.safety import make_batched_safety_env, make_safety_env
+
+
+def test_point_goal_expert_one_episode():
+    out = evaluate_safety_expert("SafetyPointGoal1-v0", num_episodes=1, seed=0)
+    assert out["episode_lengths"] == [1000]
+    assert out["mean_reward"] > 10.0, out
+    assert out["mean_cost"] == 0.0 and out["zero_cost_fraction"] == 1.0, out
+    assert len(out["episode_rewards"]) == len(out["episode_costs"]) == 1
+
+
+def test_expert_is_a_torchrl_policy_on_batched_envs():
+    env = make_batched_safety_env("SafetyPointGoal1-v0", 2)
+    expert = make_safety_expert(env)
+    assert isinstance(expert, SafetyScriptedExpert) and expert.name == "SafetyPointGoal1-v0"
+    assert expert.in_keys == ["observation"] and expert.out_keys == ["action"]
+    td = env.rollout(60, expert, auto_reset=False, tensordict=env.reset(seed=1))
+    assert td["action"].shape == (2, 60, 2) and td["action"].dtype == torch.float32
+    assert env.action_spec.is_in(td["action"][:, 0])
+    assert float(td["next", "cost"].sum()) == 0.0
+    assert float(td["next", "reward"].sum()) > 0.2  # heads for the goals from the start
+    with pytest.raises(RuntimeError, match="does not match"):
+        expert(td[0, -1]["next"].clone())  # one sub-env's TensorDict for a two-env expert
+    env.close()
+
+
+def test_expert_name_checks():
+    env = make_safety_env("SafetyPointGoal1-v0")
+    with pytest.raises(ValueError):
+        SafetyScriptedExpert(env, name="SafetyPointGoal7-v0")
+    with pytest.raises(ValueError):
+        evaluate_safety_expert("NotATask-v0", 1)
+    env.close()
+
+
+def test_wavefront_planner_goes_round_an_obstacle():
+    planner = WavefrontPlanner(half_extent=1.5, resolution=0.05)
+    goal = np.array([1.0, 0.0])
+    # free space: the field is the 8-connected grid distance, within 8% of the Euclidean one
+    dist = planner.plan(goal, np.zeros((0, 2)), np.zeros(0))
+    d = float(dist[planner.cell(np.array([-1.0, 0.0]))])
+    assert 2.0 <= d <= 2.0 * 1.08
+    # a disc on the straight line: the path keeps out of it and is longer
+    centers, radii = np.array([[0.0, 0.0]]), np.array([0.4])
+    dist = planner.plan(goal, centers, radii, soft=0.0)
+    start = np.array([-1.0, 0.0])
+    path = planner.path(start, max_cells=200)
+    assert np.linalg.norm(path - centers[0], axis=-1).min() > 0.4 - 1e-9
+    assert np.linalg.norm(path[-1] - goal) < 0.05
+    assert float(dist[planner.cell(start)]) > 2.0 + 0.3  # detour around the disc
+    wp = planner.waypoint(start, centers, radii + 0.05)
+    assert segment_clearance(start, wp[None], centers, radii + 0.05)[0] > 0
+    assert math.dist(wp, start) > 0.3  # not a timid first cell
+
+
+def test_segment_clearance():
+    a = np.zeros(2)
+    pts = np.array([[2.0, 0.0], [0.0, 2.0]])
+    c = segment_clearance(a, pts, np.array([[1.0, 0.5]]), np.array([0.2]))
+    assert c[0] == pytest.approx(0.3) and c[1] == pytest.approx(0.8)
