@@ -9,6 +9,8 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
+from torchrl_qvirl.record.plots import save_figure  # noqa: E402
+
 from torchrl_qvirl.record.stats import nested_bootstrap_ci  # noqa: E402
 
 __all__ = ["PAPER_TARGETS", "summarise_classic_control", "plot_classic_control"]
@@ -51,8 +53,4 @@ def plot_classic_control(results: dict, path: str | Path) -> Path:
         ax.set_ylabel("mean return (90% nested bootstrap)")
     axes[0][0].legend(fontsize=8)
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)

@@ -8,6 +8,8 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
+from torchrl_qvirl.record.plots import save_figure  # noqa: E402
+
 __all__ = ["PAPER_TABLE3", "safety_table_markdown", "plot_safety_table"]
 
 #: The paper's Table 3 (mean ± s.e. over 10 seeds × 100 episodes): task -> method -> (J_R, J_C).
@@ -48,8 +50,4 @@ def plot_safety_table(table: dict, path: str | Path, title: str = "") -> Path:
     if title:
         fig.suptitle(title)
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
