@@ -25,7 +25,9 @@ Controllers (numpy; 1-2 ms a step, about as much as the simulator step itself):
   escape planner when the short horizon sees no progress.
 
 :func:`evaluate_safety_expert` rolls an expert out and returns reward/cost statistics.
-Measured figures (50 episodes each) are in ``results/safety_experts.json``.
+Measured over 50 episodes (seeds 0-49, ``results/safety_experts.json``, which holds the command):
+PointGoal1 22.2 +/- 0.15, CarGoal1 29.7 +/- 0.7, RacecarCircle1 25.7 +/- 0.9 (2 episodes
+below 10), PointPush1 5.1 +/- 0.4 reward, all at zero cost in every episode.
 """
 
 from __future__ import annotations
@@ -52,6 +54,7 @@ __all__ = [
     "WavefrontPlanner",
     "evaluate_safety_expert",
     "make_safety_expert",
+    "segment_clearance",
 ]
 
 _SQRT2 = math.sqrt(2.0)
@@ -372,8 +375,10 @@ class GoalController:
       waypoint tracker below (``use_mpc=False``) is faster (24-25 reward on PointGoal1) but its
       inertia makes it clip hazards in about half of the episodes (measured on 8 episodes).
     * Car: waypoint tracking - the farthest line-of-sight point of the descent path (segments
-      ``size + los_margin`` clear of hazard centres), steered with differential drive forwards
-      or backwards (the Car responds within a few steps, so no MPC is needed).
+      ``size + los_margin`` clear of hazard centres; at least 6 cells = 0.3 m along it, else the
+      direction flickers in tight passages and the Car dithered in place in 3 of 9 episodes),
+      steered with differential drive forwards or backwards (direction held for at least
+      ``hold_steps`` steps after a change). The Car responds within a few steps: no MPC needed.
 
     Args:
         agent: ``"Point"`` or ``"Car"``.

@@ -15,6 +15,12 @@ imported through :mod:`torchrl_qvirl.envs.safety_shim`) wrapped in a ``Transform
   making it a second reward key would break ``env.reward_key`` / ``env.reward_spec`` users.
   :class:`EpisodeCostSum` is ``RewardSum`` reading its spec from the observation spec.
 
+Every reset re-samples the layout and rebuilds the MuJoCo model (``Builder.reset`` ->
+``from_xml_string``): 1.7-3.4 s here, as long as ~500-1000 steps, so reset once per episode
+(``env.reset(seed=s)`` seeds it; ``set_seed`` followed by an auto-resetting rollout resets twice).
+Steps with random actions through this env, resets included (shared 2-core CPU): PointGoal1
+~190/s, CarGoal1 ~135/s, PointPush1 ~180/s, RacecarCircle1 ~100/s.
+
 The simulator (for privileged scripted experts) is :func:`safety_builder`: for a single env,
 ``env.base_env._env.unwrapped`` (a ``safety_gymnasium.builder.Builder``), whose ``.task`` holds
 the agent / goal / hazard poses.

@@ -27,8 +27,9 @@ which is also what the authors meant), then calls the original ``dataclass``. Th
 is restored right after, also when the import fails. Later calls return the cached module
 and do not touch ``dataclasses`` (idempotent).
 
-Needed for: safety-gymnasium 1.0.0 (and the 0.x releases that share these asset modules)
-on Python >= 3.11. Remove once upstream uses ``default_factory``.
+Needed for: safety-gymnasium 1.0.0 (the newest release, pinned here) on Python >= 3.11
+(checked on 3.11.7; older releases have the same asset dataclasses but were not tried).
+Remove once upstream uses ``default_factory``.
 """
 
 from __future__ import annotations
