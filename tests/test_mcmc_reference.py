@@ -126,7 +126,9 @@ def test_boltzmann_log_likelihood_and_greedy_policy():
         logits = alpha * qk
         log_pi = logits - np.log(np.exp(logits).sum(-1, keepdims=True))
         expected.append(sum(log_pi[s, a] for s, a in zip(states.tolist(), actions.tolist())))
-    torch.testing.assert_close(boltzmann_log_likelihood(q, states, actions, alpha), torch.tensor(expected, dtype=torch.float64))
+    torch.testing.assert_close(
+        boltzmann_log_likelihood(q, states, actions, alpha), torch.tensor(expected, dtype=torch.float64)
+    )
     assert greedy_policy(q).tolist() == [[1, 0], [0, 0]]
 
 

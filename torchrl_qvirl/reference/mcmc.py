@@ -387,7 +387,9 @@ def compare_to_reference(result: dict, reference: dict, reward_parameterization:
         if f"{key}_loc" not in result:
             continue
         name = f"{key}_vs_{ref_key}"
-        out[name] = _compare(result[f"{key}_loc"], result[f"{key}_scale"], ref[f"{ref_key}_loc"], ref[f"{ref_key}_scale"])
+        out[name] = _compare(
+            result[f"{key}_loc"], result[f"{key}_scale"], ref[f"{ref_key}_loc"], ref[f"{ref_key}_scale"]
+        )
         out["summary"][name] = out[name].pop("summary")
     decisions = result.get("decisions_at_state")
     ref_decisions = ref.get("decisions_at_state")
