@@ -13,7 +13,7 @@ from pathlib import Path
 import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
-from safety_utils import make_qvirl, safety_demonstrations, train_bc
+from safety_utils import make_qvirl, safety_demonstrations, train_avril, train_bc
 
 from torchrl_qvirl.envs.safety import check_safety_task_name, make_safety_env
 from torchrl_qvirl.record import evaluate_episodes, make_logger, plot_safety_table, safety_table_markdown
@@ -26,6 +26,9 @@ def main(cfg: DictConfig) -> dict:
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.threads)
     name, spec = cfg.env.name, check_safety_task_name(cfg.env.name)
+    unknown = set(cfg.baselines) - {"bc", "avril", "avril_online"}
+    if unknown:
+        raise ValueError(f"unknown baselines {sorted(unknown)}; choose from bc, avril, avril_online")
     make_env = lambda: make_safety_env(name)  # noqa: E731
     action_spec = make_env().action_spec
     logger = make_logger(cfg.logger.backend, f"safety_online-{name}-seed{cfg.seed}", log_dir=cfg.logger.log_dir,
@@ -44,6 +47,10 @@ def main(cfg: DictConfig) -> dict:
                                progress=cfg.progress)
     if "bc" in cfg.baselines:
         apprentices["BC"] = train_bc(cfg, action_spec, demos, logger)
+    if "avril" in cfg.baselines:
+        apprentices["AVRIL"] = train_avril(cfg, action_spec, demos, make_env, logger)
+    if "avril_online" in cfg.baselines:
+        apprentices["AVRIL-online"] = train_avril(cfg, action_spec, demos, make_env, logger, online=True)
 
     table = {}
     for method, policy in apprentices.items():

@@ -7,13 +7,14 @@ from pathlib import Path
 
 import torch
 from torchrl.objectives import BCLoss
-from tqdm.auto import tqdm
 
-from torchrl_qvirl import QVIRLActor, QVIRLEncoder, QVIRLLoss
+from torchrl_qvirl import InputStandardizer, QVIRLActor, QVIRLEncoder, QVIRLLoss
 from torchrl_qvirl.data import QVIRLReplay, collect_demonstrations, load_demonstrations, save_demonstrations
 from torchrl_qvirl.data.safety_experts import make_safety_expert
 from torchrl_qvirl.envs.safety import check_safety_task_name, make_safety_env
-from torchrl_qvirl.modules.baselines import make_continuous_bc_actor
+from torchrl_qvirl.modules.baselines import CandidateArgmaxActor, make_continuous_avril_networks, make_continuous_bc_actor
+from torchrl_qvirl.objectives.avril import AVRILLoss, add_next_action
+from torchrl_qvirl.trainers.online import OnlineConfig, train_online, train_steps
 
 
 def safety_demonstrations(cfg):
@@ -42,11 +43,17 @@ def safety_demonstrations(cfg):
     return pool, stats
 
 
+def observation_standardizer(cfg, demos):
+    """Demonstration statistics of the observation when ``cfg.model.standardize`` (else None)."""
+    return InputStandardizer.from_data(demos["observation"]) if cfg.model.get("standardize", False) else None
+
+
 def make_qvirl(cfg, action_spec, demos):
     """Encoder, loss, replay (expert + online storage) and the two apprentices (mean, RA)."""
     spec = check_safety_task_name(cfg.env.name)
     encoder = QVIRLEncoder.mlp(spec.obs_dim, None, action_dim=spec.action_dim, embedding_dim=cfg.model.embedding_dim,
-                               num_cells=tuple(cfg.model.num_cells), activation=cfg.model.activation)
+                               num_cells=tuple(cfg.model.num_cells), activation=cfg.model.activation,
+                               standardizer=observation_standardizer(cfg, demos))
     loss = QVIRLLoss(encoder, alpha=cfg.loss.alpha, gamma=cfg.loss.gamma, prior_loc=0.0, prior_scale=cfg.loss.prior_scale,
                      num_expert=demos.batch_size[0], action_spec=action_spec,
                      num_contrast_actions=cfg.loss.num_contrast_actions)
@@ -66,15 +73,36 @@ def train_bc(cfg, action_spec, demos, logger=None):
     """Behavioural cloning with TorchRL's BCLoss (deterministic actor, L2), on the demonstrations only."""
     spec = check_safety_task_name(cfg.env.name)
     actor = make_continuous_bc_actor(spec.obs_dim, action_spec, num_cells=tuple(cfg.model.num_cells),
-                                     activation=cfg.model.activation)
+                                     activation=cfg.model.activation, standardizer=observation_standardizer(cfg, demos))
     loss = BCLoss(actor, loss_function="l2")
     replay = QVIRLReplay(demos, batch_size=cfg.train.batch_size, seed=cfg.seed + 1)
-    optimizer = torch.optim.Adam(loss.parameters(), lr=cfg.bc.lr, weight_decay=cfg.train.weight_decay)
-    for it in tqdm(range(cfg.bc.iterations), desc="BC", disable=not cfg.progress, mininterval=2):
-        out = loss(replay.expert.sample(cfg.train.batch_size))
-        optimizer.zero_grad(set_to_none=True)
-        out["loss_bc"].backward()
-        optimizer.step()
-        if logger is not None and it % 500 == 0:
-            logger.log_scalar("bc/loss_bc", out["loss_bc"].item(), step=it)
+    train_steps(loss, lambda: replay.expert.sample(cfg.train.batch_size), cfg.bc.iterations, lr=cfg.bc.lr,
+                weight_decay=cfg.train.weight_decay, logger=logger, prefix="bc", progress=cfg.progress)
+    return actor
+
+
+def train_avril(cfg, action_spec, demos, make_env, logger=None, online: bool = False):
+    """AVRIL (offline, the reference code's defaults) or AVRIL-online (App. D.3: TD and KL terms on
+    expert + own-apprentice transitions) with (s, a) Q-network and uniform contrast actions."""
+    spec = check_safety_task_name(cfg.env.name)
+    q_net, r_net = make_continuous_avril_networks(spec.obs_dim, spec.action_dim, num_cells=tuple(cfg.model.num_cells),
+                                                  activation=cfg.model.activation,
+                                                  standardizer=observation_standardizer(cfg, demos))
+    loss = AVRILLoss(q_net, r_net, gamma=cfg.avril.gamma, lambda_td=cfg.avril.lambda_td, prior_scale=cfg.loss.prior_scale,
+                     action_spec=action_spec, num_contrast_actions=cfg.loss.num_contrast_actions)
+    actor = CandidateArgmaxActor(q_net, action_spec, num_candidates=cfg.actor.num_candidates)
+    demos = add_next_action(demos.clone())
+    if not online:
+        replay = QVIRLReplay(demos, batch_size=cfg.train.batch_size, seed=cfg.seed + 2)
+        train_steps(loss, lambda: replay.expert.sample(cfg.train.batch_size), cfg.avril.iterations, lr=cfg.avril.lr,
+                    weight_decay=cfg.train.weight_decay, logger=logger, prefix="avril", progress=cfg.progress)
+        return actor
+    p = cfg.train.expert_kl_proportion
+    replay = QVIRLReplay(demos.exclude(("next", "action"), ("next", "has_action")), online_capacity=cfg.train.online_capacity,
+                         batch_size=cfg.train.batch_size, kl_batch_size=cfg.train.kl_batch_size,
+                         proportions={"expert": p, "online": 1.0 - p}, seed=cfg.seed + 3)
+    run = OnlineConfig(iterations=cfg.avril.iterations, lr=cfg.avril.lr, weight_decay=cfg.train.weight_decay,
+                       collect_every=cfg.train.collect_every, frames_per_collect=cfg.train.frames_per_collect,
+                       action_noise=cfg.train.action_noise)
+    train_online(loss, replay, make_env, actor, run, logger=logger, progress=cfg.progress, prefix="avril_online")
     return actor

@@ -1,6 +1,7 @@
 """torchrl-qvirl: Q-based Variational Bayesian IRL (QVIRL) as TorchRL components."""
 from torchrl_qvirl import functional
 from torchrl_qvirl.modules import (
+    InputStandardizer,
     QPosteriorMLP,
     QVIRLActor,
     QVIRLEncoder,
@@ -14,6 +15,7 @@ from torchrl_qvirl.objectives import QVIRLLoss
 __version__ = "0.1.0"
 
 __all__ = [
+    "InputStandardizer",
     "QPosteriorMLP",
     "QVIRLActor",
     "QVIRLEncoder",

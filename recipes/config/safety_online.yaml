@@ -16,6 +16,7 @@ model:
   num_cells: [128, 128]       # paper (MuJoCo/Safety): 2x128 ReLU, embedding 4
   activation: relu
   embedding_dim: 4
+  standardize: true          # standardise observations with the demonstrations' mean/std
 loss:
   alpha: 1.0
   gamma: 0.99
@@ -35,10 +36,15 @@ train:
 actor:
   quantile: 0.1               # QVIRL-RA maximises the 0.1-quantile: kappa = 1.2816
   num_candidates: 100
-baselines: [bc]
+baselines: [bc]               # any of bc, avril, avril_online
 bc:
   iterations: 4000
   lr: 1.0e-3
+avril:                        # AVRIL defaults of the reference code: no discount in the TD term, lambda 1
+  iterations: 4000
+  lr: 1.0e-3
+  gamma: 1.0
+  lambda_td: 1.0
 eval:
   episodes: 10
   seed: 100000                # test episodes are disjoint from the demonstration seeds

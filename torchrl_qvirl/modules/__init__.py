@@ -2,8 +2,10 @@
 from torchrl_qvirl.modules.actor import QVIRLActor, RiskAverseSelector, risk_coefficient
 from torchrl_qvirl.modules.encoder import QPosteriorMLP, QVIRLEncoder, TabularQPosterior
 from torchrl_qvirl.modules.kernels import RBFKernel
+from torchrl_qvirl.modules.normalization import InputStandardizer
 
 __all__ = [
+    "InputStandardizer",
     "QPosteriorMLP",
     "QVIRLActor",
     "QVIRLEncoder",

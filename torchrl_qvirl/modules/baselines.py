@@ -3,11 +3,14 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-from tensordict.nn import TensorDictModule
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from torch import nn
 from torchrl.modules import MLP, QValueActor
 
 from torchrl_qvirl.modules.encoder import _ACTIVATIONS
+from torchrl_qvirl.modules.normalization import InputStandardizer
 
 __all__ = ["make_avril_networks", "make_bc_network", "make_continuous_bc_actor", "greedy_actor"]
 
@@ -93,11 +96,87 @@ def make_continuous_bc_actor(
     activation: str = "relu",
     observation_key="observation",
     action_key="action",
+    standardizer: InputStandardizer | None = None,
 ) -> TensorDictModule:
     """Deterministic actor for continuous behavioural cloning with TorchRL's
     :class:`~torchrl.objectives.BCLoss` (``loss_function="l2"``): observation → action in the box
-    of the ``Bounded`` ``action_spec``."""
+    of the ``Bounded`` ``action_spec`` (observation standardised first by ``standardizer``)."""
     low = action_spec.space.low.reshape(-1, action_spec.shape[-1])[0]
     high = action_spec.space.high.reshape(-1, action_spec.shape[-1])[0]
-    head = _BoundedHead(_mlp(obs_dim, low.numel(), num_cells, activation), low, high)
+    body = _mlp(obs_dim, low.numel(), num_cells, activation)
+    if standardizer is not None:
+        body = nn.Sequential(standardizer, body)
+    head = _BoundedHead(body, low, high)
     return TensorDictModule(head, in_keys=[observation_key], out_keys=[action_key])
+
+
+class _ObsActionMLP(nn.Module):
+    """MLP over cat(standardised observation, action) → ``[*B, 1]``."""
+
+    def __init__(self, body: nn.Module, standardizer: InputStandardizer | None):
+        super().__init__()
+        self.body, self.standardizer = body, standardizer
+
+    def forward(self, observation, action):
+        if self.standardizer is not None:
+            observation = self.standardizer(observation)
+        while observation.ndim < action.ndim:
+            observation = observation.unsqueeze(-2)
+        batch = torch.broadcast_shapes(observation.shape[:-1], action.shape[:-1])
+        x = torch.cat([observation.expand(*batch, observation.shape[-1]),
+                       action.expand(*batch, action.shape[-1]).to(observation.dtype)], -1)
+        return self.body(x)
+
+
+def make_continuous_avril_networks(
+    obs_dim: int,
+    action_dim: int,
+    *,
+    num_cells: Sequence[int] = (128, 128),
+    activation: str = "relu",
+    observation_key="observation",
+    action_key="action",
+    standardizer: InputStandardizer | None = None,
+) -> tuple[TensorDictModule, TensorDictModule]:
+    """Continuous-action AVRIL networks: Q over (s, a) (``action_value [*B, 1]``) and a state-only
+    reward encoder (``reward_loc``, ``reward_log_scale`` ``[*B, 1]``), for
+    ``AVRILLoss(..., action_spec=...)``."""
+    q_net = TensorDictModule(_ObsActionMLP(_mlp(obs_dim + action_dim, 1, num_cells, activation), standardizer),
+                             in_keys=[observation_key, action_key], out_keys=["action_value"])
+    body = _mlp(obs_dim, 2, num_cells, activation)
+    if standardizer is not None:
+        body = nn.Sequential(standardizer, body)
+    reward_net = TensorDictModule(_LocLogScale(body, 1), in_keys=[observation_key],
+                                  out_keys=["reward_loc", "reward_log_scale"])
+    return q_net, reward_net
+
+
+class CandidateArgmaxActor(TensorDictModuleBase):
+    """Continuous greedy actor for a Q-network over (s, a): argmax of ``Q(s, a_n)`` over
+    ``num_candidates`` uniform actions from the ``Bounded`` spec (App. B.3) — AVRIL's apprentice."""
+
+    def __init__(self, q_network: TensorDictModule, spec, num_candidates: int = 100,
+                 action_key="action", action_value_key="action_value"):
+        super().__init__()
+        if num_candidates < 1:
+            raise ValueError(f"num_candidates must be >= 1, got {num_candidates}")
+        self.q_network, self.spec_, self.num_candidates = q_network, spec, int(num_candidates)
+        self.action_key, self.action_value_key = action_key, action_value_key
+        self.in_keys = [k for k in q_network.in_keys if k != action_key]
+        self.out_keys = [action_key]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        batch = tensordict.batch_size
+        low, high = self.spec_.space.low, self.spec_.space.high
+        lead = len(batch) if tuple(low.shape[: len(batch)]) == tuple(batch) else 0
+        low = low.expand(*batch, *low.shape[lead:]).unsqueeze(len(batch))
+        high = high.expand(*batch, *high.shape[lead:]).unsqueeze(len(batch))
+        candidates = low + (high - low) * torch.rand(*batch, self.num_candidates, low.shape[-1], device=low.device)
+        td = tensordict.select(*self.in_keys).unsqueeze(-1).expand(*batch, self.num_candidates).clone(False)
+        td.set(self.action_key, candidates)
+        q = self.q_network(td).get(self.action_value_key)
+        if q.shape[-1:] == (1,) and q.ndim == len(batch) + 2:
+            q = q.squeeze(-1)
+        index = q.argmax(-1)[..., None, None].expand(*batch, 1, candidates.shape[-1])
+        tensordict.set(self.action_key, candidates.gather(-2, index).squeeze(-2))
+        return tensordict

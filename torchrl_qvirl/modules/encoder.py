@@ -18,6 +18,8 @@ from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.modules import MLP
 
+from torchrl_qvirl.modules.normalization import InputStandardizer
+
 __all__ = [
     "QVIRLEncoder",
     "QPosteriorMLP",
@@ -182,15 +184,22 @@ class QVIRLEncoder(TensorDictModule):
         init_scale: float = 1.0,
         observation_key: NestedKey = "observation",
         action_key: NestedKey = "action",
+        standardizer: InputStandardizer | None = None,
     ) -> QVIRLEncoder:
         """MLP encoder. Discrete: ``num_actions`` heads over the observation. Continuous
-        (``num_actions=None``, ``action_dim`` given): one head over ``cat(observation, action)``."""
+        (``num_actions=None``, ``action_dim`` given): one head over ``cat(observation, action)``.
+        ``standardizer`` (``[obs_dim]`` statistics, e.g. ``InputStandardizer.from_data(demos["observation"])``)
+        standardises the observation inside the module."""
+        if standardizer is not None and standardizer.loc.shape[0] != obs_dim:
+            raise ValueError(f"standardizer has {standardizer.loc.shape[0]} features, obs_dim is {obs_dim}")
         if num_actions is None:
             if action_dim is None:
                 raise ValueError("continuous encoder (num_actions=None) needs action_dim")
             net = QPosteriorMLP(obs_dim + action_dim, None, embedding_dim, num_cells, activation, init_scale)
-            return cls(_ConcatInputs(net), in_keys=(observation_key, action_key), num_actions=None)
+            return cls(_ConcatInputs(net, standardizer), in_keys=(observation_key, action_key), num_actions=None)
         net = QPosteriorMLP(obs_dim, num_actions, embedding_dim, num_cells, activation, init_scale)
+        if standardizer is not None:
+            net = _Standardized(net, standardizer)
         return cls(net, in_keys=(observation_key,), num_actions=num_actions)
 
     @classmethod
@@ -210,15 +219,31 @@ class QVIRLEncoder(TensorDictModule):
         return cls(net, in_keys=(observation_key,), num_actions=num_actions)
 
 
-class _ConcatInputs(nn.Module):
-    """Concatenate (observation, action) along the feature dim before the wrapped module."""
+class _Standardized(nn.Module):
+    """Standardise the observation, then apply the wrapped module."""
 
-    def __init__(self, module: nn.Module):
+    def __init__(self, module: nn.Module, standardizer: InputStandardizer):
+        super().__init__()
+        self.module, self.standardizer = module, standardizer
+        self.num_actions = getattr(module, "num_actions", None)
+
+    def forward(self, observation: torch.Tensor):
+        return self.module(self.standardizer(observation))
+
+
+class _ConcatInputs(nn.Module):
+    """Concatenate (observation, action) along the feature dim before the wrapped module
+    (the observation standardised first when a standardizer is given)."""
+
+    def __init__(self, module: nn.Module, standardizer: InputStandardizer | None = None):
         super().__init__()
         self.module = module
+        self.standardizer = standardizer
         self.num_actions = None
 
     def forward(self, observation: torch.Tensor, action: torch.Tensor):
+        if self.standardizer is not None:
+            observation = self.standardizer(observation)
         # Candidate actions [*B, N, act] score against one observation [*B, obs].
         while observation.ndim < action.ndim:
             observation = observation.unsqueeze(-2)

@@ -62,6 +62,11 @@ class AVRILLoss(LossModule):
         lambda_td: weight λ of the TD term (default 1.0).
         prior_scale: std of the N(0, prior_scale²) reward prior (default 1.0).
         next_action: ``"demonstrated"`` (default) or ``"max"``.
+        action_spec, num_contrast_actions: continuous actions (the QVIRL paper's App. B.3 applied to
+            AVRIL): ``q_network`` reads (s, a) and writes ``action_value [*B]`` or ``[*B, 1]``; the
+            action NLL is a softmax over the expert action and ``num_contrast_actions`` uniform
+            actions from the ``Bounded`` spec; argmax_a' Q(s', a') runs over as many uniform
+            candidates; the reward network is state-only (``[*B, 1]``).
     """
 
     @dataclass
@@ -98,6 +103,8 @@ class AVRILLoss(LossModule):
         lambda_td: float = 1.0,
         prior_scale: float = 1.0,
         next_action: Literal["demonstrated", "max"] = "demonstrated",
+        action_spec=None,
+        num_contrast_actions: int = 100,
     ):
         super().__init__()
         if not 0.0 <= gamma <= 1.0:
@@ -108,6 +115,20 @@ class AVRILLoss(LossModule):
             raise ValueError(f"prior_scale must be positive, got {prior_scale}")
         if next_action not in ("demonstrated", "max"):
             raise ValueError(f"next_action must be 'demonstrated' or 'max', got {next_action!r}")
+        self.continuous = action_spec is not None
+        if self.continuous:
+            space = getattr(action_spec, "space", None)
+            if not hasattr(space, "low"):
+                raise TypeError(f"action_spec must be a Bounded spec for continuous actions, got {type(action_spec).__name__}")
+            if num_contrast_actions < 1:
+                raise ValueError(f"num_contrast_actions must be >= 1, got {num_contrast_actions}")
+            dim = action_spec.shape[-1]
+            self.register_buffer("action_low", space.low.reshape(-1, dim)[0].clone().float())
+            self.register_buffer("action_high", space.high.reshape(-1, dim)[0].clone().float())
+            if self.tensor_keys.action not in q_network.in_keys:
+                raise ValueError(f"continuous AVRIL needs a Q-network over (s, a): its in_keys {q_network.in_keys} "
+                                 f"lack the action key {self.tensor_keys.action!r}")
+        self.num_contrast_actions = int(num_contrast_actions)
         self.convert_to_functional(q_network, "q_network")
         self.convert_to_functional(reward_network, "reward_network")
         self.gamma, self.lambda_td, self.prior_scale = float(gamma), float(lambda_td), float(prior_scale)
@@ -118,20 +139,44 @@ class AVRILLoss(LossModule):
 
     @property
     def in_keys(self):
-        obs = list(self.q_network.in_keys)
+        obs = [k for k in self.q_network.in_keys if k != self.tensor_keys.action]
         return obs + [self.tensor_keys.action] + [("next", k) for k in obs] + [("next", self.tensor_keys.terminated)]
 
     def _q(self, td: TensorDictBase) -> torch.Tensor:
+        """Discrete: ``Q(s, ·) [*B, A]``. Continuous: ``Q(s, a) [*B]`` at ``td``'s action."""
         td = td.select(*self.q_network.in_keys).copy()
         with self.q_network_params.to_module(self.q_network):
-            return self.q_network(td).get(self.tensor_keys.action_value)
+            q = self.q_network(td).get(self.tensor_keys.action_value)
+        if self.continuous and q.shape == (*td.batch_size, 1):
+            q = q.squeeze(-1)
+        return q
+
+    def _uniform_actions(self, batch_shape) -> torch.Tensor:
+        """``[*B, N, act]`` uniform actions from the action box (App. B.3)."""
+        u = torch.rand(*batch_shape, self.num_contrast_actions, self.action_low.shape[-1], device=self.action_low.device)
+        return self.action_low + (self.action_high - self.action_low) * u
+
+    def _q_candidates(self, td: TensorDictBase, actions: torch.Tensor) -> torch.Tensor:
+        """Continuous: ``Q(s, a_n) [*B, N]`` for candidates ``actions [*B, N, act]``."""
+        obs_keys = [k for k in self.q_network.in_keys if k != self.tensor_keys.action]
+        cand = td.select(*obs_keys).unsqueeze(-1).expand(*td.batch_size, actions.shape[-2]).clone(False)
+        cand.set(self.tensor_keys.action, actions)
+        return self._q(cand)
+
+    def _continuous_action(self, td: TensorDictBase, key) -> torch.Tensor:
+        action = td.get(key, default=None)
+        if action is None:
+            raise KeyError(f"AVRILLoss: batch has no entry {key!r}")
+        if action.shape != (*td.batch_size, self.action_low.shape[-1]):
+            raise ValueError(f"continuous action must be {(*td.batch_size, self.action_low.shape[-1])}, got {tuple(action.shape)}")
+        return action.to(self.action_low.dtype)
 
     def _reward(self, td: TensorDictBase, action: torch.Tensor):
         td = td.select(*self.reward_network.in_keys).copy()
         with self.reward_network_params.to_module(self.reward_network):
             td = self.reward_network(td)
         loc, log_scale = td.get(self.tensor_keys.reward_loc), td.get(self.tensor_keys.reward_log_scale)
-        if loc.shape[-1] != 1:  # state-action reward
+        if loc.shape[-1] != 1 and action is not None:  # discrete state-action reward
             loc, log_scale = loc.gather(-1, action.unsqueeze(-1)), log_scale.gather(-1, action.unsqueeze(-1))
         return loc.squeeze(-1), log_scale.squeeze(-1)
 
@@ -145,7 +190,29 @@ class AVRILLoss(LossModule):
             raise ValueError(f"AVRILLoss needs categorical integer actions [B], got {action.dtype} {tuple(action.shape)}")
         return action.long()
 
+    def _td_and_kl_continuous(self, td: TensorDictBase, use_demonstrated: bool):
+        keys = self.tensor_keys
+        action = self._continuous_action(td, keys.action)
+        q_sa = self._q(td)
+        next_td = td.get("next")
+        q_next_a = self._q_candidates(next_td, self._uniform_actions(td.batch_size))
+        q_next_a = q_next_a.gather(-1, q_next_a.detach().argmax(-1, keepdim=True)).squeeze(-1)
+        if use_demonstrated:
+            has = next_td.get(keys.has_action, default=None)
+            if next_td.get(keys.action, default=None) is None or has is None:
+                raise KeyError("next_action='demonstrated' needs ('next', 'action') and ('next', 'has_action'): call add_next_action")
+            demo_next = next_td.select(*self.q_network.in_keys)
+            q_next_a = torch.where(has.reshape(q_next_a.shape), self._q(demo_next), q_next_a)
+        terminated = next_td.get(keys.terminated).reshape(q_sa.shape)
+        reward_sample = q_sa - self.gamma * (~terminated).to(q_sa.dtype) * q_next_a
+        loc, log_scale = self._reward(td, None)
+        log_q = -0.5 * ((reward_sample - loc) / log_scale.exp()).pow(2) - log_scale - _HALF_LOG_2PI
+        kl = gaussian_kl(loc, log_scale.exp(), 0.0, self.prior_scale)
+        return -log_q.mean(), kl.mean(), loc, log_scale.exp()
+
     def _td_and_kl(self, td: TensorDictBase, use_demonstrated: bool):
+        if self.continuous:
+            return self._td_and_kl_continuous(td, use_demonstrated)
         keys = self.tensor_keys
         action = self._action(td, keys.action)
         q = self._q(td)
@@ -174,8 +241,14 @@ class AVRILLoss(LossModule):
             expert = tensordict
         if expert.batch_dims != 1 or expert.batch_size[0] == 0:
             raise ValueError(f"expert batch must be a non-empty [B] TensorDict, got batch_size={tuple(expert.batch_size)}")
-        action = self._action(expert, keys.action)
-        q = self._q(expert)
+        if self.continuous:  # softmax over the expert action and uniform contrast actions (App. B.3)
+            expert_action = self._continuous_action(expert, keys.action)
+            candidates = torch.cat([expert_action.unsqueeze(-2), self._uniform_actions(expert.batch_size)], -2)
+            q = self._q_candidates(expert, candidates)
+            action = torch.zeros(expert.batch_size, dtype=torch.long, device=q.device)
+        else:
+            action = self._action(expert, keys.action)
+            q = self._q(expert)
         nll = -torch.log_softmax(q, -1).gather(-1, action.unsqueeze(-1)).squeeze(-1).mean()
         kl_td = tensordict.get(keys.kl, default=None) if expert is not tensordict else None
         if kl_td is not None and kl_td.batch_size.numel() > 0:  # AVRIL-online (App. D.3)

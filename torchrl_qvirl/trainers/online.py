@@ -15,7 +15,7 @@ from tqdm.auto import tqdm
 from torchrl_qvirl.data.demonstrations import REQUIRED_KEYS
 from torchrl_qvirl.data.replay import QVIRLReplay
 
-__all__ = ["OnlineConfig", "train_online", "exploration_policy"]
+__all__ = ["OnlineConfig", "train_online", "train_steps", "exploration_policy", "sum_losses"]
 
 _TRANSITION_KEYS = [k for k in REQUIRED_KEYS if k not in ("traj_id", "step")]
 
@@ -33,6 +33,37 @@ class OnlineConfig:
     log_every: int = 500
 
 
+def sum_losses(out) -> torch.Tensor:
+    """Sum of the ``loss_*`` entries of a loss module's output (TorchRL's convention)."""
+    terms = [v for k, v in out.items() if isinstance(k, str) and k.startswith("loss_")]
+    if not terms:
+        raise KeyError(f"the loss output has no 'loss_*' entries: {list(out.keys())}")
+    return sum(terms)
+
+
+def train_steps(loss: torch.nn.Module, sample, iterations: int, *, lr: float = 1e-3, weight_decay: float = 0.0,
+                logger=None, prefix: str = "train", log_every: int = 500, progress: bool = True) -> dict:
+    """``iterations`` Adam steps on ``sum_losses(loss(sample()))`` (offline: BC, AVRIL, strictly-batch
+    QVIRL without vmap). Returns ``{"seconds", "history"}``; logs ``<prefix>/<key>`` every ``log_every``."""
+    if iterations < 1:
+        raise ValueError(f"iterations must be >= 1, got {iterations}")
+    optimizer = torch.optim.Adam(loss.parameters(), lr=lr, weight_decay=weight_decay)
+    history, start = [], time.perf_counter()
+    for it in tqdm(range(iterations), desc=prefix, disable=not progress, mininterval=2):
+        out = loss(sample())
+        optimizer.zero_grad(set_to_none=True)
+        sum_losses(out).backward()
+        optimizer.step()
+        if it % log_every == 0 or it == iterations - 1:
+            row = {"iteration": it, **{k: v.item() for k, v in out.items()}}
+            history.append(row)
+            if logger is not None:
+                for k, v in row.items():
+                    if k != "iteration":
+                        logger.log_scalar(f"{prefix}/{k}", v, step=it)
+    return {"seconds": time.perf_counter() - start, "history": history}
+
+
 def exploration_policy(actor, action_spec, sigma: float):
     """The apprentice followed by a fixed-σ Gaussian action perturbation (projected onto the spec)."""
     noise = AdditiveGaussianModule(action_spec, sigma_init=sigma, sigma_end=sigma, annealing_num_steps=1, safe=True)
@@ -48,6 +79,7 @@ def train_online(
     *,
     logger=None,
     progress: bool = True,
+    prefix: str = "train",
 ) -> dict:
     """Alternate ``cfg.collect_every`` Adam steps on ``loss(replay.sample())`` with one collection of
     ``cfg.frames_per_collect`` frames by the perturbed apprentice (a TorchRL :class:`Collector`) into
@@ -64,14 +96,14 @@ def train_online(
     history, frames = [], 0
     start = time.perf_counter()
     try:
-        for it in tqdm(range(cfg.iterations), desc="online QVIRL", disable=not progress, mininterval=2):
+        for it in tqdm(range(cfg.iterations), desc=f"{prefix} (online)", disable=not progress, mininterval=2):
             if it % cfg.collect_every == 0:
                 with torch.no_grad():
                     data = next(batches)
                 replay.extend_online(data.reshape(-1).select(*_TRANSITION_KEYS))
                 frames += data.numel()
             out = loss(replay.sample())
-            total = out["loss_likelihood"] + out["loss_kl"]
+            total = sum_losses(out)
             optimizer.zero_grad(set_to_none=True)
             total.backward()
             optimizer.step()
@@ -81,7 +113,7 @@ def train_online(
                 if logger is not None:
                     for k, v in row.items():
                         if k != "iteration":
-                            logger.log_scalar(f"train/{k}", v, step=it)
+                            logger.log_scalar(f"{prefix}/{k}", v, step=it)
     finally:
         collector.shutdown()
     return {"seconds": time.perf_counter() - start, "history": history, "online_frames": frames}
