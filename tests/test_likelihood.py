@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from torchrl_qvirl.functional import PROBIT_CONSTANT, meanfield_log_prob
+from torchrl_qvirl.functional import PROBIT_CONSTANT, meanfield_log_prob, meanfield_log_prob_at
 
 F64 = torch.float64
 
@@ -239,3 +239,25 @@ def test_eq9_invalid_inputs():
         meanfield_log_prob(loc, scale, corr, alpha=0.0)
     with pytest.raises(ValueError, match="alpha"):
         meanfield_log_prob(loc, scale, corr, alpha=-1.0)
+
+
+def test_eq9_single_row_matches_full_matrix_values_and_gradients():
+    """meanfield_log_prob_at (O(A), used by the loss) is the chosen row of the O(A²) form."""
+    gen = torch.Generator().manual_seed(5)
+    loc = torch.randn(6, 9, generator=gen, dtype=torch.float64, requires_grad=True)
+    scale = (0.5 * torch.randn(6, 9, generator=gen, dtype=torch.float64)).exp().requires_grad_()
+    emb = torch.randn(6, 9, 3, generator=gen, dtype=torch.float64)
+    corr = torch.exp(-0.5 * (emb.unsqueeze(-2) - emb.unsqueeze(-3)).pow(2).sum(-1))
+    index = torch.randint(9, (6,), generator=gen)
+    full = meanfield_log_prob(loc, scale, corr, alpha=1.7).gather(-1, index[:, None]).squeeze(-1)
+    row = corr.gather(-2, index[:, None, None].expand(6, 1, 9)).squeeze(-2)
+    one = meanfield_log_prob_at(loc, scale, row, index, alpha=1.7)
+    torch.testing.assert_close(one, full)
+    g_full = torch.autograd.grad(full.sum(), (loc, scale))
+    g_one = torch.autograd.grad(one.sum(), (loc, scale))
+    for a, b in zip(g_full, g_one):
+        torch.testing.assert_close(a, b)
+    with pytest.raises(ValueError, match="index"):
+        meanfield_log_prob_at(loc, scale, row, index[:3])
+    with pytest.raises(ValueError, match="must match"):
+        meanfield_log_prob_at(loc, scale, row[:, :4], index)

@@ -1,6 +1,6 @@
 """Pure tensor functions of QVIRL: likelihood (Eq. 9), reward moments (Lemma 1), KL terms (Eq. 10)."""
 from torchrl_qvirl.functional.kl import CHOLESKY_JITTER, gaussian_kl, gaussian_kl_full
-from torchrl_qvirl.functional.likelihood import PROBIT_CONSTANT, meanfield_log_prob
+from torchrl_qvirl.functional.likelihood import PROBIT_CONSTANT, meanfield_log_prob, meanfield_log_prob_at
 from torchrl_qvirl.functional.reward import (
     VARIANCE_EPS,
     greedy_next_index,
@@ -17,6 +17,7 @@ __all__ = [
     "gaussian_kl_full",
     "greedy_next_index",
     "meanfield_log_prob",
+    "meanfield_log_prob_at",
     "reward_moments",
     "tabular_reward_moments",
     "transition_reward_covariance",

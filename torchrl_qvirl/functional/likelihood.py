@@ -5,7 +5,7 @@ import math
 
 import torch
 
-__all__ = ["meanfield_log_prob", "PROBIT_CONSTANT"]
+__all__ = ["meanfield_log_prob", "meanfield_log_prob_at", "PROBIT_CONSTANT"]
 
 #: 3 / pi^2: the variance scaling of Lu et al. (2021)'s mean-field softmax approximation.
 PROBIT_CONSTANT = 3.0 / math.pi**2
@@ -52,3 +52,36 @@ def meanfield_log_prob(
     pair_var = (s_a - s_b).pow(2) + 2.0 * s_a * s_b * one_minus_k
     denom = torch.sqrt(1.0 + PROBIT_CONSTANT * alpha**2 * pair_var)
     return -torch.logsumexp(-alpha * mu_diff / denom, dim=-1)
+
+
+def meanfield_log_prob_at(
+    loc: torch.Tensor,
+    scale: torch.Tensor,
+    corr_row: torch.Tensor,
+    index: torch.Tensor,
+    alpha: float = 1.0,
+) -> torch.Tensor:
+    """Eq. 9's log p(a | s) for one action a = ``index`` per row: the ``index`` row of
+    :func:`meanfield_log_prob` in O(A) instead of O(A²) (each row only needs the pairs (a, ·)).
+
+    Args:
+        loc, scale: ``[..., A]``.
+        corr_row: k(e_a, e_a') for the chosen a against every a', ``[..., A]`` (1 at a' = a).
+        index: ``[...]`` integer index of a.
+        alpha: Boltzmann rationality α > 0.
+
+    Returns:
+        ``[...]`` log p(a | s).
+    """
+    if loc.shape != scale.shape or corr_row.shape != loc.shape:
+        raise ValueError(f"loc {tuple(loc.shape)}, scale {tuple(scale.shape)} and corr_row {tuple(corr_row.shape)} must match")
+    if index.shape != loc.shape[:-1]:
+        raise ValueError(f"index must be {tuple(loc.shape[:-1])}, got {tuple(index.shape)}")
+    if alpha <= 0:
+        raise ValueError(f"alpha must be positive, got {alpha}")
+    idx = index.long().unsqueeze(-1)
+    mu_a, s_a = loc.gather(-1, idx), scale.gather(-1, idx)
+    one_minus_k = (1.0 - corr_row).clamp_min(0.0)
+    pair_var = (s_a - scale).pow(2) + 2.0 * s_a * scale * one_minus_k
+    denom = torch.sqrt(1.0 + PROBIT_CONSTANT * alpha**2 * pair_var)
+    return -torch.logsumexp(-alpha * (mu_a - loc) / denom, dim=-1)

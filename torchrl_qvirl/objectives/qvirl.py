@@ -16,7 +16,7 @@ from torchrl.objectives.common import LossModule
 from torchrl_qvirl.functional import (
     gaussian_kl,
     gaussian_kl_full,
-    meanfield_log_prob,
+    meanfield_log_prob_at,
     reward_moments,
     tabular_reward_moments,
     transition_reward_covariance,
@@ -407,9 +407,10 @@ class QVIRLLoss(LossModule):
         else:
             loc, scale, emb = self._posterior(expert)
             idx = self._action_index(_get(expert, keys.action, "expert"), loc.shape[-1], expert.batch_size)
-        corr = self.kernel(emb, emb)
-        log_p = meanfield_log_prob(loc, scale, corr, self.alpha)
-        log_lik = log_p.gather(-1, idx.unsqueeze(-1)).squeeze(-1)
+        # Only the demonstrated action's row of Eq. 9 is needed: O(A) pairs, not O(A²).
+        chosen_emb = emb.gather(-2, idx[..., None, None].expand(*idx.shape, 1, emb.shape[-1]))
+        corr_row = self.kernel(chosen_emb, emb).squeeze(-2)
+        log_lik = meanfield_log_prob_at(loc, scale, corr_row, idx, self.alpha)
         loss_likelihood = -log_lik.mean()
 
         # KL to the reward prior (Eq. 10).
