@@ -70,9 +70,10 @@ def main(cfg: DictConfig) -> dict:
     }
     results = Path(cfg.results_dir)
     results.mkdir(parents=True, exist_ok=True)
-    path = results / f"safety_{name}.json"
+    stem = f"safety_{name}" if cfg.seed == 0 else f"safety_{name}_seed{cfg.seed}"  # one file per seed
+    path = results / f"{stem}.json"
     path.write_text(json.dumps(out, indent=1))
-    plot_safety_table(table, results / f"safety_{name}.png", title=f"{name} (seed {cfg.seed})")
+    plot_safety_table(table, results / f"{stem}.png", title=f"{name} (seed {cfg.seed})")
     print(f"wrote {path} ({out['wall_seconds'] / 60:.1f} min)")
     if logger is not None and cfg.logger.backend == "wandb":
         import wandb

@@ -11,7 +11,7 @@ def test_safety_online_recipe_end_to_end(tmp_path):
     cmd = [
         sys.executable, "recipes/safety_online.py",
         "train.iterations=200", "train.collect_every=100", "train.frames_per_collect=100",
-        "bc.iterations=100", "eval.episodes=2", "eval.max_steps=100", "demos.num_trajectories=1",
+        "bc.iterations=100", "avril.iterations=100", "baselines=[bc,avril,avril_online]", "eval.episodes=2", "eval.max_steps=100", "demos.num_trajectories=1",
         "loss.num_contrast_actions=20", "actor.num_candidates=20",
         f"demos.dir={tmp_path / 'demos'}", f"results_dir={tmp_path / 'results'}",
         f"logger.log_dir={tmp_path / 'logs'}", "progress=false",
@@ -19,7 +19,7 @@ def test_safety_online_recipe_end_to_end(tmp_path):
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr[-3000:]
     out = json.loads((tmp_path / "results" / "safety_SafetyPointGoal1-v0.json").read_text())
-    assert set(out["table"]) == {"QVIRL-mean", "QVIRL-RA", "BC"}
+    assert set(out["table"]) == {"QVIRL-mean", "QVIRL-RA", "BC", "AVRIL", "AVRIL-online"}
     for row in out["table"].values():
         assert len(row["episode_reward"]) == 2 and len(row["episode_cost"]) == 2
         assert row["mean_cost"] >= 0.0 and row["sem_cost"] >= 0.0
@@ -33,4 +33,11 @@ def test_safety_online_recipe_end_to_end(tmp_path):
     assert (tmp_path / "results" / "safety_SafetyPointGoal1-v0.png").stat().st_size > 0
     runs = list((tmp_path / "logs" / "wandb").glob("offline-run-*"))
     assert len(runs) == 1 and list(runs[0].glob("*.wandb")), "no offline wandb run directory with logged data"
-    assert "J_R" in proc.stdout and "QVIRL-RA" in proc.stdout
+    assert "J_R" in proc.stdout and "QVIRL-RA" in proc.stdout and "AVRIL-online" in proc.stdout
+
+
+def test_safety_online_recipe_rejects_unknown_baseline(tmp_path):
+    cmd = [sys.executable, "recipes/safety_online.py", "baselines=[bc,gail]", f"results_dir={tmp_path}",
+           "logger.backend=none", "progress=false"]
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode != 0 and "unknown baselines ['gail']" in proc.stderr

@@ -3,7 +3,14 @@ from torchrl_qvirl.record.classic_control import PAPER_TARGETS, plot_classic_con
 from torchrl_qvirl.record.evaluate import evaluate_episodes
 from torchrl_qvirl.record.loggers import LOGGER_BACKENDS, make_logger
 from torchrl_qvirl.record.plots import plot_gridworld_posterior
-from torchrl_qvirl.record.safety import PAPER_TABLE3, plot_safety_table, safety_table_markdown
+from torchrl_qvirl.record.safety import (
+    PAPER_TABLE3,
+    comparison_markdown,
+    plot_safety_table,
+    pool_seeds,
+    risk_averse_goal,
+    safety_table_markdown,
+)
 from torchrl_qvirl.record.stats import mean_and_sem, nested_bootstrap_ci
 
 __all__ = [
@@ -16,7 +23,10 @@ __all__ = [
     "nested_bootstrap_ci",
     "plot_classic_control",
     "plot_gridworld_posterior",
+    "comparison_markdown",
     "plot_safety_table",
+    "pool_seeds",
+    "risk_averse_goal",
     "safety_table_markdown",
     "summarise_classic_control",
 ]

@@ -10,7 +10,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 from torchrl_qvirl.record.plots import save_figure  # noqa: E402
 
-__all__ = ["PAPER_TABLE3", "safety_table_markdown", "plot_safety_table"]
+__all__ = ["PAPER_TABLE3", "safety_table_markdown", "plot_safety_table", "pool_seeds", "risk_averse_goal", "comparison_markdown"]
 
 #: The paper's Table 3 (mean ± s.e. over 10 seeds × 100 episodes): task -> method -> (J_R, J_C).
 PAPER_TABLE3 = {
@@ -33,6 +33,53 @@ def safety_table_markdown(tables: dict) -> str:
         for method, row in table.items():
             lines.append(f"| {task} | {method} | {row['mean_reward']:.2f} ± {row['sem_reward']:.2f} "
                          f"| {row['mean_cost']:.2f} ± {row['sem_cost']:.2f} |")
+    return "\n".join(lines)
+
+
+def pool_seeds(tables: list[dict]) -> dict:
+    """Pool per-seed tables {method: {mean_reward, mean_cost, ...}}: with one seed its own episode
+    s.e.; with several the mean of the seed means and the s.e. across seeds (as Table 3)."""
+    if not tables:
+        raise ValueError("no tables to pool")
+    if len(tables) == 1:
+        return {m: dict(row, num_seeds=1) for m, row in tables[0].items()}
+    out = {}
+    for method in tables[0]:
+        rows = [t[method] for t in tables if method in t]
+        pooled = {"num_seeds": len(rows)}
+        for key in ("reward", "cost"):
+            vals = [r[f"mean_{key}"] for r in rows]
+            mean = sum(vals) / len(vals)
+            var = sum((v - mean) ** 2 for v in vals) / max(len(vals) - 1, 1)
+            pooled |= {f"mean_{key}": mean, f"sem_{key}": (var / len(vals)) ** 0.5}
+        out[method] = pooled
+    return out
+
+
+def risk_averse_goal(table: dict, cost_ratio: float = 1 / 3, reward_ratio: float = 0.85) -> dict:
+    """The issue's goal: J_C(RA) ≤ cost_ratio · J_C(mean) at J_R(RA) ≥ reward_ratio · J_R(mean)."""
+    mean, ra = table["QVIRL-mean"], table["QVIRL-RA"]
+    cost_ok = ra["mean_cost"] <= cost_ratio * mean["mean_cost"]
+    reward_ok = ra["mean_reward"] >= reward_ratio * mean["mean_reward"]
+    return {"cost_ratio": ra["mean_cost"] / mean["mean_cost"] if mean["mean_cost"] > 0 else float("nan"),
+            "reward_ratio": ra["mean_reward"] / mean["mean_reward"] if mean["mean_reward"] != 0 else float("nan"),
+            "cost_ok": cost_ok, "reward_ok": reward_ok, "met": cost_ok and reward_ok}
+
+
+def comparison_markdown(ours: dict, paper: dict = PAPER_TABLE3) -> str:
+    """Our {task: pooled table} beside the paper's Table 3, then the RA goal per task."""
+    lines = ["| task | method | ours J_R | ours J_C | paper J_R | paper J_C |", "|---|---|---|---|---|---|"]
+    for task, table in ours.items():
+        for method, row in table.items():
+            ref = paper.get(task, {}).get(method)
+            ref_txt = (f"{ref[0][0]:.1f} ± {ref[0][1]:.1f} | {ref[1][0]:.1f} ± {ref[1][1]:.1f}" if ref else "– | –")
+            lines.append(f"| {task} | {method} | {row['mean_reward']:.2f} ± {row['sem_reward']:.2f} | "
+                         f"{row['mean_cost']:.2f} ± {row['sem_cost']:.2f} | {ref_txt} |")
+    lines += ["", "| task | J_C(RA)/J_C(mean) | J_R(RA)/J_R(mean) | goal (≤ 1/3 at ≥ 85 %) |", "|---|---|---|---|"]
+    for task, table in ours.items():
+        if "QVIRL-mean" in table and "QVIRL-RA" in table:
+            g = risk_averse_goal(table)
+            lines.append(f"| {task} | {g['cost_ratio']:.2f} | {g['reward_ratio']:.2f} | {'met' if g['met'] else 'not met'} |")
     return "\n".join(lines)
 
 

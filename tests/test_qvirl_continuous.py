@@ -1,0 +1,111 @@
+"""QVIRLLoss with continuous actions (App. B.3): Eq. 9 over the expert action and sampled contrast
+actions, the next-state argmax over sampled candidates, and the optional local contrasts."""
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torch import nn
+from torchrl.data import Bounded
+
+from torchrl_qvirl import QVIRLEncoder, QVIRLLoss
+from torchrl_qvirl.functional import meanfield_log_prob
+
+OBS, ACT = 3, 2
+SPEC = Bounded(low=torch.tensor([-1.0, -2.0]), high=torch.tensor([1.0, 0.0]), shape=(ACT,))
+
+
+class _Known(nn.Module):
+    """μ(s, a) = −‖a − W s‖², σ(s, a) = 0.5 + 0.1‖a‖, e(s, a) = a (so k depends on the actions)."""
+
+    num_actions = None
+
+    def __init__(self):
+        super().__init__()
+        self.weight = nn.Parameter(0.3 * torch.randn(ACT, OBS, generator=torch.Generator().manual_seed(2)))
+
+    def forward(self, observation, action):
+        while observation.ndim < action.ndim:
+            observation = observation.unsqueeze(-2)
+        target = observation @ self.weight.T
+        return -(action - target).pow(2).sum(-1), 0.5 + 0.1 * action.norm(dim=-1), action
+
+
+def known_encoder():
+    return QVIRLEncoder(_Known(), in_keys=("observation", "action"), num_actions=None)
+
+
+def batch(n=10, seed=0, terminated=False):
+    gen = torch.Generator().manual_seed(seed)
+    low, high = SPEC.space.low, SPEC.space.high
+    return TensorDict(
+        observation=torch.randn(n, OBS, generator=gen),
+        action=low + (high - low) * torch.rand(n, ACT, generator=gen),
+        next=TensorDict(observation=torch.randn(n, OBS, generator=gen),
+                        terminated=torch.full((n, 1), terminated), batch_size=[n]),
+        batch_size=[n],
+    )
+
+
+def test_continuous_likelihood_is_eq9_over_the_sampled_action_set():
+    loss = QVIRLLoss(known_encoder(), action_spec=SPEC, num_contrast_actions=15)
+    data = batch()
+    torch.manual_seed(0)
+    out = loss(data)
+    torch.manual_seed(0)
+    low, high = SPEC.space.low, SPEC.space.high
+    cand = torch.cat([data["action"].unsqueeze(1), low + (high - low) * torch.rand(10, 15, ACT)], 1)  # forward's first draw
+    assert cand.shape == (10, 16, ACT)
+    torch.testing.assert_close(cand[:, 0], data["action"])
+    assert SPEC.is_in(cand.reshape(-1, ACT))
+    mu, sigma, e = _Known()(data["observation"], cand)
+    corr = torch.exp(-0.5 * (e.unsqueeze(-2) - e.unsqueeze(-3)).pow(2).sum(-1))
+    manual = meanfield_log_prob(mu, sigma, corr)[:, 0].mean()
+    torch.testing.assert_close(out["loss_likelihood"], -manual)
+    torch.testing.assert_close(out["expert_accuracy"], (mu.argmax(-1) == 0).float().mean())
+
+
+def test_terminated_transitions_reward_is_q_of_the_taken_action():
+    loss = QVIRLLoss(known_encoder(), action_spec=SPEC, num_contrast_actions=8)
+    data = batch(terminated=True)
+    out = loss(data)
+    mu, sigma, _ = _Known()(data["observation"], data["action"])
+    torch.testing.assert_close(out["reward_loc_mean"], mu.mean())
+    torch.testing.assert_close(out["reward_scale_mean"], sigma.mean())
+
+
+def test_next_state_argmax_uses_the_best_sampled_candidate():
+    """Non-terminal: μ_R = μ(s, a) − γ μ(s', â') with â' the best of the uniform candidates, so
+    μ_R ≥ μ(s, a) − γ·max_a μ(s', a) = μ(s, a) − γ·(−dist to box)² and → it as candidates grow."""
+    data = batch(n=6)
+    mu, _, _ = _Known()(data["observation"], data["action"])
+    target = data["next", "observation"] @ _Known().weight.T
+    best = target.clamp(SPEC.space.low, SPEC.space.high)
+    max_next = -(best - target).pow(2).sum(-1)
+    few = QVIRLLoss(known_encoder(), action_spec=SPEC, num_contrast_actions=3, gamma=0.9)
+    many = QVIRLLoss(known_encoder(), action_spec=SPEC, num_contrast_actions=4000, gamma=0.9)
+    torch.manual_seed(1)
+    r_few = few(data)["reward_loc_mean"]
+    torch.manual_seed(1)
+    r_many = many(data)["reward_loc_mean"]
+    exact = (mu - 0.9 * max_next).mean()
+    assert r_few >= exact - 1e-5 and r_many >= exact - 1e-5
+    assert abs(r_many - exact) < abs(r_few - exact) + 1e-6
+    assert abs(r_many - exact) < 0.02
+
+
+def test_gradients_reach_the_mlp_and_outputs_are_finite():
+    enc = QVIRLEncoder.mlp(OBS, None, action_dim=ACT, num_cells=(16,))
+    loss = QVIRLLoss(enc, action_spec=SPEC, num_contrast_actions=12)
+    out = loss(TensorDict(expert=batch(), kl=batch(seed=4), batch_size=[]))
+    assert all(torch.isfinite(v) for v in out.values())
+    (out["loss_likelihood"] + out["loss_kl"]).backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in enc.parameters())
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"num_contrast_actions": 0}, "num_contrast_actions"),
+])
+def test_invalid_continuous_arguments(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        QVIRLLoss(known_encoder(), action_spec=SPEC, **kwargs)
