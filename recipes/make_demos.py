@@ -1,6 +1,8 @@
-"""Roll trained experts out into demonstration pools.
+"""Roll experts out into demonstration pools: DQN experts for classic control, the privileged
+scripted experts (zero-cost episodes only) for Safety Gymnasium tasks.
 
     python recipes/make_demos.py envs=[CartPole-v1] num_trajectories=100 seed=0
+    python recipes/make_demos.py envs=[SafetyCarGoal1-v0,SafetyPointPush1-v0] num_trajectories=10
 """
 from __future__ import annotations
 
@@ -14,12 +16,19 @@ from omegaconf import DictConfig
 from torchrl_qvirl.data import save_demonstrations
 from torchrl_qvirl.data.experts import load_expert
 from torchrl_qvirl.data.rollouts import collect_demonstrations
+from torchrl_qvirl.data.safety_experts import safety_demonstration_pool
 from torchrl_qvirl.envs.classic_control import check_classic_env_name, make_classic_env
+from torchrl_qvirl.envs.safety import SAFETY_TASKS
 
 
 @hydra.main(config_path="config", config_name="make_demos", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     for name in cfg.envs:
+        if name in SAFETY_TASKS:
+            pool, stats = safety_demonstration_pool(name, cfg.num_trajectories, seed=cfg.seed, directory=cfg.out_dir,
+                                                    progress=cfg.get("progress", True))
+            print(json.dumps(stats))
+            continue
         info = check_classic_env_name(name)
         policy = load_expert(Path(cfg.expert_dir) / f"{name}.pt")
         pool, stats = collect_demonstrations(

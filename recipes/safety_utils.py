@@ -1,46 +1,22 @@
 """Factories of recipes/safety_online.py (TorchRL sota-implementations style: the script stays short)."""
 from __future__ import annotations
 
-import json
-import shutil
-from pathlib import Path
-
-import torch
 from torchrl.objectives import BCLoss
 
 from torchrl_qvirl import InputStandardizer, QVIRLActor, QVIRLEncoder, QVIRLLoss
-from torchrl_qvirl.data import QVIRLReplay, collect_demonstrations, load_demonstrations, save_demonstrations
-from torchrl_qvirl.data.safety_experts import make_safety_expert
-from torchrl_qvirl.envs.safety import check_safety_task_name, make_safety_env
+from torchrl_qvirl.data import QVIRLReplay
+from torchrl_qvirl.data.safety_experts import safety_demonstration_pool
+from torchrl_qvirl.envs.safety import check_safety_task_name
 from torchrl_qvirl.modules.baselines import CandidateArgmaxActor, make_continuous_avril_networks, make_continuous_bc_actor
 from torchrl_qvirl.objectives.avril import AVRILLoss, add_next_action
 from torchrl_qvirl.trainers.online import OnlineConfig, train_online, train_steps
 
 
 def safety_demonstrations(cfg):
-    """The zero-cost expert pool of cfg.env.name: loaded from cfg.demos.dir/<task> when it holds
-    enough trajectories, else rolled out with the privileged scripted expert and saved there."""
-    name = cfg.env.name
-    spec = check_safety_task_name(name)
-    env = make_safety_env(name)
-    path = Path(cfg.demos.dir) / name
-    stats_path = path.parent / f"{name}.json"
-    if path.exists() and stats_path.exists():
-        stats = json.loads(stats_path.read_text())
-        if stats["num_trajectories"] >= cfg.demos.num_trajectories and stats["seed"] == cfg.demos.seed:
-            pool = load_demonstrations(path, observation_spec=env.observation_spec["observation"], action_spec=env.action_spec)
-            return pool, stats
-    expert = make_safety_expert(env, name)
-    pool, stats = collect_demonstrations(
-        lambda: env, expert, cfg.demos.num_trajectories, seed=cfg.demos.seed, max_steps=spec.max_episode_steps,
-        keep=lambda r: float(r["next", "cost"].sum()) == 0.0, extra_keys=(("next", "cost"),), progress=cfg.progress,
-    )
-    if path.exists():
-        shutil.rmtree(path)
-    save_demonstrations(pool, path, observation_spec=env.observation_spec["observation"], action_spec=env.action_spec)
-    stats |= {"task": name, "seed": cfg.demos.seed, "transitions": pool.batch_size[0], "expert": "privileged scripted"}
-    stats_path.write_text(json.dumps(stats, indent=1))
-    return pool, stats
+    """The zero-cost expert pool of cfg.env.name, cached under cfg.demos.dir (made by the
+    privileged scripted expert when absent)."""
+    return safety_demonstration_pool(cfg.env.name, cfg.demos.num_trajectories, seed=cfg.demos.seed,
+                                     directory=cfg.demos.dir, progress=cfg.progress)
 
 
 def observation_standardizer(cfg, demos):
@@ -56,7 +32,7 @@ def make_qvirl(cfg, action_spec, demos):
                                standardizer=observation_standardizer(cfg, demos), init_scale=cfg.model.get("init_scale", 1.0))
     loss = QVIRLLoss(encoder, alpha=cfg.loss.alpha, gamma=cfg.loss.gamma, prior_loc=0.0, prior_scale=cfg.loss.prior_scale,
                      num_expert=demos.batch_size[0], action_spec=action_spec,
-                     num_contrast_actions=cfg.loss.num_contrast_actions)
+                     num_contrast_actions=cfg.loss.num_contrast_actions, kl=cfg.loss.get("kl", "meanfield"))
     p = cfg.train.expert_kl_proportion
     replay = QVIRLReplay(demos, online_capacity=cfg.train.online_capacity, batch_size=cfg.train.batch_size,
                          kl_batch_size=cfg.train.kl_batch_size, proportions={"expert": p, "online": 1.0 - p},

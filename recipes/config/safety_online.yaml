@@ -22,6 +22,7 @@ loss:
   gamma: 0.99
   prior_scale: 1.0            # reward prior N(0, 1)
   num_contrast_actions: 100   # App. B.3
+  kl: full                    # full: joint Gaussian KL over each KL minibatch | meanfield (Eq. 10)
 train:
   iterations: 4000
   batch_size: 64

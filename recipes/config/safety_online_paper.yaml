@@ -7,7 +7,10 @@ defaults:
 train:
   iterations: 200000
   collect_every: 2000
+baselines: [bc, avril, avril_online]
 bc:
+  iterations: 200000
+avril:
   iterations: 200000
 eval:
   episodes: 100

@@ -96,14 +96,18 @@ class RiskAverseSelector(TensorDictModuleBase):
 class _CandidateSelector(TensorDictModuleBase):
     """Continuous actions (App. B.3): score N uniform candidates from a bounded spec by μ - κσ."""
 
-    def __init__(self, encoder: QVIRLEncoder, spec: Bounded, kappa: float, num_candidates: int, action_key):
+    def __init__(self, encoder: QVIRLEncoder, spec: Bounded, kappa: float, num_candidates: int, action_key,
+                 proposal=None, num_proposals: int = 0, proposal_noise: float = 0.1):
         super().__init__()
         self.encoder = encoder
         self.action_spec = spec
         self.kappa = float(kappa)
         self.num_candidates = num_candidates
         self.action_key = action_key
+        self.proposal, self.num_proposals, self.proposal_noise = proposal, int(num_proposals), float(proposal_noise)
         obs_keys = [k for k in encoder.in_keys if k != action_key]
+        if proposal is not None:
+            obs_keys += [k for k in proposal.in_keys if k not in obs_keys]
         self.in_keys = obs_keys
         self.out_keys = [action_key, "chosen_q_loc", "chosen_q_scale"]
         self.spec = Composite({key: None for key in self.out_keys})
@@ -119,6 +123,14 @@ class _CandidateSelector(TensorDictModuleBase):
         high = high.expand(*batch, *event).unsqueeze(len(batch))
         u = torch.rand(*batch, self.num_candidates, *event, device=low.device)
         candidates = low + (high - low) * u  # [*B, N, act]
+        if self.proposal is not None and self.num_proposals:
+            # App. B.3's suggested improvement: part of the candidates around a policy's proposal.
+            proposed = self.proposal(tensordict.select(*self.proposal.in_keys).clone(False)).get(self.action_key)
+            noise = self.proposal_noise * 0.5 * (high - low) * torch.randn(*batch, self.num_proposals, *event,
+                                                                          device=low.device)
+            near = torch.minimum(torch.maximum(proposed.unsqueeze(len(batch)) + noise, low), high)
+            near[..., :1, :] = proposed.unsqueeze(len(batch))  # the proposal itself is a candidate
+            candidates = torch.cat([near, candidates[..., self.num_proposals:, :]], -2)
         td = tensordict.select(*self.in_keys).unsqueeze(-1).expand(*batch, self.num_candidates).clone(False)
         td.set(self.action_key, candidates)
         td = self.encoder(td)
@@ -148,6 +160,10 @@ class QVIRLActor(SafeSequential):
             continuous encoders need a ``Bounded`` spec to draw ``num_candidates`` actions from.
         action_space: ``"categorical"`` or ``"one_hot"`` when no spec is given.
         num_candidates: continuous actions only; the paper samples 100.
+        proposal, num_proposals, proposal_noise: continuous only, optional (App. B.3 suggests it):
+            a deterministic policy module (e.g. a BC actor) writing ``action``; ``num_proposals``
+            of the ``num_candidates`` are its action and Gaussian perturbations of it (std
+            ``proposal_noise`` × half the box width, clipped), the rest stay uniform.
     """
 
     def __init__(
@@ -161,6 +177,9 @@ class QVIRLActor(SafeSequential):
         action_space: Literal["categorical", "one_hot"] | None = None,
         num_candidates: int = 100,
         action_key: NestedKey = "action",
+        proposal=None,
+        num_proposals: int = 0,
+        proposal_noise: float = 0.1,
     ):
         coef = risk_coefficient(mode, kappa, quantile)
         if isinstance(spec, Composite):
@@ -170,7 +189,14 @@ class QVIRLActor(SafeSequential):
                 raise ValueError("a continuous-action QVIRLActor needs a Bounded action spec to sample candidates")
             if num_candidates < 1:
                 raise ValueError(f"num_candidates must be >= 1, got {num_candidates}")
-            selector = _CandidateSelector(encoder, spec, coef, num_candidates, action_key)
+            if not 0 <= num_proposals <= num_candidates:
+                raise ValueError(f"num_proposals must be in [0, num_candidates={num_candidates}], got {num_proposals}")
+            if num_proposals and proposal is None:
+                raise ValueError("num_proposals > 0 needs a proposal module")
+            if proposal_noise < 0:
+                raise ValueError(f"proposal_noise must be >= 0, got {proposal_noise}")
+            selector = _CandidateSelector(encoder, spec, coef, num_candidates, action_key,
+                                          proposal, num_proposals, proposal_noise)
             super().__init__(selector)
         else:
             if spec is not None:

@@ -192,7 +192,7 @@ class AVRILLoss(LossModule):
 
     def _td_and_kl_continuous(self, td: TensorDictBase, use_demonstrated: bool):
         keys = self.tensor_keys
-        action = self._continuous_action(td, keys.action)
+        self._continuous_action(td, keys.action)  # validates the shape
         q_sa = self._q(td)
         next_td = td.get("next")
         q_next_a = self._q_candidates(next_td, self._uniform_actions(td.batch_size))
