@@ -39,14 +39,17 @@ def main(cfg: DictConfig) -> dict:
     print(f"{demo_stats['num_trajectories']} zero-cost demonstrations ({demos.batch_size[0]} transitions), "
           f"expert reward {demo_stats['mean_return']:.2f}, kept {demo_stats['fraction_kept']:.0%} of episodes")
 
-    loss, replay, apprentices = make_qvirl(cfg, action_spec, demos)
+    if cfg.actor.proposal not in (None, "bc"):
+        raise ValueError(f"actor.proposal must be null or 'bc', got {cfg.actor.proposal!r}")
+    bc = train_bc(cfg, action_spec, demos, logger) if ("bc" in cfg.baselines or cfg.actor.proposal == "bc") else None
+    loss, replay, apprentices = make_qvirl(cfg, action_spec, demos, proposal=bc if cfg.actor.proposal == "bc" else None)
     online = OnlineConfig(iterations=cfg.train.iterations, lr=cfg.train.lr, weight_decay=cfg.train.weight_decay,
                           collect_every=cfg.train.collect_every, frames_per_collect=cfg.train.frames_per_collect,
                           action_noise=cfg.train.action_noise)
     train_stats = train_online(loss, replay, make_env, apprentices["QVIRL-mean"], online, logger=logger,
                                progress=cfg.progress)
     if "bc" in cfg.baselines:
-        apprentices["BC"] = train_bc(cfg, action_spec, demos, logger)
+        apprentices["BC"] = bc
     if "avril" in cfg.baselines:
         apprentices["AVRIL"] = train_avril(cfg, action_spec, demos, make_env, logger)
     if "avril_online" in cfg.baselines:

@@ -24,8 +24,9 @@ def observation_standardizer(cfg, demos):
     return InputStandardizer.from_data(demos["observation"]) if cfg.model.get("standardize", False) else None
 
 
-def make_qvirl(cfg, action_spec, demos):
-    """Encoder, loss, replay (expert + online storage) and the two apprentices (mean, RA)."""
+def make_qvirl(cfg, action_spec, demos, proposal=None):
+    """Encoder, loss, replay (expert + online storage) and the two apprentices (mean, RA); with a
+    ``proposal`` policy, ``cfg.actor.num_proposals`` candidates are drawn around its action."""
     spec = check_safety_task_name(cfg.env.name)
     encoder = QVIRLEncoder.mlp(spec.obs_dim, None, action_dim=spec.action_dim, embedding_dim=cfg.model.embedding_dim,
                                num_cells=tuple(cfg.model.num_cells), activation=cfg.model.activation,
@@ -37,10 +38,13 @@ def make_qvirl(cfg, action_spec, demos):
     replay = QVIRLReplay(demos, online_capacity=cfg.train.online_capacity, batch_size=cfg.train.batch_size,
                          kl_batch_size=cfg.train.kl_batch_size, proportions={"expert": p, "online": 1.0 - p},
                          seed=cfg.seed)
+    candidates = dict(spec=action_spec, num_candidates=cfg.actor.num_candidates)
+    if proposal is not None:
+        candidates |= dict(proposal=proposal, num_proposals=cfg.actor.num_proposals,
+                           proposal_noise=cfg.actor.proposal_noise)
     actors = {
-        "QVIRL-mean": QVIRLActor(encoder, mode="mean", spec=action_spec, num_candidates=cfg.actor.num_candidates),
-        "QVIRL-RA": QVIRLActor(encoder, mode="quantile", quantile=cfg.actor.quantile, spec=action_spec,
-                               num_candidates=cfg.actor.num_candidates),
+        "QVIRL-mean": QVIRLActor(encoder, mode="mean", **candidates),
+        "QVIRL-RA": QVIRLActor(encoder, mode="quantile", quantile=cfg.actor.quantile, **candidates),
     }
     return loss, replay, actors
 

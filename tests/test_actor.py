@@ -7,6 +7,7 @@ import math
 import pytest
 import torch
 from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.data import Bounded, Categorical, Composite, OneHot
 
@@ -305,3 +306,26 @@ def test_continuous_actor_in_batched_env_rollout():
         assert (rollout["action"].abs() <= 2.0).all()  # Pendulum torque bounds
     finally:
         env.close()
+
+
+def test_continuous_actor_proposal_candidates():
+    """num_proposals of the candidates sit around a proposal policy's action (the proposal itself
+    first), the rest are uniform; the argmax still runs over all of them."""
+    torch.manual_seed(0)
+    module = QuadraticPosterior([0.9, -1.9])
+    encoder = QVIRLEncoder(module, in_keys=["observation", "action"], num_actions=None)
+    spec = Bounded(low=torch.tensor([-1.0, -2.0]), high=torch.tensor([1.0, 0.0]), shape=(2,))
+    fixed = torch.tensor([0.95, -1.95])
+    proposal = TensorDictModule(lambda obs: fixed.expand(*obs.shape[:-1], 2), in_keys=["observation"], out_keys=["action"])
+    actor = QVIRLActor(encoder, spec=spec, num_candidates=50, proposal=proposal, num_proposals=20, proposal_noise=0.05)
+    td = actor(TensorDict(observation=torch.randn(4, 3), batch_size=[4]))
+    cand = module.seen[-1]
+    assert cand.shape == (4, 50, 2) and spec.expand(4, 50, 2).is_in(cand)
+    torch.testing.assert_close(cand[:, 0], fixed.expand(4, 2))
+    assert (cand[:, :20] - fixed).abs().max() < 0.4
+    assert (cand[:, 20:, 0] < 0).any()  # uniform ones still cover the box
+    assert (td["action"] - torch.tensor([0.9, -1.9])).abs().max() < 0.2
+    with pytest.raises(ValueError, match="proposal module"):
+        QVIRLActor(encoder, spec=spec, num_candidates=50, num_proposals=5)
+    with pytest.raises(ValueError, match="num_proposals"):
+        QVIRLActor(encoder, spec=spec, num_candidates=10, proposal=proposal, num_proposals=11)

@@ -79,3 +79,21 @@ def test_segment_clearance():
     pts = np.array([[2.0, 0.0], [0.0, 2.0]])
     c = segment_clearance(a, pts, np.array([[1.0, 0.5]]), np.array([0.2]))
     assert c[0] == pytest.approx(0.3) and c[1] == pytest.approx(0.8)
+
+
+def test_demonstration_pool_cache_is_reused_and_subsampled(tmp_path):
+    """A cached pool with enough trajectories is loaded (not re-rolled) and cut to the request;
+    every kept trajectory has zero cost."""
+    import json
+    import shutil
+    from pathlib import Path
+
+    from torchrl_qvirl.data.safety_experts import safety_demonstration_pool
+
+    root = Path(__file__).resolve().parents[1] / "demos"
+    shutil.copytree(root / "SafetyPointGoal1-v0", tmp_path / "SafetyPointGoal1-v0")
+    shutil.copy(root / "SafetyPointGoal1-v0.json", tmp_path / "SafetyPointGoal1-v0.json")
+    pool, stats = safety_demonstration_pool("SafetyPointGoal1-v0", 3, seed=0, directory=tmp_path)
+    assert stats["num_trajectories"] == json.loads((root / "SafetyPointGoal1-v0.json").read_text())["num_trajectories"]
+    assert pool["traj_id"].unique().numel() == 3
+    assert float(pool["next", "cost"].abs().sum()) == 0.0

@@ -24,7 +24,7 @@ loss:
   num_contrast_actions: 100   # App. B.3
   kl: full                    # full: joint Gaussian KL over each KL minibatch | meanfield (Eq. 10)
 train:
-  iterations: 4000
+  iterations: 8000
   batch_size: 64
   kl_batch_size: 64
   lr: 1.0e-3
@@ -37,6 +37,9 @@ train:
 actor:
   quantile: 0.1               # QVIRL-RA maximises the 0.1-quantile: kappa = 1.2816
   num_candidates: 100
+  proposal: null              # null: uniform candidates (paper); bc: num_proposals of them around BC's action (App. B.3's suggestion)
+  num_proposals: 50
+  proposal_noise: 0.2         # std of the perturbations, as a fraction of half the action range
 baselines: [bc]               # any of bc, avril, avril_online
 bc:
   iterations: 4000
@@ -47,7 +50,7 @@ avril:                        # AVRIL defaults of the reference code: no discoun
   gamma: 1.0
   lambda_td: 1.0
 eval:
-  episodes: 10
+  episodes: 20
   seed: 100000                # test episodes are disjoint from the demonstration seeds
   max_steps: null             # null: the task's full episode (1000 steps; Circle 500)
 logger:
