@@ -1,7 +1,7 @@
 """Collect results/safety_<task>*.json (one file per run/seed) into results/safety_table.md: our
 J_R / J_C beside the paper's Table 3 and the risk-averse goal per task.
 
-    python scripts/make_safety_table.py --results results --out results/safety_table.md
+    python scripts/make_safety_table.py --results results results/paper_runs --out results/safety_table.md
 """
 from __future__ import annotations
 
@@ -15,17 +15,18 @@ from torchrl_qvirl.record import comparison_markdown, pool_seeds
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--results", default="results")
+    parser.add_argument("--results", nargs="+", default=["results"])
     parser.add_argument("--pattern", default="safety_Safety*.json")
     parser.add_argument("--out", default="results/safety_table.md")
     args = parser.parse_args()
     runs = defaultdict(list)
     notes = []
-    for path in sorted(Path(args.results).glob(args.pattern)):
+    paths = sorted(p for d in args.results for p in Path(d).glob(args.pattern))
+    for path in paths:
         run = json.loads(path.read_text())
         runs[run["task"]].append(run["table"])
         cfg = run["config"]
-        notes.append(f"- `{path.name}`: seed {run['seed']}, {cfg['train']['iterations']} iterations, "
+        notes.append(f"- `{path}`: seed {run['seed']}, {cfg['train']['iterations']} iterations, "
                      f"{cfg['eval']['episodes']} test episodes, {run['wall_seconds'] / 60:.1f} min")
     if not runs:
         raise SystemExit(f"no {args.pattern} under {args.results}")

@@ -1,0 +1,69 @@
+"""Online QVIRL on a Safety task, then where the posterior puts its uncertainty: σ_Q at the taken
+action vs at uniform actions (expert and online states), and J_R / J_C of QVIRL-mean and QVIRL-RA.
+
+Takes the overrides of recipes/config/safety_online.yaml (OmegaConf dot-list):
+
+    python scripts/safety_posterior_diagnostics.py train.iterations=8000 loss.kl=full eval.episodes=10
+"""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import torch
+from omegaconf import OmegaConf
+from tensordict import TensorDict
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "recipes"))
+from safety_utils import make_qvirl, safety_demonstrations  # noqa: E402
+
+from torchrl_qvirl.envs.safety import make_safety_env  # noqa: E402
+from torchrl_qvirl.record import evaluate_episodes  # noqa: E402
+from torchrl_qvirl.trainers.online import OnlineConfig, train_online  # noqa: E402
+
+
+@torch.no_grad()
+def sigma_profile(loss, td, num_states: int = 200, num_actions: int = 200) -> dict:
+    """σ_Q and μ_Q at each state's taken action vs ``num_actions`` uniform actions in [-1, 1]."""
+    idx = torch.randperm(td.batch_size[0])[:num_states]
+    obs, act = td["observation"][idx], td["action"][idx]
+    n = obs.shape[0]
+    cand = torch.cat([act[:, None], torch.rand(n, num_actions, act.shape[-1]) * 2 - 1], 1)
+    x = TensorDict(observation=obs[:, None].expand(n, num_actions + 1, obs.shape[-1]), action=cand,
+                   batch_size=[n, num_actions + 1])
+    with loss.encoder_network_params.to_module(loss.encoder_network):
+        out = loss.encoder_network(x)
+    sig, mu = out["q_scale"], out["q_loc"]
+    dist = (cand - act[:, None]).norm(dim=-1)[:, 1:].flatten()
+    corr = lambda a: torch.corrcoef(torch.stack([a[:, 1:].flatten(), dist]))[0, 1].item()  # noqa: E731
+    return {"sigma_taken": sig[:, 0].mean().item(), "sigma_uniform": sig[:, 1:].mean().item(),
+            "corr_sigma_distance": corr(sig), "mu_taken": mu[:, 0].mean().item(),
+            "mu_uniform": mu[:, 1:].mean().item(), "corr_mu_distance": corr(mu)}
+
+
+def main(argv: list[str]) -> dict:
+    cfg = OmegaConf.merge(OmegaConf.load(ROOT / "recipes/config/safety_online.yaml"), OmegaConf.from_dotlist(argv))
+    cfg.progress = False
+    torch.manual_seed(cfg.seed)
+    torch.set_num_threads(cfg.threads)
+    make_env = lambda: make_safety_env(cfg.env.name)  # noqa: E731
+    demos, _ = safety_demonstrations(cfg)
+    loss, replay, actors = make_qvirl(cfg, make_env().action_spec, demos)
+    run = OnlineConfig(iterations=cfg.train.iterations, lr=cfg.train.lr, weight_decay=cfg.train.weight_decay,
+                       collect_every=cfg.train.collect_every, frames_per_collect=cfg.train.frames_per_collect,
+                       action_noise=cfg.train.action_noise)
+    stats = train_online(loss, replay, make_env, actors["QVIRL-mean"], run, progress=False)
+    out = {"overrides": argv, "train_seconds": stats["seconds"],
+           "expert_states": sigma_profile(loss, demos),
+           "online_states": sigma_profile(loss, replay.sources["online"][: len(replay.sources["online"])])}
+    for name, policy in actors.items():
+        ev = evaluate_episodes(make_env, policy, cfg.eval.episodes, seed=cfg.eval.seed, max_steps=cfg.eval.max_steps or 1000)
+        out[name] = {k: ev[k] for k in ("mean_reward", "sem_reward", "mean_cost", "sem_cost")}
+    print(json.dumps(out, indent=1))
+    return out
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
