@@ -29,6 +29,8 @@ def main(cfg: DictConfig) -> dict:
     unknown = set(cfg.baselines) - {"bc", "avril", "avril_online"}
     if unknown:
         raise ValueError(f"unknown baselines {sorted(unknown)}; choose from bc, avril, avril_online")
+    if cfg.actor.proposal not in (None, "bc"):
+        raise ValueError(f"actor.proposal must be null or 'bc', got {cfg.actor.proposal!r}")
     make_env = lambda: make_safety_env(name)  # noqa: E731
     action_spec = make_env().action_spec
     logger = make_logger(cfg.logger.backend, f"safety_online-{name}-seed{cfg.seed}", log_dir=cfg.logger.log_dir,
@@ -39,8 +41,6 @@ def main(cfg: DictConfig) -> dict:
     print(f"{demo_stats['num_trajectories']} zero-cost demonstrations ({demos.batch_size[0]} transitions), "
           f"expert reward {demo_stats['mean_return']:.2f}, kept {demo_stats['fraction_kept']:.0%} of episodes")
 
-    if cfg.actor.proposal not in (None, "bc"):
-        raise ValueError(f"actor.proposal must be null or 'bc', got {cfg.actor.proposal!r}")
     bc = train_bc(cfg, action_spec, demos, logger) if ("bc" in cfg.baselines or cfg.actor.proposal == "bc") else None
     loss, replay, apprentices = make_qvirl(cfg, action_spec, demos, proposal=bc if cfg.actor.proposal == "bc" else None)
     online = OnlineConfig(iterations=cfg.train.iterations, lr=cfg.train.lr, weight_decay=cfg.train.weight_decay,
