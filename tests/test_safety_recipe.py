@@ -4,6 +4,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -36,8 +38,13 @@ def test_safety_online_recipe_end_to_end(tmp_path):
     assert "J_R" in proc.stdout and "QVIRL-RA" in proc.stdout and "AVRIL-online" in proc.stdout
 
 
-def test_safety_online_recipe_rejects_unknown_baseline(tmp_path):
-    cmd = [sys.executable, "recipes/safety_online.py", "baselines=[bc,gail]", f"results_dir={tmp_path}",
+@pytest.mark.parametrize("override, message", [
+    ("baselines=[bc,gail]", "unknown baselines ['gail']"),
+    ("actor.proposal=sac", "actor.proposal must be null or 'bc'"),
+])
+def test_safety_online_recipe_rejects_broken_config(tmp_path, override, message):
+    cmd = [sys.executable, "recipes/safety_online.py", override, f"results_dir={tmp_path}",
            "logger.backend=none", "progress=false"]
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
-    assert proc.returncode != 0 and "unknown baselines ['gail']" in proc.stderr
+    assert proc.returncode != 0 and message in proc.stderr
+    assert not list(tmp_path.glob("*.json"))
