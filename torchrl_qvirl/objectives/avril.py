@@ -190,42 +190,35 @@ class AVRILLoss(LossModule):
             raise ValueError(f"AVRILLoss needs categorical integer actions [B], got {action.dtype} {tuple(action.shape)}")
         return action.long()
 
-    def _td_and_kl_continuous(self, td: TensorDictBase, use_demonstrated: bool):
-        keys = self.tensor_keys
-        self._continuous_action(td, keys.action)  # validates the shape
-        q_sa = self._q(td)
-        next_td = td.get("next")
-        q_next_a = self._q_candidates(next_td, self._uniform_actions(td.batch_size))
-        q_next_a = q_next_a.gather(-1, q_next_a.detach().argmax(-1, keepdim=True)).squeeze(-1)
-        if use_demonstrated:
-            has = next_td.get(keys.has_action, default=None)
-            if next_td.get(keys.action, default=None) is None or has is None:
-                raise KeyError("next_action='demonstrated' needs ('next', 'action') and ('next', 'has_action'): call add_next_action")
-            demo_next = next_td.select(*self.q_network.in_keys)
-            q_next_a = torch.where(has.reshape(q_next_a.shape), self._q(demo_next), q_next_a)
-        terminated = next_td.get(keys.terminated).reshape(q_sa.shape)
-        reward_sample = q_sa - self.gamma * (~terminated).to(q_sa.dtype) * q_next_a
-        loc, log_scale = self._reward(td, None)
-        log_q = -0.5 * ((reward_sample - loc) / log_scale.exp()).pow(2) - log_scale - _HALF_LOG_2PI
-        kl = gaussian_kl(loc, log_scale.exp(), 0.0, self.prior_scale)
-        return -log_q.mean(), kl.mean(), loc, log_scale.exp()
+    def _demonstrated_next(self, next_td: TensorDictBase) -> torch.Tensor:
+        """``("next", "has_action")`` after checking that add_next_action ran."""
+        has = next_td.get(self.tensor_keys.has_action, default=None)
+        if next_td.get(self.tensor_keys.action, default=None) is None or has is None:
+            raise KeyError("next_action='demonstrated' needs ('next', 'action') and ('next', 'has_action'): call add_next_action")
+        return has
 
     def _td_and_kl(self, td: TensorDictBase, use_demonstrated: bool):
-        if self.continuous:
-            return self._td_and_kl_continuous(td, use_demonstrated)
+        """TD term −mean log q(R = Q(s, a) − γ Q(s', a')) and mean KL, plus the reward moments."""
         keys = self.tensor_keys
-        action = self._action(td, keys.action)
-        q = self._q(td)
-        q_sa = q.gather(-1, action.unsqueeze(-1)).squeeze(-1)
         next_td = td.get("next")
-        q_next = self._q(next_td)
-        next_a = q_next.detach().argmax(-1)
-        if use_demonstrated:
-            has = next_td.get(keys.has_action, default=None)
-            if next_td.get(keys.action, default=None) is None or has is None:
-                raise KeyError("next_action='demonstrated' needs ('next', 'action') and ('next', 'has_action'): call add_next_action")
-            next_a = torch.where(has.reshape(next_a.shape), self._action(next_td, keys.action), next_a)
-        q_next_a = q_next.gather(-1, next_a.unsqueeze(-1)).squeeze(-1)
+        if self.continuous:
+            self._continuous_action(td, keys.action)  # validates the shape
+            action = None
+            q_sa = self._q(td)
+            q_next = self._q_candidates(next_td, self._uniform_actions(td.batch_size))
+            q_next_a = q_next.gather(-1, q_next.detach().argmax(-1, keepdim=True)).squeeze(-1)
+            if use_demonstrated:
+                has = self._demonstrated_next(next_td).reshape(q_next_a.shape)
+                q_next_a = torch.where(has, self._q(next_td.select(*self.q_network.in_keys)), q_next_a)
+        else:
+            action = self._action(td, keys.action)
+            q_sa = self._q(td).gather(-1, action.unsqueeze(-1)).squeeze(-1)
+            q_next = self._q(next_td)
+            next_a = q_next.detach().argmax(-1)
+            if use_demonstrated:
+                has = self._demonstrated_next(next_td).reshape(next_a.shape)
+                next_a = torch.where(has, self._action(next_td, keys.action), next_a)
+            q_next_a = q_next.gather(-1, next_a.unsqueeze(-1)).squeeze(-1)
         terminated = next_td.get(keys.terminated).reshape(q_sa.shape)
         reward_sample = q_sa - self.gamma * (~terminated).to(q_sa.dtype) * q_next_a
         loc, log_scale = self._reward(td, action)
