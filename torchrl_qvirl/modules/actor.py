@@ -93,6 +93,19 @@ class RiskAverseSelector(TensorDictModuleBase):
         return tensordict
 
 
+def uniform_candidates(spec: Bounded, batch: torch.Size, num: int):
+    """``num`` uniform actions from a ``Bounded`` spec for each batch element: ``[*B, num, act]``,
+    plus the box bounds broadcast to ``[*B, 1, act]``. A batched env's spec is ``[*B, act]``:
+    only its event dims are kept and broadcast over the batch."""
+    low, high = spec.space.low, spec.space.high
+    lead = len(batch) if tuple(low.shape[: len(batch)]) == tuple(batch) else 0
+    event = low.shape[lead:]
+    low = low.expand(*batch, *event).unsqueeze(len(batch))
+    high = high.expand(*batch, *event).unsqueeze(len(batch))
+    u = torch.rand(*batch, num, *event, device=low.device)
+    return low + (high - low) * u, low, high
+
+
 class _CandidateSelector(TensorDictModuleBase):
     """Continuous actions (App. B.3): score N uniform candidates from a bounded spec by μ - κσ."""
 
@@ -115,14 +128,8 @@ class _CandidateSelector(TensorDictModuleBase):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         batch = tensordict.batch_size
-        low, high = self.action_spec.space.low, self.action_spec.space.high
-        # A batched env's spec is [*B, act]: keep only the event dims, broadcast over the batch.
-        lead = len(batch) if tuple(low.shape[: len(batch)]) == tuple(batch) else 0
-        event = low.shape[lead:]
-        low = low.expand(*batch, *event).unsqueeze(len(batch))
-        high = high.expand(*batch, *event).unsqueeze(len(batch))
-        u = torch.rand(*batch, self.num_candidates, *event, device=low.device)
-        candidates = low + (high - low) * u  # [*B, N, act]
+        candidates, low, high = uniform_candidates(self.action_spec, batch, self.num_candidates)
+        event = candidates.shape[len(batch) + 1:]
         if self.proposal is not None and self.num_proposals:
             # App. B.3's suggested improvement: part of the candidates around a policy's proposal.
             proposed = self.proposal(tensordict.select(*self.proposal.in_keys).clone(False)).get(self.action_key)

@@ -3,13 +3,13 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from torch import nn
 from torchrl.modules import MLP, QValueActor
 
-from torchrl_qvirl.modules.encoder import _ACTIVATIONS
+from torchrl_qvirl.modules.actor import uniform_candidates
+from torchrl_qvirl.modules.encoder import _ACTIVATIONS, _ConcatInputs
 from torchrl_qvirl.modules.normalization import InputStandardizer
 
 __all__ = ["make_avril_networks", "make_bc_network", "make_continuous_bc_actor", "greedy_actor"]
@@ -110,24 +110,6 @@ def make_continuous_bc_actor(
     return TensorDictModule(head, in_keys=[observation_key], out_keys=[action_key])
 
 
-class _ObsActionMLP(nn.Module):
-    """MLP over cat(standardised observation, action) → ``[*B, 1]``."""
-
-    def __init__(self, body: nn.Module, standardizer: InputStandardizer | None):
-        super().__init__()
-        self.body, self.standardizer = body, standardizer
-
-    def forward(self, observation, action):
-        if self.standardizer is not None:
-            observation = self.standardizer(observation)
-        while observation.ndim < action.ndim:
-            observation = observation.unsqueeze(-2)
-        batch = torch.broadcast_shapes(observation.shape[:-1], action.shape[:-1])
-        x = torch.cat([observation.expand(*batch, observation.shape[-1]),
-                       action.expand(*batch, action.shape[-1]).to(observation.dtype)], -1)
-        return self.body(x)
-
-
 def make_continuous_avril_networks(
     obs_dim: int,
     action_dim: int,
@@ -141,7 +123,7 @@ def make_continuous_avril_networks(
     """Continuous-action AVRIL networks: Q over (s, a) (``action_value [*B, 1]``) and a state-only
     reward encoder (``reward_loc``, ``reward_log_scale`` ``[*B, 1]``), for
     ``AVRILLoss(..., action_spec=...)``."""
-    q_net = TensorDictModule(_ObsActionMLP(_mlp(obs_dim + action_dim, 1, num_cells, activation), standardizer),
+    q_net = TensorDictModule(_ConcatInputs(_mlp(obs_dim + action_dim, 1, num_cells, activation), standardizer),
                              in_keys=[observation_key, action_key], out_keys=["action_value"])
     body = _mlp(obs_dim, 2, num_cells, activation)
     if standardizer is not None:
@@ -167,11 +149,7 @@ class CandidateArgmaxActor(TensorDictModuleBase):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         batch = tensordict.batch_size
-        low, high = self.spec_.space.low, self.spec_.space.high
-        lead = len(batch) if tuple(low.shape[: len(batch)]) == tuple(batch) else 0
-        low = low.expand(*batch, *low.shape[lead:]).unsqueeze(len(batch))
-        high = high.expand(*batch, *high.shape[lead:]).unsqueeze(len(batch))
-        candidates = low + (high - low) * torch.rand(*batch, self.num_candidates, low.shape[-1], device=low.device)
+        candidates, _, _ = uniform_candidates(self.spec_, batch, self.num_candidates)
         td = tensordict.select(*self.in_keys).unsqueeze(-1).expand(*batch, self.num_candidates).clone(False)
         td.set(self.action_key, candidates)
         q = self.q_network(td).get(self.action_value_key)

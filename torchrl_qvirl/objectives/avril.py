@@ -12,6 +12,7 @@ from tensordict.utils import NestedKey
 from torchrl.objectives.common import LossModule
 
 from torchrl_qvirl.functional import gaussian_kl
+from torchrl_qvirl.objectives.qvirl import uniform_box_actions
 
 __all__ = ["AVRILLoss", "add_next_action"]
 
@@ -152,9 +153,7 @@ class AVRILLoss(LossModule):
         return q
 
     def _uniform_actions(self, batch_shape) -> torch.Tensor:
-        """``[*B, N, act]`` uniform actions from the action box (App. B.3)."""
-        u = torch.rand(*batch_shape, self.num_contrast_actions, self.action_low.shape[-1], device=self.action_low.device)
-        return self.action_low + (self.action_high - self.action_low) * u
+        return uniform_box_actions(self.action_low, self.action_high, batch_shape, self.num_contrast_actions)
 
     def _q_candidates(self, td: TensorDictBase, actions: torch.Tensor) -> torch.Tensor:
         """Continuous: ``Q(s, a_n) [*B, N]`` for candidates ``actions [*B, N, act]``."""
@@ -205,11 +204,17 @@ class AVRILLoss(LossModule):
             self._continuous_action(td, keys.action)  # validates the shape
             action = None
             q_sa = self._q(td)
-            q_next = self._q_candidates(next_td, self._uniform_actions(td.batch_size))
-            q_next_a = q_next.gather(-1, q_next.detach().argmax(-1, keepdim=True)).squeeze(-1)
+            # a' = argmax over uniform candidates, scored only on rows without a demonstrated a'.
+            need = torch.ones(td.batch_size, dtype=torch.bool, device=q_sa.device)
+            q_next_a = torch.zeros_like(q_sa)
             if use_demonstrated:
-                has = self._demonstrated_next(next_td).reshape(q_next_a.shape)
-                q_next_a = torch.where(has, self._q(next_td.select(*self.q_network.in_keys)), q_next_a)
+                need = ~self._demonstrated_next(next_td).reshape(td.batch_size)
+                q_next_a = self._q(next_td.select(*self.q_network.in_keys))
+            if need.any():
+                rows = need.nonzero().squeeze(-1)
+                q_next = self._q_candidates(next_td[rows], self._uniform_actions(rows.shape))
+                q_max = q_next.gather(-1, q_next.detach().argmax(-1, keepdim=True)).squeeze(-1)
+                q_next_a = q_next_a.index_put((rows,), q_max)
         else:
             action = self._action(td, keys.action)
             q_sa = self._q(td).gather(-1, action.unsqueeze(-1)).squeeze(-1)

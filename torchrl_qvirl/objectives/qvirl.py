@@ -42,6 +42,12 @@ def _get(td: TensorDictBase, key: NestedKey, what: str) -> torch.Tensor:
 KERNEL_NUGGET = 1e-4
 
 
+def uniform_box_actions(low: torch.Tensor, high: torch.Tensor, batch_shape, num: int) -> torch.Tensor:
+    """``[*B, num, act]`` actions drawn uniformly from the box [low, high] (``[act]``; App. B.3)."""
+    u = torch.rand(*batch_shape, num, low.shape[-1], device=low.device)
+    return low + (high - low) * u
+
+
 class QVIRLLoss(LossModule):
     r"""Negative ELBO of Q-based Variational IRL (Eq. 4, 10; Eq. 15 for sampled transitions).
 
@@ -262,9 +268,7 @@ class QVIRLLoss(LossModule):
         return tuple(_get(td, k, "encoder output") for k in (keys.q_loc, keys.q_scale, keys.q_embedding))
 
     def _uniform_actions(self, batch_shape) -> torch.Tensor:
-        """``[*B, N, act]`` actions drawn uniformly from the action box (App. B.3)."""
-        u = torch.rand(*batch_shape, self.num_contrast_actions, self.action_low.shape[-1], device=self.action_low.device)
-        return self.action_low + (self.action_high - self.action_low) * u
+        return uniform_box_actions(self.action_low, self.action_high, batch_shape, self.num_contrast_actions)
 
     def _candidate_posterior(self, td: TensorDictBase, actions: torch.Tensor):
         """Continuous actions: (μ_Q, σ_Q, e) at (s, a_n) for candidates ``actions [*B, N, act]``:
