@@ -43,6 +43,23 @@ def sigma_profile(loss, td, num_states: int = 200, num_actions: int = 200) -> di
             "mu_uniform": mu[:, 1:].mean().item(), "corr_mu_distance": corr(mu)}
 
 
+@torch.no_grad()
+def transition_profile(loss, td, num_rows: int = 1000) -> dict:
+    """On ``num_rows`` transitions: σ_Q(s, a), σ_Q(s', â'), the kernel k between the two embeddings
+    and the reward σ_R of Eq. 15. The implicit prior of N(0, 1) rewards has σ_Q ≈ 1/√(1-γ²) with
+    k ≈ γ; σ_Q ≈ 1/√(1+γ²) with k ≈ 0 meets the same σ_R = 1 without it."""
+    idx = torch.randperm(td.batch_size[0])[:num_rows]
+    td = td[idx].clone()
+    _, r_loc, r_scale, _ = loss._transition_rewards(td)
+    loc, scale, emb = loss._posterior(td)
+    n_loc, n_scale, n_emb = loss._candidate_posterior(td["next"], loss._uniform_actions(td.batch_size))
+    best = n_loc.argmax(-1)
+    n_scale, n_emb = n_scale.gather(-1, best[:, None]).squeeze(-1), n_emb[torch.arange(len(best)), best]
+    k = loss.kernel(emb.unsqueeze(-2), n_emb.unsqueeze(-2)).reshape(-1)
+    return {"sigma_R": r_scale.mean().item(), "mu_R": r_loc.mean().item(), "sigma_Q": scale.mean().item(),
+            "sigma_Q_next": n_scale.mean().item(), "kernel_consecutive": k.mean().item()}
+
+
 def main(argv: list[str]) -> dict:
     cfg = OmegaConf.merge(OmegaConf.load(ROOT / "recipes/config/safety_online.yaml"), OmegaConf.from_dotlist(argv))
     cfg.progress = False
@@ -57,7 +74,9 @@ def main(argv: list[str]) -> dict:
     stats = train_online(loss, replay, make_env, actors["QVIRL-mean"], run, progress=False)
     out = {"overrides": argv, "train_seconds": stats["seconds"],
            "expert_states": sigma_profile(loss, demos),
-           "online_states": sigma_profile(loss, replay.sources["online"][: len(replay.sources["online"])])}
+           "online_states": sigma_profile(loss, replay.sources["online"][: len(replay.sources["online"])]),
+           "expert_transitions": transition_profile(loss, demos),
+           "online_transitions": transition_profile(loss, replay.sources["online"][: len(replay.sources["online"])])}
     for name, policy in actors.items():
         ev = evaluate_episodes(make_env, policy, cfg.eval.episodes, seed=cfg.eval.seed, max_steps=cfg.eval.max_steps or 1000)
         out[name] = {k: ev[k] for k in ("mean_reward", "sem_reward", "mean_cost", "sem_cost")}

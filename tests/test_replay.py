@@ -124,6 +124,33 @@ def test_kl_weights_unbiased_for_the_kl_set_sum():
     assert se < 0.02 * abs(truth)
 
 
+def test_kl_segments_are_consecutive_rows_and_weights_stay_unbiased():
+    """kl_segment_length=L: each source's rows come in runs of L consecutive stored transitions
+    (wrapping at the storage end), counts per source are unchanged and Σ kl_weight·f is still
+    unbiased (every row keeps inclusion probability B_i / N_i)."""
+    expert, online = transitions(10), transitions(25, offset=-50.0, seed=2, with_traj=False)
+    rb = QVIRLReplay(expert, online_capacity=100, batch_size=4, kl_batch_size=12,
+                     proportions={"expert": 1, "online": 2}, seed=5, kl_segment_length=3)
+    rb.extend_online(online)
+    truth = float(f(expert).sum() + f(online).sum())
+    est = []
+    for _ in range(1000):
+        kl = rb.sample_kl()
+        for i, (src, n) in enumerate([(0, 10), (2, 25)]):
+            rows = f(kl[kl["source"] == src])
+            assert rows.numel() == (4 if src == 0 else 8)
+            base = 0.0 if src == 0 else -50.0
+            pos = (rows - base).long()
+            step = (pos.view(-1)[1:] - pos.view(-1)[:-1]) % n
+            within = torch.ones_like(step, dtype=torch.bool)
+            within[2::3] = False  # a new segment starts after every third row
+            assert (step[within] == 1).all(), pos
+        est.append(float((kl["kl_weight"].double() * f(kl)).sum()))
+    est = torch.tensor(est, dtype=torch.float64)
+    se = float(est.std() / math.sqrt(est.numel()))
+    assert abs(float(est.mean()) - truth) < 4 * se, (float(est.mean()), truth, se)
+
+
 def test_every_active_source_sampled_and_kl_batch_size_kept():
     """Lopsided proportions: each non-empty source with a positive proportion still gets a row and
     the KL batch keeps B_KL rows.
@@ -219,6 +246,7 @@ def test_load_state_dict_mismatched_sources():
         (dict(proportions={"expert": 0.0}), "positive one"),
         (dict(batch_size=0), "batch_size must be positive"),
         (dict(online_capacity=-1), "online_capacity"),
+        (dict(kl_segment_length=0), "kl_segment_length"),
         # BUG: same ``numel() == 0`` check as for the expert set (see test_empty_expert_rejected)
         (dict(unlabelled=transitions(5)[:0]), "unlabelled transitions are empty"),
     ],

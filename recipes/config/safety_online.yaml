@@ -33,6 +33,7 @@ train:
   frames_per_collect: 1000
   action_noise: 0.3           # std of the Gaussian perturbation of the apprentice's actions
   expert_kl_proportion: 0.5   # share of expert rows in the KL batch (the rest: online rows)
+  kl_segment_length: 1        # >1: KL rows in runs of consecutive transitions (results/safety_tuning.md)
   online_capacity: 200000
 actor:
   quantile: 0.1               # QVIRL-RA maximises the 0.1-quantile: kappa = 1.2816

@@ -45,6 +45,11 @@ class QVIRLReplay:
         proportions: mapping source -> weight for the KL batch (default: expert only when there is
             nothing else, else equal weights over the configured sources).
         seed: seeds the buffers' sampling generator.
+        kl_segment_length: L; with L > 1 each source's KL rows come as runs of L consecutive stored
+            transitions (storage order, wrapping at the end so every row keeps inclusion probability
+            B_i / N_i and ``kl_weight`` stays unbiased). The full (joint) KL then sees the
+            correlation between the rewards of neighbouring transitions, which i.i.d. rows never
+            pair: R_t and R_{t+1} share Q(s_{t+1}, ·).
         memmap: store on disk with :class:`LazyMemmapStorage` instead of memory.
     """
 
@@ -58,6 +63,7 @@ class QVIRLReplay:
         kl_batch_size: int | None = None,
         proportions: Mapping[str, float] | None = None,
         seed: int = 0,
+        kl_segment_length: int = 1,
         memmap: bool = False,
         scratch_dir: str | None = None,
     ):
@@ -67,7 +73,10 @@ class QVIRLReplay:
             raise ValueError(f"batch_size must be positive, got {batch_size}")
         if online_capacity < 0:
             raise ValueError(f"online_capacity must be >= 0, got {online_capacity}")
+        if kl_segment_length < 1:
+            raise ValueError(f"kl_segment_length must be >= 1, got {kl_segment_length}")
         self.batch_size = batch_size
+        self.kl_segment_length = kl_segment_length
         self.kl_batch_size = kl_batch_size or batch_size
         self.generator = torch.Generator().manual_seed(seed)
         self.expert = _buffer(expert.numel(), memmap, self.generator, scratch_dir)
@@ -129,12 +138,21 @@ class QVIRLReplay:
         parts = []
         for name, count in self._kl_counts().items():
             rb = self.sources[name]
-            rows = rb.sample(count).exclude("index", "_weight")
+            rows = self._sample_rows(rb, count)
             rows.set("source", torch.full((count,), SOURCES.index(name), dtype=torch.long))
             rows.set("kl_weight", torch.full((count,), len(rb) / count))
             parts.append(rows)
         keys = set.intersection(*(set(p.keys(True, True)) for p in parts))
         return torch.cat([p.select(*keys) for p in parts], 0)
+
+    def _sample_rows(self, rb: TensorDictReplayBuffer, count: int) -> TensorDictBase:
+        length = self.kl_segment_length
+        if length == 1:
+            return rb.sample(count).exclude("index", "_weight")
+        n = len(rb)
+        starts = torch.randint(n, (math.ceil(count / length), 1), generator=self.generator)
+        index = ((starts + torch.arange(length)) % n).reshape(-1)[:count]
+        return rb[index].exclude("index", "_weight")
 
     def sample(self) -> TensorDict:
         """``TensorDict(expert=[B_E], kl=[B_KL])`` for :class:`QVIRLLoss`."""
