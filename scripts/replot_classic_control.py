@@ -1,22 +1,35 @@
-"""Re-draw a classic-control results figure with the current expert/random reference returns.
+"""Merge classic-control result files, re-draw Fig. 2 with the expert/random reference returns and
+write the table of mean returns beside the paper's targets.
 
-    python scripts/replot_classic_control.py results/classic_control_cartpole_acrobot.json [more.json ...] --out results/classic_control.png
+    python scripts/replot_classic_control.py results/classic_control_cartpole_acrobot.json results/classic_control_lunarlander.json \
+        --out results/classic_control.png --json results/classic_control.json --table results/classic_control.md
 """
 import argparse
 import json
+from pathlib import Path
 
 from torchrl_qvirl.envs import check_classic_env_name
-from torchrl_qvirl.record import plot_classic_control
+from torchrl_qvirl.record import PAPER_TARGETS, classic_control_markdown, plot_classic_control
 
 parser = argparse.ArgumentParser()
 parser.add_argument("results", nargs="+")
-parser.add_argument("--out", required=True)
+parser.add_argument("--out", required=True, help="PNG path")
+parser.add_argument("--json", help="write the merged results here")
+parser.add_argument("--table", help="write the markdown table here")
 args = parser.parse_args()
-merged = {"records": [], "references": {}}
+merged = {"parts": [], "records": [], "runs": [], "references": {}, "paper_targets": PAPER_TARGETS}
 for path in args.results:
-    data = json.loads(open(path).read())
+    data = json.loads(Path(path).read_text())
+    merged["parts"].append({"file": path, "config": data.get("config")})
     merged["records"] += data["records"]
+    merged["runs"] += data.get("runs", [])
     for env in data["references"]:
-        merged["references"][env] = check_classic_env_name(env).to_dict()
+        merged["references"][env] = {k: (None if v != v else v) for k, v in check_classic_env_name(env).to_dict().items()}
 plot_classic_control(merged, args.out)
 print(f"wrote {args.out} ({len(merged['records'])} trained models)")
+table = classic_control_markdown(merged)
+print(table)
+if args.json:
+    Path(args.json).write_text(json.dumps(merged))
+if args.table:
+    Path(args.table).write_text(table)

@@ -98,3 +98,23 @@ def test_qvirl_imitates_cartpole_expert_from_one_trajectory():
     print(f"QVIRL CartPole 1 trajectory: mean return {ev['mean']:.1f} {ev['returns']}")
     assert ev["num_episodes"] == 5
     assert ev["mean"] >= 400.0, ev["returns"]
+
+
+def test_classic_control_markdown_table():
+    """The report table: one cell per (env, method, n_traj) with the grand mean over models, its
+    interval and the number of models; targets and the expert/random returns beside."""
+    from torchrl_qvirl.record import classic_control_markdown
+
+    records = [
+        {"env": "CartPole-v1", "method": m, "n_traj": n, "seed": s, "returns": [base + s, base + s + 2.0]}
+        for m, base in (("qvirl", 400.0), ("bc", 100.0)) for n in (1, 3) for s in range(3)
+    ]
+    table = classic_control_markdown({"records": records,
+                                      "references": {"CartPole-v1": {"expert_return": 500.0, "random_return": 21.7}}})
+    lines = table.splitlines()
+    assert lines[0] == "| env | method | 1 traj | 3 traj |"
+    qvirl = next(line for line in lines if "| QVIRL |" in line)
+    assert qvirl.count("402 [") == 2 and qvirl.count("(3)") == 2  # mean of 400..404 over 3 models
+    assert "102 [" in next(line for line in lines if "| BC |" in line)
+    assert "| CartPole-v1 | expert / random return | 500.0 / 21.7 |" in lines
+    assert "| CartPole-v1 | target: bc | 175 | 311 | 412 | 466 | 499 |" in lines

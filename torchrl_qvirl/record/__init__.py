@@ -1,5 +1,10 @@
 """Reports: evaluation, loggers, statistics and paper-style figures."""
-from torchrl_qvirl.record.classic_control import PAPER_TARGETS, plot_classic_control, summarise_classic_control
+from torchrl_qvirl.record.classic_control import (
+    PAPER_TARGETS,
+    classic_control_markdown,
+    plot_classic_control,
+    summarise_classic_control,
+)
 from torchrl_qvirl.record.evaluate import evaluate_episodes
 from torchrl_qvirl.record.loggers import LOGGER_BACKENDS, make_logger
 from torchrl_qvirl.record.plots import plot_gridworld_posterior
@@ -17,6 +22,7 @@ __all__ = [
     "LOGGER_BACKENDS",
     "PAPER_TABLE3",
     "PAPER_TARGETS",
+    "classic_control_markdown",
     "evaluate_episodes",
     "make_logger",
     "mean_and_sem",

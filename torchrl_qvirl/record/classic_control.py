@@ -13,7 +13,7 @@ from torchrl_qvirl.record.plots import save_figure  # noqa: E402
 
 from torchrl_qvirl.record.stats import nested_bootstrap_ci  # noqa: E402
 
-__all__ = ["PAPER_TARGETS", "summarise_classic_control", "plot_classic_control"]
+__all__ = ["PAPER_TARGETS", "summarise_classic_control", "classic_control_markdown", "plot_classic_control"]
 
 #: Mean returns at 1/3/7/10/15 trajectories quoted in the issue from the paper's Fig. 2 and
 #: ValueWalk's notebook (None: no number quoted).
@@ -33,6 +33,28 @@ def summarise_classic_control(results: dict, level: float = 0.9) -> dict:
     for (env, method, n), returns in sorted(groups.items()):
         summary[env][method].append((n, *nested_bootstrap_ci(returns, level=level)))
     return {env: dict(methods) for env, methods in summary.items()}
+
+
+def classic_control_markdown(results: dict, level: float = 0.9) -> str:
+    """Markdown table: mean return [nested-bootstrap interval] per env × method × number of
+    trajectories, with the models per cell, and the quoted targets (:data:`PAPER_TARGETS`) beside."""
+    summary = summarise_classic_control(results, level=level)
+    counts = defaultdict(int)
+    for r in results["records"]:
+        counts[(r["env"], r["method"], r["n_traj"])] += 1
+    sizes = sorted({r["n_traj"] for r in results["records"]})
+    lines = [f"| env | method | {' | '.join(f'{n} traj' for n in sizes)} |", "|---|---|" + "---|" * len(sizes)]
+    for env, methods in summary.items():
+        for method, rows in methods.items():
+            cells = {n: f"{mean:.0f} [{low:.0f}, {high:.0f}] ({counts[(env, method, n)]})" for n, mean, low, high in rows}
+            lines.append(f"| {env} | {method.upper()} | " + " | ".join(cells.get(n, "–") for n in sizes) + " |")
+        ref = results.get("references", {}).get(env, {})
+        if ref.get("expert_return") is not None:
+            lines.append(f"| {env} | expert / random return | {ref['expert_return']:.1f} / {ref.get('random_return', float('nan')):.1f} |")
+        for name, target in PAPER_TARGETS.get(env, {}).items():
+            values = " | ".join(str(v) for v in target) if isinstance(target, list) else target
+            lines.append(f"| {env} | target: {name} | {values} |")
+    return "\n".join(lines) + f"\n\nCells: mean return [{level:.0%} nested bootstrap] (trained models).\n"
 
 
 def plot_classic_control(results: dict, path: str | Path) -> Path:
