@@ -59,7 +59,7 @@ def main(cfg: DictConfig) -> dict:
     for method, policy in apprentices.items():
         ev = evaluate_episodes(make_env, policy, cfg.eval.episodes, seed=cfg.eval.seed,
                                max_steps=cfg.eval.max_steps or spec.max_episode_steps, progress=cfg.progress,
-                               desc=method)
+                               desc=method, num_envs=cfg.eval.get("num_envs", 1))
         table[method] = {k: ev[k] for k in ("mean_reward", "sem_reward", "mean_cost", "sem_cost",
                                               "episode_reward", "episode_cost")}
         if logger is not None:

@@ -78,7 +78,8 @@ def main(argv: list[str]) -> dict:
            "expert_transitions": transition_profile(loss, demos),
            "online_transitions": transition_profile(loss, replay.sources["online"][: len(replay.sources["online"])])}
     for name, policy in actors.items():
-        ev = evaluate_episodes(make_env, policy, cfg.eval.episodes, seed=cfg.eval.seed, max_steps=cfg.eval.max_steps or 1000)
+        ev = evaluate_episodes(make_env, policy, cfg.eval.episodes, seed=cfg.eval.seed, max_steps=cfg.eval.max_steps or 1000,
+                                num_envs=cfg.eval.get("num_envs", 1))
         out[name] = {k: ev[k] for k in ("mean_reward", "sem_reward", "mean_cost", "sem_cost")}
     print(json.dumps(out, indent=1))
     return out

@@ -278,6 +278,22 @@ def test_continuous_actor_with_batched_env_spec():
     assert module.seen[-1].shape == (4, 50, 2)
 
 
+def test_continuous_actor_batch_size_equal_to_action_dim():
+    """A single-env spec Bounded(shape=(2,)) scoring a batch of 2 observations (e.g. a 2-env
+    SerialEnv evaluated with the single env's spec): the batch must not be mistaken for the spec's
+    env dims. Bounds that differ between envs cannot give one candidate box."""
+    torch.manual_seed(0)
+    module = QuadraticPosterior([0.3, -0.5])
+    encoder = QVIRLEncoder(module, in_keys=["observation", "action"], num_actions=None)
+    spec = Bounded(low=torch.tensor([-1.0, -2.0]), high=torch.tensor([1.0, 0.0]), shape=(2,))
+    td = QVIRLActor(encoder, spec=spec, num_candidates=50)(TensorDict(observation=torch.randn(2, 3), batch_size=[2]))
+    assert td["action"].shape == (2, 2) and module.seen[-1].shape == (2, 50, 2)
+    assert spec.expand(2, 50, 2).is_in(module.seen[-1])
+    uneven = Bounded(low=torch.tensor([[-1.0, -1.0], [-2.0, -1.0]]), high=torch.ones(2, 2), shape=(2, 2))
+    with pytest.raises(ValueError, match="bounds differ"):
+        QVIRLActor(encoder, spec=uneven, num_candidates=5)(TensorDict(observation=torch.randn(2, 3), batch_size=[2]))
+
+
 def test_discrete_actor_in_batched_env_rollout():
     from torchrl.envs import GymEnv, SerialEnv
 

@@ -171,3 +171,32 @@ def test_batched_env_keeps_costs_per_env():
     assert ro["next", "episode_cost"].shape == (2, 6, 1)
     assert ro["next", "episode_cost"][0, -1].item() == 6.0 and ro["next", "episode_cost"][1, -1].item() == 0.0
     env.close()
+
+
+class _Linear(torch.nn.Module):
+    """A fixed observation-dependent policy, so the episodes differ by seed."""
+
+    def __init__(self, obs_dim: int):
+        super().__init__()
+        self.weight = torch.randn(obs_dim, 2, generator=torch.Generator().manual_seed(0)) * 0.3
+
+    def forward(self, obs):
+        return torch.tanh(obs @ self.weight)
+
+
+def test_batched_evaluation_matches_sequential():
+    """evaluate_episodes(num_envs=2) in a SerialEnv gives the same episodes (same seeds, sums and
+    lengths) as the sequential loop, with a last chunk smaller than num_envs."""
+    from torchrl_qvirl.record import evaluate_episodes
+
+    name = "SafetyPointGoal1-v0"
+    policy = TensorDictModule(_Linear(check_safety_task_name(name).obs_dim), in_keys=["observation"], out_keys=["action"])
+    kwargs = dict(seed=7, max_steps=40)
+    seq = evaluate_episodes(lambda: make_safety_env(name), policy, 3, **kwargs)
+    bat = evaluate_episodes(lambda: make_safety_env(name), policy, 3, num_envs=2, **kwargs)
+    assert seq["episode_lengths"] == bat["episode_lengths"] == [40, 40, 40]
+    assert len(set(seq["episode_reward"])) == 3  # the seeds give different episodes
+    for k in ("episode_reward", "episode_cost"):
+        assert bat[k] == pytest.approx(seq[k], abs=1e-5), k
+    with pytest.raises(ValueError, match="num_envs"):
+        evaluate_episodes(lambda: make_safety_env(name), policy, 3, num_envs=0)

@@ -13,7 +13,7 @@ def test_safety_online_recipe_end_to_end(tmp_path):
     cmd = [
         sys.executable, "recipes/safety_online.py",
         "train.iterations=200", "train.collect_every=100", "train.frames_per_collect=100",
-        "bc.iterations=100", "avril.iterations=100", "baselines=[bc,avril,avril_online]", "eval.episodes=2", "eval.max_steps=100", "demos.num_trajectories=1",
+        "bc.iterations=100", "avril.iterations=100", "baselines=[bc,avril,avril_online]", "eval.episodes=3", "eval.num_envs=2", "eval.max_steps=100", "demos.num_trajectories=1",
         "loss.num_contrast_actions=20", "actor.num_candidates=20",
         f"demos.dir={tmp_path / 'demos'}", f"results_dir={tmp_path / 'results'}",
         f"logger.log_dir={tmp_path / 'logs'}", "progress=false",
@@ -23,7 +23,7 @@ def test_safety_online_recipe_end_to_end(tmp_path):
     out = json.loads((tmp_path / "results" / "safety_SafetyPointGoal1-v0.json").read_text())
     assert set(out["table"]) == {"QVIRL-mean", "QVIRL-RA", "BC", "AVRIL", "AVRIL-online"}
     for row in out["table"].values():
-        assert len(row["episode_reward"]) == 2 and len(row["episode_cost"]) == 2
+        assert len(row["episode_reward"]) == 3 and len(row["episode_cost"]) == 3
         assert row["mean_cost"] >= 0.0 and row["sem_cost"] >= 0.0
     # demonstrations never violate the constraints
     assert out["demonstrations"]["num_trajectories"] == 1

@@ -95,14 +95,16 @@ class RiskAverseSelector(TensorDictModuleBase):
 
 def uniform_candidates(spec: Bounded, batch: torch.Size, num: int):
     """``num`` uniform actions from a ``Bounded`` spec for each batch element: ``[*B, num, act]``,
-    plus the box bounds broadcast to ``[*B, 1, act]``. A batched env's spec is ``[*B, act]``:
-    only its event dims are kept and broadcast over the batch."""
+    plus the box bounds broadcast to ``[*B, 1, act]``. Actions are vectors (the spec's last dim);
+    a batched env's spec ``[*E, act]`` must have the same box in every env and is reduced to it."""
     low, high = spec.space.low, spec.space.high
-    lead = len(batch) if tuple(low.shape[: len(batch)]) == tuple(batch) else 0
-    event = low.shape[lead:]
-    low = low.expand(*batch, *event).unsqueeze(len(batch))
-    high = high.expand(*batch, *event).unsqueeze(len(batch))
-    u = torch.rand(*batch, num, *event, device=low.device)
+    act = low.shape[-1:]
+    low, high = low.reshape(-1, *act), high.reshape(-1, *act)
+    if not (bool((low == low[:1]).all()) and bool((high == high[:1]).all())):
+        raise ValueError("the action spec's bounds differ between envs: candidates need one box")
+    low = low[0].expand(*batch, *act).unsqueeze(len(batch))
+    high = high[0].expand(*batch, *act).unsqueeze(len(batch))
+    u = torch.rand(*batch, num, *act, device=low.device)
     return low + (high - low) * u, low, high
 
 
