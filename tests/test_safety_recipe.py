@@ -13,7 +13,7 @@ def test_safety_online_recipe_end_to_end(tmp_path):
     cmd = [
         sys.executable, "recipes/safety_online.py",
         "train.iterations=200", "train.collect_every=100", "train.frames_per_collect=100",
-        "bc.iterations=100", "avril.iterations=100", "baselines=[bc,avril,avril_online]", "eval.episodes=3", "eval.num_envs=2", "eval.max_steps=100", "demos.num_trajectories=1",
+        "bc.iterations=100", "avril.iterations=100", "baselines=[bc,avril,avril_online]", "eval.episodes=3", "eval.num_envs=2", "train.collect_envs=2", "eval.max_steps=100", "demos.num_trajectories=1",
         "loss.num_contrast_actions=20", "actor.num_candidates=20",
         f"demos.dir={tmp_path / 'demos'}", f"results_dir={tmp_path / 'results'}",
         f"logger.log_dir={tmp_path / 'logs'}", "progress=false",

@@ -31,6 +31,7 @@ train:
   weight_decay: 1.0e-3
   collect_every: 500          # Adam steps between two apprentice collections
   frames_per_collect: 1000
+  collect_envs: 1             # >1: collect from a SerialEnv (frames_per_collect split over the envs)
   action_noise: 0.3           # std of the Gaussian perturbation of the apprentice's actions
   expert_kl_proportion: 0.5   # share of expert rows in the KL batch (the rest: online rows)
   kl_segment_length: 1        # >1: KL rows in runs of consecutive transitions (results/safety_tuning.md)

@@ -8,6 +8,7 @@ from dataclasses import dataclass
 import torch
 from tensordict.nn import TensorDictSequential
 from torchrl.collectors import Collector
+from torchrl.envs import SerialEnv
 from torchrl.envs.utils import ExplorationType
 from torchrl.modules import AdditiveGaussianModule
 from tqdm.auto import tqdm
@@ -31,6 +32,7 @@ class OnlineConfig:
     frames_per_collect: int = 1000  # env steps per collection (one Safety Gymnasium episode)
     action_noise: float = 0.3      # std of the Gaussian perturbation of the apprentice's action
     log_every: int = 500
+    num_envs: int = 1              # >1: collect from a TorchRL SerialEnv of that many envs
 
 
 def sum_losses(out) -> torch.Tensor:
@@ -82,14 +84,18 @@ def train_online(
     prefix: str = "train",
 ) -> dict:
     """Alternate ``cfg.collect_every`` Adam steps on ``loss(replay.sample())`` with one collection of
-    ``cfg.frames_per_collect`` frames by the perturbed apprentice (a TorchRL :class:`Collector`) into
+    ``cfg.frames_per_collect`` frames by the perturbed apprentice (a TorchRL :class:`Collector`, over
+    a ``SerialEnv`` of ``cfg.num_envs`` envs when > 1, each env's frames kept in time order) into
     the replay's online storage. Returns ``{"seconds", "history", "online_frames"}``."""
     if "online" not in replay.sources:
         raise ValueError("train_online needs a QVIRLReplay with an online storage (online_capacity > 0)")
+    if cfg.num_envs < 1 or cfg.frames_per_collect % cfg.num_envs:
+        raise ValueError(f"frames_per_collect={cfg.frames_per_collect} must be a positive multiple of num_envs={cfg.num_envs}")
     env = make_env()
     policy = exploration_policy(actor, env.action_spec, cfg.action_noise)
     env.close()
-    collector = Collector(make_env, policy, frames_per_batch=cfg.frames_per_collect, total_frames=-1,
+    create_env = make_env if cfg.num_envs == 1 else (lambda: SerialEnv(cfg.num_envs, make_env))
+    collector = Collector(create_env, policy, frames_per_batch=cfg.frames_per_collect, total_frames=-1,
                           exploration_type=ExplorationType.RANDOM)
     batches = iter(collector)
     optimizer = torch.optim.Adam(loss.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)

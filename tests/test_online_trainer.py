@@ -1,0 +1,60 @@
+"""train_online: collections by the perturbed apprentice go into the online storage (KL only)."""
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs import GymEnv
+
+from torchrl_qvirl import QVIRLActor, QVIRLEncoder, QVIRLLoss
+from torchrl_qvirl.data import QVIRLReplay
+from torchrl_qvirl.trainers.online import OnlineConfig, train_online
+
+
+def _pendulum_demos(n: int = 30) -> TensorDict:
+    env = GymEnv("Pendulum-v1")
+    env.set_seed(0)
+    data = env.rollout(n).reshape(-1)
+    env.close()
+    data["traj_id"] = torch.zeros(n, dtype=torch.long)
+    return data
+
+
+@pytest.mark.parametrize("num_envs", [1, 2])
+def test_train_online_fills_online_storage(num_envs):
+    torch.manual_seed(0)
+    make_env = lambda: GymEnv("Pendulum-v1")  # noqa: E731
+    spec = make_env().action_spec
+    demos = _pendulum_demos()
+    encoder = QVIRLEncoder.mlp(3, None, action_dim=1, num_cells=(16,))
+    loss = QVIRLLoss(encoder, action_spec=spec, num_contrast_actions=8, num_expert=demos.batch_size[0])
+    replay = QVIRLReplay(demos, online_capacity=1000, batch_size=8, kl_batch_size=8, seed=0)
+    actor = QVIRLActor(encoder, spec=spec, num_candidates=8)
+    before = [p.detach().clone() for p in loss.parameters()]
+    cfg = OnlineConfig(iterations=6, collect_every=3, frames_per_collect=20, num_envs=num_envs, log_every=2)
+    stats = train_online(loss, replay, make_env, actor, cfg, progress=False)
+    assert stats["online_frames"] == 40 and len(replay.sources["online"]) == 40
+    online = replay.sources["online"][:40]
+    assert spec.expand(40, 1).is_in(online["action"])
+    # within each env's block of frames, consecutive rows are consecutive steps (next obs = obs)
+    block = online[: 20 // num_envs]
+    not_done = ~block["next", "done"][:-1].squeeze(-1)
+    torch.testing.assert_close(block["next", "observation"][:-1][not_done], block["observation"][1:][not_done])
+    if num_envs == 2:  # row 10 starts the second env's block: not the continuation of row 9
+        assert not torch.allclose(online["observation"][10], online["next", "observation"][9])
+    else:
+        torch.testing.assert_close(online["observation"][10], online["next", "observation"][9])
+    assert [h["iteration"] for h in stats["history"]] == [0, 2, 4, 5]
+    assert any((a != b).any() for a, b in zip(before, loss.parameters()))
+
+
+def test_train_online_rejects_frames_not_divisible_by_envs():
+    make_env = lambda: GymEnv("Pendulum-v1")  # noqa: E731
+    spec = make_env().action_spec
+    demos = _pendulum_demos()
+    encoder = QVIRLEncoder.mlp(3, None, action_dim=1, num_cells=(16,))
+    loss = QVIRLLoss(encoder, action_spec=spec, num_contrast_actions=8)
+    replay = QVIRLReplay(demos, online_capacity=100, batch_size=8)
+    with pytest.raises(ValueError, match="multiple of num_envs"):
+        train_online(loss, replay, make_env, QVIRLActor(encoder, spec=spec, num_candidates=4),
+                     OnlineConfig(iterations=2, frames_per_collect=21, num_envs=2), progress=False)
