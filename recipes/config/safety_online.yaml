@@ -53,7 +53,7 @@ avril:                        # AVRIL defaults of the reference code: no discoun
   lambda_td: 1.0
 eval:
   episodes: 20
-  num_envs: 10                # episodes run in chunks of num_envs in a SerialEnv (policy batched per step)
+  num_envs: 1                 # >1: chunks of episodes in a SerialEnv (the policy scores a batch; the MuJoCo/lidar step dominates here)
   seed: 100000                # test episodes are disjoint from the demonstration seeds
   max_steps: null             # null: the task's full episode (1000 steps; Circle 500)
 logger:
