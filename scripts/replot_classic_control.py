@@ -14,7 +14,7 @@ from torchrl_qvirl.record import PAPER_TARGETS, classic_control_markdown, plot_c
 parser = argparse.ArgumentParser()
 parser.add_argument("results", nargs="+")
 parser.add_argument("--out", required=True, help="PNG path")
-parser.add_argument("--json", help="write the merged results here")
+parser.add_argument("--json", help="write the merged results here (mean return per model, no per-episode returns)")
 parser.add_argument("--table", help="write the markdown table here")
 args = parser.parse_args()
 merged = {"parts": [], "records": [], "runs": [], "references": {}, "paper_targets": PAPER_TARGETS}
@@ -29,7 +29,8 @@ plot_classic_control(merged, args.out)
 print(f"wrote {args.out} ({len(merged['records'])} trained models)")
 table = classic_control_markdown(merged)
 print(table)
-if args.json:
-    Path(args.json).write_text(json.dumps(merged))
+if args.json:  # one row per trained model; the per-episode returns stay in the part files
+    slim = [{k: v for k, v in r.items() if k != "returns"} | {"episodes": len(r["returns"])} for r in merged["records"]]
+    Path(args.json).write_text(json.dumps(merged | {"records": slim}, indent=0))
 if args.table:
     Path(args.table).write_text(table)
