@@ -7,6 +7,10 @@ defaults:
 train:
   iterations: 200000
   collect_every: 2000
+  action_noise: 0.3           # pinned here so that changes to the small default leave this config alone
+  expert_kl_proportion: 0.5
+actor:
+  proposal: null              # the paper's uniform candidates (App. B.3)
 baselines: [bc, avril, avril_online]
 bc:
   iterations: 200000
