@@ -45,7 +45,7 @@ def main(cfg: DictConfig) -> dict:
     loss, replay, apprentices = make_qvirl(cfg, action_spec, demos, proposal=bc if cfg.actor.proposal == "bc" else None)
     online = OnlineConfig(iterations=cfg.train.iterations, lr=cfg.train.lr, weight_decay=cfg.train.weight_decay,
                           collect_every=cfg.train.collect_every, frames_per_collect=cfg.train.frames_per_collect,
-                          action_noise=cfg.train.action_noise, num_envs=cfg.train.get("collect_envs", 1))
+                          action_noise=cfg.train.action_noise, num_envs=cfg.train.get("collect_envs", 1), seed=cfg.seed)
     train_stats = train_online(loss, replay, make_env, apprentices["QVIRL-mean"], online, logger=logger,
                                progress=cfg.progress)
     if "bc" in cfg.baselines:

@@ -83,6 +83,6 @@ def train_avril(cfg, action_spec, demos, make_env, logger=None, online: bool = F
                          proportions={"expert": p, "online": 1.0 - p}, seed=cfg.seed + 3)
     run = OnlineConfig(iterations=cfg.avril.iterations, lr=cfg.avril.lr, weight_decay=cfg.train.weight_decay,
                        collect_every=cfg.train.collect_every, frames_per_collect=cfg.train.frames_per_collect,
-                       action_noise=cfg.train.action_noise, num_envs=cfg.train.get("collect_envs", 1))
+                       action_noise=cfg.train.action_noise, num_envs=cfg.train.get("collect_envs", 1), seed=cfg.seed)
     train_online(loss, replay, make_env, actor, run, logger=logger, progress=cfg.progress, prefix="avril_online")
     return actor

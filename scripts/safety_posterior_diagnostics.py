@@ -70,7 +70,7 @@ def main(argv: list[str]) -> dict:
     loss, replay, actors = make_qvirl(cfg, make_env().action_spec, demos)
     run = OnlineConfig(iterations=cfg.train.iterations, lr=cfg.train.lr, weight_decay=cfg.train.weight_decay,
                        collect_every=cfg.train.collect_every, frames_per_collect=cfg.train.frames_per_collect,
-                       action_noise=cfg.train.action_noise, num_envs=cfg.train.get("collect_envs", 1))
+                       action_noise=cfg.train.action_noise, num_envs=cfg.train.get("collect_envs", 1), seed=cfg.seed)
     stats = train_online(loss, replay, make_env, actors["QVIRL-mean"], run, progress=False)
     out = {"overrides": argv, "train_seconds": stats["seconds"],
            "expert_states": sigma_profile(loss, demos),

@@ -58,3 +58,25 @@ def test_train_online_rejects_frames_not_divisible_by_envs():
     with pytest.raises(ValueError, match="multiple of num_envs"):
         train_online(loss, replay, make_env, QVIRLActor(encoder, spec=spec, num_candidates=4),
                      OnlineConfig(iterations=2, frames_per_collect=21, num_envs=2), progress=False)
+
+
+def _online_frames(seed, num_envs=1):
+    torch.manual_seed(0)
+    make_env = lambda: GymEnv("Pendulum-v1")  # noqa: E731
+    spec = make_env().action_spec
+    demos = _pendulum_demos()
+    encoder = QVIRLEncoder.mlp(3, None, action_dim=1, num_cells=(16,))
+    loss = QVIRLLoss(encoder, action_spec=spec, num_contrast_actions=8)
+    replay = QVIRLReplay(demos, online_capacity=100, batch_size=8, seed=0)
+    train_online(loss, replay, make_env, QVIRLActor(encoder, spec=spec, num_candidates=4),
+                 OnlineConfig(iterations=2, collect_every=2, frames_per_collect=10, seed=seed, num_envs=num_envs), progress=False)
+    return replay.sources["online"][:10]["observation"]
+
+
+@pytest.mark.parametrize("num_envs", [1, 2])
+def test_train_online_seed_makes_collection_reproducible(num_envs):
+    """With OnlineConfig.seed the collected episodes repeat exactly (env resets are seeded before
+    the collector's first reset); another seed gives other episodes."""
+    first, again, other = (_online_frames(s, num_envs) for s in (3, 3, 4))
+    torch.testing.assert_close(first, again, rtol=0, atol=0)
+    assert not torch.allclose(first, other)

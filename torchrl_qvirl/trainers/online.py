@@ -33,6 +33,7 @@ class OnlineConfig:
     action_noise: float = 0.3      # std of the Gaussian perturbation of the apprentice's action
     log_every: int = 500
     num_envs: int = 1              # >1: collect from a TorchRL SerialEnv of that many envs
+    seed: int | None = None        # seeds the collector's env(s); None leaves them unseeded
 
 
 def sum_losses(out) -> torch.Tensor:
@@ -94,7 +95,12 @@ def train_online(
     env = make_env()
     policy = exploration_policy(actor, env.action_spec, cfg.action_noise)
     env.close()
-    create_env = make_env if cfg.num_envs == 1 else (lambda: SerialEnv(cfg.num_envs, make_env))
+    def create_env():  # seeded before the collector's first reset, so no frame mixes two states
+        env = make_env() if cfg.num_envs == 1 else SerialEnv(cfg.num_envs, make_env)
+        if cfg.seed is not None:
+            env.set_seed(cfg.seed)
+        return env
+
     collector = Collector(create_env, policy, frames_per_batch=cfg.frames_per_collect, total_frames=-1,
                           exploration_type=ExplorationType.RANDOM)
     batches = iter(collector)
