@@ -11,6 +11,7 @@ from tensordict.utils import NestedKey
 from torchrl.data.tensor_specs import Bounded, Categorical, Composite, OneHot, TensorSpec
 from torchrl.modules.tensordict_module.sequence import SafeSequential
 
+from torchrl_qvirl.modules.action_box import action_box, uniform_box_actions
 from torchrl_qvirl.modules.encoder import QVIRLEncoder
 
 __all__ = ["QVIRLActor", "RiskAverseSelector", "risk_coefficient"]
@@ -93,21 +94,6 @@ class RiskAverseSelector(TensorDictModuleBase):
         return tensordict
 
 
-def uniform_candidates(spec: Bounded, batch: torch.Size, num: int):
-    """``num`` uniform actions from a ``Bounded`` spec for each batch element: ``[*B, num, act]``,
-    plus the box bounds broadcast to ``[*B, 1, act]``. Actions are vectors (the spec's last dim);
-    a batched env's spec ``[*E, act]`` must have the same box in every env and is reduced to it."""
-    low, high = spec.space.low, spec.space.high
-    act = low.shape[-1:]
-    low, high = low.reshape(-1, *act), high.reshape(-1, *act)
-    if not (bool((low == low[:1]).all()) and bool((high == high[:1]).all())):
-        raise ValueError("the action spec's bounds differ between envs: candidates need one box")
-    low = low[0].expand(*batch, *act).unsqueeze(len(batch))
-    high = high[0].expand(*batch, *act).unsqueeze(len(batch))
-    u = torch.rand(*batch, num, *act, device=low.device)
-    return low + (high - low) * u, low, high
-
-
 class _CandidateSelector(TensorDictModuleBase):
     """Continuous actions (App. B.3): score N uniform candidates from a bounded spec by μ - κσ."""
 
@@ -116,6 +102,9 @@ class _CandidateSelector(TensorDictModuleBase):
         super().__init__()
         self.encoder = encoder
         self.action_spec = spec
+        low, high = action_box(spec)  # validated once, not at every step
+        self.register_buffer("action_low", low)
+        self.register_buffer("action_high", high)
         self.kappa = float(kappa)
         self.num_candidates = num_candidates
         self.action_key = action_key
@@ -130,7 +119,8 @@ class _CandidateSelector(TensorDictModuleBase):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         batch = tensordict.batch_size
-        candidates, low, high = uniform_candidates(self.action_spec, batch, self.num_candidates)
+        candidates = uniform_box_actions(self.action_low, self.action_high, batch, self.num_candidates)
+        low, high = self.action_low, self.action_high
         event = candidates.shape[len(batch) + 1:]
         if self.proposal is not None and self.num_proposals:
             # App. B.3's suggested improvement: part of the candidates around a policy's proposal.

@@ -8,7 +8,7 @@ from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from torch import nn
 from torchrl.modules import MLP, QValueActor
 
-from torchrl_qvirl.modules.actor import uniform_candidates
+from torchrl_qvirl.modules.action_box import action_box, uniform_box_actions
 from torchrl_qvirl.modules.encoder import _ACTIVATIONS, _ConcatInputs
 from torchrl_qvirl.modules.normalization import InputStandardizer
 
@@ -143,13 +143,16 @@ class CandidateArgmaxActor(TensorDictModuleBase):
         if num_candidates < 1:
             raise ValueError(f"num_candidates must be >= 1, got {num_candidates}")
         self.q_network, self.spec_, self.num_candidates = q_network, spec, int(num_candidates)
+        low, high = action_box(spec)
+        self.register_buffer("action_low", low)
+        self.register_buffer("action_high", high)
         self.action_key, self.action_value_key = action_key, action_value_key
         self.in_keys = [k for k in q_network.in_keys if k != action_key]
         self.out_keys = [action_key]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         batch = tensordict.batch_size
-        candidates, _, _ = uniform_candidates(self.spec_, batch, self.num_candidates)
+        candidates = uniform_box_actions(self.action_low, self.action_high, batch, self.num_candidates)
         td = tensordict.select(*self.in_keys).unsqueeze(-1).expand(*batch, self.num_candidates).clone(False)
         td.set(self.action_key, candidates)
         q = self.q_network(td).get(self.action_value_key)

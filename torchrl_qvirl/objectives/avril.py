@@ -12,7 +12,7 @@ from tensordict.utils import NestedKey
 from torchrl.objectives.common import LossModule
 
 from torchrl_qvirl.functional import gaussian_kl
-from torchrl_qvirl.objectives.qvirl import uniform_box_actions
+from torchrl_qvirl.modules.action_box import action_box, uniform_box_actions
 
 __all__ = ["AVRILLoss", "add_next_action"]
 
@@ -123,9 +123,9 @@ class AVRILLoss(LossModule):
                 raise TypeError(f"action_spec must be a Bounded spec for continuous actions, got {type(action_spec).__name__}")
             if num_contrast_actions < 1:
                 raise ValueError(f"num_contrast_actions must be >= 1, got {num_contrast_actions}")
-            dim = action_spec.shape[-1]
-            self.register_buffer("action_low", space.low.reshape(-1, dim)[0].clone().float())
-            self.register_buffer("action_high", space.high.reshape(-1, dim)[0].clone().float())
+            low, high = action_box(action_spec)
+            self.register_buffer("action_low", low)
+            self.register_buffer("action_high", high)
             if self.tensor_keys.action not in q_network.in_keys:
                 raise ValueError(f"continuous AVRIL needs a Q-network over (s, a): its in_keys {q_network.in_keys} "
                                  f"lack the action key {self.tensor_keys.action!r}")

@@ -21,6 +21,7 @@ from torchrl_qvirl.functional import (
     tabular_reward_moments,
     transition_reward_covariance,
 )
+from torchrl_qvirl.modules.action_box import action_box, uniform_box_actions
 from torchrl_qvirl.modules.kernels import RBFKernel
 
 __all__ = ["QVIRLLoss", "PriorValue"]
@@ -40,12 +41,6 @@ def _get(td: TensorDictBase, key: NestedKey, what: str) -> torch.Tensor:
 #: Weight of the identity mixed into kernel matrices used as full covariances: keeps Σ_Q
 #: positive definite when embeddings coincide, while keeping a unit diagonal.
 KERNEL_NUGGET = 1e-4
-
-
-def uniform_box_actions(low: torch.Tensor, high: torch.Tensor, batch_shape, num: int) -> torch.Tensor:
-    """``[*B, num, act]`` actions drawn uniformly from the box [low, high] (``[act]``; App. B.3)."""
-    u = torch.rand(*batch_shape, num, low.shape[-1], device=low.device)
-    return low + (high - low) * u
 
 
 class QVIRLLoss(LossModule):
@@ -189,9 +184,9 @@ class QVIRLLoss(LossModule):
         self.convert_to_functional(encoder, "encoder_network")
         self.num_contrast_actions = int(num_contrast_actions)
         if self.continuous:
-            # the spec of one action (batched-env specs are [*B, act]: keep the last dim)
-            self.register_buffer("action_low", action_spec.space.low.reshape(-1, action_spec.shape[-1])[0].float())
-            self.register_buffer("action_high", action_spec.space.high.reshape(-1, action_spec.shape[-1])[0].float())
+            low, high = action_box(action_spec)  # one action's box (batched-env specs are [*B, act])
+            self.register_buffer("action_low", low)
+            self.register_buffer("action_high", high)
         self.kernel = kernel if kernel is not None else RBFKernel()
         self.alpha = float(alpha)
         self.gamma = float(gamma)
