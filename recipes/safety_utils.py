@@ -33,7 +33,9 @@ def make_qvirl(cfg, action_spec, demos, proposal=None):
                                standardizer=observation_standardizer(cfg, demos), init_scale=cfg.model.get("init_scale", 1.0))
     loss = QVIRLLoss(encoder, alpha=cfg.loss.alpha, gamma=cfg.loss.gamma, prior_loc=0.0, prior_scale=cfg.loss.prior_scale,
                      num_expert=demos.batch_size[0], action_spec=action_spec,
-                     num_contrast_actions=cfg.loss.num_contrast_actions, kl=cfg.loss.get("kl", "meanfield"))
+                     num_contrast_actions=cfg.loss.num_contrast_actions, kl=cfg.loss.get("kl", "meanfield"),
+                     kl_contrast_actions=cfg.loss.get("kl_contrast_actions", 0),
+                     kl_contrast_weight=cfg.loss.get("kl_contrast_weight", 1.0))
     p = cfg.train.expert_kl_proportion
     replay = QVIRLReplay(demos, online_capacity=cfg.train.online_capacity, batch_size=cfg.train.batch_size,
                          kl_batch_size=cfg.train.kl_batch_size, proportions={"expert": p, "online": 1.0 - p},

@@ -4,6 +4,9 @@ action vs at uniform actions (expert and online states), and J_R / J_C of QVIRL-
 Takes the overrides of recipes/config/safety_online.yaml (OmegaConf dot-list):
 
     python scripts/safety_posterior_diagnostics.py train.iterations=8000 loss.kl=full eval.episodes=10
+
+``diag.kappas=[0,1.2816,3,6]`` also evaluates LCB apprentices argmax μ_Q - κ σ_Q (Eq. 11) for each κ
+on the same trained posterior (a risk sweep); ``diag.out=path.json`` writes the output there.
 """
 from __future__ import annotations
 
@@ -19,6 +22,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "recipes"))
 from safety_utils import make_qvirl, safety_demonstrations  # noqa: E402
 
+from torchrl_qvirl import QVIRLActor  # noqa: E402
 from torchrl_qvirl.envs.safety import make_safety_env  # noqa: E402
 from torchrl_qvirl.record import evaluate_episodes  # noqa: E402
 from torchrl_qvirl.trainers.online import OnlineConfig, train_online  # noqa: E402
@@ -39,6 +43,8 @@ def sigma_profile(loss, td, num_states: int = 200, num_actions: int = 200) -> di
     dist = (cand - act[:, None]).norm(dim=-1)[:, 1:].flatten()
     corr = lambda a: torch.corrcoef(torch.stack([a[:, 1:].flatten(), dist]))[0, 1].item()  # noqa: E731
     return {"sigma_taken": sig[:, 0].mean().item(), "sigma_uniform": sig[:, 1:].mean().item(),
+            # spread over the actions of one state: the κ at which σ_Q's differences weigh as much as μ_Q's
+            "mu_spread": mu[:, 1:].std(-1).mean().item(), "sigma_spread": sig[:, 1:].std(-1).mean().item(),
             "corr_sigma_distance": corr(sig), "mu_taken": mu[:, 0].mean().item(),
             "mu_uniform": mu[:, 1:].mean().item(), "corr_mu_distance": corr(mu)}
 
@@ -77,11 +83,17 @@ def main(argv: list[str]) -> dict:
            "online_states": sigma_profile(loss, replay.sources["online"][: len(replay.sources["online"])]),
            "expert_transitions": transition_profile(loss, demos),
            "online_transitions": transition_profile(loss, replay.sources["online"][: len(replay.sources["online"])])}
+    kappas = list(cfg.get("diag", {}).get("kappas", []))
+    for kappa in kappas:
+        actors[f"LCB-{kappa:g}"] = QVIRLActor(actors["QVIRL-mean"].module[0].encoder, mode="lcb", kappa=float(kappa), spec=make_env().action_spec,
+                                               num_candidates=cfg.actor.num_candidates)
     for name, policy in actors.items():
         ev = evaluate_episodes(make_env, policy, cfg.eval.episodes, seed=cfg.eval.seed, max_steps=cfg.eval.max_steps or 1000,
                                 num_envs=cfg.eval.get("num_envs", 1))
         out[name] = {k: ev[k] for k in ("mean_reward", "sem_reward", "mean_cost", "sem_cost")}
     print(json.dumps(out, indent=1))
+    if cfg.get("diag", {}).get("out"):
+        Path(cfg.diag.out).write_text(json.dumps(out, indent=1))
     return out
 
 

@@ -103,9 +103,55 @@ def test_gradients_reach_the_mlp_and_outputs_are_finite():
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in enc.parameters())
 
 
+def test_contrast_action_kl_adds_eq10_at_sampled_actions_with_the_rows_next_state():
+    """kl_contrast_actions=M: each KL row adds w/M Σ_m KL(N(μ_R, σ_R²) || N(0, 1)) with
+    μ_R = μ(s, a_m) − γ μ(s', â'), σ_R² from Lemma 1 with k(e(s, a_m), e(s', â')), â' the row's
+    greedy next action; the uniform draws come after the likelihood's and the next-state ones."""
+    data, kl = batch(n=5), batch(n=7, seed=3)
+    td = TensorDict(expert=data, kl=kl, batch_size=[])
+    base = QVIRLLoss(known_encoder(), action_spec=SPEC, num_contrast_actions=6, gamma=0.9)
+    with_c = QVIRLLoss(known_encoder(), action_spec=SPEC, num_contrast_actions=6, gamma=0.9,
+                       kl_contrast_actions=4, kl_contrast_weight=2.0)
+    zero_w = QVIRLLoss(known_encoder(), action_spec=SPEC, num_contrast_actions=6, gamma=0.9,
+                       kl_contrast_actions=4, kl_contrast_weight=0.0)
+    outs = []
+    for loss in (base, with_c, zero_w):
+        torch.manual_seed(5)
+        outs.append(loss(td))
+    torch.testing.assert_close(outs[2]["loss_kl"], outs[0]["loss_kl"])
+    torch.testing.assert_close(outs[1]["loss_likelihood"], outs[0]["loss_likelihood"])
+    # manual: replay the draws (likelihood candidates, next-state candidates, KL contrast actions)
+    torch.manual_seed(5)
+    low, high = SPEC.space.low, SPEC.space.high
+    torch.rand(5, 6, ACT)
+    nxt = low + (high - low) * torch.rand(7, 6, ACT)
+    acts = low + (high - low) * torch.rand(7, 4, ACT)
+    known = _Known()
+    n_mu, n_sig, n_e = known(kl["next", "observation"], nxt)
+    best = n_mu.argmax(-1)
+    rows = torch.arange(7)
+    n_mu, n_sig, n_e = n_mu[rows, best], n_sig[rows, best], n_e[rows, best]
+    c_mu, c_sig, c_e = known(kl["observation"], acts)
+    k = torch.exp(-0.5 * (c_e - n_e[:, None]).pow(2).sum(-1))
+    r_loc = c_mu - 0.9 * n_mu[:, None]
+    r_var = c_sig.pow(2) + 0.81 * n_sig[:, None].pow(2) - 1.8 * k * c_sig * n_sig[:, None]
+    kl_c = 0.5 * (r_var + r_loc.pow(2) - 1.0) - 0.5 * torch.log(r_var)
+    # no kl_weight: rows stand for N_KL = B_KL rows; loss_kl is divided by N_E = B_E = 5
+    extra = 2.0 * kl_c.mean(-1).sum() / 5
+    torch.testing.assert_close(outs[1]["loss_kl"], outs[0]["loss_kl"] + extra, rtol=1e-4, atol=1e-5)
+
+
 @pytest.mark.parametrize("kwargs, match", [
     ({"num_contrast_actions": 0}, "num_contrast_actions"),
+    ({"kl_contrast_actions": -1}, "kl_contrast_actions"),
+    ({"kl_contrast_weight": -0.5}, "kl_contrast_weight"),
+    ({"kl_contrast_actions": 3, "prior_scale": lambda td: td["action"][..., 0].abs() + 1}, "constant reward prior"),
 ])
 def test_invalid_continuous_arguments(kwargs, match):
     with pytest.raises(ValueError, match=match):
         QVIRLLoss(known_encoder(), action_spec=SPEC, **kwargs)
+
+
+def test_contrast_action_kl_needs_continuous_actions():
+    with pytest.raises(ValueError, match="continuous-action encoder"):
+        QVIRLLoss(QVIRLEncoder.mlp(OBS, 3, num_cells=(8,)), kl_contrast_actions=4)

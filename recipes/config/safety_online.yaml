@@ -23,6 +23,8 @@ loss:
   prior_scale: 1.0            # reward prior N(0, 1)
   num_contrast_actions: 100   # App. B.3
   kl: full                    # full: joint Gaussian KL over each KL minibatch | meanfield (Eq. 10)
+  kl_contrast_actions: 0      # >0: Eq. 10 also at this many uniform actions per KL state (App. B.3), next state of the row
+  kl_contrast_weight: 1.0     # those actions count as this many extra actions of the state
 train:
   iterations: 8000
   batch_size: 64

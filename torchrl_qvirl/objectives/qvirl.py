@@ -94,6 +94,13 @@ class QVIRLLoss(LossModule):
             (s, a) pairs: Eq. 9 runs over the expert action plus ``num_contrast_actions`` actions
             drawn uniformly from the ``Bounded`` spec, and the next-state argmax of Eq. 6 over as
             many uniform candidates (the paper uses 100).
+        kl_contrast_actions, kl_contrast_weight: continuous actions only. App. B.3 replaces the
+            action space by the sampled actions "in all equations", Eq. 10's KL over S×A included.
+            With ``kl_contrast_actions = M > 0`` each KL row (s, a, s') adds the mean-field KL of
+            R(s, a_m) ≈ Q(s, a_m) - γ Q(s', â') for M uniform actions a_m, the next state of the
+            recorded transition standing in for that of a_m (one short control step apart), weighted
+            ``kl_contrast_weight`` / M per row (so the M actions count as ``kl_contrast_weight``
+            extra actions of the state). Default 0: the KL runs over recorded (s, a) only.
     """
 
     @dataclass
@@ -153,6 +160,8 @@ class QVIRLLoss(LossModule):
         state_observations: torch.Tensor | None = None,
         action_spec: Bounded | None = None,
         num_contrast_actions: int = 100,
+        kl_contrast_actions: int = 0,
+        kl_contrast_weight: float = 1.0,
     ):
         super().__init__()
         self.continuous = getattr(encoder, "num_actions", 0) is None
@@ -166,6 +175,14 @@ class QVIRLLoss(LossModule):
                 raise ValueError(f"num_contrast_actions must be >= 1, got {num_contrast_actions}")
             if transition is not None:
                 raise ValueError("known tabular dynamics need a discrete-action encoder")
+        if kl_contrast_actions < 0:
+            raise ValueError(f"kl_contrast_actions must be >= 0, got {kl_contrast_actions}")
+        if kl_contrast_actions and not self.continuous:
+            raise ValueError("kl_contrast_actions needs a continuous-action encoder (discrete actions: use known dynamics)")
+        if kl_contrast_weight < 0:
+            raise ValueError(f"kl_contrast_weight must be >= 0, got {kl_contrast_weight}")
+        if kl_contrast_actions and (callable(prior_loc) or callable(prior_scale)):
+            raise ValueError("kl_contrast_actions needs a constant reward prior (a callable prior sees only recorded actions)")
         if alpha <= 0:
             raise ValueError(f"alpha must be positive, got {alpha}")
         if not 0.0 <= gamma < 1.0:
@@ -183,6 +200,8 @@ class QVIRLLoss(LossModule):
             raise ValueError("prior_scale must be positive")
         self.convert_to_functional(encoder, "encoder_network")
         self.num_contrast_actions = int(num_contrast_actions)
+        self.kl_contrast_actions = int(kl_contrast_actions)
+        self.kl_contrast_weight = float(kl_contrast_weight)
         if self.continuous:
             low, high = action_box(action_spec)  # one action's box (batched-env specs are [*B, act])
             self.register_buffer("action_low", low)
@@ -302,8 +321,9 @@ class QVIRLLoss(LossModule):
         return resolve(self.prior_loc), resolve(self.prior_scale)
 
     # ------------------------------------------------------------------ KL terms
-    def _transition_rewards(self, td: TensorDictBase):
-        """Reward moments (Eq. 15) of the transitions in ``td`` ``[B]``: (μ_R, σ_R, cov_R or None)."""
+    def _transition_rewards(self, td: TensorDictBase, with_contrast: bool = False):
+        """Reward moments (Eq. 15) of the transitions in ``td`` ``[B]``: (points, μ_R, σ_R, cov_R or None);
+        ``with_contrast`` appends the contrast actions' ``(μ_R, σ_R)`` ``[B, M]`` (or None)."""
         take = lambda x, i: x.gather(-1, i.unsqueeze(-1)).squeeze(-1)  # noqa: E731
         take_emb = lambda x, i: x.gather(-2, i[..., None, None].expand(*i.shape, 1, x.shape[-1])).squeeze(-2)  # noqa: E731
         next_td = _get(td, "next", "KL")
@@ -324,6 +344,9 @@ class QVIRLLoss(LossModule):
             terminated = terminated.squeeze(-1)
         cross = self.kernel(e.unsqueeze(-2), n_e.unsqueeze(-2)).squeeze(-1).squeeze(-1)
         r_loc, r_scale = reward_moments(q_loc, q_scale, n_loc, n_scale, cross, self.gamma, terminated)
+        contrast = None
+        if with_contrast and self.continuous and self.kl_contrast_actions:
+            contrast = self._contrast_rewards(td, n_loc, n_scale, n_e, terminated)
         r_cov = None
         if self.kl == "full":
             joint = torch.cat([e, n_e], dim=-2)
@@ -333,7 +356,19 @@ class QVIRLLoss(LossModule):
             {k: td.get(k) for k in self.encoder_network.in_keys} | {"action": idx},
             batch_size=td.batch_size,
         )
+        if with_contrast:
+            return points, r_loc, r_scale, r_cov, contrast
         return points, r_loc, r_scale, r_cov
+
+    def _contrast_rewards(self, td, n_loc, n_scale, n_e, terminated):
+        """Reward moments of M uniform actions at each KL row's state, with the recorded next
+        state's greedy (μ_Q, σ_Q, e) standing in for theirs: ``(r_loc, r_scale)``, each ``[B, M]``."""
+        m = self.kl_contrast_actions
+        actions = uniform_box_actions(self.action_low, self.action_high, td.batch_size, m)
+        c_loc, c_scale, c_e = self._candidate_posterior(td, actions)
+        cross = self.kernel(c_e, n_e.unsqueeze(-2)).squeeze(-1)  # [B, M]
+        expand = lambda x: x.unsqueeze(-1).expand_as(c_loc)  # noqa: E731
+        return reward_moments(c_loc, c_scale, expand(n_loc), expand(n_scale), cross, self.gamma, expand(terminated))
 
     @staticmethod
     def _nugget(corr: torch.Tensor) -> torch.Tensor:
@@ -424,12 +459,18 @@ class QVIRLLoss(LossModule):
             else:
                 n_kl = self.dataset_sizes[1] if self._has_num_kl else kl_td.batch_size[0]
             weight = kl_td.get(keys.kl_weight, default=None)
-            points, r_loc, r_scale, r_cov = self._transition_rewards(kl_td)
+            points, r_loc, r_scale, r_cov, contrast = self._transition_rewards(kl_td, with_contrast=True)
             if weight is not None:
                 weight = weight.reshape(r_loc.shape).to(r_loc.dtype)
                 kl_total = self._kl_sum(points, r_loc, r_scale, r_cov, weight)
             else:
                 kl_total = self._kl_sum(points, r_loc, r_scale, r_cov) * (n_kl / r_loc.shape[0])
+            if contrast is not None:  # Eq. 10 over sampled actions too (App. B.3)
+                c_loc, c_scale = contrast
+                prior_loc, prior_scale = self._prior_moments(points, r_loc)
+                c_kl = gaussian_kl(c_loc, c_scale, prior_loc.unsqueeze(-1), prior_scale.unsqueeze(-1)).mean(-1)
+                row_weight = weight if weight is not None else torch.full_like(c_kl, n_kl / c_kl.shape[0])
+                kl_total = kl_total + self.kl_contrast_weight * (c_kl * row_weight).sum()
         loss_kl = kl_total / n_expert
 
         with torch.no_grad():
