@@ -321,9 +321,9 @@ class QVIRLLoss(LossModule):
         return resolve(self.prior_loc), resolve(self.prior_scale)
 
     # ------------------------------------------------------------------ KL terms
-    def _transition_rewards(self, td: TensorDictBase, with_contrast: bool = False):
-        """Reward moments (Eq. 15) of the transitions in ``td`` ``[B]``: (points, μ_R, σ_R, cov_R or None);
-        ``with_contrast`` appends the contrast actions' ``(μ_R, σ_R)`` ``[B, M]`` (or None)."""
+    def _transition_rewards(self, td: TensorDictBase):
+        """Reward moments (Eq. 15) of the transitions in ``td`` ``[B]``: (points, μ_R, σ_R, cov_R or None,
+        the ``kl_contrast_actions``' ``(μ_R, σ_R)`` ``[B, M]`` or None)."""
         take = lambda x, i: x.gather(-1, i.unsqueeze(-1)).squeeze(-1)  # noqa: E731
         take_emb = lambda x, i: x.gather(-2, i[..., None, None].expand(*i.shape, 1, x.shape[-1])).squeeze(-2)  # noqa: E731
         next_td = _get(td, "next", "KL")
@@ -345,7 +345,7 @@ class QVIRLLoss(LossModule):
         cross = self.kernel(e.unsqueeze(-2), n_e.unsqueeze(-2)).squeeze(-1).squeeze(-1)
         r_loc, r_scale = reward_moments(q_loc, q_scale, n_loc, n_scale, cross, self.gamma, terminated)
         contrast = None
-        if with_contrast and self.continuous and self.kl_contrast_actions:
+        if self.continuous and self.kl_contrast_actions:
             contrast = self._contrast_rewards(td, n_loc, n_scale, n_e, terminated)
         r_cov = None
         if self.kl == "full":
@@ -356,9 +356,7 @@ class QVIRLLoss(LossModule):
             {k: td.get(k) for k in self.encoder_network.in_keys} | {"action": idx},
             batch_size=td.batch_size,
         )
-        if with_contrast:
-            return points, r_loc, r_scale, r_cov, contrast
-        return points, r_loc, r_scale, r_cov
+        return points, r_loc, r_scale, r_cov, contrast
 
     def _contrast_rewards(self, td, n_loc, n_scale, n_e, terminated):
         """Reward moments of M uniform actions at each KL row's state, with the recorded next
@@ -459,7 +457,7 @@ class QVIRLLoss(LossModule):
             else:
                 n_kl = self.dataset_sizes[1] if self._has_num_kl else kl_td.batch_size[0]
             weight = kl_td.get(keys.kl_weight, default=None)
-            points, r_loc, r_scale, r_cov, contrast = self._transition_rewards(kl_td, with_contrast=True)
+            points, r_loc, r_scale, r_cov, contrast = self._transition_rewards(kl_td)
             if weight is not None:
                 weight = weight.reshape(r_loc.shape).to(r_loc.dtype)
                 kl_total = self._kl_sum(points, r_loc, r_scale, r_cov, weight)
