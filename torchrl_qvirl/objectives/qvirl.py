@@ -281,8 +281,10 @@ class QVIRLLoss(LossModule):
         keys = self.tensor_keys
         return tuple(_get(td, k, "encoder output") for k in (keys.q_loc, keys.q_scale, keys.q_embedding))
 
-    def _uniform_actions(self, batch_shape) -> torch.Tensor:
-        return uniform_box_actions(self.action_low, self.action_high, batch_shape, self.num_contrast_actions)
+    def _uniform_actions(self, batch_shape, num: int | None = None) -> torch.Tensor:
+        """``num`` (default ``num_contrast_actions``) uniform actions per row: ``[*batch_shape, num, act]``."""
+        num = self.num_contrast_actions if num is None else num
+        return uniform_box_actions(self.action_low, self.action_high, batch_shape, num)
 
     def _candidate_posterior(self, td: TensorDictBase, actions: torch.Tensor):
         """Continuous actions: (μ_Q, σ_Q, e) at (s, a_n) for candidates ``actions [*B, N, act]``:
@@ -361,9 +363,7 @@ class QVIRLLoss(LossModule):
     def _contrast_rewards(self, td, n_loc, n_scale, n_e, terminated):
         """Reward moments of M uniform actions at each KL row's state, with the recorded next
         state's greedy (μ_Q, σ_Q, e) standing in for theirs: ``(r_loc, r_scale)``, each ``[B, M]``."""
-        m = self.kl_contrast_actions
-        actions = uniform_box_actions(self.action_low, self.action_high, td.batch_size, m)
-        c_loc, c_scale, c_e = self._candidate_posterior(td, actions)
+        c_loc, c_scale, c_e = self._candidate_posterior(td, self._uniform_actions(td.batch_size, self.kl_contrast_actions))
         cross = self.kernel(c_e, n_e.unsqueeze(-2)).squeeze(-1)  # [B, M]
         expand = lambda x: x.unsqueeze(-1).expand_as(c_loc)  # noqa: E731
         return reward_moments(c_loc, c_scale, expand(n_loc), expand(n_scale), cross, self.gamma, expand(terminated))
