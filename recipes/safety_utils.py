@@ -30,7 +30,8 @@ def make_qvirl(cfg, action_spec, demos, proposal=None):
     spec = check_safety_task_name(cfg.env.name)
     encoder = QVIRLEncoder.mlp(spec.obs_dim, None, action_dim=spec.action_dim, embedding_dim=cfg.model.embedding_dim,
                                num_cells=tuple(cfg.model.num_cells), activation=cfg.model.activation,
-                               standardizer=observation_standardizer(cfg, demos), init_scale=cfg.model.get("init_scale", 1.0))
+                               standardizer=observation_standardizer(cfg, demos), init_scale=cfg.model.get("init_scale", 1.0),
+                               matmul_dtype=cfg.model.get("matmul_dtype", None))
     loss = QVIRLLoss(encoder, alpha=cfg.loss.alpha, gamma=cfg.loss.gamma, prior_loc=0.0, prior_scale=cfg.loss.prior_scale,
                      num_expert=demos.batch_size[0], action_spec=action_spec,
                      num_contrast_actions=cfg.loss.num_contrast_actions, kl=cfg.loss.get("kl", "meanfield"),

@@ -155,3 +155,90 @@ def test_invalid_continuous_arguments(kwargs, match):
 def test_contrast_action_kl_needs_continuous_actions():
     with pytest.raises(ValueError, match="continuous-action encoder"):
         QVIRLLoss(QVIRLEncoder.mlp(OBS, 3, num_cells=(8,)), kl_contrast_actions=4)
+
+
+class _Opaque(nn.Module):
+    """The same (s, a) network without ``score_candidate_groups``: forces the generic path."""
+
+    num_actions = None
+
+    def __init__(self, inner):
+        super().__init__()
+        self.inner = inner
+
+    def forward(self, observation, action):
+        return self.inner(observation, action)
+
+
+@pytest.mark.parametrize("kl", ["meanfield", "full"])
+@pytest.mark.parametrize("kl_contrast_actions", [0, 4])
+def test_grouped_mlp_scoring_matches_the_generic_path(kl, kl_contrast_actions):
+    """The factorised first layer, one grouped pass and the no-grad next-state argmax give the same
+    loss terms and gradients as scoring every candidate of every group on an expanded TensorDict.
+    The full KL runs in float64: its Cholesky of a kernel matrix (nugget 1e-4) amplifies float32
+    rounding of the reordered sums to ~1e-3 in the gradients."""
+    previous = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64 if kl == "full" else torch.float32)
+    try:
+        _grouped_vs_generic(kl, kl_contrast_actions)
+    finally:
+        torch.set_default_dtype(previous)
+
+
+def _grouped_vs_generic(kl, kl_contrast_actions):
+    from torchrl_qvirl import InputStandardizer
+
+    spec = Bounded(low=SPEC.space.low.clone(), high=SPEC.space.high.clone(), shape=(ACT,), dtype=torch.get_default_dtype())
+    torch.manual_seed(3)
+    std = InputStandardizer(torch.randn(OBS), torch.rand(OBS) + 0.5)
+    fast_enc = QVIRLEncoder.mlp(OBS, None, action_dim=ACT, num_cells=(16, 16), activation="relu", standardizer=std)
+    assert fast_enc.module.scores_candidate_groups
+    slow_enc = QVIRLEncoder(_Opaque(fast_enc.module), in_keys=("observation", "action"), num_actions=None)
+    kwargs = dict(action_spec=spec, num_contrast_actions=12, kl=kl, kl_contrast_actions=kl_contrast_actions)
+    fast, slow = QVIRLLoss(fast_enc, **kwargs), QVIRLLoss(slow_enc, **kwargs)
+    data = TensorDict(expert=batch(8, seed=1), kl=batch(6, seed=2, terminated=False), batch_size=[])
+    data["kl", "next", "terminated"][0] = True
+    data = data.apply(lambda x: x.to(torch.get_default_dtype()) if x.is_floating_point() else x)
+    outs, grads = [], []
+    for loss in (fast, slow):
+        torch.manual_seed(11)
+        out = loss(data)
+        total = out["loss_likelihood"] + out["loss_kl"]
+        params = [p for p in loss.encoder_network_params.values(True, True) if p.requires_grad]
+        grads.append(torch.autograd.grad(total, params))
+        outs.append(out)
+    for key in ("loss_likelihood", "loss_kl", "reward_loc_mean", "reward_scale_mean"):
+        torch.testing.assert_close(outs[0][key], outs[1][key], rtol=1e-5, atol=1e-6)
+    for g_fast, g_slow in zip(*grads):
+        torch.testing.assert_close(g_fast, g_slow, rtol=1e-4, atol=1e-6)
+
+
+def test_bfloat16_encoder_matmuls_stay_close_and_train():
+    """matmul_dtype='bfloat16': hidden layers under autocast, outputs float32 and within bf16's
+    precision of the float32 network; the loss (full KL: a Cholesky in float32) trains."""
+    torch.manual_seed(0)
+    enc32 = QVIRLEncoder.mlp(OBS, None, action_dim=ACT, num_cells=(32, 32), activation="relu")
+    enc16 = QVIRLEncoder.mlp(OBS, None, action_dim=ACT, num_cells=(32, 32), activation="relu", matmul_dtype="bfloat16")
+    enc16.load_state_dict(enc32.state_dict())
+    data = batch(20, seed=4)
+    a, b = enc32(data.clone()), enc16(data.clone())
+    for key in ("q_loc", "q_scale", "q_embedding"):
+        assert b[key].dtype == torch.float32
+        torch.testing.assert_close(b[key], a[key], rtol=5e-2, atol=5e-2)
+    assert not torch.equal(a["q_loc"], b["q_loc"])  # bf16 did run
+    loss = QVIRLLoss(enc16, action_spec=SPEC, num_contrast_actions=10, kl="full")
+    opt = torch.optim.Adam(loss.parameters(), lr=3e-3)
+    first = None
+    for _ in range(60):
+        out = loss(TensorDict(expert=batch(16, seed=5), kl=batch(16, seed=6), batch_size=[]))
+        total = out["loss_likelihood"] + out["loss_kl"]
+        first = total.item() if first is None else first
+        opt.zero_grad()
+        total.backward()
+        opt.step()
+    assert torch.isfinite(total) and total.item() < first
+
+
+def test_matmul_dtype_is_validated():
+    with pytest.raises(ValueError, match="matmul_dtype"):
+        QVIRLEncoder.mlp(OBS, None, action_dim=ACT, matmul_dtype="float16")

@@ -41,6 +41,14 @@ def _scale_from_log(log_scale: torch.Tensor) -> torch.Tensor:
     return log_scale.clamp(LOG_SCALE_MIN, LOG_SCALE_MAX).exp()
 
 
+def _check_matmul_dtype(dtype) -> torch.dtype | None:
+    if dtype in (None, "float32", torch.float32):
+        return None
+    if dtype in ("bfloat16", torch.bfloat16):
+        return torch.bfloat16
+    raise ValueError(f"matmul_dtype must be None, 'float32' or 'bfloat16', got {dtype!r}")
+
+
 class QPosteriorMLP(nn.Module):
     """MLP head: input features ``[*B, in_features]`` → (μ_Q, σ_Q, e) for ``num_actions`` heads.
 
@@ -54,6 +62,9 @@ class QPosteriorMLP(nn.Module):
         num_cells: hidden sizes (paper: (64, 64) classic control, (128, 128) MuJoCo/Safety).
         activation: ``"elu"`` (classic control) or ``"relu"`` (MuJoCo/Safety), or an ``nn.Module`` class.
         init_scale: initial σ_Q (bias of the log σ head).
+        matmul_dtype: ``"bfloat16"`` runs the hidden layers under ``torch.autocast`` (AMX/AVX512-BF16
+            matmuls on CPU, tensor cores on GPU); the output layer and everything after it (kernel,
+            Eq. 9, the KL) stay float32. ``None`` / ``"float32"``: all float32.
     """
 
     def __init__(
@@ -64,8 +75,10 @@ class QPosteriorMLP(nn.Module):
         num_cells: Sequence[int] = (64, 64),
         activation: str | type[nn.Module] = "elu",
         init_scale: float = 1.0,
+        matmul_dtype: torch.dtype | str | None = None,
     ):
         super().__init__()
+        self.matmul_dtype = _check_matmul_dtype(matmul_dtype)
         if isinstance(activation, str):
             if activation not in _ACTIVATIONS:
                 raise ValueError(f"activation must be one of {sorted(_ACTIVATIONS)}, got {activation!r}")
@@ -87,8 +100,36 @@ class QPosteriorMLP(nn.Module):
             bias[:, 1] = math.log(init_scale)
 
     def forward(self, features: torch.Tensor):
+        if len(self.body) == 1:  # no hidden layer
+            return self.head(features)
+        return self.head(self.hidden(self.first_layer(features)))
+
+    def _autocast(self, like: torch.Tensor):
+        """Autocast to ``matmul_dtype`` on ``like``'s device (a no-op context when float32)."""
+        dtype = self.matmul_dtype or torch.bfloat16
+        return torch.autocast(like.device.type, dtype=dtype, enabled=self.matmul_dtype is not None)
+
+    def first_layer(self, features: torch.Tensor) -> torch.Tensor:
+        """Pre-activation of the first hidden layer: ``[*B, in_features] → [*B, H₁]``."""
+        with self._autocast(features):
+            return self.body[0](features)
+
+    def hidden(self, pre_activation: torch.Tensor) -> torch.Tensor:
+        """The rest of the hidden stack: first layer's pre-activation ``[*B, H₁]`` → last hidden
+        features ``[*B, H]``. Matmuls in ``matmul_dtype`` when set."""
+        h = pre_activation
+        with self._autocast(h):
+            for layer in list(self.body)[1:-1]:
+                h = layer(h)
+        return h
+
+    def head(self, h: torch.Tensor):
+        """The output layer, always in float32 (μ_Q, log σ_Q and e feed Eq. 9 and the KL):
+        ``[*B, H] → (μ_Q, σ_Q, e)``."""
         heads = 1 if self.num_actions is None else self.num_actions
-        out = self.body(features).unflatten(-1, (heads, 2 + self.embedding_dim))
+        last = self.body[-1]
+        out = nn.functional.linear(h.to(last.weight.dtype), last.weight, last.bias)
+        out = out.unflatten(-1, (heads, 2 + self.embedding_dim))
         loc, log_scale, emb = out[..., 0], out[..., 1], out[..., 2:]
         if self.num_actions is None:
             loc, log_scale, emb = loc.squeeze(-1), log_scale.squeeze(-1), emb.squeeze(-2)
@@ -185,19 +226,21 @@ class QVIRLEncoder(TensorDictModule):
         observation_key: NestedKey = "observation",
         action_key: NestedKey = "action",
         standardizer: InputStandardizer | None = None,
+        matmul_dtype: torch.dtype | str | None = None,
     ) -> QVIRLEncoder:
         """MLP encoder. Discrete: ``num_actions`` heads over the observation. Continuous
         (``num_actions=None``, ``action_dim`` given): one head over ``cat(observation, action)``.
         ``standardizer`` (``[obs_dim]`` statistics, e.g. ``InputStandardizer.from_data(demos["observation"])``)
-        standardises the observation inside the module."""
+        standardises the observation inside the module. ``matmul_dtype="bfloat16"``: hidden layers in
+        bfloat16 (see :class:`QPosteriorMLP`)."""
         if standardizer is not None and standardizer.loc.shape[0] != obs_dim:
             raise ValueError(f"standardizer has {standardizer.loc.shape[0]} features, obs_dim is {obs_dim}")
         if num_actions is None:
             if action_dim is None:
                 raise ValueError("continuous encoder (num_actions=None) needs action_dim")
-            net = QPosteriorMLP(obs_dim + action_dim, None, embedding_dim, num_cells, activation, init_scale)
+            net = QPosteriorMLP(obs_dim + action_dim, None, embedding_dim, num_cells, activation, init_scale, matmul_dtype)
             return cls(_ConcatInputs(net, standardizer), in_keys=(observation_key, action_key), num_actions=None)
-        net = QPosteriorMLP(obs_dim, num_actions, embedding_dim, num_cells, activation, init_scale)
+        net = QPosteriorMLP(obs_dim, num_actions, embedding_dim, num_cells, activation, init_scale, matmul_dtype)
         if standardizer is not None:
             net = _Standardized(net, standardizer)
         return cls(net, in_keys=(observation_key,), num_actions=num_actions)
@@ -251,3 +294,41 @@ class _ConcatInputs(nn.Module):
         observation = observation.expand(*batch, observation.shape[-1])
         action = action.expand(*batch, action.shape[-1]).to(observation.dtype)
         return self.module(torch.cat([observation, action], dim=-1))
+
+    @property
+    def scores_candidate_groups(self) -> bool:
+        """True when :meth:`score_candidate_groups` can factorise the first layer (a
+        :class:`QPosteriorMLP` with at least one hidden layer)."""
+        return isinstance(self.module, QPosteriorMLP) and len(self.module.body) > 1
+
+    def score_candidate_groups(self, groups):
+        """(μ_Q, σ_Q, e) at every (s_i, a_in) of several groups in one pass of the hidden stack.
+
+        ``groups``: a list of ``(observation [n_g, obs], actions [n_g, N_g, act])``. The first layer
+        over concat(s, a) is W·[s; a] + b = (W_s s + b) + W_a a (exact), so the state part is
+        computed once per row and broadcast over its N_g candidates; all groups' pairs then run
+        through the remaining layers as one ``[Σ_g n_g N_g, H]`` batch. Returns one
+        ``(loc [n_g, N_g], scale [n_g, N_g], emb [n_g, N_g, E])`` per group.
+        """
+        if not self.scores_candidate_groups:
+            raise TypeError("score_candidate_groups needs a QPosteriorMLP with a hidden layer")
+        net = self.module
+        first = net.body[0]
+        obs_dim = first.in_features - groups[0][1].shape[-1]
+        w_s, w_a = first.weight[:, :obs_dim], first.weight[:, obs_dim:]
+        pre, shapes = [], []
+        with net._autocast(groups[0][0]):
+            for observation, actions in groups:
+                if self.standardizer is not None:
+                    observation = self.standardizer(observation)
+                state_part = nn.functional.linear(observation, w_s, first.bias)  # [n, H1]
+                action_part = nn.functional.linear(actions.to(observation.dtype), w_a)  # [n, N, H1]
+                h = state_part.unsqueeze(-2) + action_part
+                shapes.append(h.shape[:-1])
+                pre.append(h.reshape(-1, h.shape[-1]))
+        loc, scale, emb = net.head(net.hidden(torch.cat(pre) if len(pre) > 1 else pre[0]))
+        sizes = [s.numel() for s in shapes]
+        return [
+            (l.reshape(shape), sc.reshape(shape), e.reshape(*shape, e.shape[-1]))
+            for l, sc, e, shape in zip(loc.split(sizes), scale.split(sizes), emb.split(sizes), shapes)
+        ]

@@ -296,6 +296,51 @@ class QVIRLLoss(LossModule):
         cand.set(action_key, actions)
         return self._posterior(cand)
 
+    def _score_groups(self, groups):
+        """Continuous actions: (μ_Q, σ_Q, e) ``[n, N]``, ``[n, N]``, ``[n, N, E]`` for each group
+        ``(td [n], actions [n, N, act])``. A :meth:`QVIRLEncoder.mlp` encoder scores all groups in
+        one pass with its first layer factorised (``score_candidate_groups``); any other encoder
+        is called once per group on an expanded TensorDict."""
+        module = self.encoder_network.module
+        action_key = self.tensor_keys.action
+        obs_keys = [k for k in self.encoder_network.in_keys if k != action_key]
+        if getattr(module, "scores_candidate_groups", False) and len(obs_keys) == 1:
+            inputs = [(_get(td, obs_keys[0], "encoder input"), actions) for td, actions in groups]
+            with self.encoder_network_params.to_module(self.encoder_network):
+                return module.score_candidate_groups(inputs)
+        return [self._candidate_posterior(td, actions) for td, actions in groups]
+
+    def _continuous_moments(self, expert: TensorDictBase, kl_td: TensorDictBase):
+        """All encoder outputs of one continuous-action step (App. B.3).
+
+        Returns ``(expert [B_E, 1+C], (kl_taken [B_KL], kl_next [B_KL], kl_contrast [B_KL, M] or None))``,
+        each a (μ_Q, σ_Q, e) triple: Eq. 9 over the expert action and C uniform contrast actions;
+        Eq. 15 at the recorded (s, a) and at â' = argmax over C uniform candidates of μ_Q(s', ·)
+        (Eq. 6), plus the ``kl_contrast_actions``. The argmax is scored without autograd and only
+        â' is re-scored with it: the same values and gradients as scoring all C with autograd
+        (the gather passes gradient to â' alone), without C backward rows per transition.
+        """
+        keys = self.tensor_keys
+        action = _get(expert, keys.action, "expert")
+        expert_actions = torch.cat(
+            [action.unsqueeze(-2).to(self.action_low.dtype), self._uniform_actions(expert.batch_size)], -2
+        )
+        next_td = _get(kl_td, "next", "KL")
+        next_candidates = self._uniform_actions(kl_td.batch_size)
+        kl_actions = _get(kl_td, keys.action, "KL").unsqueeze(-2).to(self.action_low.dtype)
+        if self.kl_contrast_actions:
+            kl_actions = torch.cat([kl_actions, self._uniform_actions(kl_td.batch_size, self.kl_contrast_actions)], -2)
+        with torch.no_grad():
+            next_loc = self._score_groups([(next_td, next_candidates)])[0][0]
+        pick = next_loc.argmax(-1)[..., None, None].expand(*kl_td.batch_size, 1, next_candidates.shape[-1])
+        next_action = next_candidates.gather(-2, pick)  # â' [B_KL, 1, act]
+        scored = self._score_groups([(expert, expert_actions), (kl_td, kl_actions), (next_td, next_action)])
+        expert_q, (k_loc, k_scale, k_e), (n_loc, n_scale, n_e) = scored
+        taken = (k_loc[..., 0], k_scale[..., 0], k_e[..., 0, :])
+        greedy_next = (n_loc[..., 0], n_scale[..., 0], n_e[..., 0, :])
+        contrast = (k_loc[..., 1:], k_scale[..., 1:], k_e[..., 1:, :]) if self.kl_contrast_actions else None
+        return expert_q, (taken, greedy_next, contrast)
+
     def _action_index(self, action: torch.Tensor, num_actions: int, batch_shape) -> torch.Tensor:
         space = self.action_space
         if space is None:
@@ -323,32 +368,32 @@ class QVIRLLoss(LossModule):
         return resolve(self.prior_loc), resolve(self.prior_scale)
 
     # ------------------------------------------------------------------ KL terms
-    def _transition_rewards(self, td: TensorDictBase):
+    def _transition_rewards(self, td: TensorDictBase, continuous_moments=None):
         """Reward moments (Eq. 15) of the transitions in ``td`` ``[B]``: (points, μ_R, σ_R, cov_R or None,
-        the ``kl_contrast_actions``' ``(μ_R, σ_R)`` ``[B, M]`` or None)."""
+        the ``kl_contrast_actions``' ``(μ_R, σ_R)`` ``[B, M]`` or None). Continuous actions take the
+        Q moments from :meth:`_continuous_moments` (``continuous_moments``)."""
         take = lambda x, i: x.gather(-1, i.unsqueeze(-1)).squeeze(-1)  # noqa: E731
         take_emb = lambda x, i: x.gather(-2, i[..., None, None].expand(*i.shape, 1, x.shape[-1])).squeeze(-2)  # noqa: E731
         next_td = _get(td, "next", "KL")
+        contrast_q = None
         if self.continuous:
-            action = _get(td, self.tensor_keys.action, "KL")
-            q_loc, q_scale, e = self._posterior(td)
-            next_loc, next_scale, next_emb = self._candidate_posterior(next_td, self._uniform_actions(td.batch_size))
-            idx = action
+            (q_loc, q_scale, e), (n_loc, n_scale, n_e), contrast_q = continuous_moments
+            idx = _get(td, self.tensor_keys.action, "KL")
         else:
             loc, scale, emb = self._posterior(td)
             idx = self._action_index(_get(td, self.tensor_keys.action, "KL"), loc.shape[-1], td.batch_size)
             q_loc, q_scale, e = take(loc, idx), take(scale, idx), take_emb(emb, idx)
             next_loc, next_scale, next_emb = self._posterior(next_td)
-        next_idx = next_loc.detach().argmax(-1)  # â' = argmax μ_Q(s', ·) (Eq. 6)
-        n_loc, n_scale, n_e = take(next_loc, next_idx), take(next_scale, next_idx), take_emb(next_emb, next_idx)
+            next_idx = next_loc.detach().argmax(-1)  # â' = argmax μ_Q(s', ·) (Eq. 6)
+            n_loc, n_scale, n_e = take(next_loc, next_idx), take(next_scale, next_idx), take_emb(next_emb, next_idx)
         terminated = _get(next_td, self.tensor_keys.terminated, "KL ('next')")
         if terminated.shape == (*td.batch_size, 1):
             terminated = terminated.squeeze(-1)
         cross = self.kernel(e.unsqueeze(-2), n_e.unsqueeze(-2)).squeeze(-1).squeeze(-1)
         r_loc, r_scale = reward_moments(q_loc, q_scale, n_loc, n_scale, cross, self.gamma, terminated)
         contrast = None
-        if self.continuous and self.kl_contrast_actions:
-            contrast = self._contrast_rewards(td, n_loc, n_scale, n_e, terminated)
+        if contrast_q is not None:
+            contrast = self._contrast_rewards(contrast_q, n_loc, n_scale, n_e, terminated)
         r_cov = None
         if self.kl == "full":
             joint = torch.cat([e, n_e], dim=-2)
@@ -360,10 +405,11 @@ class QVIRLLoss(LossModule):
         )
         return points, r_loc, r_scale, r_cov, contrast
 
-    def _contrast_rewards(self, td, n_loc, n_scale, n_e, terminated):
-        """Reward moments of M uniform actions at each KL row's state, with the recorded next
-        state's greedy (μ_Q, σ_Q, e) standing in for theirs: ``(r_loc, r_scale)``, each ``[B, M]``."""
-        c_loc, c_scale, c_e = self._candidate_posterior(td, self._uniform_actions(td.batch_size, self.kl_contrast_actions))
+    def _contrast_rewards(self, contrast_q, n_loc, n_scale, n_e, terminated):
+        """Reward moments of M uniform actions at each KL row's state (their Q moments
+        ``contrast_q`` ``[B, M]``), with the recorded next state's greedy (μ_Q, σ_Q, e) standing in
+        for theirs: ``(r_loc, r_scale)``, each ``[B, M]``."""
+        c_loc, c_scale, c_e = contrast_q
         cross = self.kernel(c_e, n_e.unsqueeze(-2)).squeeze(-1)  # [B, M]
         expand = lambda x: x.unsqueeze(-1).expand_as(c_loc)  # noqa: E731
         return reward_moments(c_loc, c_scale, expand(n_loc), expand(n_scale), cross, self.gamma, expand(terminated))
@@ -430,11 +476,17 @@ class QVIRLLoss(LossModule):
             raise ValueError("the expert batch is empty: the likelihood needs at least one demonstration")
         n_expert = self.dataset_sizes[0] if self._has_num_expert else batch_e
 
+        kl_td, n_kl, continuous_kl = None, None, None
+        if not self.known_dynamics:
+            kl_td = tensordict.get(keys.kl, default=None) if expert is not tensordict else None
+            if kl_td is None or kl_td.batch_size.numel() == 0:
+                kl_td, n_kl = expert, n_expert
+            else:
+                n_kl = self.dataset_sizes[1] if self._has_num_kl else kl_td.batch_size[0]
+
         # Likelihood (Eq. 9) at the expert actions.
         if self.continuous:  # Eq. 9 over the expert action and uniform contrast actions (App. B.3)
-            action = _get(expert, keys.action, "expert")
-            candidates = torch.cat([action.unsqueeze(-2).to(self.action_low.dtype), self._uniform_actions(expert.batch_size)], -2)
-            loc, scale, emb = self._candidate_posterior(expert, candidates)
+            (loc, scale, emb), continuous_kl = self._continuous_moments(expert, kl_td)
             idx = torch.zeros(expert.batch_size, dtype=torch.long, device=loc.device)
         else:
             loc, scale, emb = self._posterior(expert)
@@ -451,13 +503,8 @@ class QVIRLLoss(LossModule):
             r_loc, r_scale = r_loc.reshape(-1), r_scale.reshape(-1)
             kl_total = self._kl_sum(points, r_loc, r_scale, r_cov)
         else:
-            kl_td = tensordict.get(keys.kl, default=None) if expert is not tensordict else None
-            if kl_td is None or kl_td.batch_size.numel() == 0:
-                kl_td, n_kl = expert, n_expert
-            else:
-                n_kl = self.dataset_sizes[1] if self._has_num_kl else kl_td.batch_size[0]
             weight = kl_td.get(keys.kl_weight, default=None)
-            points, r_loc, r_scale, r_cov, contrast = self._transition_rewards(kl_td)
+            points, r_loc, r_scale, r_cov, contrast = self._transition_rewards(kl_td, continuous_kl)
             if weight is not None:
                 weight = weight.reshape(r_loc.shape).to(r_loc.dtype)
                 kl_total = self._kl_sum(points, r_loc, r_scale, r_cov, weight)
