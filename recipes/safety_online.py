@@ -31,6 +31,8 @@ def main(cfg: DictConfig) -> dict:
         raise ValueError(f"unknown baselines {sorted(unknown)}; choose from bc, avril, avril_online")
     if cfg.actor.proposal not in (None, "bc"):
         raise ValueError(f"actor.proposal must be null or 'bc', got {cfg.actor.proposal!r}")
+    if cfg.actor.kind not in ("candidates", "policy"):
+        raise ValueError(f"actor.kind must be 'candidates' or 'policy', got {cfg.actor.kind!r}")
     make_env = lambda: make_safety_env(name)  # noqa: E731
     action_spec = make_env().action_spec
     logger = make_logger(cfg.logger.backend, f"safety_online-{name}-seed{cfg.seed}", log_dir=cfg.logger.log_dir,
@@ -42,12 +44,14 @@ def main(cfg: DictConfig) -> dict:
           f"expert reward {demo_stats['mean_return']:.2f}, kept {demo_stats['fraction_kept']:.0%} of episodes")
 
     bc = train_bc(cfg, action_spec, demos, logger) if ("bc" in cfg.baselines or cfg.actor.proposal == "bc") else None
-    loss, replay, apprentices = make_qvirl(cfg, action_spec, demos, proposal=bc if cfg.actor.proposal == "bc" else None)
+    loss, replay, apprentices, policy_losses = make_qvirl(cfg, action_spec, demos,
+                                                          proposal=bc if cfg.actor.proposal == "bc" else None)
     online = OnlineConfig(iterations=cfg.train.iterations, lr=cfg.train.lr, weight_decay=cfg.train.weight_decay,
                           collect_every=cfg.train.collect_every, frames_per_collect=cfg.train.frames_per_collect,
-                          action_noise=cfg.train.action_noise, num_envs=cfg.train.get("collect_envs", 1), seed=cfg.seed)
+                          action_noise=cfg.train.action_noise, num_envs=cfg.train.get("collect_envs", 1), seed=cfg.seed,
+                          policy_lr=cfg.actor.policy_lr)
     train_stats = train_online(loss, replay, make_env, apprentices["QVIRL-mean"], online, logger=logger,
-                               progress=cfg.progress)
+                               progress=cfg.progress, policy_losses=policy_losses)
     if "bc" in cfg.baselines:
         apprentices["BC"] = bc
     if "avril" in cfg.baselines:

@@ -3,10 +3,12 @@ from __future__ import annotations
 
 from torchrl.objectives import BCLoss
 
-from torchrl_qvirl import InputStandardizer, QVIRLActor, QVIRLEncoder, QVIRLLoss
+from torchrl_qvirl import InputStandardizer, QVIRLActor, QVIRLEncoder, QVIRLLoss, risk_coefficient
 from torchrl_qvirl.data import QVIRLReplay
 from torchrl_qvirl.data.safety_experts import safety_demonstration_pool
 from torchrl_qvirl.envs.safety import check_safety_task_name
+from torchrl_qvirl.modules.policy import make_posterior_policy
+from torchrl_qvirl.objectives.posterior_policy import PosteriorPolicyLoss
 from torchrl_qvirl.modules.baselines import CandidateArgmaxActor, make_continuous_avril_networks, make_continuous_bc_actor
 from torchrl_qvirl.objectives.avril import AVRILLoss, add_next_action
 from torchrl_qvirl.trainers.online import OnlineConfig, train_online, train_steps
@@ -24,15 +26,39 @@ def observation_standardizer(cfg, demos):
     return InputStandardizer.from_data(demos["observation"]) if cfg.model.get("standardize", False) else None
 
 
+def make_apprentice_policies(cfg, action_spec, demos, encoder):
+    """``cfg.actor.kind=policy``: the mean and RA TanhNormal apprentices and their actor losses
+    (E_π[μ_Q − κσ_Q] + entropy; κ = 0 and κ = −Φ⁻¹(cfg.actor.quantile))."""
+    spec = check_safety_task_name(cfg.env.name)
+    kappas = {"QVIRL-mean": 0.0, "QVIRL-RA": risk_coefficient("quantile", quantile=cfg.actor.quantile)}
+    policies, losses = {}, {}
+    for name, kappa in kappas.items():
+        policies[name] = make_posterior_policy(spec.obs_dim, action_spec, num_cells=tuple(cfg.model.num_cells),
+                                               activation=cfg.model.activation,
+                                               standardizer=observation_standardizer(cfg, demos))
+        losses[name] = PosteriorPolicyLoss(policies[name], encoder, kappa=kappa, alpha_init=cfg.actor.alpha_init,
+                                           fixed_alpha=cfg.actor.fixed_alpha)
+    return policies, losses
+
+
 def make_qvirl(cfg, action_spec, demos, proposal=None):
-    """Encoder, loss, replay (expert + online storage) and the two apprentices (mean, RA); with a
-    ``proposal`` policy, ``cfg.actor.num_proposals`` candidates are drawn around its action."""
+    """Encoder, loss, replay (expert + online storage), the two apprentices (mean, RA) and their
+    policy losses (``{}`` for candidate apprentices). ``cfg.actor.kind=candidates``: argmax over
+    uniform candidates, ``cfg.actor.num_proposals`` of them around a ``proposal`` policy's action
+    when one is given; ``policy``: TanhNormal apprentices, the mean one proposing the loss's
+    next-state action and ``cfg.loss.num_proposed_contrast`` contrast actions."""
     spec = check_safety_task_name(cfg.env.name)
     encoder = QVIRLEncoder.mlp(spec.obs_dim, None, action_dim=spec.action_dim, embedding_dim=cfg.model.embedding_dim,
                                num_cells=tuple(cfg.model.num_cells), activation=cfg.model.activation,
                                standardizer=observation_standardizer(cfg, demos), init_scale=cfg.model.get("init_scale", 1.0),
                                matmul_dtype=cfg.model.get("matmul_dtype", None))
-    loss = QVIRLLoss(encoder, alpha=cfg.loss.alpha, gamma=cfg.loss.gamma, prior_loc=0.0, prior_scale=cfg.loss.prior_scale,
+    kind = cfg.actor.get("kind", "candidates")
+    policies, policy_losses = make_apprentice_policies(cfg, action_spec, demos, encoder) if kind == "policy" else ({}, {})
+    proposals = {}
+    if kind == "policy":
+        proposals = dict(proposal=policies["QVIRL-mean"], num_proposed_contrast=cfg.loss.num_proposed_contrast,
+                         num_next_candidates=cfg.loss.num_next_candidates)
+    loss = QVIRLLoss(encoder, **proposals, alpha=cfg.loss.alpha, gamma=cfg.loss.gamma, prior_loc=0.0, prior_scale=cfg.loss.prior_scale,
                      num_expert=demos.batch_size[0], action_spec=action_spec,
                      num_contrast_actions=cfg.loss.num_contrast_actions, kl=cfg.loss.get("kl", "meanfield"),
                      kl_contrast_actions=cfg.loss.get("kl_contrast_actions", 0),
@@ -49,7 +75,10 @@ def make_qvirl(cfg, action_spec, demos, proposal=None):
         "QVIRL-mean": QVIRLActor(encoder, mode="mean", **candidates),
         "QVIRL-RA": QVIRLActor(encoder, mode="quantile", quantile=cfg.actor.quantile, **candidates),
     }
-    return loss, replay, actors
+    if kind == "policy":
+        candidate_actors = actors if cfg.actor.compare_candidates else {}
+        actors = dict(policies) | {f"{name} (candidates)": actor for name, actor in candidate_actors.items()}
+    return loss, replay, actors, policy_losses
 
 
 def train_bc(cfg, action_spec, demos, logger=None):

@@ -73,11 +73,11 @@ def main(argv: list[str]) -> dict:
     torch.set_num_threads(cfg.threads)
     make_env = lambda: make_safety_env(cfg.env.name)  # noqa: E731
     demos, _ = safety_demonstrations(cfg)
-    loss, replay, actors = make_qvirl(cfg, make_env().action_spec, demos)
+    loss, replay, actors, policy_losses = make_qvirl(cfg, make_env().action_spec, demos)
     run = OnlineConfig(iterations=cfg.train.iterations, lr=cfg.train.lr, weight_decay=cfg.train.weight_decay,
                        collect_every=cfg.train.collect_every, frames_per_collect=cfg.train.frames_per_collect,
                        action_noise=cfg.train.action_noise, num_envs=cfg.train.get("collect_envs", 1), seed=cfg.seed)
-    stats = train_online(loss, replay, make_env, actors["QVIRL-mean"], run, progress=False)
+    stats = train_online(loss, replay, make_env, actors["QVIRL-mean"], run, progress=False, policy_losses=policy_losses)
     out = {"overrides": argv, "train_seconds": stats["seconds"],
            "expert_states": sigma_profile(loss, demos),
            "online_states": sigma_profile(loss, replay.sources["online"][: len(replay.sources["online"])]),

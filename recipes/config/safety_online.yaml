@@ -17,6 +17,7 @@ model:
   activation: relu
   embedding_dim: 4
   standardize: true          # standardise observations with the demonstrations' mean/std
+  matmul_dtype: float32       # bfloat16: the encoder's hidden layers under autocast (kernel, Eq. 9, KL stay float32)
 loss:
   alpha: 1.0
   gamma: 0.99
@@ -25,6 +26,8 @@ loss:
   kl: full                    # full: joint Gaussian KL over each KL minibatch | meanfield (Eq. 10)
   kl_contrast_actions: 0      # >0: Eq. 10 also at this many uniform actions per KL state (App. B.3), next state of the row
   kl_contrast_weight: 1.0     # those actions count as this many extra actions of the state
+  num_proposed_contrast: 0    # actor.kind=policy: this many of the Eq. 9 contrast actions sampled from the mean policy
+  num_next_candidates: 100    # candidates of the next-state argmax (Eq. 6); actor.kind=policy: the mean policy's action is one
 train:
   iterations: 8000
   batch_size: 64
@@ -39,7 +42,12 @@ train:
   kl_segment_length: 1        # >1: KL rows in runs of consecutive transitions (results/safety_tuning.md)
   online_capacity: 200000
 actor:
+  kind: candidates            # candidates: argmax over sampled actions (App. B.3) | policy: TanhNormal apprentices trained on mu_Q - kappa sigma_Q
   quantile: 0.1               # QVIRL-RA maximises the 0.1-quantile: kappa = 1.2816
+  alpha_init: 0.1             # actor.kind=policy: entropy coefficient (SAC-tuned to -act_dim entropy unless fixed_alpha)
+  fixed_alpha: false
+  policy_lr: 3.0e-4
+  compare_candidates: false   # actor.kind=policy: also evaluate the candidate apprentices on the same posterior
   num_candidates: 100
   proposal: null              # null: uniform candidates (paper); bc: num_proposals of them around BC's action (App. B.3's suggestion)
   num_proposals: 50

@@ -101,6 +101,13 @@ class QVIRLLoss(LossModule):
             recorded transition standing in for that of a_m (one short control step apart), weighted
             ``kl_contrast_weight`` / M per row (so the M actions count as ``kl_contrast_weight``
             extra actions of the state). Default 0: the KL runs over recorded (s, a) only.
+        proposal, num_proposed_contrast, num_next_candidates: continuous actions only (App. B.3's
+            suggested improvement). ``proposal``, a probabilistic actor (e.g. the mean apprentice of
+            :func:`~torchrl_qvirl.modules.make_posterior_policy`, trained by
+            :class:`~torchrl_qvirl.objectives.PosteriorPolicyLoss`), is called without autograd and
+            not registered as a submodule: ``num_proposed_contrast`` of the C contrast actions of
+            Eq. 9 are its samples at the expert state, and its deterministic action at s' is one of
+            the ``num_next_candidates`` (default C) candidates of Eq. 6's argmax.
     """
 
     @dataclass
@@ -162,6 +169,9 @@ class QVIRLLoss(LossModule):
         num_contrast_actions: int = 100,
         kl_contrast_actions: int = 0,
         kl_contrast_weight: float = 1.0,
+        proposal: TensorDictModule | None = None,
+        num_proposed_contrast: int = 0,
+        num_next_candidates: int | None = None,
     ):
         super().__init__()
         self.continuous = getattr(encoder, "num_actions", 0) is None
@@ -179,6 +189,17 @@ class QVIRLLoss(LossModule):
             raise ValueError(f"kl_contrast_actions must be >= 0, got {kl_contrast_actions}")
         if kl_contrast_actions and not self.continuous:
             raise ValueError("kl_contrast_actions needs a continuous-action encoder (discrete actions: use known dynamics)")
+        if proposal is not None or num_proposed_contrast or num_next_candidates is not None:
+            if not self.continuous:
+                raise ValueError("proposal / num_proposed_contrast / num_next_candidates need a continuous-action encoder")
+        if proposal is not None and not hasattr(proposal, "get_dist"):
+            raise TypeError(f"proposal must be a probabilistic actor with get_dist, got {type(proposal).__name__}")
+        if num_proposed_contrast and proposal is None:
+            raise ValueError("num_proposed_contrast > 0 needs a proposal policy")
+        if not 0 <= num_proposed_contrast <= num_contrast_actions:
+            raise ValueError(f"num_proposed_contrast must be in [0, num_contrast_actions={num_contrast_actions}], got {num_proposed_contrast}")
+        if num_next_candidates is not None and num_next_candidates < 1:
+            raise ValueError(f"num_next_candidates must be >= 1, got {num_next_candidates}")
         if kl_contrast_weight < 0:
             raise ValueError(f"kl_contrast_weight must be >= 0, got {kl_contrast_weight}")
         if kl_contrast_actions and (callable(prior_loc) or callable(prior_scale)):
@@ -202,6 +223,9 @@ class QVIRLLoss(LossModule):
         self.num_contrast_actions = int(num_contrast_actions)
         self.kl_contrast_actions = int(kl_contrast_actions)
         self.kl_contrast_weight = float(kl_contrast_weight)
+        self._proposal = [proposal]  # a reference, not a submodule: the policy is trained by its own loss
+        self.num_proposed_contrast = int(num_proposed_contrast)
+        self.num_next_candidates = int(num_next_candidates) if num_next_candidates is not None else self.num_contrast_actions
         if self.continuous:
             low, high = action_box(action_spec)  # one action's box (batched-env specs are [*B, act])
             self.register_buffer("action_low", low)
@@ -314,19 +338,28 @@ class QVIRLLoss(LossModule):
         """All encoder outputs of one continuous-action step (App. B.3).
 
         Returns ``(expert [B_E, 1+C], (kl_taken [B_KL], kl_next [B_KL], kl_contrast [B_KL, M] or None))``,
-        each a (μ_Q, σ_Q, e) triple: Eq. 9 over the expert action and C uniform contrast actions;
-        Eq. 15 at the recorded (s, a) and at â' = argmax over C uniform candidates of μ_Q(s', ·)
-        (Eq. 6), plus the ``kl_contrast_actions``. The argmax is scored without autograd and only
+        each a (μ_Q, σ_Q, e) triple: Eq. 9 over the expert action and C contrast actions (uniform, the
+        first ``num_proposed_contrast`` of them drawn from the ``proposal`` policy at s); Eq. 15 at the
+        recorded (s, a) and at â' = argmax of μ_Q(s', ·) over ``num_next_candidates`` candidates
+        (Eq. 6; uniform, the first replaced by the proposal's deterministic action at s'), plus the
+        ``kl_contrast_actions``. The argmax is scored without autograd and only
         â' is re-scored with it: the same values and gradients as scoring all C with autograd
         (the gather passes gradient to â' alone), without C backward rows per transition.
         """
         keys = self.tensor_keys
         action = _get(expert, keys.action, "expert")
-        expert_actions = torch.cat(
-            [action.unsqueeze(-2).to(self.action_low.dtype), self._uniform_actions(expert.batch_size)], -2
-        )
+        contrast = self._uniform_actions(expert.batch_size)
         next_td = _get(kl_td, "next", "KL")
-        next_candidates = self._uniform_actions(kl_td.batch_size)
+        next_candidates = self._uniform_actions(kl_td.batch_size, self.num_next_candidates)
+        proposal = self._proposal[0]
+        if proposal is not None:  # App. B.3's suggestion: the apprentice policy proposes candidates
+            with torch.no_grad():
+                if self.num_proposed_contrast:
+                    drawn = proposal.get_dist(expert.select(*proposal.in_keys).copy()).sample((self.num_proposed_contrast,))
+                    contrast = torch.cat([drawn.movedim(0, -2), contrast[..., self.num_proposed_contrast:, :]], -2)
+                greedy = proposal.get_dist(next_td.select(*proposal.in_keys).copy()).deterministic_sample
+                next_candidates = torch.cat([greedy.unsqueeze(-2), next_candidates[..., 1:, :]], -2)
+        expert_actions = torch.cat([action.unsqueeze(-2).to(self.action_low.dtype), contrast.to(self.action_low.dtype)], -2)
         kl_actions = _get(kl_td, keys.action, "KL").unsqueeze(-2).to(self.action_low.dtype)
         if self.kl_contrast_actions:
             kl_actions = torch.cat([kl_actions, self._uniform_actions(kl_td.batch_size, self.kl_contrast_actions)], -2)

@@ -34,6 +34,7 @@ class OnlineConfig:
     log_every: int = 500
     num_envs: int = 1              # >1: collect from a TorchRL SerialEnv of that many envs
     seed: int | None = None        # seeds the collector's env(s); None leaves them unseeded
+    policy_lr: float = 3e-4        # Adam lr of the apprentice policies' losses (policy_losses=)
 
 
 def sum_losses(out) -> torch.Tensor:
@@ -68,7 +69,12 @@ def train_steps(loss: torch.nn.Module, sample, iterations: int, *, lr: float = 1
 
 
 def exploration_policy(actor, action_spec, sigma: float):
-    """The apprentice followed by a fixed-σ Gaussian action perturbation (projected onto the spec)."""
+    """The apprentice followed by a fixed-σ Gaussian action perturbation (projected onto the spec);
+    σ = 0: the apprentice alone (a probabilistic actor then explores with its own random mode)."""
+    if sigma < 0:
+        raise ValueError(f"action noise must be >= 0, got {sigma}")
+    if sigma == 0:
+        return actor
     noise = AdditiveGaussianModule(action_spec, sigma_init=sigma, sigma_end=sigma, annealing_num_steps=1, safe=True)
     return TensorDictSequential(actor, noise)
 
@@ -83,11 +89,18 @@ def train_online(
     logger=None,
     progress: bool = True,
     prefix: str = "train",
+    policy_losses: dict | None = None,
 ) -> dict:
     """Alternate ``cfg.collect_every`` Adam steps on ``loss(replay.sample())`` with one collection of
     ``cfg.frames_per_collect`` frames by the perturbed apprentice (a TorchRL :class:`Collector`, over
-    a ``SerialEnv`` of ``cfg.num_envs`` envs when > 1, each env's frames kept in time order) into
-    the replay's online storage. Returns ``{"seconds", "history", "online_frames"}``."""
+    a ``SerialEnv`` of ``cfg.num_envs`` envs when > 1, each env's frames kept in time order, run
+    under ``ExplorationType.RANDOM``) into the replay's online storage.
+
+    ``policy_losses`` (name → loss, e.g. :class:`~torchrl_qvirl.objectives.PosteriorPolicyLoss` per κ)
+    train apprentice policies on the same sampled batch: one backward of the summed ``loss_*`` terms,
+    one Adam with the posterior's parameters at ``cfg.lr`` and the policies' at ``cfg.policy_lr``
+    (no weight decay). Their diagnostics are logged as ``<prefix>/<name>/<key>``.
+    Returns ``{"seconds", "history", "online_frames"}``."""
     if "online" not in replay.sources:
         raise ValueError("train_online needs a QVIRLReplay with an online storage (online_capacity > 0)")
     if cfg.num_envs < 1 or cfg.frames_per_collect % cfg.num_envs:
@@ -104,7 +117,10 @@ def train_online(
     collector = Collector(create_env, policy, frames_per_batch=cfg.frames_per_collect, total_frames=-1,
                           exploration_type=ExplorationType.RANDOM)
     batches = iter(collector)
-    optimizer = torch.optim.Adam(loss.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    policy_losses = dict(policy_losses or {})
+    groups = [{"params": list(loss.parameters()), "lr": cfg.lr, "weight_decay": cfg.weight_decay}]
+    groups += [{"params": list(p.parameters()), "lr": cfg.policy_lr, "weight_decay": 0.0} for p in policy_losses.values()]
+    optimizer = torch.optim.Adam(groups)
     history, frames = [], 0
     start = time.perf_counter()
     try:
@@ -114,13 +130,18 @@ def train_online(
                     data = next(batches)
                 replay.extend_online(data.reshape(-1).select(*_TRANSITION_KEYS))
                 frames += data.numel()
-            out = loss(replay.sample())
+            batch = replay.sample()
+            out = loss(batch)
             total = sum_losses(out)
+            policy_outs = {name: p(batch) for name, p in policy_losses.items()}
+            for p_out in policy_outs.values():
+                total = total + sum_losses(p_out)
             optimizer.zero_grad(set_to_none=True)
             total.backward()
             optimizer.step()
             if it % cfg.log_every == 0 or it == cfg.iterations - 1:
                 row = {"iteration": it, "online_frames": frames, **{k: v.item() for k, v in out.items()}}
+                row |= {f"{name}/{k}": v.item() for name, p_out in policy_outs.items() for k, v in p_out.items()}
                 history.append(row)
                 if logger is not None:
                     for k, v in row.items():
