@@ -1,6 +1,8 @@
 """train_online: collections by the perturbed apprentice go into the online storage (KL only)."""
 from __future__ import annotations
 
+import copy
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -80,3 +82,35 @@ def test_train_online_seed_makes_collection_reproducible(num_envs):
     first, again, other = (_online_frames(s, num_envs) for s in (3, 3, 4))
     torch.testing.assert_close(first, again, rtol=0, atol=0)
     assert not torch.allclose(first, other)
+
+
+def test_train_online_trains_policy_apprentices_that_explore_with_their_random_mode():
+    """policy_losses: the apprentice policies train in the same step (their parameters move, the
+    posterior's too) and, with no added noise, the collector's frames come from the policy's random
+    mode (not its deterministic action)."""
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from torchrl_qvirl.modules.policy import make_posterior_policy
+    from torchrl_qvirl.objectives.posterior_policy import PosteriorPolicyLoss
+
+    torch.manual_seed(0)
+    make_env = lambda: GymEnv("Pendulum-v1")  # noqa: E731
+    spec = make_env().action_spec
+    demos = _pendulum_demos()
+    encoder = QVIRLEncoder.mlp(3, None, action_dim=1, num_cells=(16,))
+    mean, ra = (make_posterior_policy(3, spec, num_cells=(16,)) for _ in range(2))
+    loss = QVIRLLoss(encoder, action_spec=spec, num_contrast_actions=8, proposal=mean, num_proposed_contrast=4,
+                     num_next_candidates=4)
+    policy_losses = {"mean": PosteriorPolicyLoss(mean, encoder), "ra": PosteriorPolicyLoss(ra, encoder, kappa=1.28)}
+    replay = QVIRLReplay(demos, online_capacity=1000, batch_size=8, kl_batch_size=8, seed=0)
+    before = {name: [p.detach().clone() for p in m.parameters()] for name, m in (("q", loss), ("mean", mean), ("ra", ra))}
+    initial_mean = copy.deepcopy(mean)  # the policy of the first collection (iteration 0)
+    cfg = OnlineConfig(iterations=4, collect_every=2, frames_per_collect=20, action_noise=0.0, log_every=1, seed=0)
+    stats = train_online(loss, replay, make_env, mean, cfg, progress=False, policy_losses=policy_losses)
+    for name, m in (("q", loss), ("mean", mean), ("ra", ra)):
+        assert any((a != b).any() for a, b in zip(before[name], m.parameters())), name
+    assert {"mean/loss_actor", "ra/loss_actor", "ra/entropy"} <= set(stats["history"][0])
+    first = replay.sources["online"][:20]
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        greedy = initial_mean(first.select("observation").clone())["action"]
+    assert (first["action"] - greedy).abs().mean() > 0.05
