@@ -17,6 +17,7 @@ from torchrl_qvirl.record.safety import (
     safety_table_markdown,
 )
 from torchrl_qvirl.record.stats import mean_and_sem, nested_bootstrap_ci
+from torchrl_qvirl.record.merge import merge_results
 
 __all__ = [
     "LOGGER_BACKENDS",
@@ -35,4 +36,5 @@ __all__ = [
     "risk_averse_goal",
     "safety_table_markdown",
     "summarise_classic_control",
+    "merge_results",
 ]

@@ -1,0 +1,35 @@
+"""One results table from many jobs: merge the per-job result files of a sweep (e.g. a hydra
+``-m`` multirun, one JSON per job) into one results dict."""
+from __future__ import annotations
+
+import json
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+
+__all__ = ["merge_results"]
+
+
+def merge_results(parts: Iterable[str | Path | Mapping]) -> dict:
+    """Merge result files (paths, or already-loaded dicts) of one recipe into one results dict.
+
+    ``records`` and ``runs`` are concatenated in the order given, ``references`` and
+    ``paper_targets`` are united (the parts of one recipe agree on them), and ``parts`` lists each
+    part's ``file`` (``None`` for a dict) and ``config``. The classic-control output
+    (``recipes/classic_control.py``) merges into the shape :func:`classic_control_markdown` and
+    :func:`plot_classic_control` take, as ``scripts/replot_classic_control.py`` does for its inputs.
+    """
+    merged: dict = {"parts": [], "records": [], "runs": [], "references": {}, "paper_targets": {}}
+    for part in parts:
+        file = None
+        if not isinstance(part, Mapping):
+            file, part = str(part), json.loads(Path(part).read_text())
+        if "records" not in part:
+            raise KeyError(f"not a results file (no 'records'): {file or sorted(part)}")
+        merged["parts"].append({"file": file, "config": part.get("config")})
+        merged["records"] += part["records"]
+        merged["runs"] += part.get("runs", [])
+        merged["references"].update(part.get("references", {}))
+        merged["paper_targets"].update(part.get("paper_targets", {}))
+    if not merged["parts"]:
+        raise ValueError("merge_results needs at least one part")
+    return merged
