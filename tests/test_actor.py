@@ -10,6 +10,7 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.data import Bounded, Categorical, Composite, OneHot
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_qvirl import QVIRLActor, QVIRLEncoder, RiskAverseSelector, risk_coefficient
 
@@ -61,17 +62,20 @@ def test_risk_coefficient_errors():
 class FixedPosterior(nn.Module):
     """Hand-built discrete encoder: the same (μ_Q, σ_Q) in every state."""
 
-    def __init__(self, loc, scale, embedding_dim=2):
+    def __init__(self, loc, scale, embedding_dim=2, embedding=None):
         super().__init__()
         self.register_buffer("loc", torch.as_tensor(loc, dtype=torch.float32))
         self.register_buffer("scale", torch.as_tensor(scale, dtype=torch.float32))
         self.num_actions = self.loc.shape[-1]
-        self.embedding_dim = embedding_dim
+        if embedding is None:
+            embedding = torch.zeros(self.num_actions, embedding_dim)
+        self.register_buffer("embedding", torch.as_tensor(embedding, dtype=torch.float32))
+        self.embedding_dim = self.embedding.shape[-1]
 
     def forward(self, observation):
         batch = observation.shape[:-1]
         a = self.num_actions
-        emb = torch.zeros(*batch, a, self.embedding_dim)
+        emb = self.embedding.expand(*batch, a, self.embedding_dim)
         return self.loc.expand(*batch, a), self.scale.expand(*batch, a), emb
 
 
@@ -173,6 +177,7 @@ def test_actor_in_collector():
     collector = Collector(
         lambda: GymEnv("CartPole-v1"), actor, frames_per_batch=20, total_frames=40,
         auto_register_policy_transforms=False,  # the policy is stateless: no InitTracker needed
+        exploration_type=ExplorationType.DETERMINISTIC,  # collectors default to RANDOM (Thompson draws)
     )
     batches = []
     try:
@@ -345,3 +350,307 @@ def test_continuous_actor_proposal_candidates():
         QVIRLActor(encoder, spec=spec, num_candidates=50, num_proposals=5)
     with pytest.raises(ValueError, match="num_proposals"):
         QVIRLActor(encoder, spec=spec, num_candidates=10, proposal=proposal, num_proposals=11)
+
+
+# ------------------------------------------------------------------ probabilistic discrete actor (Thompson draws)
+from torchrl.modules import ProbabilisticActor  # noqa: E402
+
+from torchrl_qvirl import (  # noqa: E402
+    THOMPSON_NUGGET,
+    ContinuousQVIRLActor,
+    DiscreteQVIRLActor,
+    OneHotQPosteriorThompson,
+    QPosteriorThompson,
+    RBFKernel,
+)
+
+NON_RANDOM = [ExplorationType.DETERMINISTIC, ExplorationType.MODE, ExplorationType.MEAN]
+
+
+def _phi(x):
+    return 0.5 * (1.0 + math.erf(x / math.sqrt(2.0)))
+
+
+def spread_encoder(loc, scale):
+    """FixedPosterior whose action embeddings are far apart (RBF correlations ≈ 0)."""
+    a = len(loc)
+    return QVIRLEncoder(FixedPosterior(loc, scale, embedding=10.0 * torch.eye(a, 3)))
+
+
+def test_nugget_matches_the_loss():
+    from torchrl_qvirl.objectives.qvirl import KERNEL_NUGGET
+
+    assert THOMPSON_NUGGET == KERNEL_NUGGET
+
+
+def test_actor_classes_and_distribution():
+    discrete = QVIRLActor(fixed_encoder(), mode="quantile")
+    assert isinstance(discrete, DiscreteQVIRLActor) and isinstance(discrete, ProbabilisticActor)
+    assert isinstance(discrete, QVIRLActor)
+    continuous = QVIRLActor(QVIRLEncoder.mlp(3, None, action_dim=2), spec=Bounded(-1.0, 1.0, shape=(2,)))
+    assert isinstance(continuous, ContinuousQVIRLActor) and isinstance(continuous, QVIRLActor)
+    assert not isinstance(continuous, ProbabilisticActor)
+    td = discrete(TensorDict(observation=torch.randn(3, 3), batch_size=[3]))
+    dist = discrete.get_dist(td)
+    assert type(dist) is QPosteriorThompson
+    assert dist.kappa == pytest.approx(KAPPA_QUANTILE_01) and dist.kernel is discrete.kernel
+    one_hot = QVIRLActor(fixed_encoder(), spec=OneHot(4))
+    assert type(one_hot.get_dist(one_hot.module[0](td.clone()))) is OneHotQPosteriorThompson
+    assert discrete.encoder is discrete.module[0][0] and continuous.encoder is continuous.module[0].encoder
+    kernel = RBFKernel(0.5)
+    assert QVIRLActor(fixed_encoder(), kernel=kernel).get_dist(td).kernel is kernel
+    with pytest.raises(ValueError, match="continuous"):
+        QVIRLActor(fixed_encoder(), proposal=nn.Identity(), num_proposals=2)
+    with pytest.raises(ValueError, match="discrete encoder"):
+        DiscreteQVIRLActor(QVIRLEncoder.mlp(3, None, action_dim=2))
+    with pytest.raises(ValueError, match="continuous encoder"):
+        ContinuousQVIRLActor(fixed_encoder(), spec=Bounded(-1.0, 1.0, shape=(2,)))
+
+
+@pytest.mark.parametrize("kappa", [0.0, 1.3, -0.7])
+def test_deterministic_sample_is_hand_computed_risk_argmax(kappa):
+    g = torch.Generator().manual_seed(0)
+    loc, scale = torch.randn(6, 5, generator=g), torch.rand(6, 5, generator=g) * 2
+    emb = torch.randn(6, 5, 3, generator=g)
+    expected = []
+    for b in range(6):  # argmax_a μ_a - κ σ_a, one state at a time in Python floats
+        scores = [loc[b, a].item() - kappa * scale[b, a].item() for a in range(5)]
+        expected.append(max(range(5), key=lambda a: scores[a]))
+    expected = torch.tensor(expected)
+    assert len(set(expected.tolist())) > 1  # the states do not all agree
+    dist = QPosteriorThompson(loc, scale, emb, kappa=kappa)
+    oh = OneHotQPosteriorThompson(loc, scale, emb, kappa=kappa, dtype=torch.bool)
+    for value in (dist.deterministic_sample, dist.mode, dist.mean):
+        assert value.dtype == torch.long and torch.equal(value, expected)
+    for value in (oh.deterministic_sample, oh.mode, oh.mean):
+        assert value.dtype == torch.bool and torch.equal(value, torch.nn.functional.one_hot(expected, 5).bool())
+    assert dist.batch_shape == (6,) and dist.event_shape == () and oh.event_shape == (5,)
+
+
+@pytest.mark.parametrize("mode, kwargs", [("mean", {}), ("lcb", {"kappa": 0.7}), ("quantile", {}), ("cvar", {})])
+@pytest.mark.parametrize("space", ["categorical", "one_hot"])
+def test_deterministic_actor_equals_the_greedy_selector(mode, kwargs, space):
+    """Under DETERMINISTIC (and MODE/MEAN, and by default) the probabilistic actor writes exactly
+    what the deterministic selector (the actor before it became probabilistic) writes."""
+    torch.manual_seed(0)
+    encoder = QVIRLEncoder.mlp(4, 5, init_scale=2.0)
+    actor = QVIRLActor(encoder, mode=mode, action_space=space, **kwargs)
+    selector = RiskAverseSelector(actor.kappa, action_space=space)
+    td = TensorDict(observation=3 * torch.randn(256, 4), batch_size=[256])
+    reference = selector(encoder(td.clone()))
+    assert len(reference["action_score"].argmax(-1).unique()) > 1
+    runs = [actor(td.clone())]
+    for kind in NON_RANDOM:
+        with set_exploration_type(kind):
+            runs.append(actor(td.clone()))
+    for out in runs:
+        for key in ("action", "action_score", "chosen_q_loc", "chosen_q_scale"):
+            assert torch.equal(out[key], reference[key]), key
+
+
+def test_discrete_deterministic_evaluation_ignores_the_global_seed():
+    actor = QVIRLActor(spread_encoder([0.0, 0.2, 0.1], [3.0, 3.0, 3.0]), mode="lcb", kappa=0.0)
+    td = TensorDict(observation=torch.zeros(64, 3), batch_size=[64])
+
+    def act(seed, kind):
+        torch.manual_seed(seed)
+        with set_exploration_type(kind):
+            return actor(td.clone())["action"]
+
+    for kind in NON_RANDOM:
+        assert torch.equal(act(1, kind), act(2, kind))
+        assert (act(1, kind) == 1).all()
+    torch.manual_seed(1)
+    assert (actor(td.clone())["action"] == 1).all()  # no context: default_interaction_type DETERMINISTIC
+    # the same comparison under RANDOM does see the seed (so the check above can fail)
+    assert not torch.equal(act(1, ExplorationType.RANDOM), act(2, ExplorationType.RANDOM))
+    assert torch.equal(act(1, ExplorationType.RANDOM), act(1, ExplorationType.RANDOM))
+
+
+def test_thompson_two_actions_exact_probability():
+    """P(a = 0) = Φ((μ0 - μ1) / sqrt(σ0² + σ1² - 2ρσ0σ1)), ρ = (1 - ν) k(e0, e1); empirical
+    frequency of 400k draws within 4 standard errors, and log_prob exact."""
+    loc, scale = torch.tensor([0.3, 0.0]), torch.tensor([1.0, 0.5])
+    emb = torch.tensor([[0.0, 0.0], [1.0, 0.0]])  # RBF ℓ = 1: k = exp(-1/2)
+    rho = (1 - THOMPSON_NUGGET) * math.exp(-0.5)
+    p0 = _phi(0.3 / math.sqrt(1.0 + 0.25 - 2 * rho * 1.0 * 0.5))
+    p0_uncorrelated = _phi(0.3 / math.sqrt(1.25))
+    n = 400_000
+    se = math.sqrt(p0 * (1 - p0) / n)
+    assert abs(p0 - p0_uncorrelated) > 20 * se  # the correlation matters at this sample size
+    dist = QPosteriorThompson(loc, scale, emb)
+    torch.manual_seed(0)
+    draws = dist.sample((n,))
+    assert draws.shape == (n,) and draws.dtype == torch.long
+    assert abs((draws == 0).double().mean().item() - p0) < 4 * se
+    assert dist.log_prob(torch.tensor(0)).exp().item() == pytest.approx(p0, abs=1e-6)
+    assert dist.log_prob(torch.tensor([1, 0])).exp().tolist() == pytest.approx([1 - p0, p0], abs=1e-6)
+    oh = OneHotQPosteriorThompson(loc, scale, emb)
+    assert oh.log_prob(torch.tensor([0, 1])).exp().item() == pytest.approx(1 - p0, abs=1e-6)
+    assert oh.log_prob(torch.tensor([True, False])).exp().item() == pytest.approx(p0, abs=1e-6)
+    torch.manual_seed(0)
+    oh_draws = oh.sample((n,))
+    assert torch.equal(oh_draws, torch.nn.functional.one_hot(draws, 2))  # same draws, one-hot encoded
+
+
+def test_thompson_frequencies_match_an_independent_mvn_sampler():
+    """A = 4 actions in 3 states: action frequencies of Thompson draws equal those of argmax over
+    draws of torch's MultivariateNormal(μ, σσᵀ ⊙ ((1 - ν)K + νI)), K computed here by hand; a
+    sampler ignoring the correlations is far off (the test has power)."""
+    g = torch.Generator().manual_seed(3)
+    b, a, e, ls, n = 3, 4, 2, 0.8, 200_000
+    loc = 0.5 * torch.randn(b, a, generator=g)
+    scale = 0.5 + torch.rand(b, a, generator=g)
+    emb = 0.8 * torch.randn(b, a, e, generator=g)
+    dist = QPosteriorThompson(loc, scale, emb, kernel=RBFKernel(ls))
+    torch.manual_seed(0)
+    draws = dist.sample((n,))
+    assert draws.shape == (n, b)
+    freq = torch.nn.functional.one_hot(draws, a).double().mean(0)
+    sq = ((emb[..., :, None, :] - emb[..., None, :, :]) ** 2).sum(-1).double()
+    corr = (1 - THOMPSON_NUGGET) * torch.exp(-sq / (2 * ls**2)) + THOMPSON_NUGGET * torch.eye(a, dtype=torch.float64)
+    cov = scale.double()[..., :, None] * scale.double()[..., None, :] * corr
+    torch.testing.assert_close(dist.covariance_matrix.double(), cov, rtol=1e-5, atol=1e-6)
+
+    def reference(covariance):
+        mvn = torch.distributions.MultivariateNormal(loc.double(), covariance_matrix=covariance)
+        return torch.nn.functional.one_hot(mvn.sample((n,)).argmax(-1), a).double().mean(0)
+
+    torch.manual_seed(1)
+    ref = reference(cov)
+    p = (freq + ref) / 2
+    tol = 5 * (2 * p * (1 - p) / n).sqrt() + 1e-3
+    assert ((freq - ref).abs() < tol).all()
+    independent = reference(torch.diag_embed(scale.double() ** 2))
+    assert ((independent - ref).abs() > 10 * tol).any()
+    with pytest.raises(NotImplementedError, match="closed form"):
+        dist.log_prob(draws[0])
+
+
+@pytest.mark.parametrize("spec", [Categorical(4), OneHot(4, dtype=torch.int64), OneHot(4)])
+def test_random_actions_in_categorical_and_one_hot_specs(spec):
+    actor = QVIRLActor(spread_encoder([0.0, 0.1, 0.2, 0.3], [2.0, 2.0, 2.0, 2.0]), spec=spec)
+    td = TensorDict(observation=torch.zeros(500, 3), batch_size=[500])
+    torch.manual_seed(0)
+    with set_exploration_type(ExplorationType.RANDOM):
+        out = actor(td.clone())
+    action = out["action"]
+    assert action.dtype == spec.dtype
+    assert spec.expand(500, *spec.shape).is_in(action)
+    index = action.long() if isinstance(spec, Categorical) else action.long().argmax(-1)
+    if isinstance(spec, OneHot):
+        assert action.shape == (500, 4) and (action.long().sum(-1) == 1).all()
+    else:
+        assert action.shape == (500,)
+    assert set(index.tolist()) == {0, 1, 2, 3}  # near-even Thompson draws: every action appears
+    torch.testing.assert_close(out["chosen_q_loc"], torch.tensor([0.0, 0.1, 0.2, 0.3])[index].unsqueeze(-1))
+    torch.testing.assert_close(out["chosen_q_scale"], torch.full((500, 1), 2.0))
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        greedy = actor(td.clone())["action"]
+    greedy_index = greedy.long() if isinstance(spec, Categorical) else greedy.long().argmax(-1)
+    assert greedy.dtype == spec.dtype and (greedy_index == 3).all()
+
+
+def test_random_exploration_varies_actions_in_collector_and_rollout():
+    """μ = [0, 0.1], σ = [2, 2], uncorrelated: the greedy action is always 1, a Thompson draw is
+    0 with probability Φ(-0.1 / √8) ≈ 0.49."""
+    from torchrl.collectors import Collector
+    from torchrl.envs import GymEnv
+
+    actor = QVIRLActor(spread_encoder([0.0, 0.1], [2.0, 2.0]), spec=GymEnv("CartPole-v1").action_spec)
+
+    def collect(**kwargs):
+        torch.manual_seed(0)
+        collector = Collector(lambda: GymEnv("CartPole-v1"), actor, frames_per_batch=40, total_frames=40,
+                              auto_register_policy_transforms=False, **kwargs)
+        try:
+            return torch.cat([batch["action"].argmax(-1) for batch in collector])
+        finally:
+            collector.shutdown()
+
+    for kwargs in ({}, {"exploration_type": ExplorationType.RANDOM}):  # collectors default to RANDOM
+        actions = collect(**kwargs)
+        assert actions.numel() == 40 and set(actions.tolist()) == {0, 1}
+    assert (collect(exploration_type=ExplorationType.DETERMINISTIC) == 1).all()
+
+    env = GymEnv("CartPole-v1")
+    try:
+        env.set_seed(0)
+        torch.manual_seed(0)
+        with set_exploration_type(ExplorationType.RANDOM):
+            rollout = env.rollout(30, actor, break_when_any_done=False)
+        assert set(rollout["action"].argmax(-1).tolist()) == {0, 1}
+        assert env.action_spec.expand(30, 2).is_in(rollout["action"])
+        env.set_seed(0)
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            greedy = env.rollout(30, actor, break_when_any_done=False)
+        assert (greedy["action"].argmax(-1) == 1).all()
+    finally:
+        env.close()
+
+
+# ------------------------------------------------------------------ continuous actor: determinism
+def _continuous_actor(module, **kwargs):
+    encoder = QVIRLEncoder(module, in_keys=["observation", "action"], num_actions=None)
+    spec = Bounded(low=torch.tensor([-1.0, -2.0]), high=torch.tensor([1.0, 0.0]), shape=(2,))
+    fixed = torch.tensor([0.5, -1.0])
+    proposal = TensorDictModule(lambda obs: fixed.expand(*obs.shape[:-1], 2), in_keys=["observation"],
+                                out_keys=["action"])
+    return QVIRLActor(encoder, spec=spec, num_candidates=30, proposal=proposal, num_proposals=10, **kwargs), spec
+
+
+def test_continuous_deterministic_evaluation_ignores_the_global_seed():
+    module = QuadraticPosterior([0.3, -0.5])
+    torch.manual_seed(0)
+    before = torch.rand(3)
+    torch.manual_seed(0)
+    actor, spec = _continuous_actor(module)
+    assert torch.equal(torch.rand(3), before)  # construction does not consume the global RNG
+    td = TensorDict(observation=torch.randn(4, 3), batch_size=[4])
+
+    def act(seed, kind):
+        torch.manual_seed(seed)
+        if kind is None:
+            out = actor(td.clone())
+        else:
+            with set_exploration_type(kind):
+                out = actor(td.clone())
+        return out["action"], module.seen[-1]
+
+    a1, c1 = act(1, ExplorationType.DETERMINISTIC)
+    assert c1.shape == (4, 30, 2) and spec.expand(4, 30, 2).is_in(c1)
+    for kind in [*NON_RANDOM, None]:
+        a2, c2 = act(2, kind)
+        assert torch.equal(a1, a2) and torch.equal(c1, c2)
+    assert torch.equal(c1[0], c1[1])  # one fixed set for every state
+    assert torch.equal(c1[0, 10:], actor.module[0].fixed_candidates[10:])
+    # RANDOM: fresh candidates from the global RNG (seeded: reproducible; other seed: different)
+    r1, rc1 = act(1, ExplorationType.RANDOM)
+    r1b, rc1b = act(1, ExplorationType.RANDOM)
+    _, rc2 = act(2, ExplorationType.RANDOM)
+    assert torch.equal(rc1, rc1b) and torch.equal(r1, r1b)
+    assert not torch.equal(rc1, rc2) and not torch.equal(rc1[:, 10:], c1[:, 10:])
+    assert not torch.equal(rc1[:, 1:10], rc2[:, 1:10])  # proposal perturbations are fresh too
+    # the fixed set depends on candidate_seed only, and is a non-persistent buffer
+    same, _ = _continuous_actor(QuadraticPosterior([0.3, -0.5]))
+    other, _ = _continuous_actor(QuadraticPosterior([0.3, -0.5]), candidate_seed=1)
+    assert torch.equal(same.module[0].fixed_candidates, actor.module[0].fixed_candidates)
+    assert not torch.equal(other.module[0].fixed_candidates, actor.module[0].fixed_candidates)
+    assert "module.0.fixed_candidates" in dict(actor.named_buffers())
+    assert not any("fixed_" in key for key in actor.state_dict())
+    assert actor.to(torch.float64).module[0].fixed_candidates.dtype == torch.float64
+
+
+def test_continuous_default_interaction_type_random():
+    module = QuadraticPosterior([0.3, -0.5])
+    actor, _ = _continuous_actor(module, default_interaction_type=ExplorationType.RANDOM)
+    td = TensorDict(observation=torch.randn(4, 3), batch_size=[4])
+    torch.manual_seed(1)
+    actor(td.clone())
+    c1 = module.seen[-1]
+    torch.manual_seed(2)
+    actor(td.clone())
+    assert not torch.equal(c1, module.seen[-1])
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        actor(td.clone())
+    assert torch.equal(module.seen[-1][0, 10:], actor.module[0].fixed_candidates[10:])

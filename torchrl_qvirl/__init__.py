@@ -26,3 +26,19 @@ __all__ = [
     "functional",
     "risk_coefficient",
 ]
+
+from torchrl_qvirl.modules import (  # noqa: E402
+    THOMPSON_NUGGET,
+    ContinuousQVIRLActor,
+    DiscreteQVIRLActor,
+    OneHotQPosteriorThompson,
+    QPosteriorThompson,
+)
+
+__all__ += [
+    "ContinuousQVIRLActor",
+    "DiscreteQVIRLActor",
+    "OneHotQPosteriorThompson",
+    "QPosteriorThompson",
+    "THOMPSON_NUGGET",
+]

@@ -14,3 +14,18 @@ __all__ = [
     "TabularQPosterior",
     "risk_coefficient",
 ]
+
+from torchrl_qvirl.modules.actor import ContinuousQVIRLActor, DiscreteQVIRLActor  # noqa: E402
+from torchrl_qvirl.modules.distributions import (  # noqa: E402
+    THOMPSON_NUGGET,
+    OneHotQPosteriorThompson,
+    QPosteriorThompson,
+)
+
+__all__ += [
+    "ContinuousQVIRLActor",
+    "DiscreteQVIRLActor",
+    "OneHotQPosteriorThompson",
+    "QPosteriorThompson",
+    "THOMPSON_NUGGET",
+]

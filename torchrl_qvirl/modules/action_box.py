@@ -19,7 +19,9 @@ def action_box(spec) -> tuple[torch.Tensor, torch.Tensor]:
     return low[0].clone().float(), high[0].clone().float()
 
 
-def uniform_box_actions(low: torch.Tensor, high: torch.Tensor, batch_shape, num: int) -> torch.Tensor:
-    """``[*B, num, act]`` actions drawn uniformly from the box [low, high] (``[act]``; App. B.3)."""
-    u = torch.rand(*batch_shape, num, low.shape[-1], device=low.device)
+def uniform_box_actions(low: torch.Tensor, high: torch.Tensor, batch_shape, num: int,
+                        generator: torch.Generator | None = None) -> torch.Tensor:
+    """``[*B, num, act]`` actions drawn uniformly from the box [low, high] (``[act]``; App. B.3),
+    from ``generator`` (on ``low``'s device) when given, else from the global RNG."""
+    u = torch.rand(*batch_shape, num, low.shape[-1], device=low.device, generator=generator)
     return low + (high - low) * u
