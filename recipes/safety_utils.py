@@ -3,12 +3,11 @@ from __future__ import annotations
 
 from torchrl.objectives import BCLoss
 
-from torchrl_qvirl import InputStandardizer, QVIRLActor, QVIRLEncoder, QVIRLLoss, risk_coefficient
+from torchrl_qvirl import (InputStandardizer, PosteriorPolicyLoss, QVIRLActor, QVIRLEncoder, QVIRLLoss, make_posterior_policy,
+                           risk_coefficient)
 from torchrl_qvirl.data import QVIRLReplay
 from torchrl_qvirl.data.safety_experts import safety_demonstration_pool
 from torchrl_qvirl.envs.safety import check_safety_task_name
-from torchrl_qvirl.modules.policy import make_posterior_policy
-from torchrl_qvirl.objectives.posterior_policy import PosteriorPolicyLoss
 from torchrl_qvirl.modules.baselines import CandidateArgmaxActor, make_continuous_avril_networks, make_continuous_bc_actor
 from torchrl_qvirl.objectives.avril import AVRILLoss, add_next_action
 from torchrl_qvirl.trainers.online import OnlineConfig, train_online, train_steps

@@ -1,31 +1,30 @@
-"""Modules: the Q-posterior encoder, kernels and apprentice actors."""
-from torchrl_qvirl.modules.actor import QVIRLActor, RiskAverseSelector, risk_coefficient
+"""Modules: the Q-posterior encoder, kernels, its distributions over actions and apprentice actors."""
+from torchrl_qvirl.modules.actor import (
+    ContinuousQVIRLActor,
+    DiscreteQVIRLActor,
+    QVIRLActor,
+    RiskAverseSelector,
+    risk_coefficient,
+)
+from torchrl_qvirl.modules.distributions import THOMPSON_NUGGET, OneHotQPosteriorThompson, QPosteriorThompson
 from torchrl_qvirl.modules.encoder import QPosteriorMLP, QVIRLEncoder, TabularQPosterior
 from torchrl_qvirl.modules.kernels import RBFKernel
 from torchrl_qvirl.modules.normalization import InputStandardizer
+from torchrl_qvirl.modules.policy import make_posterior_policy
 
 __all__ = [
+    "THOMPSON_NUGGET",
+    "ContinuousQVIRLActor",
+    "DiscreteQVIRLActor",
     "InputStandardizer",
+    "OneHotQPosteriorThompson",
     "QPosteriorMLP",
+    "QPosteriorThompson",
     "QVIRLActor",
     "QVIRLEncoder",
     "RBFKernel",
     "RiskAverseSelector",
     "TabularQPosterior",
+    "make_posterior_policy",
     "risk_coefficient",
-]
-
-from torchrl_qvirl.modules.actor import ContinuousQVIRLActor, DiscreteQVIRLActor  # noqa: E402
-from torchrl_qvirl.modules.distributions import (  # noqa: E402
-    THOMPSON_NUGGET,
-    OneHotQPosteriorThompson,
-    QPosteriorThompson,
-)
-
-__all__ += [
-    "ContinuousQVIRLActor",
-    "DiscreteQVIRLActor",
-    "OneHotQPosteriorThompson",
-    "QPosteriorThompson",
-    "THOMPSON_NUGGET",
 ]

@@ -1,5 +1,6 @@
 """Losses (TorchRL :class:`~torchrl.objectives.LossModule` subclasses)."""
 from torchrl_qvirl.objectives.avril import AVRILLoss, add_next_action
+from torchrl_qvirl.objectives.posterior_policy import PosteriorPolicyLoss
 from torchrl_qvirl.objectives.qvirl import QVIRLLoss
 
-__all__ = ["AVRILLoss", "QVIRLLoss", "add_next_action"]
+__all__ = ["AVRILLoss", "PosteriorPolicyLoss", "QVIRLLoss", "add_next_action"]
