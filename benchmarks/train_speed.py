@@ -1,69 +1,178 @@
-"""Training iterations per second of QVIRL, AVRIL and BC on the classic-control configuration
-(2x64 ELU, batch 64, Adam with weight decay; CartPole-v1 demonstrations), single-threaded and with
-all cores, plus K seeds at once with torch.vmap, and the wall time of a 200k-iteration QVIRL run.
+"""Training iterations per second of every loss, eager / compiled / bf16, one model or K vmapped.
 
-    python benchmarks/train_speed.py                    # measured it/s; 200k wall time extrapolated
-    python benchmarks/train_speed.py --full-run         # also time a real 200k-iteration QVIRL run
-    python benchmarks/train_speed.py --full-run-only    # only the real 200k-iteration run (1 thread)
+Classic control (``qvirl``, ``avril``, ``bc``): the paper's configuration (2x64 ELU, batch 64, Adam
+with weight decay) on one CartPole-v1 demonstration. Safety Gymnasium (``qvirl_safety``): the default
+main job's step (``recipes/config/safety_online.yaml``: 2x128 ReLU, 100 contrast actions, full KL,
+batch 64 + KL batch 64 half online) on SafetyPointGoal1-v0 demonstrations, the online storage filled
+with perturbed demonstrations; ``qvirl_safety_policy`` adds the two apprentice-policy losses and
+the policy-proposed next action (``actor.kind=policy``). One iteration of a ``vmap<K>`` entry trains
+all K members. Timed after warm-up (compilation excluded and reported apart), CPU time of this process.
+
+    python benchmarks/train_speed.py --json results/train_speed.json          # the whole table
+    python benchmarks/train_speed.py --losses qvirl --ks 1 --threads 1         # one entry
+    python benchmarks/train_speed.py --full-run-only                          # a real 200k-iteration QVIRL run
+
+Keys: ``it_per_s["<loss>[/compiled][/bf16][/vmap<K>]/threads=<n>"]``.
 """
 from __future__ import annotations
 
 import argparse
 import json
 import os
+import sys
 import time
+from pathlib import Path
 
 import torch
+from omegaconf import OmegaConf
 
-from torchrl_qvirl.data import load_demonstrations, sample_trajectories
-from torchrl_qvirl.envs.classic_control import check_classic_env_name
-from torchrl_qvirl.trainers.offline import METHODS, OfflineConfig, train_offline
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "recipes"))
+
+from torchrl_qvirl.data import QVIRLReplay, load_demonstrations, sample_trajectories  # noqa: E402
+from torchrl_qvirl.envs.classic_control import check_classic_env_name  # noqa: E402
+from torchrl_qvirl.objectives.avril import add_next_action  # noqa: E402
+from torchrl_qvirl.trainers.ensemble import VmappedLoss  # noqa: E402
+from torchrl_qvirl.trainers.offline import OfflineConfig, make_offline_loss, train_offline  # noqa: E402
+from torchrl_qvirl.trainers.update import make_update  # noqa: E402
+
+CLASSIC = ("qvirl", "avril", "bc")
+SAFETY = ("qvirl_safety", "qvirl_safety_policy")
 
 
-def speed(method, demos, info, iterations, threads):
+def classic_setup(method: str, k: int, env: str = "CartPole-v1"):
+    """(module, optimizer params, sample) of K classic-control members (K = 1: no vmap)."""
+    info = check_classic_env_name(env)
+    pool = load_demonstrations(ROOT / "demos" / env)
+    demos = [sample_trajectories(pool, 1, seed=s) for s in range(k)]
+    if method == "avril":
+        demos = [add_next_action(d.clone()) for d in demos]
+    cfg = OfflineConfig()
+    losses = [make_offline_loss(method, info.obs_dim, info.num_actions, cfg, d.batch_size[0]) for d in demos]
+    replays = [QVIRLReplay(d, batch_size=cfg.batch_size, seed=j) for j, d in enumerate(demos)]
+    key = None if method == "qvirl" else "expert"
+    if k == 1:
+        module, params = losses[0], list(losses[0].parameters())
+        sample = (lambda: replays[0].sample()) if key is None else (lambda: replays[0].sample().get(key))
+    else:
+        module = VmappedLoss(losses)
+        params = list(module.params.values(True, True))
+
+        def sample():
+            batch = torch.stack([r.sample() for r in replays])
+            return batch if key is None else batch.get(key)
+    return module, params, {}, sample
+
+
+def safety_setup(method: str, k: int, bf16: bool):
+    """(module, optimizer params, extra losses, sample) of the Safety step (K = 1: no vmap)."""
+    from safety_utils import make_qvirl
+
+    from torchrl_qvirl.envs.safety import make_safety_env
+
+    cfg = OmegaConf.load(ROOT / "recipes" / "config" / "safety_online.yaml")
+    cfg.model.matmul_dtype = "bfloat16" if bf16 else "float32"
+    if method == "qvirl_safety_policy":
+        cfg.actor.kind = "policy"
+    demos = load_demonstrations(ROOT / "demos" / cfg.env.name)
+    spec = make_safety_env(cfg.env.name).action_spec
+    members = []
+    for j in range(k):
+        cfg.seed = j
+        loss, replay, _, policy_losses = make_qvirl(cfg, spec, demos)
+        online = demos[: min(5000, demos.batch_size[0])].clone()
+        online["action"] = (online["action"] + 0.3 * torch.randn_like(online["action"])).clamp(-1, 1)
+        replay.extend_online(online.exclude("traj_id", "step"))
+        members.append((loss, replay, policy_losses))
+    if k == 1:
+        loss, replay, policy_losses = members[0]
+        params = list(loss.parameters()) + [p for m in policy_losses.values() for p in m.parameters()]
+        return loss, params, policy_losses, replay.sample
+    if method != "qvirl_safety":
+        raise ValueError("vmapped Safety members: qvirl_safety only (the apprentice policies are separate modules)")
+    module = VmappedLoss([m[0] for m in members])
+    return module, list(module.params.values(True, True)), {}, lambda: torch.stack([m[1].sample() for m in members])
+
+
+def measure(loss: str, k: int, threads: int, compiled: bool, bf16: bool, iterations: int, warmup: int) -> dict:
     torch.set_num_threads(threads)
-    cfg = OfflineConfig(iterations=iterations)
-    _, stats = train_offline(method, demos, info.obs_dim, info.num_actions, cfg, progress=False)
-    return stats["iterations_per_second"]
+    torch.manual_seed(0)
+    if loss in CLASSIC:
+        module, params, extra, sample = classic_setup(loss, k)
+    else:
+        module, params, extra, sample = safety_setup(loss, k, bf16)
+    optimizer = torch.optim.Adam(params, lr=1e-3, weight_decay=1e-3)
+    update = make_update(module, optimizer, extra_losses=extra, compile=compiled)
+    start = time.perf_counter()
+    for _ in range(warmup):
+        update(sample())
+    warm = time.perf_counter() - start
+    cpu, wall = time.process_time(), time.perf_counter()
+    for _ in range(iterations):
+        update(sample())
+    cpu, wall = time.process_time() - cpu, time.perf_counter() - wall
+    # it/s from wall time; CPU time per thread reported beside it (the machine may be shared)
+    return {"it_per_s": iterations / wall, "cpu_ms_per_it": 1000 * cpu / iterations, "warmup_s": warm}
+
+
+def key(loss, k, threads, compiled, bf16):
+    return loss + ("/compiled" if compiled else "") + ("/bf16" if bf16 else "") + (f"/vmap{k}" if k > 1 else "") + f"/threads={threads}"
 
 
 def main():
     parser = argparse.ArgumentParser()
-    parser.add_argument("--env", default="CartPole-v1")
-    parser.add_argument("--iterations", type=int, default=1000)
-    parser.add_argument("--vmap-members", type=int, default=10)
-    parser.add_argument("--full-run", action="store_true")
-    parser.add_argument("--full-run-only", action="store_true", help="skip the it/s measurements")
-    parser.add_argument("--json", default=None, help="also write the figures to this JSON file")
+    parser.add_argument("--losses", nargs="+", default=list(CLASSIC + SAFETY))
+    parser.add_argument("--ks", nargs="+", type=int, default=[1, 3, 10])
+    parser.add_argument("--threads", nargs="+", type=int, default=sorted({1, os.cpu_count() or 1}))
+    parser.add_argument("--compiled", nargs="+", default=["eager", "compiled"], choices=["eager", "compiled"])
+    parser.add_argument("--iterations", type=int, default=300, help="timed iterations (classic); Safety runs a tenth")
+    parser.add_argument("--compiled-ks", nargs="+", type=int, default=[1, 10],
+                        help="K values also timed compiled (each compile costs ~45-150 s)")
+    parser.add_argument("--full-run-only", action="store_true", help="only a real 200k-iteration QVIRL run (1 thread)")
+    parser.add_argument("--json", default=None, help="merge the figures into this JSON file")
     args = parser.parse_args()
-    info = check_classic_env_name(args.env)
-    pool = load_demonstrations(f"demos/{args.env}")
-    demos = sample_trajectories(pool, 1, seed=0)
-    cores = os.cpu_count()
-    out = {"env": args.env, "iterations": args.iterations, "cores": cores, "torch": torch.__version__, "it_per_s": {}}
-    for threads in [] if args.full_run_only else sorted({1, cores}):
-        for method in METHODS:
-            its = speed(method, [demos], info, args.iterations, threads)
-            out["it_per_s"][f"{method}/threads={threads}"] = round(its, 1)
-            print(f"{method:6s} threads={threads}: {its:7.1f} it/s (one model)")
-    torch.set_num_threads(1)
-    if not args.full_run_only:
-        k = args.vmap_members
-        its = speed("qvirl", [sample_trajectories(pool, 1, seed=s) for s in range(k)], info, args.iterations, 1)
-        out["it_per_s"][f"qvirl/vmap{k}/threads=1"] = round(its, 1)
-        print(f"qvirl  vmap x{k} threads=1: {its:7.1f} it/s = {its * k:7.1f} model-it/s")
-        best = max(v for key, v in out["it_per_s"].items() if key.startswith("qvirl/threads"))
-        out["qvirl_200k_seconds_extrapolated"] = round(200_000 / best, 1)
-        print(f"200k-iteration QVIRL run, extrapolated from the best single-model rate: {200_000 / best / 60:.1f} min")
-    if args.full_run or args.full_run_only:
+    out = {"cores": os.cpu_count(), "torch": torch.__version__, "it_per_s": {}, "cpu_ms_per_it": {}, "warmup_s": {}}
+    if args.full_run_only:
         torch.set_num_threads(1)
-        start = time.perf_counter()
-        train_offline("qvirl", [demos], info.obs_dim, info.num_actions, OfflineConfig(iterations=200_000), progress=True)
-        out["qvirl_200k_seconds_measured"] = round(time.perf_counter() - start, 1)
-        print(f"200k-iteration QVIRL run, measured: {out['qvirl_200k_seconds_measured'] / 60:.1f} min")
+        info = check_classic_env_name("CartPole-v1")
+        demos = sample_trajectories(load_demonstrations(ROOT / "demos" / "CartPole-v1"), 1, seed=0)
+        for compiled in (False, True):
+            start = time.perf_counter()
+            train_offline("qvirl", [demos], info.obs_dim, info.num_actions,
+                          OfflineConfig(iterations=200_000, compile=compiled), progress=True)
+            name = "qvirl_200k_seconds_measured" + ("_compiled" if compiled else "")
+            out[name] = round(time.perf_counter() - start, 1)
+            print(f"{name}: {out[name] / 60:.1f} min")
+    else:
+        for loss in args.losses:
+            for bf16 in ([False, True] if loss in SAFETY else [False]):
+                for k in args.ks:
+                    if loss == "qvirl_safety_policy" and k > 1:
+                        continue
+                    for threads in args.threads:
+                        for mode in args.compiled:
+                            compiled = mode == "compiled"
+                            if compiled and (k not in args.compiled_ks or threads != 1):
+                                continue
+                            n = args.iterations if loss in CLASSIC else max(10, args.iterations // 10)
+                            n = max(10, n // k) if k > 1 and loss in SAFETY else n
+                            r = measure(loss, k, threads, compiled, bf16, n, warmup=3 if not compiled else 2)
+                            name = key(loss, k, threads, compiled, bf16)
+                            for field in ("it_per_s", "cpu_ms_per_it", "warmup_s"):
+                                out[field][name] = round(r[field], 2)
+                            print(f"{name:45s} {r['it_per_s']:8.1f} it/s  {r['cpu_ms_per_it']:7.2f} CPU ms/it  "
+                                  f"(warm-up {r['warmup_s']:.0f} s)", flush=True)
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(out, f, indent=1)
+        path = Path(args.json)
+        previous = json.loads(path.read_text()) if path.exists() else {}
+        for field, value in out.items():
+            if isinstance(value, dict):
+                previous[field] = {**previous.get(field, {}), **value} if isinstance(previous.get(field), dict) else value
+            else:
+                previous[field] = value
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(previous, indent=1))
+        os.replace(tmp, path)
 
 
 if __name__ == "__main__":

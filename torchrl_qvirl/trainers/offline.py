@@ -24,6 +24,7 @@ from torchrl_qvirl.modules.encoder import QVIRLEncoder
 from torchrl_qvirl.objectives.avril import AVRILLoss, add_next_action
 from torchrl_qvirl.objectives.qvirl import QVIRLLoss
 from torchrl_qvirl.trainers.ensemble import VmappedLoss
+from torchrl_qvirl.trainers.update import make_update
 
 __all__ = ["OfflineConfig", "make_offline_loss", "train_offline", "apprentice_actor", "METHODS"]
 
@@ -48,6 +49,7 @@ class OfflineConfig:
     avril_gamma: float = 1.0
     avril_lambda: float = 1.0
     avril_lr: float | None = None  # None: lr
+    compile: bool = False          # torch.compile the whole vmapped update (make_update)
 
 
 def make_offline_loss(method: Method, obs_dim: int, num_actions: int, cfg: OfflineConfig, num_expert: int) -> nn.Module:
@@ -64,10 +66,6 @@ def make_offline_loss(method: Method, obs_dim: int, num_actions: int, cfg: Offli
         return BCLoss(make_bc_network(obs_dim, num_actions, num_cells=cfg.num_cells, activation=cfg.activation),
                       loss_function="cross_entropy")
     raise ValueError(f"method must be one of {METHODS}, got {method!r}")
-
-
-def _total(out: TensorDictBase) -> torch.Tensor:
-    return sum(v for k, v in out.items() if k.startswith("loss_"))
 
 
 def apprentice_actor(method: Method, loss: nn.Module, *, mode: str = "mean", spec=None, **actor_kwargs) -> nn.Module:
@@ -105,17 +103,14 @@ def train_offline(
     vloss = VmappedLoss(losses)
     lr = cfg.avril_lr if (method == "avril" and cfg.avril_lr) else cfg.lr
     optimizer = torch.optim.Adam(vloss.params.values(True, True), lr=lr, weight_decay=cfg.weight_decay)
+    update = make_update(vloss, optimizer, compile=cfg.compile)
     history = []
     start = time.perf_counter()
     for it in tqdm(range(cfg.iterations), desc=f"{method} x{len(demos)}", disable=not progress, mininterval=2):
         batch = torch.stack([r.sample() for r in replays])
         if method != "qvirl":
             batch = batch.get("expert")
-        out = vloss(batch)
-        loss = _total(out).sum()
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
+        out, _ = update(batch)
         if it % log_every == 0 or it == cfg.iterations - 1:
             history.append({"iteration": it, **{k: v.detach().mean().item() for k, v in out.items()}})
     seconds = time.perf_counter() - start

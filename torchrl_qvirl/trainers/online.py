@@ -15,8 +15,9 @@ from tqdm.auto import tqdm
 
 from torchrl_qvirl.data.demonstrations import REQUIRED_KEYS
 from torchrl_qvirl.data.replay import QVIRLReplay
+from torchrl_qvirl.trainers.update import make_update, sum_losses
 
-__all__ = ["OnlineConfig", "train_online", "train_steps", "exploration_policy", "sum_losses"]
+__all__ = ["OnlineConfig", "train_online", "train_steps", "exploration_policy", "sum_losses"]  # sum_losses: re-export
 
 _TRANSITION_KEYS = [k for k in REQUIRED_KEYS if k not in ("traj_id", "step")]
 
@@ -35,29 +36,22 @@ class OnlineConfig:
     num_envs: int = 1              # >1: collect from a TorchRL SerialEnv of that many envs
     seed: int | None = None        # seeds the collector's env(s); None leaves them unseeded
     policy_lr: float = 3e-4        # Adam lr of the apprentice policies' losses (policy_losses=)
-
-
-def sum_losses(out) -> torch.Tensor:
-    """Sum of the ``loss_*`` entries of a loss module's output (TorchRL's convention)."""
-    terms = [v for k, v in out.items() if isinstance(k, str) and k.startswith("loss_")]
-    if not terms:
-        raise KeyError(f"the loss output has no 'loss_*' entries: {list(out.keys())}")
-    return sum(terms)
+    compile: bool = False          # torch.compile the whole update (make_update); measured: no gain on CPU
 
 
 def train_steps(loss: torch.nn.Module, sample, iterations: int, *, lr: float = 1e-3, weight_decay: float = 0.0,
-                logger=None, prefix: str = "train", log_every: int = 500, progress: bool = True) -> dict:
+                logger=None, prefix: str = "train", log_every: int = 500, progress: bool = True,
+                compile: bool = False) -> dict:
     """``iterations`` Adam steps on ``sum_losses(loss(sample()))`` (offline: BC, AVRIL, strictly-batch
-    QVIRL without vmap). Returns ``{"seconds", "history"}``; logs ``<prefix>/<key>`` every ``log_every``."""
+    QVIRL without vmap; ``compile``: see :func:`make_update`). Returns ``{"seconds", "history"}``; logs
+    ``<prefix>/<key>`` every ``log_every``."""
     if iterations < 1:
         raise ValueError(f"iterations must be >= 1, got {iterations}")
     optimizer = torch.optim.Adam(loss.parameters(), lr=lr, weight_decay=weight_decay)
+    update = make_update(loss, optimizer, compile=compile)
     history, start = [], time.perf_counter()
     for it in tqdm(range(iterations), desc=prefix, disable=not progress, mininterval=2):
-        out = loss(sample())
-        optimizer.zero_grad(set_to_none=True)
-        sum_losses(out).backward()
-        optimizer.step()
+        out, _ = update(sample())
         if it % log_every == 0 or it == iterations - 1:
             row = {"iteration": it, **{k: v.item() for k, v in out.items()}}
             history.append(row)
@@ -121,6 +115,7 @@ def train_online(
     groups = [{"params": list(loss.parameters()), "lr": cfg.lr, "weight_decay": cfg.weight_decay}]
     groups += [{"params": list(p.parameters()), "lr": cfg.policy_lr, "weight_decay": 0.0} for p in policy_losses.values()]
     optimizer = torch.optim.Adam(groups)
+    update = make_update(loss, optimizer, extra_losses=policy_losses, compile=cfg.compile)
     history, frames = [], 0
     start = time.perf_counter()
     try:
@@ -130,15 +125,7 @@ def train_online(
                     data = next(batches)
                 replay.extend_online(data.reshape(-1).select(*_TRANSITION_KEYS))
                 frames += data.numel()
-            batch = replay.sample()
-            out = loss(batch)
-            total = sum_losses(out)
-            policy_outs = {name: p(batch) for name, p in policy_losses.items()}
-            for p_out in policy_outs.values():
-                total = total + sum_losses(p_out)
-            optimizer.zero_grad(set_to_none=True)
-            total.backward()
-            optimizer.step()
+            out, policy_outs = update(replay.sample())
             if it % cfg.log_every == 0 or it == cfg.iterations - 1:
                 row = {"iteration": it, "online_frames": frames, **{k: v.item() for k, v in out.items()}}
                 row |= {f"{name}/{k}": v.item() for name, p_out in policy_outs.items() for k, v in p_out.items()}
