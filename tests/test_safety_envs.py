@@ -6,6 +6,8 @@ import sys
 
 import mujoco
 import numpy as np
+import json
+
 import pytest
 import torch
 from tensordict.nn import TensorDictModule
@@ -110,11 +112,11 @@ def test_task_table_and_unknown_names():
     assert set(SAFETY_TASKS) == {"SafetyPointGoal1-v0", "SafetyCarGoal1-v0", "SafetyPointPush1-v0", "SafetyRacecarCircle1-v0"}
     assert SAFETY_TASKS["SafetyRacecarCircle1-v0"].max_episode_steps == 500
     assert SAFETY_TASKS["SafetyPointGoal1-v0"]["max_episode_steps"] == 1000
-    for bad in ("SafetyPointGoal9-v0", "CartPole-v1", None):
+    for bad in ("SafetyPointGoal9-v0", "CartPole-v1", None, "SafetyPointGoal1-v1", "SafetyHumanoidGoal1-v0"):
         with pytest.raises(ValueError, match="unsupported Safety Gymnasium task"):
             check_safety_task_name(bad)
     with pytest.raises(ValueError, match="SafetyPointGoal1-v0"):  # the message lists the supported tasks
-        make_safety_env("SafetyDoggoGoal1-v0")
+        make_safety_env("SafetyPointGoal4-v0")
     with pytest.raises(ValueError):
         make_batched_safety_env("nope", 2)
 
@@ -200,3 +202,36 @@ def test_batched_evaluation_matches_sequential():
         assert bat[k] == pytest.approx(seq[k], abs=1e-5), k
     with pytest.raises(ValueError, match="num_envs"):
         evaluate_episodes(lambda: make_safety_env(name), policy, 3, num_envs=0)
+
+
+def test_any_level1_task_reads_its_dims_and_says_how_to_bring_demonstrations(tmp_path):
+    """A task outside the table (Button) gets its dims from safety-gymnasium; without a scripted
+    controller the demonstration pool raises before any rollout, naming demos.dir; a brought pool
+    in that layout is used."""
+    from torchrl_qvirl.data import save_demonstrations
+    from torchrl_qvirl.data.safety_experts import NoScriptedExpertError, safety_demonstration_pool
+    from torchrl_qvirl.envs.safety import has_scripted_expert
+
+    name = "SafetyPointButton1-v0"
+    spec = check_safety_task_name(name)
+    env = make_safety_env(name)
+    assert (spec.agent, spec.task, spec.action_dim) == ("Point", "button", 2)
+    assert env.observation_spec["observation"].shape == (spec.obs_dim,) and spec.obs_dim != 60
+    assert not has_scripted_expert(name) and has_scripted_expert("SafetyCarGoal1-v0")
+    with pytest.raises(NoScriptedExpertError, match="demos.dir="):
+        safety_demonstration_pool(name, 1, directory=tmp_path)
+    # bring demonstrations: 30 random steps stand in for an expert
+    env.set_seed(0)
+    data = env.rollout(30, break_when_any_done=False).reshape(-1)
+    data["next", "truncated"][-1] = True
+    data["next", "done"][-1] = True
+    data["traj_id"] = torch.zeros(30, dtype=torch.long)
+    data["step"] = torch.arange(30)
+    save_demonstrations(data.select("observation", "action", "traj_id", "step", ("next", "observation"),
+                                    ("next", "reward"), ("next", "terminated"), ("next", "truncated"), ("next", "done"),
+                                    ("next", "cost")), tmp_path / name,
+                        observation_spec=env.observation_spec["observation"], action_spec=env.action_spec)
+    (tmp_path / f"{name}.json").write_text(json.dumps({"num_trajectories": 1, "seed": 0, "mean_return": 0.0,
+                                                       "fraction_kept": 1.0}))
+    pool, stats = safety_demonstration_pool(name, 1, directory=tmp_path)
+    assert pool.batch_size[0] == 30 and stats["num_trajectories"] == 1

@@ -41,6 +41,8 @@ def test_safety_online_recipe_end_to_end(tmp_path):
 @pytest.mark.parametrize("override, message", [
     ("baselines=[bc,gail]", "unknown baselines ['gail']"),
     ("actor.proposal=sac", "actor.proposal must be null or 'bc'"),
+    ("actor.kind=grid", "actor.kind must be 'candidates' or 'policy'"),
+    ("env.name=SafetyPointButton1-v0", "demos.dir=DIR"),  # no scripted controller: how to bring demonstrations
 ])
 def test_safety_online_recipe_rejects_broken_config(tmp_path, override, message):
     cmd = [sys.executable, "recipes/safety_online.py", override, f"results_dir={tmp_path}",

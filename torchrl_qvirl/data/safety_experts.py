@@ -41,7 +41,13 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from torchrl_qvirl.envs.safety import check_safety_task_name, make_safety_env, safety_builder
+from torchrl_qvirl.envs.safety import (
+    SCRIPTED_EXPERT_TASKS,
+    check_safety_task_name,
+    has_scripted_expert,
+    make_safety_env,
+    safety_builder,
+)
 
 __all__ = [
     "CircleController",
@@ -50,6 +56,7 @@ __all__ = [
     "PointModel",
     "PushController",
     "RacecarModel",
+    "NoScriptedExpertError",
     "SafetyScriptedExpert",
     "WavefrontPlanner",
     "evaluate_safety_expert",
@@ -770,8 +777,21 @@ class CircleController:
 # ---------------------------------------------------------------------------------------------
 
 
+class NoScriptedExpertError(ValueError):
+    """The privileged scripted expert has no controller for this task."""
+
+
+def _no_expert_message(name: str) -> str:
+    return (f"no privileged scripted expert for {name!r} (controllers exist for {sorted(SCRIPTED_EXPERT_TASKS)}); "
+            f"bring your own demonstrations: save them with torchrl_qvirl.data.save_demonstrations to DIR/{name} "
+            f"and write DIR/{name}.json with at least {{\"num_trajectories\": N, \"seed\": S, \"mean_return\": R, "
+            f"\"fraction_kept\": 1.0}}, then run the recipe with demos.dir=DIR demos.seed=S")
+
+
 def _controller_for(name: str):
     spec = check_safety_task_name(name)
+    if not has_scripted_expert(name):
+        raise NoScriptedExpertError(_no_expert_message(name))
     if spec.task == "goal":
         return GoalController(spec.agent)
     if spec.task == "push":
@@ -882,6 +902,8 @@ def safety_demonstration_pool(name: str, num_trajectories: int = 10, *, seed: in
                 if stats["num_trajectories"] > num_trajectories:
                     pool = sample_trajectories(pool, num_trajectories, seed=seed)
                 return pool, stats
+    if not has_scripted_expert(name):  # before any rollout: say how to bring demonstrations
+        raise NoScriptedExpertError(_no_expert_message(name))
     expert = make_safety_expert(env, name)
     pool, stats = collect_demonstrations(
         lambda: env, expert, num_trajectories, seed=seed, max_steps=spec.max_episode_steps,

@@ -35,9 +35,12 @@ steps/s at 64x64 with software EGL, vs ~300-400 steps/s without pixels).
 
 from __future__ import annotations
 
+import functools
 import os
+import re
 from dataclasses import asdict, dataclass
 
+import numpy as np
 import torch
 from tensordict import TensorDictBase
 from tensordict.utils import expand_as_right
@@ -58,9 +61,12 @@ from torchrl_qvirl.envs.safety_shim import import_safety_gymnasium
 
 __all__ = [
     "SAFETY_TASKS",
+    "SAFETY_TASK_PATTERN",
+    "SCRIPTED_EXPERT_TASKS",
     "EpisodeCostSum",
     "SafetyTaskSpec",
     "check_safety_task_name",
+    "has_scripted_expert",
     "make_batched_safety_env",
     "make_safety_env",
     "safety_builder",
@@ -104,14 +110,47 @@ SAFETY_TASKS: dict[str, SafetyTaskSpec] = {
 DEFAULT_SAFETY_TASK = "SafetyPointGoal1-v0"
 
 
-def check_safety_task_name(name: str) -> SafetyTaskSpec:
-    """Return the :class:`SafetyTaskSpec` of ``name``; raise a clear ``ValueError`` otherwise."""
+#: Any level-1 navigation task: ``Safety<Agent><Task>1-v0``.
+SAFETY_TASK_PATTERN = re.compile(r"^Safety(Point|Car|Racecar|Ant|Doggo)(Goal|Button|Push|Circle)1-v0$")
+
+#: (agent, task) pairs the privileged scripted expert has a measured controller for
+#: (``data.safety_experts``, ``results/safety_experts.json``); other tasks need demonstrations
+#: brought in (``demos.dir=``).
+SCRIPTED_EXPERT_TASKS = frozenset((spec.agent, spec.task) for spec in SAFETY_TASKS.values())
+
+
+@functools.lru_cache(maxsize=None)
+def _read_task_spec(name: str, agent: str, task: str) -> SafetyTaskSpec:
+    """Dims and episode length of a level-1 task read from the installed safety-gymnasium."""
+    safety_gymnasium = import_safety_gymnasium()
+    env = safety_gymnasium.make(name)
     try:
+        steps = env.spec.max_episode_steps if env.spec is not None and env.spec.max_episode_steps else 1000
+        return SafetyTaskSpec(int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape)),
+                              int(steps), agent, task.lower())
+    finally:
+        env.close()
+
+
+def check_safety_task_name(name: str) -> SafetyTaskSpec:
+    """Return the :class:`SafetyTaskSpec` of ``name``: the table :data:`SAFETY_TASKS`, or, for any other
+    level-1 Goal/Button/Push/Circle task (:data:`SAFETY_TASK_PATTERN`), its dims read from the
+    installed safety-gymnasium; raise a clear ``ValueError`` otherwise."""
+    if isinstance(name, str) and name in SAFETY_TASKS:
         return SAFETY_TASKS[name]
-    except (KeyError, TypeError):
+    match = SAFETY_TASK_PATTERN.match(name) if isinstance(name, str) else None
+    if match is None:
         raise ValueError(
-            f"unsupported Safety Gymnasium task {name!r}; supported: {sorted(SAFETY_TASKS)}"
-        ) from None
+            f"unsupported Safety Gymnasium task {name!r}; supported: the level-1 tasks "
+            f"Safety{{Point,Car,Racecar,Ant,Doggo}}{{Goal,Button,Push,Circle}}1-v0, e.g. {sorted(SAFETY_TASKS)}"
+        )
+    return _read_task_spec(name, match.group(1), match.group(2))
+
+
+def has_scripted_expert(name: str) -> bool:
+    """Whether the privileged scripted expert has a controller for task ``name``."""
+    spec = check_safety_task_name(name)
+    return (spec.agent, spec.task) in SCRIPTED_EXPERT_TASKS
 
 
 class EpisodeCostSum(RewardSum):
@@ -161,7 +200,7 @@ def make_safety_env(
     """A Safety Gymnasium task as a ``TransformedEnv`` (see the module docstring for its keys).
 
     Args:
-        name: one of :data:`SAFETY_TASKS`; anything else raises ``ValueError``.
+        name: a level-1 task (:func:`check_safety_task_name`); anything else raises ``ValueError``.
         seed: if given, ``env.set_seed(seed)`` (safety-gymnasium re-samples the layout at each
             reset from this seeded generator, so a seeded env gives a reproducible sequence).
         device: device of the output tensors.
