@@ -65,7 +65,8 @@ def make_qvirl(cfg, action_spec, demos, proposal=None):
     p = cfg.train.expert_kl_proportion
     replay = QVIRLReplay(demos, online_capacity=cfg.train.online_capacity, batch_size=cfg.train.batch_size,
                          kl_batch_size=cfg.train.kl_batch_size, proportions={"expert": p, "online": 1.0 - p},
-                         seed=cfg.seed, kl_segment_length=cfg.train.get("kl_segment_length", 1))
+                         seed=cfg.seed, kl_segment_length=cfg.train.get("kl_segment_length", 1),
+                         kl_effective_size=(cfg.train.kl_size_factor * demos.batch_size[0]) if cfg.train.get("kl_size_factor") else None)
     candidates = dict(spec=action_spec, num_candidates=cfg.actor.num_candidates)
     if proposal is not None:
         candidates |= dict(proposal=proposal, num_proposals=cfg.actor.num_proposals,

@@ -317,3 +317,25 @@ def test_expert_only_weights_match_num_kl():
     scaled = _loss(40, num_kl=40)(TensorDict(expert=sample["expert"], kl=sample["kl"].exclude("kl_weight")))
     torch.testing.assert_close(weighted["loss_kl"], scaled["loss_kl"])
     torch.testing.assert_close(weighted["loss_likelihood"], scaled["loss_likelihood"])
+
+
+def test_kl_effective_size_fixes_the_total_kl_weight():
+    """kl_effective_size=S: Σ kl_weight = S whatever the storage sizes, the sources' relative
+    weights (N_i / B_i) unchanged."""
+    from tensordict import TensorDict
+
+    def rows(n, start=0):
+        return TensorDict(observation=torch.arange(start, start + n, dtype=torch.float32).unsqueeze(-1), batch_size=[n])
+
+    plain = QVIRLReplay(rows(50), online_capacity=1000, kl_batch_size=10, proportions={"expert": 0.5, "online": 0.5}, seed=0)
+    fixed = QVIRLReplay(rows(50), online_capacity=1000, kl_batch_size=10, proportions={"expert": 0.5, "online": 0.5}, seed=0,
+                        kl_effective_size=25.0)
+    for size in (100, 700):
+        for rb in (plain, fixed):
+            rb.extend_online(rows(size - len(rb.sources["online"]), 1000))
+        a, b = plain.sample_kl(), fixed.sample_kl()
+        assert a["kl_weight"].sum().item() == pytest.approx(50 + size)
+        assert b["kl_weight"].sum().item() == pytest.approx(25.0)
+        torch.testing.assert_close(b["kl_weight"] / a["kl_weight"], torch.full((10,), 25.0 / (50 + size)))
+    with pytest.raises(ValueError, match="kl_effective_size"):
+        QVIRLReplay(rows(5), kl_effective_size=0.0)

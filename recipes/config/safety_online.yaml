@@ -40,6 +40,7 @@ train:
   action_noise: 0.3           # std of the Gaussian perturbation of the apprentice's actions
   expert_kl_proportion: 0.5   # share of expert rows in the KL batch (the rest: online rows)
   kl_segment_length: 1        # >1: KL rows in runs of consecutive transitions (results/safety_tuning.md)
+  kl_size_factor: null        # lambda: the KL weighs as lambda * N_E transitions (an expectation, H1) instead of the growing KL set
   online_capacity: 200000
 actor:
   kind: candidates            # candidates: argmax over sampled actions (App. B.3) | policy: TanhNormal apprentices trained on mu_Q - kappa sigma_Q

@@ -50,6 +50,10 @@ class QVIRLReplay:
             B_i / N_i and ``kl_weight`` stays unbiased). The full (joint) KL then sees the
             correlation between the rewards of neighbouring transitions, which i.i.d. rows never
             pair: R_t and R_{t+1} share Q(s_{t+1}, ·).
+        kl_effective_size: S; when set, the weights are rescaled so that Σ_rows kl_weight = S: the KL
+            becomes S times an expectation over the KL set (sources in proportion to their sizes)
+            instead of a sum over it, so its weight does not grow with the online storage
+            (e.g. S = λ·N_E).
         memmap: store on disk with :class:`LazyMemmapStorage` instead of memory.
     """
 
@@ -64,6 +68,7 @@ class QVIRLReplay:
         proportions: Mapping[str, float] | None = None,
         seed: int = 0,
         kl_segment_length: int = 1,
+        kl_effective_size: float | None = None,
         memmap: bool = False,
         scratch_dir: str | None = None,
     ):
@@ -75,8 +80,11 @@ class QVIRLReplay:
             raise ValueError(f"online_capacity must be >= 0, got {online_capacity}")
         if kl_segment_length < 1:
             raise ValueError(f"kl_segment_length must be >= 1, got {kl_segment_length}")
+        if kl_effective_size is not None and not kl_effective_size > 0:
+            raise ValueError(f"kl_effective_size must be positive (or None), got {kl_effective_size}")
         self.batch_size = batch_size
         self.kl_segment_length = kl_segment_length
+        self.kl_effective_size = None if kl_effective_size is None else float(kl_effective_size)
         self.kl_batch_size = kl_batch_size or batch_size
         self.generator = torch.Generator().manual_seed(seed)
         self.expert = _buffer(expert.numel(), memmap, self.generator, scratch_dir)
@@ -136,11 +144,15 @@ class QVIRLReplay:
     def sample_kl(self) -> TensorDict:
         """A stratified KL batch ``[B_KL]`` with ``source`` and ``kl_weight`` entries."""
         parts = []
-        for name, count in self._kl_counts().items():
+        counts = self._kl_counts()
+        scale = 1.0
+        if self.kl_effective_size is not None:  # Σ_rows kl_weight = S instead of N_KL
+            scale = self.kl_effective_size / sum(len(self.sources[name]) for name in counts)
+        for name, count in counts.items():
             rb = self.sources[name]
             rows = self._sample_rows(rb, count)
             rows.set("source", torch.full((count,), SOURCES.index(name), dtype=torch.long))
-            rows.set("kl_weight", torch.full((count,), len(rb) / count))
+            rows.set("kl_weight", torch.full((count,), scale * len(rb) / count))
             parts.append(rows)
         keys = set.intersection(*(set(p.keys(True, True)) for p in parts))
         return torch.cat([p.select(*keys) for p in parts], 0)
