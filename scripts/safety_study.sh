@@ -6,5 +6,6 @@ set -euo pipefail
 variant=$1; overrides=$2; shift 2
 seeds=${*:-0 1 2}
 mkdir -p results/safety_study/$variant
+echo "$overrides" > results/safety_study/$variant/overrides.txt
 for s in $seeds; do echo $s; done | xargs -P ${JOBS:-2} -I{} bash -c \
   "${PYTHON:-python} recipes/safety_online.py progress=false logger.backend=none seed={} results_dir=results/safety_study/$variant $overrides > results/safety_study/$variant/log_seed{}.txt 2>&1"
