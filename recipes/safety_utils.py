@@ -44,8 +44,8 @@ def make_qvirl(cfg, action_spec, demos, proposal=None):
     """Encoder, loss, replay (expert + online storage), the two apprentices (mean, RA) and their
     policy losses (``{}`` for candidate apprentices). ``cfg.actor.kind=candidates``: argmax over
     uniform candidates, ``cfg.actor.num_proposals`` of them around a ``proposal`` policy's action
-    when one is given; ``policy``: TanhNormal apprentices, the mean one proposing the loss's
-    next-state action and ``cfg.loss.num_proposed_contrast`` contrast actions."""
+    when one is given; ``policy``: TanhNormal apprentices, with ``cfg.actor.propose`` the mean one
+    proposing the loss's next-state action and ``cfg.loss.num_proposed_contrast`` contrast actions."""
     spec = check_safety_task_name(cfg.env.name)
     encoder = QVIRLEncoder.mlp(spec.obs_dim, None, action_dim=spec.action_dim, embedding_dim=cfg.model.embedding_dim,
                                num_cells=tuple(cfg.model.num_cells), activation=cfg.model.activation,
@@ -54,7 +54,7 @@ def make_qvirl(cfg, action_spec, demos, proposal=None):
     kind = cfg.actor.get("kind", "candidates")
     policies, policy_losses = make_apprentice_policies(cfg, action_spec, demos, encoder) if kind == "policy" else ({}, {})
     proposals = {}
-    if kind == "policy":
+    if kind == "policy" and cfg.actor.propose:
         proposals = dict(proposal=policies["QVIRL-mean"], num_proposed_contrast=cfg.loss.num_proposed_contrast,
                          num_next_candidates=cfg.loss.num_next_candidates)
     loss = QVIRLLoss(encoder, **proposals, alpha=cfg.loss.alpha, gamma=cfg.loss.gamma, prior_loc=0.0, prior_scale=cfg.loss.prior_scale,

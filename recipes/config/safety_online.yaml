@@ -48,6 +48,7 @@ actor:
   alpha_init: 0.1             # actor.kind=policy: entropy coefficient (SAC-tuned to -act_dim entropy unless fixed_alpha)
   fixed_alpha: false
   policy_lr: 3.0e-4
+  propose: true               # actor.kind=policy: the mean policy proposes the loss's next-state action (and contrasts)
   compare_candidates: false   # actor.kind=policy: also evaluate the candidate apprentices on the same posterior
   num_candidates: 100
   proposal: null              # null: uniform candidates (paper); bc: num_proposals of them around BC's action (App. B.3's suggestion)
