@@ -654,3 +654,35 @@ def test_continuous_default_interaction_type_random():
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         actor(td.clone())
     assert torch.equal(module.seen[-1][0, 10:], actor.module[0].fixed_candidates[10:])
+
+
+def test_continuous_actor_grouped_scoring_equals_the_tensordict_path():
+    """The grouped (factorised first layer) scoring of an MLP encoder picks the same actions as the
+    encoder called on an expanded TensorDict, for batched and unbatched inputs."""
+    from tensordict import TensorDict
+    from torch import nn
+    from torchrl.data import Bounded
+
+    from torchrl_qvirl import QVIRLActor, QVIRLEncoder
+
+    class Opaque(nn.Module):
+        num_actions = None
+
+        def __init__(self, inner):
+            super().__init__()
+            self.inner = inner
+
+        def forward(self, observation, action):
+            return self.inner(observation, action)
+
+    torch.manual_seed(0)
+    spec = Bounded(-torch.ones(2), torch.ones(2), shape=(2,))
+    fast = QVIRLEncoder.mlp(5, None, action_dim=2, num_cells=(16, 16), activation="relu")
+    slow = QVIRLEncoder(Opaque(fast.module), in_keys=("observation", "action"), num_actions=None)
+    a_fast = QVIRLActor(fast, spec=spec, mode="lcb", kappa=1.0, num_candidates=30)
+    a_slow = QVIRLActor(slow, spec=spec, mode="lcb", kappa=1.0, num_candidates=30)
+    for batch in ([], [7], [3, 2]):
+        td = TensorDict(observation=torch.randn(*batch, 5), batch_size=batch)
+        out_fast, out_slow = a_fast(td.clone()), a_slow(td.clone())
+        torch.testing.assert_close(out_fast["action"], out_slow["action"])
+        torch.testing.assert_close(out_fast["chosen_q_loc"], out_slow["chosen_q_loc"], rtol=1e-5, atol=1e-6)

@@ -187,16 +187,31 @@ class _CandidateSelector(TensorDictModuleBase):
             near = torch.minimum(torch.maximum(proposed.unsqueeze(len(batch)) + noise, low), high)
             near[..., :1, :] = proposed.unsqueeze(len(batch))  # the proposal itself is a candidate
             candidates = torch.cat([near, candidates[..., self.num_proposals:, :]], -2)
-        td = tensordict.select(*self.in_keys).unsqueeze(-1).expand(*batch, self.num_candidates).clone(False)
-        td.set(self.action_key, candidates)
-        td = self.encoder(td)
-        loc, scale = td.get(self.encoder.out_keys[0]), td.get(self.encoder.out_keys[1])
+        loc, scale = self._score(tensordict, candidates)
         index = (loc - self.kappa * scale).argmax(-1, keepdim=True)  # [*B, 1]
         pick = index.unsqueeze(-1).expand(*batch, 1, candidates.shape[-1])
         tensordict.set(self.action_key, candidates.gather(-2, pick).squeeze(-2))
         tensordict.set("chosen_q_loc", loc.gather(-1, index))
         tensordict.set("chosen_q_scale", scale.gather(-1, index))
         return tensordict
+
+
+    def _score(self, tensordict: TensorDictBase, candidates: torch.Tensor):
+        """(μ_Q, σ_Q) ``[*B, N]`` at the candidates ``[*B, N, act]``: one grouped pass with the first
+        layer factorised for a :meth:`QVIRLEncoder.mlp` encoder, else the encoder on an expanded
+        TensorDict."""
+        batch = tensordict.batch_size
+        module = getattr(self.encoder, "module", None)
+        obs_keys = [k for k in self.encoder.in_keys if k != self.action_key]
+        if getattr(module, "scores_candidate_groups", False) and len(obs_keys) == 1:
+            obs = tensordict.get(obs_keys[0])
+            flat = candidates.reshape(-1, *candidates.shape[-2:])
+            loc, scale, _ = module.score_candidate_groups([(obs.reshape(flat.shape[0], obs.shape[-1]), flat)])[0]
+            return loc.reshape(*batch, -1), scale.reshape(*batch, -1)
+        td = tensordict.select(*self.in_keys).unsqueeze(-1).expand(*batch, self.num_candidates).clone(False)
+        td.set(self.action_key, candidates)
+        td = self.encoder(td)
+        return td.get(self.encoder.out_keys[0]), td.get(self.encoder.out_keys[1])
 
 
 def _discrete_space(spec: TensorSpec | None, action_space: str | None) -> str:
