@@ -1,0 +1,29 @@
+"""The ``Examples:`` blocks of the public losses, actors and modules run as doctests."""
+import doctest
+import importlib
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+MODULES = [
+    "torchrl_qvirl.modules.encoder",
+    "torchrl_qvirl.modules.actor",
+    "torchrl_qvirl.modules.distributions",
+    "torchrl_qvirl.modules.policy",
+    "torchrl_qvirl.objectives.posterior_policy",
+]
+
+
+@pytest.mark.parametrize("name", MODULES)
+def test_examples_run(name):
+    module = importlib.import_module(name)
+    finder = doctest.DocTestFinder()
+    runner = doctest.DocTestRunner(optionflags=doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE)
+    tests = [t for t in finder.find(module, globs={"torch": torch, "TensorDict": TensorDict, **vars(module)}) if t.examples]
+    assert tests, f"{name} has no Examples block"
+    for test in tests:
+        torch.manual_seed(0)
+        runner.run(test)
+    result = runner.summarize(verbose=False)
+    assert result.failed == 0, f"{result.failed} of {result.attempted} doctest examples failed in {name}"
