@@ -660,20 +660,11 @@ def test_continuous_actor_grouped_scoring_equals_the_tensordict_path():
     """The grouped (factorised first layer) scoring of an MLP encoder picks the same actions as the
     encoder called on an expanded TensorDict, for batched and unbatched inputs."""
     from tensordict import TensorDict
-    from torch import nn
     from torchrl.data import Bounded
 
     from torchrl_qvirl import QVIRLActor, QVIRLEncoder
 
-    class Opaque(nn.Module):
-        num_actions = None
-
-        def __init__(self, inner):
-            super().__init__()
-            self.inner = inner
-
-        def forward(self, observation, action):
-            return self.inner(observation, action)
+    from continuous_helpers import Opaque
 
     torch.manual_seed(0)
     spec = Bounded(-torch.ones(2), torch.ones(2), shape=(2,))

@@ -75,6 +75,20 @@ def assert_params_equal(vloss, separate):
             torch.testing.assert_close(stacked.get(key).detach(), mine.get(key).detach(), **TOL, msg=f"member {k} {key}")
 
 
+def _step_together(vloss, separate, batches, make_optimizer):
+    """The same optimiser steps on the vmapped members and on the separate losses (member k sees batch[k])."""
+    vopt = make_optimizer(vloss.params.values(True, True))
+    opts = [make_optimizer(loss.parameters()) for loss in separate]
+    for batch in batches:
+        vopt.zero_grad()
+        total(vloss(batch)).sum().backward()
+        vopt.step()
+        for k, (loss, opt) in enumerate(zip(separate, opts)):
+            opt.zero_grad()
+            total(loss(batch[k])).backward()
+            opt.step()
+
+
 @pytest.mark.parametrize("method", ["qvirl", "avril", "bc"])
 def test_vmapped_matches_separate_losses(method):
     losses = make_losses(method)
@@ -100,16 +114,7 @@ def test_vmapped_matches_separate_losses(method):
         assert not torch.isclose(swapped(data[0][0])["loss_kl"], kl[0])
 
     # same parameters after a few Adam steps on the stacked batches
-    vopt = torch.optim.Adam(vloss.params.values(True, True), lr=1e-2, weight_decay=1e-3)
-    opts = [torch.optim.Adam(loss.parameters(), lr=1e-2, weight_decay=1e-3) for loss in separate]
-    for batch in data[1:]:
-        vopt.zero_grad()
-        total(vloss(batch)).sum().backward()
-        vopt.step()
-        for k, (loss, opt) in enumerate(zip(separate, opts)):
-            opt.zero_grad()
-            total(loss(batch[k])).backward()
-            opt.step()
+    _step_together(vloss, separate, data[1:], lambda params: torch.optim.Adam(params, lr=1e-2, weight_decay=1e-3))
     assert_params_equal(vloss, separate)
     # training moved the parameters (the comparison above is not between initial values)
     init = VmappedLoss(make_losses(method)).params
@@ -353,16 +358,7 @@ def test_continuous_members_match_separate_losses_without_randomness(method):
     vloss = VmappedLoss(losses)
     data = continuous_batches(method, steps=5)
     assert_outputs_match(vloss(data[0]), separate, data[0])
-    vopt = torch.optim.SGD(vloss.params.values(True, True), lr=0.05)
-    opts = [torch.optim.SGD(loss.parameters(), lr=0.05) for loss in separate]
-    for batch in data[1:]:
-        vopt.zero_grad()
-        total(vloss(batch)).sum().backward()
-        vopt.step()
-        for k, (loss, opt) in enumerate(zip(separate, opts)):
-            opt.zero_grad()
-            total(loss(batch[k])).backward()
-            opt.step()
+    _step_together(vloss, separate, data[1:], lambda params: torch.optim.SGD(params, lr=0.05))
     assert_params_equal(vloss, separate)
     assert_outputs_match(vloss(data[-1]), separate, data[-1])
     for k in range(K):

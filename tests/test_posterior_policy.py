@@ -15,24 +15,14 @@ from torchrl_qvirl import QVIRLEncoder, QVIRLLoss
 from torchrl_qvirl.modules.policy import make_posterior_policy
 from torchrl_qvirl.objectives.posterior_policy import PosteriorPolicyLoss
 
+from continuous_helpers import KnownPosterior
+
 OBS, ACT = 3, 2
 LOW, HIGH = torch.tensor([-1.0, -2.0]), torch.tensor([1.0, 0.0])
 SPEC = Bounded(low=LOW, high=HIGH, shape=(ACT,))
 
 
-class _Known(nn.Module):
-    """μ(s, a) = −‖a − W s‖², σ(s, a) = 0.5 + 0.1‖a‖, e(s, a) = a."""
-
-    num_actions = None
-
-    def __init__(self):
-        super().__init__()
-        self.weight = nn.Parameter(0.3 * torch.randn(ACT, OBS, generator=torch.Generator().manual_seed(2)))
-
-    def forward(self, observation, action):
-        while observation.ndim < action.ndim:
-            observation = observation.unsqueeze(-2)
-        return -(action - observation @ self.weight.T).pow(2).sum(-1), 0.5 + 0.1 * action.norm(dim=-1), action
+_Known = KnownPosterior
 
 
 def known_encoder():

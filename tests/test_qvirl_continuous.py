@@ -11,24 +11,13 @@ from torchrl.data import Bounded
 from torchrl_qvirl import QVIRLEncoder, QVIRLLoss
 from torchrl_qvirl.functional import meanfield_log_prob
 
+from continuous_helpers import KnownPosterior, Opaque
+
 OBS, ACT = 3, 2
 SPEC = Bounded(low=torch.tensor([-1.0, -2.0]), high=torch.tensor([1.0, 0.0]), shape=(ACT,))
 
 
-class _Known(nn.Module):
-    """μ(s, a) = −‖a − W s‖², σ(s, a) = 0.5 + 0.1‖a‖, e(s, a) = a (so k depends on the actions)."""
-
-    num_actions = None
-
-    def __init__(self):
-        super().__init__()
-        self.weight = nn.Parameter(0.3 * torch.randn(ACT, OBS, generator=torch.Generator().manual_seed(2)))
-
-    def forward(self, observation, action):
-        while observation.ndim < action.ndim:
-            observation = observation.unsqueeze(-2)
-        target = observation @ self.weight.T
-        return -(action - target).pow(2).sum(-1), 0.5 + 0.1 * action.norm(dim=-1), action
+_Known = KnownPosterior
 
 
 def known_encoder():
@@ -157,17 +146,7 @@ def test_contrast_action_kl_needs_continuous_actions():
         QVIRLLoss(QVIRLEncoder.mlp(OBS, 3, num_cells=(8,)), kl_contrast_actions=4)
 
 
-class _Opaque(nn.Module):
-    """The same (s, a) network without ``score_candidate_groups``: forces the generic path."""
-
-    num_actions = None
-
-    def __init__(self, inner):
-        super().__init__()
-        self.inner = inner
-
-    def forward(self, observation, action):
-        return self.inner(observation, action)
+_Opaque = Opaque
 
 
 @pytest.mark.parametrize("kl", ["meanfield", "full"])
