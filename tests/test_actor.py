@@ -523,8 +523,25 @@ def test_thompson_frequencies_match_an_independent_mvn_sampler():
     assert ((freq - ref).abs() < tol).all()
     independent = reference(torch.diag_embed(scale.double() ** 2))
     assert ((independent - ref).abs() > 10 * tol).any()
-    with pytest.raises(NotImplementedError, match="closed form"):
-        dist.log_prob(draws[0])
+    # log_prob for A > 2: the quasi-Monte Carlo integral matches the reference frequencies, sums to 1,
+    # is deterministic (no global RNG) and reads any action value
+    probs = dist.log_prob(torch.arange(a).unsqueeze(-1).expand(a, b)).exp().T  # [b, a]
+    assert ((probs.double() - ref).abs() < tol + 3e-3).all()
+    torch.testing.assert_close(probs.sum(-1), torch.ones(b), atol=1e-6, rtol=0)
+    torch.manual_seed(123)
+    again = dist.log_prob(draws[0])
+    torch.testing.assert_close(again, probs.gather(-1, draws[0].unsqueeze(-1)).squeeze(-1).log())
+    assert torch.isneginf(dist.log_prob(torch.full((b,), a))).all()
+
+
+def test_thompson_log_prob_of_three_actions_reduces_to_the_two_action_formula():
+    """A third action far below the others never wins: the A = 3 integral equals the exact A = 2 Φ formula."""
+    loc, scale = torch.tensor([0.3, -0.2, -50.0]), torch.tensor([1.0, 0.7, 1.0])
+    emb = torch.tensor([[0.0, 0.0], [0.6, -0.3], [3.0, 3.0]])
+    three = QPosteriorThompson(loc, scale, emb)
+    two = QPosteriorThompson(loc[:2], scale[:2], emb[:2])
+    torch.testing.assert_close(three.log_prob(torch.tensor(0)).exp(), two.log_prob(torch.tensor(0)).exp(), atol=2e-3, rtol=0)
+    assert torch.isneginf(three.log_prob(torch.tensor(2)))
 
 
 @pytest.mark.parametrize("spec", [Categorical(4), OneHot(4, dtype=torch.int64), OneHot(4)])

@@ -28,12 +28,18 @@ from torch.distributions import Distribution, constraints
 
 from torchrl_qvirl.modules.kernels import RBFKernel
 
-__all__ = ["THOMPSON_NUGGET", "QPosteriorThompson", "OneHotQPosteriorThompson"]
+__all__ = ["THOMPSON_NUGGET", "LOG_PROB_QMC_POINTS", "QPosteriorThompson", "OneHotQPosteriorThompson"]
 
 #: Weight ν of the identity mixed into the kernel correlation C = (1 - ν) K + ν I before its
 #: Cholesky factor is taken: C stays positive definite (eigenvalues ≥ ν) when embeddings
 #: coincide, with a unit diagonal. Equal to ``torchrl_qvirl.objectives.qvirl.KERNEL_NUGGET``.
 THOMPSON_NUGGET = 1e-4
+
+#: Sobol points of the quasi-Monte Carlo integral behind :meth:`QPosteriorThompson.log_prob` for
+#: A > 2 actions (absolute error of the probabilities ≈ 1e-3, measured in tests/test_actor.py).
+LOG_PROB_QMC_POINTS = 2**14
+#: Seed of the scrambled Sobol sequence: the integral is a deterministic function of (μ, σ, C).
+LOG_PROB_QMC_SEED = 0
 
 
 class QPosteriorThompson(Distribution):
@@ -51,8 +57,11 @@ class QPosteriorThompson(Distribution):
       Ties go to the first action, as :func:`torch.argmax`.
     * :meth:`log_prob` is the exact probability that an action wins a Thompson draw for
       A ≤ 2 (A = 2: P(a = 0) = Φ((μ_0 - μ_1) / sqrt(σ_0² + σ_1² - 2 C_01 σ_0 σ_1))). For A > 2
-      it is a Gaussian orthant probability with no closed form, and it raises
-      ``NotImplementedError`` instead of returning an estimate.
+      it is a Gaussian orthant probability with no closed form, integrated by randomised
+      quasi-Monte Carlo: :data:`LOG_PROB_QMC_POINTS` scrambled Sobol points (fixed seed, so
+      deterministic and independent of the global RNG) mapped to joint draws of Q, P(a) = the
+      fraction whose argmax is a (absolute error ≈ 1e-3; a probability below ~1/points reads 0,
+      i.e. log_prob −inf). Not differentiable in (μ, σ).
 
     Samples are action indices ``[*S, *B]`` (``torch.long`` unless ``dtype`` says otherwise),
     as :class:`torch.distributions.Categorical` and TorchRL's ``MaskedCategorical``; see
@@ -188,23 +197,34 @@ class QPosteriorThompson(Distribution):
         return constraints.integer_interval(0, self.num_actions - 1)
 
     def log_prob(self, value: torch.Tensor) -> torch.Tensor:
-        """log P(action = value) under Thompson sampling; exact for A ≤ 2, ``NotImplementedError`` for A > 2."""
+        """log P(action = value) under Thompson sampling: exact for A ≤ 2, quasi-Monte Carlo for A > 2."""
         index = self._as_index(value)
         if self.num_actions == 1:
             return torch.where(index == 0, 0.0, -torch.inf).to(self.loc.dtype).expand(
                 torch.broadcast_shapes(index.shape, self.batch_shape))
         if self.num_actions > 2:
-            raise NotImplementedError(
-                f"QPosteriorThompson.log_prob has no closed form for {self.num_actions} > 2 actions (the "
-                "probability that an action wins a correlated Gaussian draw is an orthant probability); "
-                "estimate it from sample() if needed"
-            )
+            probs = self._win_probabilities()  # [*B, A]
+            shape = torch.broadcast_shapes(index.shape, self.batch_shape)
+            probs = probs.expand(*shape, self.num_actions)
+            valid = (index >= 0) & (index < self.num_actions)
+            picked = probs.gather(-1, index.clamp(0, self.num_actions - 1).expand(shape).unsqueeze(-1)).squeeze(-1)
+            return torch.where(valid, picked.log(), torch.full_like(picked, -torch.inf))
         corr = self.correlation[..., 0, 1]
         s0, s1 = self.scale[..., 0], self.scale[..., 1]
         sd = (s0 * s0 + s1 * s1 - 2.0 * corr * s0 * s1).clamp_min(torch.finfo(self.loc.dtype).tiny).sqrt()
         z = (self.loc[..., 0] - self.loc[..., 1]) / sd
         lp0, lp1 = torch.special.log_ndtr(z), torch.special.log_ndtr(-z)
         return torch.where(index == 0, lp0, torch.where(index == 1, lp1, torch.full_like(lp0, -torch.inf)))
+
+    def _win_probabilities(self) -> torch.Tensor:
+        """P(argmax_a Q = a) ``[*B, A]`` by randomised quasi-Monte Carlo (see :meth:`log_prob`)."""
+        engine = torch.quasirandom.SobolEngine(self.num_actions, scramble=True, seed=LOG_PROB_QMC_SEED)
+        u = engine.draw(LOG_PROB_QMC_POINTS, dtype=torch.float64).clamp(1e-12, 1 - 1e-12)
+        z = torch.special.ndtri(u).to(self.loc.dtype).to(self.loc.device)  # [N, A] standard normals
+        with torch.no_grad():
+            q = self.loc.unsqueeze(-2) + self.scale.unsqueeze(-2) * (z @ self._correlation_cholesky().mT)  # [*B, N, A]
+            wins = torch.nn.functional.one_hot(q.argmax(-1), self.num_actions).to(self.loc.dtype)
+            return wins.mean(-2)
 
     def expand(self, batch_shape, _instance=None):
         batch_shape = torch.Size(batch_shape)
