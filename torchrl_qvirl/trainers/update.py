@@ -46,7 +46,7 @@ def make_update(
         optimizer.zero_grad(set_to_none=True)
         total.backward()
         optimizer.step()
-        return out.detach(), {name: e.detach() for name, e in extra.items()}
+        return out, extra  # the graph is freed by backward(); callers read .item() at log steps only
 
     if compile:
         return torch.compile(update, mode=compile_mode)
