@@ -61,13 +61,15 @@ def make_qvirl(cfg, action_spec, demos, proposal=None):
                      num_expert=demos.batch_size[0], action_spec=action_spec,
                      num_contrast_actions=cfg.loss.num_contrast_actions, kl=cfg.loss.get("kl", "meanfield"),
                      kl_contrast_actions=cfg.loss.get("kl_contrast_actions", 0),
-                     kl_contrast_weight=cfg.loss.get("kl_contrast_weight", 1.0))
+                     kl_contrast_weight=cfg.loss.get("kl_contrast_weight", 1.0),
+                     contrast_boundary_prob=cfg.loss.get("contrast_boundary_prob", 0.0))
     p = cfg.train.expert_kl_proportion
     replay = QVIRLReplay(demos, online_capacity=cfg.train.online_capacity, batch_size=cfg.train.batch_size,
                          kl_batch_size=cfg.train.kl_batch_size, proportions={"expert": p, "online": 1.0 - p},
                          seed=cfg.seed, kl_segment_length=cfg.train.get("kl_segment_length", 1),
                          kl_effective_size=(cfg.train.kl_size_factor * demos.batch_size[0]) if cfg.train.get("kl_size_factor") else None)
-    candidates = dict(spec=action_spec, num_candidates=cfg.actor.num_candidates)
+    candidates = dict(spec=action_spec, num_candidates=cfg.actor.num_candidates,
+                      boundary_prob=cfg.actor.get("boundary_prob", 0.0))
     if proposal is not None:
         candidates |= dict(proposal=proposal, num_proposals=cfg.actor.num_proposals,
                            proposal_noise=cfg.actor.proposal_noise)

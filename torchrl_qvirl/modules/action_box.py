@@ -1,9 +1,10 @@
-"""The box of a continuous action spec and uniform candidate actions from it (App. B.3)."""
+"""The box of a continuous action spec and candidate actions from it (App. B.3): uniform, with
+optional atoms on the box's faces."""
 from __future__ import annotations
 
 import torch
 
-__all__ = ["action_box", "uniform_box_actions"]
+__all__ = ["action_box", "check_boundary_prob", "uniform_box_actions"]
 
 
 def action_box(spec) -> tuple[torch.Tensor, torch.Tensor]:
@@ -19,9 +20,28 @@ def action_box(spec) -> tuple[torch.Tensor, torch.Tensor]:
     return low[0].clone().float(), high[0].clone().float()
 
 
+def check_boundary_prob(boundary_prob: float, name: str = "boundary_prob") -> float:
+    """``boundary_prob`` as a float in [0, 1], else a ValueError naming ``name``."""
+    p = float(boundary_prob)
+    if not 0.0 <= p <= 1.0:  # also False for NaN
+        raise ValueError(f"{name} must be in [0, 1], got {boundary_prob!r}")
+    return p
+
+
 def uniform_box_actions(low: torch.Tensor, high: torch.Tensor, batch_shape, num: int,
-                        generator: torch.Generator | None = None) -> torch.Tensor:
+                        generator: torch.Generator | None = None, boundary_prob: float = 0.0) -> torch.Tensor:
     """``[*B, num, act]`` actions drawn uniformly from the box [low, high] (``[act]``; App. B.3),
-    from ``generator`` (on ``low``'s device) when given, else from the global RNG."""
+    from ``generator`` (on ``low``'s device) when given, else from the global RNG.
+
+    ``boundary_prob`` > 0: each coordinate is independently moved to its nearer face (``low`` if the
+    uniform draw is below the middle, else ``high``) with that probability. Envs clip actions to the
+    box (MuJoCo, Safety Gymnasium), so a saturating expert puts mass *on* the faces (75 % of the
+    SafetyPointGoal1 scripted expert's first action coordinate is exactly ±1), where a uniform draw
+    never lands: the contrast set of Eq. 9 then never contains the actions the expert did not take
+    next to the ones it took, and the candidate argmax cannot return them.
+    """
     u = torch.rand(*batch_shape, num, low.shape[-1], device=low.device, generator=generator)
+    if boundary_prob > 0:
+        snap = torch.rand(u.shape, device=low.device, generator=generator) < boundary_prob
+        u = torch.where(snap, (u >= 0.5).to(u.dtype), u)
     return low + (high - low) * u

@@ -22,7 +22,7 @@ from torchrl.envs.utils import ExplorationType, exploration_type
 from torchrl.modules.tensordict_module.actors import ProbabilisticActor
 from torchrl.modules.tensordict_module.sequence import SafeSequential
 
-from torchrl_qvirl.modules.action_box import action_box, uniform_box_actions
+from torchrl_qvirl.modules.action_box import action_box, check_boundary_prob, uniform_box_actions
 from torchrl_qvirl.modules.distributions import OneHotQPosteriorThompson, QPosteriorThompson
 from torchrl_qvirl.modules.encoder import QVIRLEncoder
 from torchrl_qvirl.modules.kernels import RBFKernel
@@ -141,7 +141,8 @@ class _CandidateSelector(TensorDictModuleBase):
 
     def __init__(self, encoder: QVIRLEncoder, spec: Bounded, kappa: float, num_candidates: int, action_key,
                  proposal=None, num_proposals: int = 0, proposal_noise: float = 0.1, candidate_seed: int = 0,
-                 default_interaction_type: ExplorationType = ExplorationType.DETERMINISTIC):
+                 default_interaction_type: ExplorationType = ExplorationType.DETERMINISTIC,
+                 boundary_prob: float = 0.0):
         super().__init__()
         self.encoder = encoder
         self.action_spec = spec
@@ -154,8 +155,10 @@ class _CandidateSelector(TensorDictModuleBase):
         self.proposal, self.num_proposals, self.proposal_noise = proposal, int(num_proposals), float(proposal_noise)
         self.candidate_seed = int(candidate_seed)
         self.default_interaction_type = ExplorationType(default_interaction_type)
+        self.boundary_prob = float(boundary_prob)
         gen = torch.Generator(device="cpu").manual_seed(self.candidate_seed)
-        fixed = uniform_box_actions(low.cpu(), high.cpu(), (), num_candidates, generator=gen)
+        fixed = uniform_box_actions(low.cpu(), high.cpu(), (), num_candidates, generator=gen,
+                                    boundary_prob=self.boundary_prob)
         noise = torch.randn(self.num_proposals, low.shape[-1], generator=gen)
         self.register_buffer("fixed_candidates", fixed.to(low.device), persistent=False)
         self.register_buffer("fixed_proposal_noise", noise.to(low.device), persistent=False)
@@ -173,7 +176,7 @@ class _CandidateSelector(TensorDictModuleBase):
         act = low.shape[-1]
         random = _is_random(self.default_interaction_type)
         if random:
-            candidates = uniform_box_actions(low, high, batch, self.num_candidates)
+            candidates = uniform_box_actions(low, high, batch, self.num_candidates, boundary_prob=self.boundary_prob)
         else:
             candidates = self.fixed_candidates.expand(*batch, self.num_candidates, act)
         if self.proposal is not None and self.num_proposals:
@@ -278,6 +281,8 @@ class QVIRLActor:
             of the ``num_candidates`` are its action and Gaussian perturbations of it (std
             ``proposal_noise`` × half the box width, clipped), the rest stay uniform.
         candidate_seed: continuous only, seed of the private generator of the fixed candidates.
+        boundary_prob: continuous only, the share of candidate coordinates on the box's faces
+            (default 0: uniform; see :func:`~torchrl_qvirl.modules.action_box.uniform_box_actions`).
 
     Outputs: the encoder's ``q_loc``, ``q_scale``, ``q_embedding``; ``action`` (categorical ``[*B]``,
     one-hot ``[*B, A]`` or continuous ``[*B, act]``); ``chosen_q_loc``, ``chosen_q_scale`` ``[*B, 1]``
@@ -405,8 +410,10 @@ class ContinuousQVIRLActor(QVIRLActor, SafeSequential):
     ``Bounded`` spec's box at every call; under DETERMINISTIC/MODE/MEAN (and outside a context with
     the default ``default_interaction_type``) they are a fixed set drawn once at construction from
     ``torch.Generator().manual_seed(candidate_seed)`` (a buffer: ``.to(device)`` moves it), so
-    evaluation does not depend on the global RNG and construction does not consume it. Arguments:
-    see :class:`QVIRLActor`.
+    evaluation does not depend on the global RNG and construction does not consume it.
+    ``boundary_prob``: candidates with atoms on the box's faces, as the loss's
+    ``contrast_boundary_prob`` (:func:`~torchrl_qvirl.modules.action_box.uniform_box_actions`).
+    Other arguments: see :class:`QVIRLActor`.
 
     Examples:
         >>> import torch
@@ -442,8 +449,10 @@ class ContinuousQVIRLActor(QVIRLActor, SafeSequential):
         num_proposals: int = 0,
         proposal_noise: float = 0.1,
         candidate_seed: int = 0,
+        boundary_prob: float = 0.0,
     ):
         coef = risk_coefficient(mode, kappa, quantile)
+        boundary_prob = check_boundary_prob(boundary_prob)
         if isinstance(spec, Composite):
             spec = spec[action_key]
         if not getattr(encoder, "continuous", False):
@@ -459,7 +468,7 @@ class ContinuousQVIRLActor(QVIRLActor, SafeSequential):
         if proposal_noise < 0:
             raise ValueError(f"proposal_noise must be >= 0, got {proposal_noise}")
         selector = _CandidateSelector(encoder, spec, coef, num_candidates, action_key, proposal, num_proposals,
-                                      proposal_noise, candidate_seed, default_interaction_type)
+                                      proposal_noise, candidate_seed, default_interaction_type, boundary_prob)
         super().__init__(selector)
         self.mode = mode
         self.kappa = coef

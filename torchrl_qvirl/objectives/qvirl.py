@@ -21,7 +21,7 @@ from torchrl_qvirl.functional import (
     tabular_reward_moments,
     transition_reward_covariance,
 )
-from torchrl_qvirl.modules.action_box import action_box, uniform_box_actions
+from torchrl_qvirl.modules.action_box import action_box, check_boundary_prob, uniform_box_actions
 from torchrl_qvirl.modules.kernels import RBFKernel
 
 __all__ = ["QVIRLLoss", "PriorValue"]
@@ -108,6 +108,11 @@ class QVIRLLoss(LossModule):
             not registered as a submodule: ``num_proposed_contrast`` of the C contrast actions of
             Eq. 9 are its samples at the expert state, and its deterministic action at s' is one of
             the ``num_next_candidates`` (default C) candidates of Eq. 6's argmax.
+        contrast_boundary_prob: continuous actions only: each coordinate of every sampled action
+            (Eq. 9's contrasts, Eq. 6's candidates, the KL contrasts) sits on its nearer face of the
+            box with this probability (:func:`~torchrl_qvirl.modules.action_box.uniform_box_actions`);
+            default 0, the paper's uniform draws. For envs that clip actions to the box, whose
+            experts saturate.
     """
 
     @dataclass
@@ -172,6 +177,7 @@ class QVIRLLoss(LossModule):
         proposal: TensorDictModule | None = None,
         num_proposed_contrast: int = 0,
         num_next_candidates: int | None = None,
+        contrast_boundary_prob: float = 0.0,
     ):
         super().__init__()
         self.continuous = getattr(encoder, "num_actions", 0) is None
@@ -200,6 +206,9 @@ class QVIRLLoss(LossModule):
             raise ValueError(f"num_proposed_contrast must be in [0, num_contrast_actions={num_contrast_actions}], got {num_proposed_contrast}")
         if num_next_candidates is not None and num_next_candidates < 1:
             raise ValueError(f"num_next_candidates must be >= 1, got {num_next_candidates}")
+        contrast_boundary_prob = check_boundary_prob(contrast_boundary_prob, "contrast_boundary_prob")
+        if contrast_boundary_prob and not self.continuous:
+            raise ValueError("contrast_boundary_prob needs a continuous-action encoder")
         if kl_contrast_weight < 0:
             raise ValueError(f"kl_contrast_weight must be >= 0, got {kl_contrast_weight}")
         if kl_contrast_actions and (callable(prior_loc) or callable(prior_scale)):
@@ -223,6 +232,7 @@ class QVIRLLoss(LossModule):
         self.num_contrast_actions = int(num_contrast_actions)
         self.kl_contrast_actions = int(kl_contrast_actions)
         self.kl_contrast_weight = float(kl_contrast_weight)
+        self.contrast_boundary_prob = contrast_boundary_prob
         self._proposal = [proposal]  # a reference, not a submodule: the policy is trained by its own loss
         self.num_proposed_contrast = int(num_proposed_contrast)
         self.num_next_candidates = int(num_next_candidates) if num_next_candidates is not None else self.num_contrast_actions
@@ -306,9 +316,11 @@ class QVIRLLoss(LossModule):
         return tuple(_get(td, k, "encoder output") for k in (keys.q_loc, keys.q_scale, keys.q_embedding))
 
     def _uniform_actions(self, batch_shape, num: int | None = None) -> torch.Tensor:
-        """``num`` (default ``num_contrast_actions``) uniform actions per row: ``[*batch_shape, num, act]``."""
+        """``num`` (default ``num_contrast_actions``) actions per row from the box, uniform with
+        ``contrast_boundary_prob`` atoms on its faces: ``[*batch_shape, num, act]``."""
         num = self.num_contrast_actions if num is None else num
-        return uniform_box_actions(self.action_low, self.action_high, batch_shape, num)
+        return uniform_box_actions(self.action_low, self.action_high, batch_shape, num,
+                                   boundary_prob=self.contrast_boundary_prob)
 
     def _candidate_posterior(self, td: TensorDictBase, actions: torch.Tensor):
         """Continuous actions: (μ_Q, σ_Q, e) at (s, a_n) for candidates ``actions [*B, N, act]``:
