@@ -221,3 +221,27 @@ def test_bfloat16_encoder_matmuls_stay_close_and_train():
 def test_matmul_dtype_is_validated():
     with pytest.raises(ValueError, match="matmul_dtype"):
         QVIRLEncoder.mlp(OBS, None, action_dim=ACT, matmul_dtype="float16")
+
+
+def test_boundary_contrasts_put_the_next_state_argmax_on_the_box_vertices():
+    """contrast_boundary_prob=1: every sampled coordinate sits on a face, so Eq. 6's argmax runs
+    over the box's 4 vertices: μ_R = μ(s, a) − γ max_vertex μ(s', v) exactly (4000 draws hit all 4)."""
+    data = batch(n=6)
+    mu, _, _ = _Known()(data["observation"], data["action"])
+    low, high = SPEC.space.low, SPEC.space.high
+    vertices = torch.stack([torch.stack([x, y]) for x in (low[0], high[0]) for y in (low[1], high[1])])  # [4, 2]
+    target = data["next", "observation"] @ _Known().weight.T
+    max_vertex = (-(vertices[None] - target[:, None]).pow(2).sum(-1)).max(-1).values
+    loss = QVIRLLoss(known_encoder(), action_spec=SPEC, num_contrast_actions=4000, gamma=0.9,
+                     contrast_boundary_prob=1.0)
+    torch.testing.assert_close(loss(data)["reward_loc_mean"], (mu - 0.9 * max_vertex).mean())
+    uniform = QVIRLLoss(known_encoder(), action_spec=SPEC, num_contrast_actions=4000, gamma=0.9)
+    assert uniform(data)["reward_loc_mean"] < (mu - 0.9 * max_vertex).mean() - 1e-3  # the interior beats the vertices
+
+
+@pytest.mark.parametrize("value", [-0.1, 1.5, float("nan")])
+def test_contrast_boundary_prob_is_validated(value):
+    with pytest.raises(ValueError, match="contrast_boundary_prob"):
+        QVIRLLoss(known_encoder(), action_spec=SPEC, contrast_boundary_prob=value)
+    with pytest.raises(ValueError, match="continuous-action encoder"):
+        QVIRLLoss(QVIRLEncoder.mlp(OBS, 3, num_cells=(8,)), contrast_boundary_prob=0.5)

@@ -1,0 +1,74 @@
+"""The one candidate sampler of continuous actions (App. B.3): uniform over the action box, with
+optional atoms on its faces for envs that clip actions to the box."""
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data import Bounded
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from torchrl_qvirl import ContinuousQVIRLActor, QVIRLEncoder
+from torchrl_qvirl.modules.action_box import check_boundary_prob, uniform_box_actions
+
+LOW, HIGH = torch.tensor([-1.0, -2.0, 0.0]), torch.tensor([1.0, 0.0, 5.0])
+
+
+def _on_face(x):
+    return (x == LOW) | (x == HIGH)
+
+
+def test_uniform_draws_stay_inside_and_never_on_a_face():
+    x = uniform_box_actions(LOW, HIGH, (50,), 40, generator=torch.Generator().manual_seed(0))
+    assert x.shape == (50, 40, 3)
+    assert bool(((x >= LOW) & (x <= HIGH)).all())
+    assert not bool(_on_face(x).any())
+
+
+@pytest.mark.parametrize("p", [0.25, 0.5, 1.0])
+def test_boundary_prob_is_the_share_of_coordinates_on_a_face_split_evenly(p):
+    x = uniform_box_actions(LOW, HIGH, (200,), 100, generator=torch.Generator().manual_seed(1), boundary_prob=p)
+    n = x.numel()
+    face = _on_face(x)
+    share = face.float().mean().item()
+    assert abs(share - p) < 4 * (p * (1 - p) / n) ** 0.5 + 1e-9
+    low_share = (x == LOW).float().sum().item() / max(face.sum().item(), 1)
+    assert abs(low_share - 0.5) < 0.02
+    assert bool(((x >= LOW) & (x <= HIGH)).all())
+    interior = x[~face]  # the rest is still uniform: mean at the middle of the box per coordinate
+    if interior.numel():
+        mid = ((LOW + HIGH) / 2).expand_as(x)[~face]
+        width = (HIGH - LOW).expand_as(x)[~face]
+        assert abs(((interior - mid) / width).mean().item()) < 0.02
+
+
+def test_boundary_draws_are_reproducible_from_a_generator():
+    a = uniform_box_actions(LOW, HIGH, (3,), 7, generator=torch.Generator().manual_seed(5), boundary_prob=0.5)
+    b = uniform_box_actions(LOW, HIGH, (3,), 7, generator=torch.Generator().manual_seed(5), boundary_prob=0.5)
+    torch.testing.assert_close(a, b, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("value", [-0.01, 1.01, float("nan"), float("inf")])
+def test_boundary_prob_out_of_range_is_refused(value):
+    with pytest.raises(ValueError, match="boundary_prob must be in"):
+        check_boundary_prob(value)
+    with pytest.raises(ValueError, match="boundary_prob"):
+        ContinuousQVIRLActor(QVIRLEncoder.mlp(2, None, action_dim=3, num_cells=(8,)),
+                             spec=Bounded(LOW, HIGH, shape=(3,)), boundary_prob=value)
+
+
+def test_actor_candidates_carry_the_faces_in_both_interaction_types():
+    enc = QVIRLEncoder.mlp(2, None, action_dim=3, num_cells=(8,))
+    actor = ContinuousQVIRLActor(enc, spec=Bounded(LOW, HIGH, shape=(3,)), num_candidates=400, boundary_prob=0.5)
+    fixed = actor.module[0].fixed_candidates
+    assert 0.4 < _on_face(fixed).float().mean().item() < 0.6
+    plain = ContinuousQVIRLActor(enc, spec=Bounded(LOW, HIGH, shape=(3,)), num_candidates=400)
+    assert not bool(_on_face(plain.module[0].fixed_candidates).any())
+    td = TensorDict(observation=torch.randn(300, 2), batch_size=[300])
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        a, b = actor(td.clone())["action"], actor(td.clone())["action"]
+    torch.testing.assert_close(a, b, rtol=0, atol=0)
+    with set_exploration_type(ExplorationType.RANDOM):
+        # one candidate set per state: the chosen actions sit on a face as often as argmax picks one
+        draws = torch.stack([actor(td.clone())["action"] for _ in range(3)])
+    assert bool(_on_face(draws).any()) and bool(((draws >= LOW) & (draws <= HIGH)).all())
