@@ -29,6 +29,7 @@ from omegaconf import OmegaConf
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "recipes"))
 
+from torchrl_qvirl.record.atomic import atomic_write_json  # noqa: E402
 from torchrl_qvirl.data import QVIRLReplay, load_demonstrations, sample_trajectories  # noqa: E402
 from torchrl_qvirl.envs.classic_control import check_classic_env_name  # noqa: E402
 from torchrl_qvirl.objectives.avril import add_next_action  # noqa: E402
@@ -170,9 +171,7 @@ def main():
                 previous[field] = {**previous.get(field, {}), **value} if isinstance(previous.get(field), dict) else value
             else:
                 previous[field] = value
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(previous, indent=1))
-        os.replace(tmp, path)
+        atomic_write_json(path, previous)
 
 
 if __name__ == "__main__":

@@ -4,7 +4,6 @@
 """
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
@@ -12,6 +11,7 @@ import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from torchrl_qvirl.record.atomic import atomic_write_json
 from torchrl_qvirl.data import load_demonstrations, sample_trajectories
 from torchrl_qvirl.data.experts import evaluate_policy
 from torchrl_qvirl.envs.classic_control import check_classic_env_name, make_classic_env
@@ -58,7 +58,7 @@ def main(cfg: DictConfig) -> dict:
     }
     path = Path(cfg.results_path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(out))
+    atomic_write_json(path, out, indent=None)
     plot_classic_control(out, cfg.plot_path)
     print(f"wrote {path} and {cfg.plot_path}")
     return out

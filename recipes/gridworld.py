@@ -11,6 +11,7 @@ import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from torchrl_qvirl.record.atomic import atomic_write_json
 from torchrl_qvirl.envs import gridworld_experiment
 from torchrl_qvirl.record import plot_gridworld_posterior
 from torchrl_qvirl.reference import compare_to_reference
@@ -54,7 +55,7 @@ def main(cfg: DictConfig) -> dict:
 
     results_path = Path(cfg.results_path)
     results_path.parent.mkdir(parents=True, exist_ok=True)
-    results_path.write_text(json.dumps(out, indent=1))
+    atomic_write_json(results_path, out)
     plot_path = Path(cfg.plot_path) if cfg.plot_path else results_path.with_suffix(".png")
     ref_plot = None
     if reference is not None:

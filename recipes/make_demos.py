@@ -13,6 +13,7 @@ from pathlib import Path
 import hydra
 from omegaconf import DictConfig
 
+from torchrl_qvirl.record.atomic import atomic_write_json
 from torchrl_qvirl.data import save_demonstrations
 from torchrl_qvirl.data.experts import load_expert
 from torchrl_qvirl.data.rollouts import collect_demonstrations
@@ -41,7 +42,7 @@ def main(cfg: DictConfig) -> None:
         env = make_classic_env(name)
         save_demonstrations(pool, out, observation_spec=env.observation_spec["observation"], action_spec=env.action_spec)
         stats |= {"env": name, "transitions": pool.batch_size[0], "seed": cfg.seed, "path": str(out)}
-        (out.parent / f"{name}.json").write_text(json.dumps(stats, indent=1))
+        atomic_write_json(out.parent / f"{name}.json", stats)
         print(json.dumps(stats))
 
 

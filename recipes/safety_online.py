@@ -6,7 +6,6 @@
 """
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
@@ -15,6 +14,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from safety_utils import make_qvirl, safety_demonstrations, train_avril, train_bc
 
+from torchrl_qvirl.record.atomic import atomic_write_json
 from torchrl_qvirl.envs.safety import check_safety_task_name, make_safety_env
 from torchrl_qvirl.record import evaluate_episodes, make_logger, plot_safety_table, safety_table_markdown
 from torchrl_qvirl.trainers.online import OnlineConfig, train_online
@@ -79,7 +79,7 @@ def main(cfg: DictConfig) -> dict:
     results.mkdir(parents=True, exist_ok=True)
     stem = f"safety_{name}" if cfg.seed == 0 else f"safety_{name}_seed{cfg.seed}"  # one file per seed
     path = results / f"{stem}.json"
-    path.write_text(json.dumps(out, indent=1))
+    atomic_write_json(path, out)
     plot_safety_table(table, results / f"{stem}.png", title=f"{name} (seed {cfg.seed})")
     print(f"wrote {path} ({out['wall_seconds'] / 60:.1f} min)")
     if logger is not None and cfg.logger.backend == "wandb":

@@ -16,7 +16,6 @@ together with ``output.results`` (JSON: mean/std return, frames, wall time, comm
 from __future__ import annotations
 
 import copy
-import json
 import logging
 import shlex
 import sys
@@ -33,6 +32,7 @@ from torchrl.modules import EGreedyModule
 from torchrl.objectives import DQNLoss, SoftUpdate
 from tqdm import tqdm
 
+from torchrl_qvirl.record.atomic import atomic_write_json
 from torchrl_qvirl.data.experts import evaluate_policy, make_expert_policy, save_expert
 from torchrl_qvirl.envs.classic_control import check_classic_env_name, make_classic_env
 
@@ -213,7 +213,7 @@ def main(cfg: DictConfig) -> dict:
     out["config"].pop("presets", None)
     results_path = Path(cfg.output.results)
     results_path.parent.mkdir(parents=True, exist_ok=True)
-    results_path.write_text(json.dumps(out, indent=1))
+    atomic_write_json(results_path, out)
     print(f"wrote {ckpt} ({out['checkpoint_bytes'] / 1024:.0f} KB) and {results_path}")
     return out
 

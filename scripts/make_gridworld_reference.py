@@ -20,7 +20,6 @@ Usage (from the repository root)::
 from __future__ import annotations
 
 import argparse
-import json
 import multiprocessing
 import os
 import platform
@@ -36,6 +35,7 @@ if str(REPO_ROOT) not in sys.path:
 import pyro  # noqa: E402
 import torch  # noqa: E402
 
+from torchrl_qvirl.record.atomic import atomic_write_json  # noqa: E402
 from torchrl_qvirl.envs import gridworld_experiment, value_iteration  # noqa: E402
 from torchrl_qvirl.envs.gridworld import ACTION_DELTAS, GRIDWORLD_EXPERIMENTS, GridworldExperiment  # noqa: E402
 from torchrl_qvirl.reference import (  # noqa: E402
@@ -211,7 +211,7 @@ def main() -> None:
             "environment": environment,
         }
         path = args.out_dir / f"gridworld_reference_{name}.json"
-        path.write_text(json.dumps(out, indent=1))
+        atomic_write_json(path, out)
         print(f"wrote {path}")
     for (name, param), record in records.items():
         diag = record["diagnostics"]

@@ -12,9 +12,10 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 from collections import defaultdict
 from pathlib import Path
+
+from torchrl_qvirl.record.atomic import atomic_write_text
 
 
 def _mean_sem(values):
@@ -80,9 +81,7 @@ def main():
         path = Path(args.root) / variant / "overrides.txt"  # written by scripts/safety_study.sh
         notes[variant] = f"`{path.read_text().strip()}`" if path.exists() else ""
     text = study_markdown(runs, notes)
-    tmp = Path(args.out).with_suffix(".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, args.out)
+    atomic_write_text(args.out, text)
     print(text)
 
 

@@ -10,6 +10,7 @@ import json
 from collections import defaultdict
 from pathlib import Path
 
+from torchrl_qvirl.record.atomic import atomic_write_text
 from torchrl_qvirl.record import comparison_markdown, pool_seeds
 
 
@@ -32,7 +33,7 @@ def main() -> None:
         raise SystemExit(f"no {args.pattern} under {args.results}")
     table = comparison_markdown({task: pool_seeds(tables) for task, tables in runs.items()})
     text = "# Safety Gymnasium: ours vs the paper's Table 3\n\n" + table + "\n\nRuns:\n" + "\n".join(notes) + "\n"
-    Path(args.out).write_text(text)
+    atomic_write_text(args.out, text)
     print(text)
 
 

@@ -8,6 +8,7 @@ import argparse
 import json
 from pathlib import Path
 
+from torchrl_qvirl.record.atomic import atomic_write_json, atomic_write_text
 from torchrl_qvirl.envs import check_classic_env_name
 from torchrl_qvirl.record import PAPER_TARGETS, classic_control_markdown, plot_classic_control
 
@@ -31,6 +32,6 @@ table = classic_control_markdown(merged)
 print(table)
 if args.json:  # one row per trained model; the per-episode returns stay in the part files
     slim = [{k: v for k, v in r.items() if k != "returns"} | {"episodes": len(r["returns"])} for r in merged["records"]]
-    Path(args.json).write_text(json.dumps(merged | {"records": slim}, indent=0))
+    atomic_write_json(args.json, merged | {"records": slim}, indent=0)
 if args.table:
-    Path(args.table).write_text(table)
+    atomic_write_text(args.table, table)

@@ -22,6 +22,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "recipes"))
 from safety_utils import make_qvirl, safety_demonstrations  # noqa: E402
 
+from torchrl_qvirl.record.atomic import atomic_write_json  # noqa: E402
 from torchrl_qvirl import QVIRLActor  # noqa: E402
 from torchrl_qvirl.envs.safety import make_safety_env  # noqa: E402
 from torchrl_qvirl.record import evaluate_episodes  # noqa: E402
@@ -93,7 +94,7 @@ def main(argv: list[str]) -> dict:
         out[name] = {k: ev[k] for k in ("mean_reward", "sem_reward", "mean_cost", "sem_cost")}
     print(json.dumps(out, indent=1))
     if cfg.get("diag", {}).get("out"):
-        Path(cfg.diag.out).write_text(json.dumps(out, indent=1))
+        atomic_write_json(cfg.diag.out, out)
     return out
 
 

@@ -15,6 +15,8 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import Path
 
+from torchrl_qvirl.record.atomic import atomic_directory
+
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -199,9 +201,7 @@ def _check_trajectories(td: TensorDictBase) -> None:
 def save_demonstrations(td: TensorDictBase, path: str | Path, **validate_kwargs) -> Path:
     """Validate and write ``td`` as a tensordict memmap directory at ``path``."""
     validate_demonstrations(td, **validate_kwargs)
-    path = Path(path)
-    td.memmap(prefix=str(path), num_threads=0)
-    return path
+    return atomic_directory(path, lambda tmp: td.memmap(prefix=str(tmp), num_threads=0))
 
 
 def _from_npz(path: Path) -> TensorDict:

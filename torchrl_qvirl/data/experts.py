@@ -41,6 +41,7 @@ from torchrl.data import Categorical
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import MLP, QValueActor
 
+from torchrl_qvirl.record.atomic import atomic_torch_save
 from torchrl_qvirl.envs.classic_control import check_classic_env_name, make_classic_env
 
 __all__ = ["UniformRandomPolicy", "evaluate_policy", "load_expert", "make_expert_policy", "save_expert"]
@@ -107,7 +108,7 @@ def save_expert(policy: nn.Module, path: str | Path, metadata: dict[str, Any]) -
     state = {k: v.detach().cpu().clone().contiguous() for k, v in policy.state_dict().items()}
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    torch.save({"format": CHECKPOINT_FORMAT, "metadata": meta, "state_dict": state}, path)
+    atomic_torch_save({"format": CHECKPOINT_FORMAT, "metadata": meta, "state_dict": state}, path)
     return path
 
 

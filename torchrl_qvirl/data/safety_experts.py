@@ -41,6 +41,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
+from torchrl_qvirl.record.atomic import atomic_write_json
 from torchrl_qvirl.envs.safety import (
     SCRIPTED_EXPERT_TASKS,
     check_safety_task_name,
@@ -914,7 +915,7 @@ def safety_demonstration_pool(name: str, num_trajectories: int = 10, *, seed: in
         if path.exists():
             shutil.rmtree(path)
         save_demonstrations(pool, path, observation_spec=obs_spec, action_spec=act_spec)
-        stats_path.write_text(json.dumps(stats, indent=1))
+        atomic_write_json(stats_path, stats)
     return pool, stats
 
 
@@ -1001,7 +1002,7 @@ def _main(argv: Sequence[str] | None = None) -> None:
             args.out.parent.mkdir(parents=True, exist_ok=True)
             data = json.loads(args.out.read_text()) if args.out.exists() else {}
             data[name] = res
-            args.out.write_text(json.dumps(data, indent=1) + "\n")
+            atomic_write_json(args.out, data)
 
 
 if __name__ == "__main__":

@@ -5,6 +5,8 @@ import math
 from collections.abc import Sequence
 from pathlib import Path
 
+from torchrl_qvirl.record.atomic import atomic_savefig  # noqa: E402
+
 import matplotlib
 
 matplotlib.use("Agg")
@@ -18,7 +20,7 @@ def save_figure(fig, path: str | Path, dpi: int = 110) -> Path:
     """Write ``fig`` to ``path`` (creating the folder) and close it."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=dpi)
+    atomic_savefig(fig, path, dpi=dpi)
     plt.close(fig)
     return path
 
