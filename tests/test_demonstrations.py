@@ -438,3 +438,84 @@ def test_cartpole_pool_matches_env_specs_and_expert_returns():
     last[:-1] = traj[1:] != traj[:-1]
     assert (done == last).all()
     assert bool(pool["next", "truncated"].reshape(-1)[last].all())
+
+
+# ------------------------------------------------------------------ damaged files and read-only pools
+def _saved(tmp_path, lengths=(5, 4, 6)):
+    td = make_pool(lengths)
+    return td, save_demonstrations(td, tmp_path / "pool", observation_spec=OBS_SPEC, action_spec=ACT_SPEC)
+
+
+@pytest.mark.parametrize("file, new_size", [
+    ("observation.memmap", "half"), ("observation.memmap", "odd"), ("action.memmap", 0),
+    ("next/observation.memmap", "half"), ("next/done.memmap", 0),
+])
+def test_damaged_memmap_file_is_refused_naming_file_and_sizes(tmp_path, file, new_size):
+    _, path = _saved(tmp_path)
+    target = path / file
+    full = target.stat().st_size
+    size = {"half": full // 2, "odd": full - 3}.get(new_size, new_size)
+    with open(target, "r+b") as f:
+        f.truncate(size)
+    with pytest.raises(DemonstrationError, match=rf"{re.escape(file)}: {size} bytes, expected {full}"):
+        load_demonstrations(path)
+    assert target.stat().st_size == size  # the failed load did not grow the file back
+
+
+def test_missing_memmap_file_and_broken_meta_name_the_path(tmp_path):
+    _, path = _saved(tmp_path)
+    (path / "step.memmap").unlink()
+    with pytest.raises(DemonstrationError, match=r"step\.memmap: missing"):
+        load_demonstrations(path)
+    _, path = _saved(tmp_path / "b")
+    meta = path / "next" / "meta.json"
+    meta.write_text(meta.read_text()[: len(meta.read_text()) // 2])
+    with pytest.raises(DemonstrationError, match=r"next/meta\.json: unreadable memmap metadata"):
+        load_demonstrations(path)
+
+
+def test_in_place_ops_on_a_loaded_pool_never_write_the_files(tmp_path):
+    td, path = _saved(tmp_path)
+    before = {p: p.read_bytes() for p in path.rglob("*.memmap")}
+    loaded = load_demonstrations(path)
+    loaded["observation"].mul_(0)
+    loaded["next", "reward"].add_(5)
+    assert {p: p.read_bytes() for p in path.rglob("*.memmap")} == before
+    assert (load_demonstrations(path) == td).all()
+
+
+@pytest.mark.parametrize("damage", ["truncated", "empty"])
+def test_damaged_npz_names_the_path(tmp_path, damage):
+    td = make_pool((4, 3))
+    path = tmp_path / "pool.npz"
+    np.savez(path, **_npz_arrays(td))
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2] if damage == "truncated" else b"")
+    with pytest.raises(DemonstrationError, match=rf"{re.escape(str(path))}: not a readable \.npz"):
+        load_demonstrations(path)
+
+
+def test_npz_fractional_traj_ids_are_refused_not_merged(tmp_path):
+    td = make_pool((4, 3))
+    arrays = _npz_arrays(td)
+    arrays["traj_id"] = np.array([0.2] * 4 + [0.8] * 3)  # int() would make all seven rows trajectory 0
+    np.savez(tmp_path / "pool.npz", **arrays)
+    with pytest.raises(DemonstrationError, match="'traj_id' must be integer-valued, row 0 is 0.2"):
+        load_demonstrations(tmp_path / "pool.npz")
+    arrays["traj_id"] = np.array([0.0] * 4 + [1.0] * 3)  # integer-valued floats are fine
+    np.savez(tmp_path / "ok.npz", **arrays)
+    assert load_demonstrations(tmp_path / "ok.npz")["traj_id"].dtype == torch.int64
+
+
+def test_trajectory_must_end_with_done_and_only_there():
+    td = make_pool((3, 2, 4))
+    cut = td.clone()
+    cut["next", "terminated"][2] = False
+    cut["next", "done"][2] = False
+    with pytest.raises(DemonstrationError, match="traj_id 0 ends at row 2 without 'next.done'"):
+        validate(cut)
+    merged = td.clone()
+    merged["next", "truncated"][6] = True
+    merged["next", "done"][6] = True
+    with pytest.raises(DemonstrationError, match="'next.done' at row 6 is not the last row of traj_id 2"):
+        validate(merged)

@@ -12,10 +12,11 @@ Plain ``.npz`` files are accepted with the keys of :data:`NPZ_KEYS`.
 """
 from __future__ import annotations
 
+import json
+import math
+import zipfile
 from collections.abc import Sequence
 from pathlib import Path
-
-from torchrl_qvirl.record.atomic import atomic_directory
 
 import numpy as np
 import torch
@@ -23,11 +24,14 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.data.tensor_specs import Bounded, Categorical, OneHot, TensorSpec
 
+from torchrl_qvirl.record.atomic import atomic_directory
+
 __all__ = [
     "DemonstrationError",
     "concat_rollouts",
     "NPZ_KEYS",
     "REQUIRED_KEYS",
+    "check_memmap_files",
     "load_demonstrations",
     "sample_trajectories",
     "save_demonstrations",
@@ -103,7 +107,8 @@ def validate_demonstrations(
     """Check a demonstration set; raise :class:`DemonstrationError` naming the key and row.
 
     Checks: non-empty; the keys of :data:`REQUIRED_KEYS`; one batch dim; finite floats; boolean
-    flags with ``done = terminated | truncated``; observations (and next observations) of the
+    flags with ``done = terminated | truncated``; each trajectory ends with ``done`` and has no
+    ``done`` before its last row; observations (and next observations) of the
     spec's shape and dtype; actions of the spec's shape, dtype and range (number of actions for
     ``Categorical``/``OneHot``, bounds for ``Bounded``); trajectories contiguous (a ``traj_id``
     never reappears after another one started) with ``step`` increasing by one.
@@ -196,6 +201,19 @@ def _check_trajectories(td: TensorDictBase) -> None:
         raise DemonstrationError(
             f"'step' jumps from {int(step[i - 1])} to {int(step[i])} at row {i} inside traj_id {int(traj[i])} (a gap)"
         )
+    done = td.get(("next", "done")).reshape(-1)
+    last = torch.ones_like(change)
+    last[:-1] = change[1:]
+    open_end = last & ~done
+    if open_end.any():
+        i = _first_index(open_end)
+        raise DemonstrationError(f"traj_id {int(traj[i])} ends at row {i} without 'next.done' (a cut trajectory: "
+                                 "set truncated=True on its last transition)")
+    early = done & ~last
+    if early.any():
+        i = _first_index(early)
+        raise DemonstrationError(f"'next.done' at row {i} is not the last row of traj_id {int(traj[i])} "
+                                 "(two episodes under one id?)")
 
 
 def save_demonstrations(td: TensorDictBase, path: str | Path, **validate_kwargs) -> Path:
@@ -204,13 +222,62 @@ def save_demonstrations(td: TensorDictBase, path: str | Path, **validate_kwargs)
     return atomic_directory(path, lambda tmp: td.memmap(prefix=str(tmp), num_threads=0))
 
 
+def _read_meta(path: Path) -> dict:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise DemonstrationError(f"{path}: unreadable memmap metadata (truncated or corrupt?): {err}") from err
+
+
+def check_memmap_files(path: str | Path) -> None:
+    """Check a tensordict memmap directory before reading it: every ``meta.json`` parses and every
+    tensor it lists has its ``<key>.memmap`` file with exactly ``prod(shape) * itemsize`` bytes.
+
+    ``TensorDict.load_memmap`` does not check sizes: it reads a short file's missing rows as zeros
+    and grows the file back to its full size on disk, hiding the damage.
+
+    Raises:
+        DemonstrationError: naming the file and the expected vs actual bytes (or the metadata file).
+    """
+    path = Path(path)
+    meta_path = path / "meta.json"
+    if not meta_path.exists():
+        raise DemonstrationError(f"{path}: not a tensordict memmap directory (no meta.json)")
+    meta = _read_meta(meta_path)
+    for key, entry in meta.items():
+        if not isinstance(entry, dict):
+            continue
+        if entry.get("type") == "TensorDict" or (path / key / "meta.json").exists():
+            check_memmap_files(path / key)
+            continue
+        if "shape" not in entry or "dtype" not in entry:
+            continue
+        dtype = getattr(torch, str(entry["dtype"]).removeprefix("torch."), None)
+        if not isinstance(dtype, torch.dtype):
+            raise DemonstrationError(f"{meta_path}: unknown dtype {entry['dtype']!r} for '{key}'")
+        expected = math.prod(entry["shape"]) * torch.empty((), dtype=dtype).element_size()
+        file = path / f"{key}.memmap"
+        if not file.exists():
+            raise DemonstrationError(f"{file}: missing (meta.json lists '{key}' with shape {entry['shape']})")
+        actual = file.stat().st_size
+        if actual != expected:
+            raise DemonstrationError(f"{file}: {actual} bytes, expected {expected} for shape {entry['shape']} "
+                                     f"{entry['dtype']} (truncated or corrupt pool)")
+
+
 def _from_npz(path: Path) -> TensorDict:
-    with np.load(path) as data:
-        files = set(data.files)
-        missing = [k for k in NPZ_KEYS if k not in files and k not in _NPZ_OPTIONAL]
-        if missing:
-            raise DemonstrationError(f"{path}: the .npz file is missing the keys {missing} (see NPZ_KEYS)")
-        arrays = {k: torch.as_tensor(data[k]) for k in NPZ_KEYS if k in files}
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            files = set(data.files)
+            missing = [k for k in NPZ_KEYS if k not in files and k not in _NPZ_OPTIONAL]
+            if missing:
+                raise DemonstrationError(f"{path}: the .npz file is missing the keys {missing} (see NPZ_KEYS)")
+            arrays = {k: torch.as_tensor(data[k]) for k in NPZ_KEYS if k in files}
+    except (zipfile.BadZipFile, EOFError, OSError, ValueError) as err:
+        if isinstance(err, DemonstrationError):
+            raise
+        raise DemonstrationError(f"{path}: not a readable .npz file (truncated or corrupt?): "
+                                 f"{type(err).__name__}: {err}") from err
     n = arrays["observation"].shape[0]
     for k, v in arrays.items():
         if v.shape[:1] != (n,):
@@ -223,7 +290,14 @@ def _from_npz(path: Path) -> TensorDict:
             arrays[k] = arrays[k].bool()
     if "done" not in arrays:
         arrays["done"] = arrays["terminated"] | arrays["truncated"]
-    arrays["traj_id"] = arrays["traj_id"].long().reshape(-1)
+    traj = arrays["traj_id"].reshape(-1)
+    if traj.is_floating_point():
+        bad = traj != traj.round()
+        if bad.any():
+            i = _first_index(bad)
+            raise DemonstrationError(f"{path}: 'traj_id' must be integer-valued, row {i} is {traj[i].item()} "
+                                     "(casting would merge trajectories)")
+    arrays["traj_id"] = traj.long()
     if "step" not in arrays:
         arrays["step"] = _steps_from_traj(arrays["traj_id"])
     td = TensorDict({}, batch_size=[n])
@@ -242,15 +316,21 @@ def load_demonstrations(
 ) -> TensorDictBase:
     """Load and validate a demonstration set: a tensordict memmap directory or an ``.npz`` file.
 
+    A memmap directory is checked file by file against its ``meta.json`` first
+    (:func:`check_memmap_files`) and then copied into memory, so the pool on disk is never written.
+
     Raises:
         FileNotFoundError: nothing at ``path``.
-        DemonstrationError: the data fails :func:`validate_demonstrations`.
+        DemonstrationError: a file is unreadable or of the wrong size (the message names it), or the
+            data fails :func:`validate_demonstrations`.
     """
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"no demonstrations at {path}")
     if path.is_dir():
-        td = TensorDict.load_memmap(str(path))
+        check_memmap_files(path)
+        # copied into memory: no in-place op on the loaded pool can write the files
+        td = TensorDict.load_memmap(str(path)).to_tensordict()
     elif path.suffix == ".npz":
         td = _from_npz(path)
     else:
