@@ -9,6 +9,7 @@ from pathlib import Path
 
 import hydra
 import torch
+from classic_control_utils import check_config
 from omegaconf import DictConfig, OmegaConf
 
 from torchrl_qvirl.record.atomic import atomic_write_json
@@ -21,6 +22,7 @@ from torchrl_qvirl.trainers.offline import OfflineConfig, apprentice_actor, trai
 
 @hydra.main(config_path="config", config_name="classic_control", version_base="1.3")
 def main(cfg: DictConfig) -> dict:
+    check_config(cfg)  # every problem at once, before any work
     torch.set_num_threads(cfg.threads)
     records, runs = [], []
     for env_name in cfg.envs:

@@ -12,7 +12,7 @@ from pathlib import Path
 import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
-from safety_utils import make_qvirl, safety_demonstrations, train_avril, train_bc
+from safety_utils import check_config, make_qvirl, safety_demonstrations, train_avril, train_bc
 
 from torchrl_qvirl.record.atomic import atomic_write_json
 from torchrl_qvirl.envs.safety import check_safety_task_name, make_safety_env
@@ -23,16 +23,10 @@ from torchrl_qvirl.trainers.online import OnlineConfig, train_online
 @hydra.main(config_path="config", config_name="safety_online", version_base="1.3")
 def main(cfg: DictConfig) -> dict:
     start = time.perf_counter()
+    check_config(cfg)  # every problem at once, before any work
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.threads)
     name, spec = cfg.env.name, check_safety_task_name(cfg.env.name)
-    unknown = set(cfg.baselines) - {"bc", "avril", "avril_online"}
-    if unknown:
-        raise ValueError(f"unknown baselines {sorted(unknown)}; choose from bc, avril, avril_online")
-    if cfg.actor.proposal not in (None, "bc"):
-        raise ValueError(f"actor.proposal must be null or 'bc', got {cfg.actor.proposal!r}")
-    if cfg.actor.kind not in ("candidates", "policy"):
-        raise ValueError(f"actor.kind must be 'candidates' or 'policy', got {cfg.actor.kind!r}")
     make_env = lambda: make_safety_env(name)  # noqa: E731
     action_spec = make_env().action_spec
     logger = make_logger(cfg.logger.backend, f"safety_online-{name}-seed{cfg.seed}", log_dir=cfg.logger.log_dir,

@@ -10,7 +10,79 @@ from torchrl_qvirl.data.safety_experts import safety_demonstration_pool
 from torchrl_qvirl.envs.safety import check_safety_task_name
 from torchrl_qvirl.modules.baselines import CandidateArgmaxActor, make_continuous_avril_networks, make_continuous_bc_actor
 from torchrl_qvirl.objectives.avril import AVRILLoss, add_next_action
+from torchrl_qvirl.trainers.config_check import ConfigChecker
 from torchrl_qvirl.trainers.online import OnlineConfig, train_online, train_steps
+
+ACTIVATIONS = ("elu", "relu", "tanh", "silu")
+LOGGER_BACKENDS = ("wandb", "csv", "tensorboard", "none")
+
+
+def check_config(cfg) -> None:
+    """Every problem of a ``recipes/config/safety_online.yaml`` config at once (a ``ConfigError``),
+    before demonstrations, training or evaluation start."""
+    c = ConfigChecker(cfg, "safety_online")
+    c.valid("env.name", check_safety_task_name)
+    c.integer("demos.num_trajectories", 1)
+    c.integer("demos.seed")
+    c.output_dir("demos.dir")
+    c.int_entries("model.num_cells", 1)
+    c.choice("model.activation", ACTIVATIONS)
+    c.integer("model.embedding_dim", 1)
+    c.boolean("model.standardize")
+    c.choice("model.matmul_dtype", (None, "float32", "bfloat16"), optional=True)
+    c.number("model.init_scale", 0, open_min=True, optional=True)
+    c.number("loss.alpha", 0, open_min=True)
+    c.number("loss.gamma", 0, 1, open_max=True)
+    c.number("loss.prior_scale", 0, open_min=True)
+    c.integer("loss.num_contrast_actions", 1)
+    c.choice("loss.kl", ("full", "meanfield"))
+    c.integer("loss.kl_contrast_actions", 0)
+    c.number("loss.kl_contrast_weight", 0)
+    c.integer("loss.num_proposed_contrast", 0, cfg.loss.get("num_contrast_actions") if isinstance(
+        cfg.loss.get("num_contrast_actions"), int) else None)
+    c.integer("loss.num_next_candidates", 1)
+    c.number("loss.contrast_boundary_prob", 0, 1)
+    for key in ("iterations", "batch_size", "kl_batch_size", "collect_every", "frames_per_collect", "collect_envs",
+                "kl_segment_length", "online_capacity"):
+        c.integer(f"train.{key}", 1)
+    c.number("train.lr", 0, open_min=True)
+    c.number("train.weight_decay", 0)
+    c.number("train.action_noise", 0)
+    c.number("train.expert_kl_proportion", 0, 1)
+    c.number("train.kl_size_factor", 0, open_min=True, allow_none=True)
+    c.choice("actor.kind", ("candidates", "policy"))
+    c.number("actor.quantile", 0, 1, open_min=True, open_max=True)
+    c.number("actor.alpha_init", 0, open_min=True)
+    c.boolean("actor.fixed_alpha")
+    c.number("actor.policy_lr", 0, open_min=True)
+    c.boolean("actor.propose")
+    c.boolean("actor.compare_candidates")
+    c.integer("actor.num_candidates", 1)
+    c.number("actor.boundary_prob", 0, 1)
+    c.choice("actor.proposal", (None, "bc"))
+    c.integer("actor.num_proposals", 0, cfg.actor.get("num_candidates") if isinstance(
+        cfg.actor.get("num_candidates"), int) else None)
+    c.number("actor.proposal_noise", 0)
+    c.entries("baselines", lambda b: None if b in ("bc", "avril", "avril_online") else
+              "must be one of bc, avril, avril_online", non_empty=False)
+    c.integer("bc.iterations", 1)
+    c.number("bc.lr", 0, open_min=True)
+    c.integer("avril.iterations", 1)
+    c.number("avril.lr", 0, open_min=True)
+    c.number("avril.gamma", 0, 1)
+    c.number("avril.lambda_td", 0)
+    c.integer("eval.episodes", 1)
+    c.integer("eval.num_envs", 1)
+    c.integer("eval.seed")
+    c.integer("eval.max_steps", 1, allow_none=True)
+    c.choice("logger.backend", LOGGER_BACKENDS)
+    c.choice("logger.mode", ("offline", "online", "disabled"))
+    c.output_dir("logger.log_dir")
+    c.integer("seed")
+    c.integer("threads", 1)
+    c.boolean("progress")
+    c.output_dir("results_dir")
+    c.raise_if_any()
 
 
 def safety_demonstrations(cfg):

@@ -39,9 +39,9 @@ def test_safety_online_recipe_end_to_end(tmp_path):
 
 
 @pytest.mark.parametrize("override, message", [
-    ("baselines=[bc,gail]", "unknown baselines ['gail']"),
-    ("actor.proposal=sac", "actor.proposal must be null or 'bc'"),
-    ("actor.kind=grid", "actor.kind must be 'candidates' or 'policy'"),
+    ("baselines=[bc,gail]", "baselines[1]='gail': must be one of bc, avril, avril_online"),
+    ("actor.proposal=sac", "actor.proposal='sac': must be one of [None, 'bc']"),
+    ("actor.kind=grid", "actor.kind='grid': must be one of ['candidates', 'policy']"),
     ("env.name=SafetyPointButton1-v0", "demos.dir=DIR"),  # no scripted controller: how to bring demonstrations
 ])
 def test_safety_online_recipe_rejects_broken_config(tmp_path, override, message):

@@ -1,0 +1,56 @@
+"""Factories and checks of recipes/classic_control.py (TorchRL sota-implementations style)."""
+from __future__ import annotations
+
+from dataclasses import fields
+from pathlib import Path
+
+from torchrl_qvirl.envs.classic_control import check_classic_env_name
+from torchrl_qvirl.trainers.config_check import ConfigChecker
+from torchrl_qvirl.trainers.offline import METHODS, OfflineConfig
+
+ACTIVATIONS = ("elu", "relu", "tanh", "silu")
+
+
+def check_config(cfg) -> None:
+    """Every problem of a ``recipes/config/classic_control.yaml`` config at once (a ``ConfigError``),
+    before any pool is read or any model trained: each env and its demonstration pool, each method,
+    each trajectory count, ranges and types of ``train.*``, the output paths."""
+    c = ConfigChecker(cfg, "classic_control")
+
+    def env_problem(name):
+        try:
+            check_classic_env_name(name)
+        except ValueError as err:
+            return str(err)
+        pool = Path(str(cfg.get("demo_dir", "demos"))) / name
+        if not pool.exists():
+            return f"no demonstration pool at {pool} (make it: python recipes/make_demos.py envs=[{name}])"
+        return None
+
+    c.entries("envs", env_problem)
+    c.entries("methods", lambda m: None if m in METHODS else f"must be one of {list(METHODS)}")
+    c.int_entries("num_trajectories", 1)
+    c.integer("seeds", 1)
+    c.integer("eval_episodes", 1)
+    c.integer("eval_seed")
+    for key in ("iterations", "batch_size", "embedding_dim"):
+        c.integer(f"train.{key}", 1)
+    c.number("train.lr", 0, open_min=True)
+    c.number("train.avril_lr", 0, open_min=True, optional=True, allow_none=True)
+    c.number("train.weight_decay", 0)
+    c.int_entries("train.num_cells", 1)
+    c.choice("train.activation", ACTIVATIONS)
+    c.number("train.alpha", 0, open_min=True)
+    c.number("train.gamma", 0, 1, open_max=True)
+    c.number("train.avril_gamma", 0, 1)
+    c.number("train.avril_lambda", 0)
+    c.boolean("train.compile", optional=True)
+    known = {f.name for f in fields(OfflineConfig)} - {"prior_scale"}
+    unknown = sorted(set(cfg.get("train", {}) or {}) - known)
+    if unknown:
+        c.problem(f"train: unknown keys {unknown} (known: {sorted(known)})")
+    c.integer("threads", 1)
+    c.boolean("progress")
+    c.output_file("results_path")
+    c.output_file("plot_path")
+    c.raise_if_any()

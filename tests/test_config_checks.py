@@ -1,0 +1,108 @@
+"""Recipe configs are checked before any work, and every problem is reported at once."""
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from omegaconf import OmegaConf
+
+from torchrl_qvirl.trainers.config_check import ConfigChecker, ConfigError
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "recipes"))
+import classic_control_utils  # noqa: E402
+import safety_utils  # noqa: E402
+
+
+def _config(name, *overrides):
+    cfg = OmegaConf.load(ROOT / "recipes" / "config" / f"{name}.yaml")
+    if name == "safety_online_paper":
+        cfg = OmegaConf.merge(OmegaConf.load(ROOT / "recipes" / "config" / "safety_online.yaml"), cfg)
+    cfg.pop("defaults", None)
+    cfg.pop("hydra", None)
+    return OmegaConf.merge(cfg, OmegaConf.from_dotlist(list(overrides)))
+
+
+@pytest.mark.parametrize("name", ["safety_online", "safety_online_paper"])
+def test_committed_safety_configs_pass(name, monkeypatch):
+    monkeypatch.chdir(ROOT)
+    safety_utils.check_config(_config(name))
+
+
+def test_committed_classic_config_passes(monkeypatch):
+    monkeypatch.chdir(ROOT)
+    classic_control_utils.check_config(_config("classic_control"))
+
+
+def test_safety_config_lists_every_problem_at_once(tmp_path, monkeypatch):
+    monkeypatch.chdir(ROOT)
+    a_file = tmp_path / "a_file"
+    a_file.write_text("x")
+    bad = {
+        "train.iterations=-5": "train.iterations=-5: must be in [1, inf]",
+        "loss.kl=bogus": "loss.kl='bogus': must be one of ['full', 'meanfield']",
+        "actor.quantile=1.5": "actor.quantile=1.5: must be in (0, 1)",
+        f"demos.dir={a_file}": "demos.dir=", "demos.num_trajectories=0": "demos.num_trajectories=0",
+        "train.collect_every=0": "train.collect_every=0", "train.lr=abc": "train.lr='abc': must be a finite number",
+        "eval.episodes=0": "eval.episodes=0", f"results_dir={a_file}/sub": "results_dir=",
+        "env.name=SafetyPointNowhere1-v0": "env.name='SafetyPointNowhere1-v0': unsupported Safety Gymnasium task",
+        "model.num_cells=[128,0]": "model.num_cells[1]=0", "loss.contrast_boundary_prob=2": "loss.contrast_boundary_prob=2",
+        "progress=maybe": "progress='maybe': must be true or false",
+    }
+    with pytest.raises(ConfigError) as err:
+        safety_utils.check_config(_config("safety_online", *bad))
+    text = str(err.value)
+    assert f"{len(bad)} config problem(s)" in text
+    for message in bad.values():
+        assert message in text
+
+
+def test_classic_config_lists_every_problem_at_once(tmp_path, monkeypatch):
+    monkeypatch.chdir(ROOT)
+    bad = {
+        "envs=[CartPole-v1,NoSuchEnv-v0]": "envs[1]='NoSuchEnv-v0': Unsupported classic-control env",
+        "methods=[qvirl,qvirll]": "methods[1]='qvirll': must be one of",
+        "num_trajectories=[1,0]": "num_trajectories[1]=0", "eval_episodes=0": "eval_episodes=0",
+        "train.iterations=-5": "train.iterations=-5", "train.lr=abc": "train.lr='abc'",
+        "results_path=README.md/out.json": "README.md is a file", "train.gamma=1.0": "train.gamma=1.0: must be in [0, 1)",
+        "train.iteration=5": "train: unknown keys ['iteration']",
+    }
+    with pytest.raises(ConfigError) as err:
+        classic_control_utils.check_config(_config("classic_control", *bad))
+    for message in bad.values():
+        assert message in str(err.value)
+
+
+def test_classic_config_needs_each_envs_pool(tmp_path, monkeypatch):
+    monkeypatch.chdir(ROOT)
+    with pytest.raises(ConfigError, match=r"envs\[0\]='Acrobot-v1': no demonstration pool at .*make_demos"):
+        classic_control_utils.check_config(_config("classic_control", "envs=[Acrobot-v1]", f"demo_dir={tmp_path}"))
+
+
+def test_checker_types_are_strict():
+    cfg = OmegaConf.create({"a": True, "b": float("nan"), "c": 2.5, "d": [1, "x"], "e": "s"})
+    c = ConfigChecker(cfg, "t")
+    c.integer("a")          # a bool is not an integer
+    c.number("b")           # NaN is not a finite number
+    c.integer("c")
+    c.int_entries("d", 1)
+    c.int_entries("e")      # a string is not a list
+    c.integer("missing")
+    c.integer("optional_missing", optional=True)
+    with pytest.raises(ConfigError) as err:
+        c.raise_if_any()
+    assert "6 config problem(s)" in str(err.value)
+    for part in ("a=True", "b=nan", "c=2.5", "d[1]='x'", "e='s': must be a list", "missing: missing"):
+        assert part in str(err.value)
+
+
+def test_recipe_stops_before_any_work(tmp_path):
+    demos = tmp_path / "demos"
+    proc = subprocess.run([sys.executable, "recipes/safety_online.py", "train.iterations=-5", "eval.episodes=0",
+                           f"demos.dir={demos}", f"results_dir={tmp_path / 'results'}", "logger.backend=none",
+                           "progress=false"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode != 0
+    assert "2 config problem(s), nothing was run" in proc.stderr
+    assert not demos.exists() and not (tmp_path / "results").exists()
