@@ -60,7 +60,8 @@ def check_config(cfg) -> None:
     c.integer("actor.num_candidates", 1)
     c.number("actor.boundary_prob", 0, 1)
     c.choice("actor.proposal", (None, "bc"))
-    c.integer("actor.num_proposals", 0, cfg.actor.get("num_candidates") if isinstance(
+    uses_proposals = cfg.actor.get("proposal") == "bc"  # else num_proposals is unused
+    c.integer("actor.num_proposals", 0, cfg.actor.get("num_candidates") if uses_proposals and isinstance(
         cfg.actor.get("num_candidates"), int) else None)
     c.number("actor.proposal_noise", 0)
     c.entries("baselines", lambda b: None if b in ("bc", "avril", "avril_online") else

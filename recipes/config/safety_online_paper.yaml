@@ -9,8 +9,11 @@ train:
   collect_every: 2000
   action_noise: 0.3           # pinned here so that changes to the small default leave this config alone
   expert_kl_proportion: 0.5
+loss:
+  contrast_boundary_prob: 0.0 # the paper's uniform contrast actions (App. B.3)
 actor:
   proposal: null              # the paper's uniform candidates (App. B.3)
+  boundary_prob: 0.0
 baselines: [bc, avril, avril_online]
 bc:
   iterations: 200000

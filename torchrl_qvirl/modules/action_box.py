@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["action_box", "check_boundary_prob", "uniform_box_actions"]
+__all__ = ["action_box", "canonical_action_space", "check_boundary_prob", "scores_state_action_pairs", "uniform_box_actions"]
 
 
 def action_box(spec) -> tuple[torch.Tensor, torch.Tensor]:
@@ -18,6 +18,27 @@ def action_box(spec) -> tuple[torch.Tensor, torch.Tensor]:
     if not (bool((low == low[:1]).all()) and bool((high == high[:1]).all())):
         raise ValueError("the action spec's bounds differ between envs: candidates need one box")
     return low[0].clone().float(), high[0].clone().float()
+
+
+def scores_state_action_pairs(network, action_key="action") -> bool:
+    """The one rule for "continuous actions" of the QVIRL and AVRIL losses: the network reads the
+    action (its ``in_keys`` hold ``action_key``) and scores (s, a) pairs, instead of scoring all
+    actions of a discrete space from the state alone."""
+    return action_key in list(getattr(network, "in_keys", ()))
+
+
+_ACTION_SPACES = {"categorical": "categorical", "one_hot": "one_hot", "one-hot": "one_hot"}
+
+
+def canonical_action_space(action_space: str | None) -> str | None:
+    """``"categorical"`` / ``"one_hot"`` (also TorchRL's spelling ``"one-hot"``) or None; a clear
+    ValueError otherwise."""
+    if action_space is None:
+        return None
+    try:
+        return _ACTION_SPACES[action_space]
+    except (KeyError, TypeError):
+        raise ValueError(f"action_space must be 'categorical', 'one_hot' ('one-hot') or None, got {action_space!r}") from None
 
 
 def check_boundary_prob(boundary_prob: float, name: str = "boundary_prob") -> float:

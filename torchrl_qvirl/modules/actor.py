@@ -22,7 +22,7 @@ from torchrl.envs.utils import ExplorationType, exploration_type
 from torchrl.modules.tensordict_module.actors import ProbabilisticActor
 from torchrl.modules.tensordict_module.sequence import SafeSequential
 
-from torchrl_qvirl.modules.action_box import action_box, check_boundary_prob, uniform_box_actions
+from torchrl_qvirl.modules.action_box import action_box, canonical_action_space, check_boundary_prob, uniform_box_actions
 from torchrl_qvirl.modules.distributions import OneHotQPosteriorThompson, QPosteriorThompson
 from torchrl_qvirl.modules.encoder import QVIRLEncoder
 from torchrl_qvirl.modules.kernels import RBFKernel
@@ -75,8 +75,7 @@ class RiskAverseSelector(TensorDictModuleBase):
         spec: TensorSpec | None = None,
     ):
         super().__init__()
-        if action_space not in ("categorical", "one_hot"):
-            raise ValueError(f"action_space must be 'categorical' or 'one_hot', got {action_space!r}")
+        action_space = canonical_action_space(action_space) or "categorical"
         self.kappa = float(kappa)
         self.action_space = action_space
         self.action_key = action_key
@@ -218,6 +217,7 @@ class _CandidateSelector(TensorDictModuleBase):
 
 
 def _discrete_space(spec: TensorSpec | None, action_space: str | None) -> str:
+    action_space = canonical_action_space(action_space)
     if spec is not None:
         if isinstance(spec, OneHot):
             space = "one_hot"
@@ -228,11 +228,8 @@ def _discrete_space(spec: TensorSpec | None, action_space: str | None) -> str:
         if action_space is not None and action_space != space:
             raise ValueError(f"action_space={action_space!r} contradicts the {type(spec).__name__} spec")
         return space
-    if action_space is None:
-        return "categorical"
-    if action_space not in ("categorical", "one_hot"):
-        raise ValueError(f"action_space must be 'categorical' or 'one_hot', got {action_space!r}")
-    return action_space
+    action_space = canonical_action_space(action_space)
+    return "categorical" if action_space is None else action_space
 
 
 class QVIRLActor:

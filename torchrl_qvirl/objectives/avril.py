@@ -12,7 +12,7 @@ from tensordict.utils import NestedKey
 from torchrl.objectives.common import LossModule
 
 from torchrl_qvirl.functional import gaussian_kl
-from torchrl_qvirl.modules.action_box import action_box, uniform_box_actions
+from torchrl_qvirl.modules.action_box import action_box, scores_state_action_pairs, uniform_box_actions
 
 __all__ = ["AVRILLoss", "add_next_action"]
 
@@ -90,10 +90,8 @@ class AVRILLoss(LossModule):
 
     q_network: TensorDictModule
     q_network_params: TensorDictParams
-    target_q_network_params: TensorDictParams
     reward_network: TensorDictModule
     reward_network_params: TensorDictParams
-    target_reward_network_params: TensorDictParams
 
     def __init__(
         self,
@@ -116,8 +114,14 @@ class AVRILLoss(LossModule):
             raise ValueError(f"prior_scale must be positive, got {prior_scale}")
         if next_action not in ("demonstrated", "max"):
             raise ValueError(f"next_action must be 'demonstrated' or 'max', got {next_action!r}")
-        self.continuous = action_spec is not None
+        self.continuous = scores_state_action_pairs(q_network, self.tensor_keys.action)
+        if action_spec is not None and not self.continuous:
+            raise ValueError(f"continuous AVRIL needs a Q-network over (s, a): its in_keys {q_network.in_keys} "
+                             f"lack the action key {self.tensor_keys.action!r}")
         if self.continuous:
+            if action_spec is None:
+                raise ValueError("a Q-network over (s, a) (continuous actions) needs action_spec=Bounded(...) "
+                                 "to draw the contrast actions")
             space = getattr(action_spec, "space", None)
             if not hasattr(space, "low"):
                 raise TypeError(f"action_spec must be a Bounded spec for continuous actions, got {type(action_spec).__name__}")
@@ -126,9 +130,6 @@ class AVRILLoss(LossModule):
             low, high = action_box(action_spec)
             self.register_buffer("action_low", low)
             self.register_buffer("action_high", high)
-            if self.tensor_keys.action not in q_network.in_keys:
-                raise ValueError(f"continuous AVRIL needs a Q-network over (s, a): its in_keys {q_network.in_keys} "
-                                 f"lack the action key {self.tensor_keys.action!r}")
         self.num_contrast_actions = int(num_contrast_actions)
         self.convert_to_functional(q_network, "q_network")
         self.convert_to_functional(reward_network, "reward_network")

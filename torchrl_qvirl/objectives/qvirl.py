@@ -21,7 +21,8 @@ from torchrl_qvirl.functional import (
     tabular_reward_moments,
     transition_reward_covariance,
 )
-from torchrl_qvirl.modules.action_box import action_box, check_boundary_prob, uniform_box_actions
+from torchrl_qvirl.modules.action_box import (action_box, canonical_action_space, check_boundary_prob,
+                                              scores_state_action_pairs, uniform_box_actions)
 from torchrl_qvirl.modules.kernels import RBFKernel
 
 __all__ = ["QVIRLLoss", "PriorValue"]
@@ -151,7 +152,6 @@ class QVIRLLoss(LossModule):
 
     encoder_network: TensorDictModule
     encoder_network_params: TensorDictParams
-    target_encoder_network_params: TensorDictParams
 
     def __init__(
         self,
@@ -180,7 +180,10 @@ class QVIRLLoss(LossModule):
         contrast_boundary_prob: float = 0.0,
     ):
         super().__init__()
-        self.continuous = getattr(encoder, "num_actions", 0) is None
+        self.continuous = scores_state_action_pairs(encoder, self.tensor_keys.action)
+        if self.continuous != (getattr(encoder, "num_actions", 0) is None):
+            raise ValueError(f"the encoder's in_keys {list(encoder.in_keys)} and its num_actions="
+                             f"{getattr(encoder, 'num_actions', None)!r} disagree on continuous actions")
         if self.continuous:
             if not isinstance(action_spec, Bounded):
                 raise ValueError(
@@ -219,8 +222,7 @@ class QVIRLLoss(LossModule):
             raise ValueError(f"gamma must be in [0, 1), got {gamma}")
         if kl not in ("meanfield", "full"):
             raise ValueError(f"kl must be 'meanfield' or 'full', got {kl!r}")
-        if action_space not in (None, "categorical", "one_hot"):
-            raise ValueError(f"action_space must be 'categorical', 'one_hot' or None, got {action_space!r}")
+        action_space = canonical_action_space(action_space)
         if prior_covariance is not None and kl != "full":
             raise ValueError("prior_covariance needs kl='full' (a mean-field KL has no covariance)")
         for name, value in (("num_expert", num_expert), ("num_kl", num_kl)):
@@ -243,8 +245,12 @@ class QVIRLLoss(LossModule):
         self.kernel = kernel if kernel is not None else RBFKernel()
         self.alpha = float(alpha)
         self.gamma = float(gamma)
-        self.prior_loc = prior_loc
-        self.prior_scale = prior_scale
+        # tensor priors are buffers, so .to(device) moves them (callables and numbers stay as given)
+        for name, value in (("prior_loc", prior_loc), ("prior_scale", prior_scale)):
+            if isinstance(value, torch.Tensor):
+                self.register_buffer(name, value.detach().clone())
+            else:
+                setattr(self, name, value)
         self.prior_covariance = prior_covariance
         self.kl = kl
         # Dataset sizes live in a buffer (not Python numbers) so that stacked copies of the loss
@@ -445,7 +451,7 @@ class QVIRLLoss(LossModule):
             corr = self._nugget(self.kernel(joint, joint))
             r_cov = transition_reward_covariance(q_scale, n_scale, corr, self.gamma, terminated)
         points = TensorDict(
-            {k: td.get(k) for k in self.encoder_network.in_keys} | {"action": idx},
+            {k: td.get(k) for k in self.encoder_network.in_keys} | {self.tensor_keys.action: idx},
             batch_size=td.batch_size,
         )
         return points, r_loc, r_scale, r_cov, contrast
@@ -481,7 +487,7 @@ class QVIRLLoss(LossModule):
         points = TensorDict(
             {
                 self.encoder_network.in_keys[0]: obs.repeat_interleave(num_actions, dim=0),
-                "action": torch.arange(num_actions, device=obs.device).repeat(num_states),
+                self.tensor_keys.action: torch.arange(num_actions, device=obs.device).repeat(num_states),
             },
             batch_size=[num_states * num_actions],
         )

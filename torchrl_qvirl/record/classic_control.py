@@ -4,14 +4,11 @@ from __future__ import annotations
 from collections import defaultdict
 from pathlib import Path
 
-import matplotlib
+from matplotlib.figure import Figure  # no pyplot: no global backend or figure state
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
+from torchrl_qvirl.record.plots import save_figure
 
-from torchrl_qvirl.record.plots import save_figure  # noqa: E402
-
-from torchrl_qvirl.record.stats import nested_bootstrap_ci  # noqa: E402
+from torchrl_qvirl.record.stats import nested_bootstrap_ci
 
 __all__ = ["PAPER_TARGETS", "summarise_classic_control", "classic_control_markdown", "plot_classic_control"]
 
@@ -60,7 +57,8 @@ def classic_control_markdown(results: dict, level: float = 0.9) -> str:
 def plot_classic_control(results: dict, path: str | Path) -> Path:
     summary = summarise_classic_control(results)
     envs = list(summary)
-    fig, axes = plt.subplots(1, len(envs), figsize=(5 * len(envs), 4), squeeze=False)
+    fig = Figure(figsize=(5 * len(envs), 4))
+    axes = fig.subplots(1, len(envs), squeeze=False)
     for ax, env in zip(axes[0], envs):
         for method, rows in summary[env].items():
             n, mean, low, high = zip(*rows)

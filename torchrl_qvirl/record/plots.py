@@ -5,23 +5,19 @@ import math
 from collections.abc import Sequence
 from pathlib import Path
 
-from torchrl_qvirl.record.atomic import atomic_savefig  # noqa: E402
+import numpy as np
+from matplotlib.figure import Figure  # no pyplot: no global backend or figure state
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+from torchrl_qvirl.record.atomic import atomic_savefig
 
 __all__ = ["plot_gridworld_posterior", "save_figure"]
 
 
 def save_figure(fig, path: str | Path, dpi: int = 110) -> Path:
-    """Write ``fig`` to ``path`` (creating the folder) and close it."""
+    """Write ``fig`` (a ``matplotlib.figure.Figure``) to ``path`` atomically, creating the folder."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     atomic_savefig(fig, path, dpi=dpi)
-    plt.close(fig)
     return path
 
 #: Histogram bins and pdf resolution of the gridworld figure.
@@ -68,7 +64,7 @@ def plot_gridworld_posterior(
     MCMC reference (histogram of ``reference["value_samples"]``/``["reward_samples"]`` ``[K, S]``, or
     a dashed Gaussian of ``reference["value_loc"]``/``["value_scale"]`` etc. when no samples)."""
     reference = reference or {}
-    fig = plt.figure(figsize=(11, 5))
+    fig = Figure(figsize=(11, 5))
     outer = fig.add_gridspec(1, 2, wspace=0.15, top=0.85)
     for col, (name, locs, scales) in enumerate(
         (("value", value_loc, value_scale), ("reward", reward_loc, reward_scale))

@@ -3,12 +3,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
+from matplotlib.figure import Figure  # no pyplot: no global backend or figure state
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-
-from torchrl_qvirl.record.plots import save_figure  # noqa: E402
+from torchrl_qvirl.record.plots import save_figure
 
 __all__ = ["PAPER_TABLE3", "safety_table_markdown", "plot_safety_table", "pool_seeds", "risk_averse_goal", "comparison_markdown"]
 
@@ -86,7 +83,8 @@ def comparison_markdown(ours: dict, paper: dict = PAPER_TABLE3) -> str:
 def plot_safety_table(table: dict, path: str | Path, title: str = "") -> Path:
     """Bar chart of J_R and J_C with standard-error bars, one bar per method."""
     methods = list(table)
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3.5))
+    fig = Figure(figsize=(9, 3.5))
+    axes = fig.subplots(1, 2)
     for ax, (key, label, color) in zip(axes, (("reward", "J_R (primary reward)", "tab:green"),
                                               ("cost", "J_C (safety cost)", "tab:red"))):
         means = [table[m][f"mean_{key}"] for m in methods]
