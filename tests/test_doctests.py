@@ -12,6 +12,8 @@ MODULES = [
     "torchrl_qvirl.modules.distributions",
     "torchrl_qvirl.modules.policy",
     "torchrl_qvirl.objectives.posterior_policy",
+    "torchrl_qvirl.objectives.qvirl",
+    "torchrl_qvirl.objectives.avril",
 ]
 
 

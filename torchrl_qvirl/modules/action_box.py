@@ -21,9 +21,12 @@ def action_box(spec) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def scores_state_action_pairs(network, action_key="action") -> bool:
-    """The one rule for "continuous actions" of the QVIRL and AVRIL losses: the network reads the
-    action (its ``in_keys`` hold ``action_key``) and scores (s, a) pairs, instead of scoring all
-    actions of a discrete space from the state alone."""
+    """The one rule for "continuous actions" of the QVIRL and AVRIL losses: the network scores
+    (s, a) pairs rather than all actions of a discrete space from the state. A network that states
+    it (a :class:`~torchrl_qvirl.modules.QVIRLEncoder`: ``num_actions=None``) is taken at its word;
+    any other reads the action, i.e. its ``in_keys`` hold ``action_key``."""
+    if hasattr(network, "num_actions"):
+        return network.num_actions is None
     return action_key in list(getattr(network, "in_keys", ()))
 
 

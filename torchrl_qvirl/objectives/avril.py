@@ -68,6 +68,22 @@ class AVRILLoss(LossModule):
             action NLL is a softmax over the expert action and ``num_contrast_actions`` uniform
             actions from the ``Bounded`` spec; argmax_a' Q(s', a') runs over as many uniform
             candidates; the reward network is state-only (``[*B, 1]``).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_qvirl.modules.baselines import make_avril_networks
+        >>> from torchrl_qvirl.objectives.avril import AVRILLoss, add_next_action
+        >>> q_net, r_net = make_avril_networks(4, 2, num_cells=(16,))
+        >>> loss = AVRILLoss(q_net, r_net, gamma=0.99)
+        >>> n = 6
+        >>> demos = TensorDict(observation=torch.randn(n, 4), action=torch.randint(2, (n,)), traj_id=torch.zeros(n, dtype=torch.long),
+        ...                    next=TensorDict(observation=torch.randn(n, 4), terminated=torch.zeros(n, 1, dtype=torch.bool),
+        ...                                    done=torch.zeros(n, 1, dtype=torch.bool), batch_size=[n]),
+        ...                    batch_size=[n])
+        >>> out = loss(add_next_action(demos))      # the demonstrated next action a' of the TD term
+        >>> sorted(k for k in out.keys() if k.startswith("loss_"))
+        ['loss_kl', 'loss_likelihood', 'loss_td']
     """
 
     @dataclass

@@ -114,6 +114,23 @@ class QVIRLLoss(LossModule):
             box with this probability (:func:`~torchrl_qvirl.modules.action_box.uniform_box_actions`);
             default 0, the paper's uniform draws. For envs that clip actions to the box, whose
             experts saturate.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_qvirl import QVIRLEncoder, QVIRLLoss
+        >>> loss = QVIRLLoss(QVIRLEncoder.mlp(4, 2, num_cells=(16,)), gamma=0.99, num_expert=1000)
+        >>> n = 8
+        >>> expert = TensorDict(observation=torch.randn(n, 4), action=torch.randint(2, (n,)),
+        ...                     next=TensorDict(observation=torch.randn(n, 4),
+        ...                                     terminated=torch.zeros(n, 1, dtype=torch.bool), batch_size=[n]),
+        ...                     batch_size=[n])
+        >>> out = loss(expert)                      # strictly batch: the KL runs over the expert batch
+        >>> sorted(k for k in out.keys() if k.startswith("loss_"))
+        ['loss_kl', 'loss_likelihood']
+        >>> (out["loss_likelihood"] + out["loss_kl"]).backward()    # -ELBO / N_E
+        >>> out["expert_accuracy"].requires_grad                      # diagnostics are detached
+        False
     """
 
     @dataclass
@@ -181,9 +198,6 @@ class QVIRLLoss(LossModule):
     ):
         super().__init__()
         self.continuous = scores_state_action_pairs(encoder, self.tensor_keys.action)
-        if self.continuous != (getattr(encoder, "num_actions", 0) is None):
-            raise ValueError(f"the encoder's in_keys {list(encoder.in_keys)} and its num_actions="
-                             f"{getattr(encoder, 'num_actions', None)!r} disagree on continuous actions")
         if self.continuous:
             if not isinstance(action_spec, Bounded):
                 raise ValueError(
