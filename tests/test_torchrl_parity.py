@@ -73,10 +73,23 @@ def test_torchrl_one_hot_spelling_is_accepted():
         QVIRLLoss(enc, action_space="onehotx")
 
 
-def test_no_declared_but_absent_target_parameters():
-    for cls in (QVIRLLoss, AVRILLoss):
-        assert not [k for k in getattr(cls, "__annotations__", {}) if k.startswith("target_")], cls
-    loss = QVIRLLoss(QVIRLEncoder.mlp(OBS, ACT, num_cells=(8,)))
+def test_declared_target_parameters_are_present_detached_views():
+    """TorchRL declares ``target_<net>_params``; with no target network they are detached views of the
+    trained parameters (present, equal, without gradient), and constructing the loss warns nothing."""
+    import warnings
+
+    from torchrl_qvirl.modules.baselines import make_avril_networks
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        loss = QVIRLLoss(QVIRLEncoder.mlp(OBS, ACT, num_cells=(8,)))
+        avril = AVRILLoss(*make_avril_networks(OBS, ACT, num_cells=(8,)))
+    pairs = [(loss, "encoder_network")] + [(avril, "q_network"), (avril, "reward_network")]
+    for module, name in pairs:
+        params, target = getattr(module, f"{name}_params"), getattr(module, f"target_{name}_params")
+        for key, value in params.items(True, True):
+            assert not target.get(key).requires_grad
+            torch.testing.assert_close(target.get(key), value.detach())
     assert not [name for name, _ in loss.named_parameters() if "target" in name]
 
 

@@ -106,8 +106,10 @@ class AVRILLoss(LossModule):
 
     q_network: TensorDictModule
     q_network_params: TensorDictParams
+    target_q_network_params: TensorDictParams  # TorchRL's detached views (no target network is trained)
     reward_network: TensorDictModule
     reward_network_params: TensorDictParams
+    target_reward_network_params: TensorDictParams
 
     def __init__(
         self,

@@ -169,6 +169,7 @@ class QVIRLLoss(LossModule):
 
     encoder_network: TensorDictModule
     encoder_network_params: TensorDictParams
+    target_encoder_network_params: TensorDictParams  # TorchRL's detached view (no target network is trained)
 
     def __init__(
         self,
