@@ -6,7 +6,6 @@ initialisation and sampling RNG; the K updates run as one vmapped step (:class:`
 from __future__ import annotations
 
 import copy
-import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
@@ -15,7 +14,6 @@ import torch
 from tensordict import TensorDictBase
 from torch import nn
 from torchrl.objectives import BCLoss
-from tqdm.auto import tqdm
 
 from torchrl_qvirl.data.replay import QVIRLReplay
 from torchrl_qvirl.modules.actor import QVIRLActor
@@ -23,7 +21,9 @@ from torchrl_qvirl.modules.baselines import greedy_actor, make_avril_networks, m
 from torchrl_qvirl.modules.encoder import QVIRLEncoder
 from torchrl_qvirl.objectives.avril import AVRILLoss, add_next_action
 from torchrl_qvirl.objectives.qvirl import QVIRLLoss
+from torchrl_qvirl.trainers.checkpoint import Checkpointer
 from torchrl_qvirl.trainers.ensemble import VmappedLoss
+from torchrl_qvirl.trainers.loop import run_loop
 from torchrl_qvirl.trainers.update import make_update
 
 __all__ = ["OfflineConfig", "make_offline_loss", "train_offline", "apprentice_actor", "METHODS"]
@@ -89,8 +89,11 @@ def train_offline(
     seed: int = 0,
     progress: bool = True,
     log_every: int = 1000,
+    checkpoint: Checkpointer | None = None,
 ) -> tuple[list[nn.Module], dict]:
-    """Train one member per demonstration set with one vmapped update per iteration.
+    """Train one member per demonstration set with one vmapped update per iteration
+    (:func:`~torchrl_qvirl.trainers.loop.run_loop`; ``checkpoint`` saves and resumes the members,
+    the optimiser, every replay and the RNGs).
 
     Returns the K trained loss modules and ``{"seconds", "iterations_per_second", "history"}``.
     """
@@ -104,18 +107,19 @@ def train_offline(
     lr = cfg.avril_lr if (method == "avril" and cfg.avril_lr) else cfg.lr
     optimizer = torch.optim.Adam(vloss.params.values(True, True), lr=lr, weight_decay=cfg.weight_decay)
     update = make_update(vloss, optimizer, compile=cfg.compile)
-    history = []
-    start = time.perf_counter()
-    for it in tqdm(range(cfg.iterations), desc=f"{method} x{len(demos)}", disable=not progress, mininterval=2):
+
+    def sample():
         batch = torch.stack([r.sample() for r in replays])
-        if method != "qvirl":
-            batch = batch.get("expert")
-        out, _ = update(batch)
-        if it % log_every == 0 or it == cfg.iterations - 1:
-            history.append({"iteration": it, **{k: v.detach().mean().item() for k, v in out.items()}})
-    seconds = time.perf_counter() - start
+        return batch if method == "qvirl" else batch.get("expert")
+
+    stateful = {"loss": vloss, "optimizer": optimizer, **{f"replay/{k}": r for k, r in enumerate(replays)}}
+    stats = run_loop(update, sample, cfg.iterations, stateful=stateful, checkpoint=checkpoint,
+                     summarise=lambda it, out, extra: {k: v.detach().mean().item() for k, v in out.items()},
+                     log_every=log_every, progress=progress, desc=f"{method} x{len(demos)}")
+    seconds = stats["seconds"]
     return [vloss.member(k) for k in range(len(demos))], {
         "seconds": seconds,
-        "iterations_per_second": cfg.iterations / seconds,
-        "history": history,
+        "iterations_per_second": (cfg.iterations - (stats["resumed_from"] or 0)) / seconds,
+        "history": stats["history"],
+        "resumed_from": stats["resumed_from"],
     }

@@ -2,19 +2,19 @@
 apprentice and Gaussian perturbations of it; those transitions never enter the likelihood."""
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 
 import torch
-from tensordict.nn import TensorDictSequential
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torchrl.collectors import Collector
 from torchrl.envs import SerialEnv
 from torchrl.envs.utils import ExplorationType
 from torchrl.modules import AdditiveGaussianModule
-from tqdm.auto import tqdm
 
 from torchrl_qvirl.data.demonstrations import REQUIRED_KEYS
 from torchrl_qvirl.data.replay import QVIRLReplay
+from torchrl_qvirl.trainers.checkpoint import Checkpointer
+from torchrl_qvirl.trainers.loop import run_loop
 from torchrl_qvirl.trainers.update import make_update, sum_losses
 
 __all__ = ["OnlineConfig", "train_online", "train_steps", "exploration_policy", "sum_losses"]  # sum_losses: re-export
@@ -41,25 +41,37 @@ class OnlineConfig:
 
 def train_steps(loss: torch.nn.Module, sample, iterations: int, *, lr: float = 1e-3, weight_decay: float = 0.0,
                 logger=None, prefix: str = "train", log_every: int = 500, progress: bool = True,
-                compile: bool = False) -> dict:
+                compile: bool = False, checkpoint: Checkpointer | None = None, stateful: dict | None = None) -> dict:
     """``iterations`` Adam steps on ``sum_losses(loss(sample()))`` (offline: BC, AVRIL, strictly-batch
-    QVIRL without vmap; ``compile``: see :func:`make_update`). Returns ``{"seconds", "history"}``; logs
-    ``<prefix>/<key>`` every ``log_every``."""
+    QVIRL without vmap; ``compile``: see :func:`make_update`), through :func:`run_loop`.
+    ``checkpoint`` saves and resumes the loss, the optimiser and ``stateful`` (e.g. the replay that
+    ``sample`` draws from). Returns ``{"seconds", "history", ...}``; logs ``<prefix>/<key>`` every
+    ``log_every``."""
     if iterations < 1:
         raise ValueError(f"iterations must be >= 1, got {iterations}")
     optimizer = torch.optim.Adam(loss.parameters(), lr=lr, weight_decay=weight_decay)
     update = make_update(loss, optimizer, compile=compile)
-    history, start = [], time.perf_counter()
-    for it in tqdm(range(iterations), desc=prefix, disable=not progress, mininterval=2):
-        out, _ = update(sample())
-        if it % log_every == 0 or it == iterations - 1:
-            row = {"iteration": it, **{k: v.item() for k, v in out.items()}}
-            history.append(row)
-            if logger is not None:
-                for k, v in row.items():
-                    if k != "iteration":
-                        logger.log_scalar(f"{prefix}/{k}", v, step=it)
-    return {"seconds": time.perf_counter() - start, "history": history}
+    return run_loop(update, sample, iterations, stateful={"loss": loss, "optimizer": optimizer, **(stateful or {})},
+                    checkpoint=checkpoint, logger=logger, prefix=prefix, log_every=log_every, progress=progress)
+
+
+class _ReplayedActions(TensorDictModuleBase):
+    """The collection policy, except that while ``queue`` holds recorded actions it writes those
+    instead (after calling the policy, so every output key keeps its shape): a resumed run steps
+    a fresh, identically seeded env through the recorded actions to reach the interrupted env's
+    state, since simulator states (MuJoCo, Box2D) are not serialisable through TorchRL's envs."""
+
+    def __init__(self, policy, action_key="action"):
+        super().__init__()
+        self.policy, self.action_key = policy, action_key
+        self.in_keys, self.out_keys = list(policy.in_keys), list(policy.out_keys)
+        self.queue: list[torch.Tensor] = []
+
+    def forward(self, tensordict):
+        tensordict = self.policy(tensordict)
+        if self.queue:
+            tensordict.set(self.action_key, self.queue.pop(0).to(tensordict.get(self.action_key).dtype))
+        return tensordict
 
 
 def exploration_policy(actor, action_spec, sigma: float):
@@ -84,6 +96,7 @@ def train_online(
     progress: bool = True,
     prefix: str = "train",
     policy_losses: dict | None = None,
+    checkpoint: Checkpointer | None = None,
 ) -> dict:
     """Alternate ``cfg.collect_every`` Adam steps on ``loss(replay.sample())`` with one collection of
     ``cfg.frames_per_collect`` frames by the perturbed apprentice (a TorchRL :class:`Collector`, over
@@ -94,13 +107,18 @@ def train_online(
     train apprentice policies on the same sampled batch: one backward of the summed ``loss_*`` terms,
     one Adam with the posterior's parameters at ``cfg.lr`` and the policies' at ``cfg.policy_lr``
     (no weight decay). Their diagnostics are logged as ``<prefix>/<name>/<key>``.
-    Returns ``{"seconds", "history", "online_frames"}``."""
+
+    ``checkpoint`` (:class:`~torchrl_qvirl.trainers.checkpoint.Checkpointer`): saves the loss, the
+    optimiser, the replay (online storage included), the policy losses and the RNGs; a resumed run
+    re-steps a fresh seeded env through the recorded actions (``cfg.seed`` must be set) and then
+    continues bit-identically (:func:`~torchrl_qvirl.trainers.loop.run_loop`).
+    Returns ``{"seconds", "history", "online_frames", "resumed_from"}``."""
     if "online" not in replay.sources:
         raise ValueError("train_online needs a QVIRLReplay with an online storage (online_capacity > 0)")
     if cfg.num_envs < 1 or cfg.frames_per_collect % cfg.num_envs:
         raise ValueError(f"frames_per_collect={cfg.frames_per_collect} must be a positive multiple of num_envs={cfg.num_envs}")
     env = make_env()
-    policy = exploration_policy(actor, env.action_spec, cfg.action_noise)
+    policy = _ReplayedActions(exploration_policy(actor, env.action_spec, cfg.action_noise))
     env.close()
     def create_env():  # seeded before the collector's first reset, so no frame mixes two states
         env = make_env() if cfg.num_envs == 1 else SerialEnv(cfg.num_envs, make_env)
@@ -116,24 +134,41 @@ def train_online(
     groups += [{"params": list(p.parameters()), "lr": cfg.policy_lr, "weight_decay": 0.0} for p in policy_losses.values()]
     optimizer = torch.optim.Adam(groups)
     update = make_update(loss, optimizer, extra_losses=policy_losses, compile=cfg.compile)
-    history, frames = [], 0
-    start = time.perf_counter()
+
+    def collect() -> int:
+        with torch.no_grad():
+            data = next(batches)
+        replay.extend_online(data.reshape(-1).select(*_TRANSITION_KEYS))
+        return data.numel()
+
+    def resume_collect(frames: int) -> None:
+        """Step the fresh collector through the ``frames`` recorded online actions (storage order:
+        per collection, env-major [E, T] flattened), discarding what it collects."""
+        online = replay.sources["online"]
+        if frames > len(online) or cfg.seed is None:
+            raise RuntimeError(f"cannot resume the collection exactly: {frames} frames were collected, the online "
+                               f"storage holds {len(online)}" + ("" if cfg.seed is not None else " (and the env is unseeded)"))
+        actions = online[:frames].get("action")
+        per, t = cfg.frames_per_collect, cfg.frames_per_collect // cfg.num_envs
+        for b in range(frames // per):
+            block = actions[b * per:(b + 1) * per]
+            block = block.reshape(t, *block.shape[1:]) if cfg.num_envs == 1 else block.reshape(cfg.num_envs, t, *block.shape[1:])
+            policy.queue = [block[i] if cfg.num_envs == 1 else block[:, i] for i in range(t)]
+            with torch.no_grad():
+                next(batches)
+            if policy.queue:
+                raise RuntimeError("resume: the collector did not consume the recorded actions")
+
+    def summarise(it, out, policy_outs):
+        row = {k: v.item() for k, v in out.items()}
+        return row | {f"{name}/{k}": v.item() for name, p_out in policy_outs.items() for k, v in p_out.items()}
+
+    stateful = {"loss": loss, "optimizer": optimizer, "replay": replay,
+                **{f"policy/{name}": p for name, p in policy_losses.items()}}
     try:
-        for it in tqdm(range(cfg.iterations), desc=f"{prefix} (online)", disable=not progress, mininterval=2):
-            if it % cfg.collect_every == 0:
-                with torch.no_grad():
-                    data = next(batches)
-                replay.extend_online(data.reshape(-1).select(*_TRANSITION_KEYS))
-                frames += data.numel()
-            out, policy_outs = update(replay.sample())
-            if it % cfg.log_every == 0 or it == cfg.iterations - 1:
-                row = {"iteration": it, "online_frames": frames, **{k: v.item() for k, v in out.items()}}
-                row |= {f"{name}/{k}": v.item() for name, p_out in policy_outs.items() for k, v in p_out.items()}
-                history.append(row)
-                if logger is not None:
-                    for k, v in row.items():
-                        if k != "iteration":
-                            logger.log_scalar(f"{prefix}/{k}", v, step=it)
+        return run_loop(update, replay.sample, cfg.iterations, stateful=stateful, collect=collect,
+                        collect_every=cfg.collect_every, resume_collect=resume_collect, checkpoint=checkpoint,
+                        summarise=summarise, logger=logger, prefix=prefix, log_every=cfg.log_every,
+                        progress=progress, desc=f"{prefix} (online)")
     finally:
         collector.shutdown()
-    return {"seconds": time.perf_counter() - start, "history": history, "online_frames": frames}

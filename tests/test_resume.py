@@ -1,0 +1,134 @@
+"""Checkpoint and resume of the one training loop: a run killed (SIGKILL) after a checkpoint, or
+during a checkpoint write, and started again with the same checkpoint dir ends bit-identical to an
+uninterrupted run, for the strictly-batch (vmapped) loop and the online loop (collection included)."""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+HELPER = ROOT / "tests" / "resume_runs.py"
+ITERATIONS = 60
+
+
+def _run(kind, ckpt, out, env=None, wait=True):
+    cmd = [sys.executable, str(HELPER), kind, str(ckpt), str(ITERATIONS), str(out)]
+    proc = subprocess.Popen(cmd, cwd=ROOT, env={**os.environ, **(env or {})}, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
+    if wait:
+        _, err = proc.communicate(timeout=600)
+        assert proc.returncode == 0, err[-3000:]
+    return proc
+
+
+def _checkpoint_iteration(path: Path) -> int:
+    return torch.load(path, weights_only=False)["iteration"]
+
+
+def _kill_when(proc, condition, timeout=300):
+    deadline = time.time() + timeout
+    while not condition():
+        assert proc.poll() is None, f"the run ended before it could be killed: {proc.stderr.read()[-2000:]}"
+        assert time.time() < deadline, "timed out waiting to kill the run"
+        time.sleep(0.02)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert proc.returncode == -signal.SIGKILL
+
+
+def _same(a_path, b_path):
+    a, b = torch.load(a_path, weights_only=False), torch.load(b_path, weights_only=False)
+    for pa, pb in zip(a["params"], b["params"], strict=True):
+        assert pa.keys() == pb.keys()
+        for name in pa:
+            assert torch.equal(pa[name], pb[name]), name  # bit-identical, not close
+    assert a["stats"]["history"] == b["stats"]["history"]
+    if "online_actions" in a["stats"]:
+        assert a["stats"]["online_frames"] == b["stats"]["online_frames"]
+        assert torch.equal(a["stats"]["online_actions"], b["stats"]["online_actions"])
+    return b["stats"]
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("uninterrupted")
+    outs = {}
+    for kind in ("batch", "online"):
+        outs[kind] = folder / f"{kind}.pt"
+        _run(kind, "-", outs[kind])  # no checkpointing at all: saving must not perturb the run either
+    return outs
+
+
+@pytest.mark.parametrize("kind", ["batch", "online"])
+def test_sigkill_after_a_checkpoint_then_resume_is_bit_identical(kind, tmp_path, uninterrupted):
+    ckpt = tmp_path / "ckpt"
+    proc = _run(kind, ckpt, tmp_path / "never.pt", env={"QVIRL_TEST_STEP_SLEEP": "0.03"}, wait=False)
+    target = ckpt / "checkpoint.pt"
+    _kill_when(proc, lambda: target.exists() and _checkpoint_iteration(target) >= 20)
+    killed_at = _checkpoint_iteration(target)
+    assert 20 <= killed_at < ITERATIONS
+    _run(kind, ckpt, tmp_path / "resumed.pt")
+    stats = _same(uninterrupted[kind], tmp_path / "resumed.pt")
+    assert stats["resumed_from"] >= killed_at
+
+
+@pytest.mark.parametrize("kind", ["batch", "online"])
+def test_sigkill_during_a_checkpoint_write_keeps_the_previous_one(kind, tmp_path, uninterrupted):
+    ckpt = tmp_path / "ckpt"
+    proc = _run(kind, ckpt, tmp_path / "never.pt", env={"QVIRL_TEST_STALL_SAVE": "3"}, wait=False)
+    marker = ckpt / "checkpoint.pt.stalled"
+    _kill_when(proc, marker.exists)  # the 3rd write (iteration 30) is half on disk
+    assert _checkpoint_iteration(ckpt / "checkpoint.pt") == 20  # the 2nd one is whole
+    _run(kind, ckpt, tmp_path / "resumed.pt")
+    stats = _same(uninterrupted[kind], tmp_path / "resumed.pt")
+    assert stats["resumed_from"] == 20
+
+
+def test_a_checkpoint_of_another_run_is_refused(tmp_path):
+    from torchrl_qvirl.trainers.checkpoint import Checkpointer
+
+    class Box:
+        def __init__(self):
+            self.value = 0
+
+        def state_dict(self):
+            return {"value": self.value}
+
+        def load_state_dict(self, state):
+            self.value = state["value"]
+
+    box = Box()
+    box.value = 7
+    Checkpointer(tmp_path, every=1, tag={"lr": 1e-3}).save(5, {"box": box}, {"history": [], "frames": 0})
+    fresh = Box()
+    restored = Checkpointer(tmp_path, every=1, tag={"lr": 1e-3}).load({"box": fresh})
+    assert restored["iteration"] == 5 and fresh.value == 7
+    with pytest.raises(RuntimeError, match="belongs to another run"):
+        Checkpointer(tmp_path, every=1, tag={"lr": 1e-2}).load({"box": Box()})
+    (tmp_path / "checkpoint.pt").write_bytes(b"PK\x03\x04 torn")
+    with pytest.raises(RuntimeError, match="unreadable checkpoint"):
+        Checkpointer(tmp_path, every=1, tag={"lr": 1e-3}).load({"box": Box()})
+
+
+def test_sigterm_checkpoints_the_current_step_and_exits(tmp_path, uninterrupted):
+    ckpt = tmp_path / "ckpt"
+    proc = _run("online", ckpt, tmp_path / "never.pt", env={"QVIRL_TEST_STEP_SLEEP": "0.03"}, wait=False)
+    target = ckpt / "checkpoint.pt"
+    deadline = time.time() + 300
+    while not (target.exists() and _checkpoint_iteration(target) >= 10):
+        assert proc.poll() is None and time.time() < deadline
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGTERM)
+    proc.wait(timeout=120)
+    assert proc.returncode == 128 + signal.SIGTERM
+    stopped_at = _checkpoint_iteration(target)
+    assert 10 <= stopped_at < ITERATIONS  # saved at the step where the signal arrived
+    _run("online", ckpt, tmp_path / "resumed.pt")
+    assert _same(uninterrupted["online"], tmp_path / "resumed.pt")["resumed_from"] == stopped_at

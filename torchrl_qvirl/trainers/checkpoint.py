@@ -1,0 +1,78 @@
+"""Checkpoints of a training loop: one file, written atomically, holding everything a resume needs.
+
+TorchRL's ``Trainer`` saves its own state with ``save_trainer_file`` but not the global RNGs, the
+replay generators or the collector's env; a run resumed from it diverges. Here the loop hands every
+stateful part (``state_dict``/``load_state_dict``) to :class:`Checkpointer`, which adds the torch,
+numpy and Python RNG states, so a resumed run is bit-identical to an uninterrupted one on CPU.
+"""
+from __future__ import annotations
+
+import random
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from torchrl_qvirl.record.atomic import atomic_torch_save
+
+__all__ = ["Checkpointer", "get_rng_state", "set_rng_state", "CHECKPOINT_FILE"]
+
+CHECKPOINT_FILE = "checkpoint.pt"
+CHECKPOINT_FORMAT = "torchrl_qvirl.loop/1"
+
+
+def get_rng_state() -> dict:
+    """The global torch, numpy and Python RNG states."""
+    return {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
+
+
+def set_rng_state(state: dict) -> None:
+    torch.set_rng_state(state["torch"])
+    np.random.set_state(state["numpy"])
+    random.setstate(state["python"])
+
+
+class Checkpointer:
+    """``directory/checkpoint.pt``, saved every ``every`` iterations (and on SIGINT/SIGTERM by the
+    loop). ``tag`` (e.g. the recipe's config) is stored and must match on resume, so a checkpoint
+    of another run is refused rather than silently continued."""
+
+    def __init__(self, directory: str | Path, every: int, tag: Any = None):
+        if int(every) < 1:
+            raise ValueError(f"checkpoint every must be >= 1, got {every}")
+        self.directory, self.every, self.tag = Path(directory), int(every), tag
+        if self.directory.exists() and not self.directory.is_dir():
+            raise ValueError(f"checkpoint dir {self.directory} is a file")
+
+    @property
+    def path(self) -> Path:
+        return self.directory / CHECKPOINT_FILE
+
+    def save(self, iteration: int, stateful: dict, extra: dict) -> Path:
+        state = {
+            "format": CHECKPOINT_FORMAT, "iteration": int(iteration), "tag": self.tag, "rng": get_rng_state(),
+            "stateful": {name: obj.state_dict() for name, obj in stateful.items()}, "extra": extra,
+        }
+        return atomic_torch_save(state, self.path)
+
+    def load(self, stateful: dict) -> dict | None:
+        """Restore ``stateful`` from the checkpoint and return ``{"iteration", "extra", "rng"}``
+        (the caller restores the RNGs last, see :func:`set_rng_state`), or None without a checkpoint."""
+        if not self.path.exists():
+            return None
+        try:
+            state = torch.load(self.path, weights_only=False)
+        except Exception as err:  # noqa: BLE001 -- any unreadable file: say which
+            raise RuntimeError(f"{self.path}: unreadable checkpoint ({type(err).__name__}: {err})") from err
+        if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
+            raise RuntimeError(f"{self.path}: not a torchrl_qvirl training checkpoint")
+        if state["tag"] != self.tag:
+            raise RuntimeError(f"{self.path} belongs to another run (its tag {state['tag']!r} != {self.tag!r}); "
+                               "use a new checkpoint dir or the same command")
+        missing = set(stateful) - set(state["stateful"])
+        if missing:
+            raise RuntimeError(f"{self.path}: no state for {sorted(missing)}")
+        for name, obj in stateful.items():
+            obj.load_state_dict(state["stateful"][name])
+        return {"iteration": state["iteration"], "extra": state["extra"], "rng": state["rng"]}
