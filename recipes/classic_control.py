@@ -9,7 +9,7 @@ from pathlib import Path
 
 import hydra
 import torch
-from classic_control_utils import check_config
+from classic_control_utils import check_config, checkpointer
 from omegaconf import DictConfig, OmegaConf
 
 from torchrl_qvirl.record.atomic import atomic_write_json
@@ -36,7 +36,8 @@ def main(cfg: DictConfig) -> dict:
             demos = [sample_trajectories(pool, n_traj, seed=s) for s in range(cfg.seeds)]
             for method in cfg.methods:
                 members, stats = train_offline(method, demos, info.obs_dim, info.num_actions, train_cfg,
-                                               seed=n_traj, progress=cfg.progress)
+                                               seed=n_traj, progress=cfg.progress,
+                                               checkpoint=checkpointer(cfg, f"{env_name}/{method}-{n_traj}traj"))
                 runs.append({"env": env_name, "method": method, "n_traj": n_traj, **{k: stats[k] for k in ("seconds", "iterations_per_second")}})
                 for seed, member in enumerate(members):
                     start = time.perf_counter()

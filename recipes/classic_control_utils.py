@@ -4,11 +4,24 @@ from __future__ import annotations
 from dataclasses import fields
 from pathlib import Path
 
+from omegaconf import OmegaConf
+
 from torchrl_qvirl.envs.classic_control import check_classic_env_name
+from torchrl_qvirl.trainers.checkpoint import Checkpointer
 from torchrl_qvirl.trainers.config_check import ConfigChecker
 from torchrl_qvirl.trainers.offline import METHODS, OfflineConfig
 
 ACTIVATIONS = ("elu", "relu", "tanh", "silu")
+
+
+def checkpointer(cfg, part: str):
+    """``Checkpointer(cfg.checkpoint.dir/<part>)`` (one per env, method and trajectory count) when
+    ``checkpoint.dir`` is set, else None; tagged with the training settings so only the same command
+    resumes (a finished part is restored without training)."""
+    if not cfg.get("checkpoint", {}).get("dir"):
+        return None
+    tag = {k: OmegaConf.to_container(cfg, resolve=True)[k] for k in ("train", "seeds", "demo_dir")}
+    return Checkpointer(Path(cfg.checkpoint.dir) / part, every=cfg.checkpoint.every, tag=tag)
 
 
 def check_config(cfg) -> None:
@@ -53,4 +66,6 @@ def check_config(cfg) -> None:
     c.boolean("progress")
     c.output_file("results_path")
     c.output_file("plot_path")
+    c.output_dir("checkpoint.dir", optional=True)
+    c.integer("checkpoint.every", 1, optional=True)
     c.raise_if_any()

@@ -12,7 +12,7 @@ from pathlib import Path
 import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
-from safety_utils import check_config, make_qvirl, safety_demonstrations, train_avril, train_bc
+from safety_utils import check_config, checkpointer, make_qvirl, safety_demonstrations, train_avril, train_bc
 
 from torchrl_qvirl.record.atomic import atomic_write_json
 from torchrl_qvirl.envs.safety import check_safety_task_name, make_safety_env
@@ -45,7 +45,7 @@ def main(cfg: DictConfig) -> dict:
                           action_noise=cfg.train.action_noise, num_envs=cfg.train.get("collect_envs", 1), seed=cfg.seed,
                           policy_lr=cfg.actor.policy_lr)
     train_stats = train_online(loss, replay, make_env, apprentices["QVIRL-mean"], online, logger=logger,
-                               progress=cfg.progress, policy_losses=policy_losses)
+                               progress=cfg.progress, policy_losses=policy_losses, checkpoint=checkpointer(cfg, "qvirl"))
     if "bc" in cfg.baselines:
         apprentices["BC"] = bc
     if "avril" in cfg.baselines:
@@ -66,7 +66,7 @@ def main(cfg: DictConfig) -> dict:
     print(safety_table_markdown({name: table}))
     out = {
         "task": name, "seed": cfg.seed, "table": table, "demonstrations": demo_stats,
-        "train": {k: train_stats[k] for k in ("seconds", "online_frames")}, "history": train_stats["history"],
+        "train": {k: train_stats[k] for k in ("seconds", "online_frames", "resumed_from")}, "history": train_stats["history"],
         "wall_seconds": time.perf_counter() - start, "config": OmegaConf.to_container(cfg, resolve=True),
     }
     results = Path(cfg.results_dir)

@@ -10,6 +10,9 @@ from torchrl_qvirl.data.safety_experts import safety_demonstration_pool
 from torchrl_qvirl.envs.safety import check_safety_task_name
 from torchrl_qvirl.modules.baselines import CandidateArgmaxActor, make_continuous_avril_networks, make_continuous_bc_actor
 from torchrl_qvirl.objectives.avril import AVRILLoss, add_next_action
+from omegaconf import OmegaConf
+
+from torchrl_qvirl.trainers.checkpoint import Checkpointer
 from torchrl_qvirl.trainers.config_check import ConfigChecker
 from torchrl_qvirl.trainers.online import OnlineConfig, train_online, train_steps
 
@@ -83,7 +86,21 @@ def check_config(cfg) -> None:
     c.integer("threads", 1)
     c.boolean("progress")
     c.output_dir("results_dir")
+    c.output_dir("checkpoint.dir", optional=True)
+    c.integer("checkpoint.every", 1, optional=True)
     c.raise_if_any()
+
+
+def checkpointer(cfg, part: str):
+    """``Checkpointer(cfg.checkpoint.dir/<part>)`` when ``checkpoint.dir`` is set (else None), tagged
+    with the config minus the keys that do not change the run, so only the same command resumes."""
+    if not cfg.get("checkpoint", {}).get("dir"):
+        return None
+    tag = {k: v for k, v in OmegaConf.to_container(cfg, resolve=True).items()
+           if k not in ("checkpoint", "progress", "logger", "results_dir")}
+    from pathlib import Path
+
+    return Checkpointer(Path(cfg.checkpoint.dir) / part, every=cfg.checkpoint.every, tag=tag)
 
 
 def safety_demonstrations(cfg):
@@ -164,7 +181,8 @@ def train_bc(cfg, action_spec, demos, logger=None):
     loss = BCLoss(actor, loss_function="l2")
     replay = QVIRLReplay(demos, batch_size=cfg.train.batch_size, seed=cfg.seed + 1)
     train_steps(loss, lambda: replay.expert.sample(cfg.train.batch_size), cfg.bc.iterations, lr=cfg.bc.lr,
-                weight_decay=cfg.train.weight_decay, logger=logger, prefix="bc", progress=cfg.progress)
+                weight_decay=cfg.train.weight_decay, logger=logger, prefix="bc", progress=cfg.progress,
+                checkpoint=checkpointer(cfg, "bc"), stateful={"replay": replay})
     return actor
 
 
@@ -182,7 +200,8 @@ def train_avril(cfg, action_spec, demos, make_env, logger=None, online: bool = F
     if not online:
         replay = QVIRLReplay(demos, batch_size=cfg.train.batch_size, seed=cfg.seed + 2)
         train_steps(loss, lambda: replay.expert.sample(cfg.train.batch_size), cfg.avril.iterations, lr=cfg.avril.lr,
-                    weight_decay=cfg.train.weight_decay, logger=logger, prefix="avril", progress=cfg.progress)
+                    weight_decay=cfg.train.weight_decay, logger=logger, prefix="avril", progress=cfg.progress,
+                    checkpoint=checkpointer(cfg, "avril"), stateful={"replay": replay})
         return actor
     p = cfg.train.expert_kl_proportion
     replay = QVIRLReplay(demos.exclude(("next", "action"), ("next", "has_action")), online_capacity=cfg.train.online_capacity,
@@ -191,5 +210,6 @@ def train_avril(cfg, action_spec, demos, make_env, logger=None, online: bool = F
     run = OnlineConfig(iterations=cfg.avril.iterations, lr=cfg.avril.lr, weight_decay=cfg.train.weight_decay,
                        collect_every=cfg.train.collect_every, frames_per_collect=cfg.train.frames_per_collect,
                        action_noise=cfg.train.action_noise, num_envs=cfg.train.get("collect_envs", 1), seed=cfg.seed)
-    train_online(loss, replay, make_env, actor, run, logger=logger, progress=cfg.progress, prefix="avril_online")
+    train_online(loss, replay, make_env, actor, run, logger=logger, progress=cfg.progress, prefix="avril_online",
+                 checkpoint=checkpointer(cfg, "avril_online"))
     return actor

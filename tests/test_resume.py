@@ -79,6 +79,7 @@ def test_sigkill_after_a_checkpoint_then_resume_is_bit_identical(kind, tmp_path,
     assert stats["resumed_from"] >= killed_at
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["batch", "online"])
 def test_sigkill_during_a_checkpoint_write_keeps_the_previous_one(kind, tmp_path, uninterrupted):
     ckpt = tmp_path / "ckpt"
@@ -117,6 +118,7 @@ def test_a_checkpoint_of_another_run_is_refused(tmp_path):
         Checkpointer(tmp_path, every=1, tag={"lr": 1e-3}).load({"box": Box()})
 
 
+@pytest.mark.slow
 def test_sigterm_checkpoints_the_current_step_and_exits(tmp_path, uninterrupted):
     ckpt = tmp_path / "ckpt"
     proc = _run("online", ckpt, tmp_path / "never.pt", env={"QVIRL_TEST_STEP_SLEEP": "0.03"}, wait=False)

@@ -71,3 +71,36 @@ def test_safety_online_recipe_new_options_end_to_end(tmp_path):
     assert set(out["table"]) == {"QVIRL-mean", "QVIRL-RA", "QVIRL-mean (candidates)", "QVIRL-RA (candidates)", "BC"}
     assert {"QVIRL-mean/loss_actor", "QVIRL-RA/entropy"} <= set(out["history"][-1])
     assert out["train"]["online_frames"] == 100
+
+
+@pytest.mark.slow
+def test_safety_online_recipe_resumes_after_a_kill(tmp_path):
+    """checkpoint.dir=DIR: a run killed (SIGKILL) after a QVIRL checkpoint and started again with the same
+    command ends with the same result table (timings aside) as an uninterrupted run."""
+    import os
+    import signal
+    import time
+
+    import torch
+
+    base = [sys.executable, "recipes/safety_online.py", "train.iterations=120", "train.collect_every=40",
+            "train.frames_per_collect=40", "bc.iterations=30", "eval.episodes=2", "eval.max_steps=40",
+            "demos.num_trajectories=1", "loss.num_contrast_actions=8", "actor.num_candidates=8",
+            f"demos.dir={tmp_path / 'demos'}", "logger.backend=none", "progress=false", "checkpoint.every=20"]
+    ref = subprocess.run(base + [f"results_dir={tmp_path / 'a'}"], cwd=ROOT, capture_output=True, text=True, timeout=900)
+    assert ref.returncode == 0, ref.stderr[-3000:]
+    cmd = base + [f"results_dir={tmp_path / 'b'}", f"checkpoint.dir={tmp_path / 'ckpt'}"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    target = tmp_path / "ckpt" / "qvirl" / "checkpoint.pt"
+    deadline = time.time() + 600
+    while not (target.exists() and torch.load(target, weights_only=False)["iteration"] >= 40):
+        assert proc.poll() is None and time.time() < deadline, "the run ended before it could be killed"
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    resumed = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=900)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    a = json.loads((tmp_path / "a" / "safety_SafetyPointGoal1-v0.json").read_text())
+    b = json.loads((tmp_path / "b" / "safety_SafetyPointGoal1-v0.json").read_text())
+    assert b["train"]["resumed_from"] >= 40
+    assert a["table"] == b["table"] and a["history"] == b["history"]

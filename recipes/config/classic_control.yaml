@@ -26,6 +26,9 @@ train:
   gamma: 0.99
   avril_gamma: 1.0         # AVRIL reference code: no discount in the TD term
   avril_lambda: 1.0
+checkpoint:
+  dir: null                # DIR: each (env, method, trajectory count) checkpoints under DIR; the same command resumes
+  every: 5000
 threads: 1
 progress: true
 results_path: results/classic_control.json

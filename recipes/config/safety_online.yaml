@@ -75,6 +75,9 @@ logger:
   mode: offline               # offline: no account or network; online to upload
   project: torchrl-qvirl
   log_dir: logs
+checkpoint:
+  dir: null                   # DIR: every training loop checkpoints under DIR/<qvirl|bc|avril|avril_online>; the same command resumes
+  every: 1000                 # iterations between checkpoints (and at SIGINT/SIGTERM)
 seed: 0
 threads: 1
 progress: true
