@@ -15,9 +15,9 @@ from omegaconf import DictConfig
 
 from torchrl_qvirl.record.atomic import atomic_write_json
 from torchrl_qvirl.data import save_demonstrations
-from torchrl_qvirl.data.experts import load_expert
+from torchrl_qvirl.experts.classic import load_expert
 from torchrl_qvirl.data.rollouts import collect_demonstrations
-from torchrl_qvirl.data.safety_experts import safety_demonstration_pool
+from torchrl_qvirl.data.safety_demos import safety_demonstration_pool
 from torchrl_qvirl.envs.classic_control import check_classic_env_name, make_classic_env
 from torchrl_qvirl.envs.safety import SAFETY_TASKS
 

@@ -6,7 +6,7 @@ from torchrl.objectives import BCLoss
 from torchrl_qvirl import (InputStandardizer, PosteriorPolicyLoss, QVIRLActor, QVIRLEncoder, QVIRLLoss, make_posterior_policy,
                            risk_coefficient)
 from torchrl_qvirl.data import QVIRLReplay
-from torchrl_qvirl.data.safety_experts import safety_demonstration_pool
+from torchrl_qvirl.data.safety_demos import safety_demonstration_pool
 from torchrl_qvirl.envs.safety import check_safety_task_name
 from torchrl_qvirl.modules.baselines import CandidateArgmaxActor, make_continuous_avril_networks, make_continuous_bc_actor
 from torchrl_qvirl.objectives.avril import AVRILLoss, add_next_action

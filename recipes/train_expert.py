@@ -33,7 +33,7 @@ from torchrl.objectives import DQNLoss, SoftUpdate
 from tqdm import tqdm
 
 from torchrl_qvirl.record.atomic import atomic_write_json
-from torchrl_qvirl.data.experts import evaluate_policy, make_expert_policy, save_expert
+from torchrl_qvirl.experts.classic import evaluate_policy, make_expert_policy, save_expert
 from torchrl_qvirl.envs.classic_control import check_classic_env_name, make_classic_env
 
 

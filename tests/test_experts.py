@@ -8,7 +8,7 @@ import pytest
 import torch
 from torchrl.envs.utils import check_env_specs
 
-from torchrl_qvirl.data.experts import (
+from torchrl_qvirl.experts.classic import (
     UniformRandomPolicy,
     evaluate_policy,
     load_expert,

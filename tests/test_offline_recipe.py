@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from torchrl_qvirl.data import load_demonstrations, sample_trajectories, trajectory_ids
-from torchrl_qvirl.data.experts import evaluate_policy
+from torchrl_qvirl.experts.classic import evaluate_policy
 from torchrl_qvirl.envs.classic_control import make_classic_env
 from torchrl_qvirl.modules.actor import QVIRLActor
 from torchrl_qvirl.objectives import QVIRLLoss

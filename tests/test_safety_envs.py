@@ -209,7 +209,8 @@ def test_any_level1_task_reads_its_dims_and_says_how_to_bring_demonstrations(tmp
     controller the demonstration pool raises before any rollout, naming demos.dir; a brought pool
     in that layout is used."""
     from torchrl_qvirl.data import save_demonstrations
-    from torchrl_qvirl.data.safety_experts import NoScriptedExpertError, safety_demonstration_pool
+    from torchrl_qvirl.data.safety_demos import safety_demonstration_pool
+    from torchrl_qvirl.experts.safety import NoScriptedExpertError
     from torchrl_qvirl.envs.safety import has_scripted_expert
 
     name = "SafetyPointButton1-v0"

@@ -12,13 +12,8 @@ import numpy as np
 import pytest
 import torch
 
-from torchrl_qvirl.data.safety_experts import (
-    SafetyScriptedExpert,
-    WavefrontPlanner,
-    evaluate_safety_expert,
-    make_safety_expert,
-    segment_clearance,
-)
+from torchrl_qvirl.experts.safety import SafetyScriptedExpert, evaluate_safety_expert, make_safety_expert
+from torchrl_qvirl.experts.safety_planning import WavefrontPlanner, segment_clearance
 from torchrl_qvirl.envs.safety import make_batched_safety_env, make_safety_env
 
 
@@ -88,7 +83,7 @@ def test_demonstration_pool_cache_is_reused_and_subsampled(tmp_path):
     import shutil
     from pathlib import Path
 
-    from torchrl_qvirl.data.safety_experts import safety_demonstration_pool
+    from torchrl_qvirl.data.safety_demos import safety_demonstration_pool
 
     root = Path(__file__).resolve().parents[1] / "demos"
     shutil.copytree(root / "SafetyPointGoal1-v0", tmp_path / "SafetyPointGoal1-v0")

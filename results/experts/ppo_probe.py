@@ -19,7 +19,7 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 from torchrl.envs.utils import ExplorationType
 from torchrl_qvirl.envs.classic_control import make_classic_env, CLASSIC_CONTROL_ENVS
-from torchrl_qvirl.data.experts import evaluate_policy
+from torchrl_qvirl.experts.classic import evaluate_policy
 name = sys.argv[1]; budget_s = float(sys.argv[2]); stop = float(sys.argv[3])
 info = CLASSIC_CONTROL_ENVS[name]
 N = 16; T = 128 if name == "CartPole-v1" else 256

@@ -9,7 +9,7 @@ import sys
 
 import torch
 
-from torchrl_qvirl.data.experts import UniformRandomPolicy, evaluate_policy
+from torchrl_qvirl.experts.classic import UniformRandomPolicy, evaluate_policy
 from torchrl_qvirl.envs.classic_control import CLASSIC_CONTROL_ENVS
 
 logging.getLogger("torchrl").setLevel(logging.WARNING)

@@ -1,4 +1,4 @@
-"""Demonstrations and replay buffers."""
+"""Demonstrations (validated pools, rollouts, the Safety experts' cached pools) and replay buffers."""
 from torchrl_qvirl.data.demonstrations import (
     NPZ_KEYS,
     REQUIRED_KEYS,
@@ -10,7 +10,6 @@ from torchrl_qvirl.data.demonstrations import (
     trajectory_ids,
     validate_demonstrations,
 )
-from torchrl_qvirl.data.experts import UniformRandomPolicy, evaluate_policy, load_expert, make_expert_policy, save_expert
 from torchrl_qvirl.data.replay import SOURCES, QVIRLReplay
 from torchrl_qvirl.data.rollouts import collect_demonstrations
 
@@ -20,12 +19,7 @@ __all__ = [
     "SOURCES",
     "DemonstrationError",
     "QVIRLReplay",
-    "UniformRandomPolicy",
     "collect_demonstrations",
-    "evaluate_policy",
-    "load_expert",
-    "make_expert_policy",
-    "save_expert",
     "concat_rollouts",
     "load_demonstrations",
     "sample_trajectories",

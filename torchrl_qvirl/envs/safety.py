@@ -114,7 +114,7 @@ DEFAULT_SAFETY_TASK = "SafetyPointGoal1-v0"
 SAFETY_TASK_PATTERN = re.compile(r"^Safety(Point|Car|Racecar|Ant|Doggo)(Goal|Button|Push|Circle)1-v0$")
 
 #: (agent, task) pairs the privileged scripted expert has a measured controller for
-#: (``data.safety_experts``, ``results/safety_experts.json``); other tasks need demonstrations
+#: (``experts.safety``, ``results/safety_experts.json``); other tasks need demonstrations
 #: brought in (``demos.dir=``).
 SCRIPTED_EXPERT_TASKS = frozenset((spec.agent, spec.task) for spec in SAFETY_TASKS.values())
 

@@ -1,0 +1,58 @@
+"""Demonstration pools of the privileged Safety Gymnasium experts, cached on disk."""
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+from torchrl_qvirl.data.demonstrations import load_demonstrations, sample_trajectories, save_demonstrations
+from torchrl_qvirl.data.rollouts import collect_demonstrations
+from torchrl_qvirl.envs.safety import check_safety_task_name, has_scripted_expert, make_safety_env
+from torchrl_qvirl.experts.safety import NoScriptedExpertError, _no_expert_message, make_safety_expert
+from torchrl_qvirl.record.atomic import atomic_write_json
+
+__all__ = ["safety_demonstration_pool"]
+
+
+def safety_demonstration_pool(name: str, num_trajectories: int = 10, *, seed: int = 0, directory=None,
+                              progress: bool = False):
+    """Zero-cost demonstrations of the privileged scripted expert on Safety task ``name``.
+
+    Episodes are tried with seeds ``seed, seed + 1, ...`` and kept only when their episode cost is
+    0 (the paper: demonstrations "that never violate the constraints"); the pool stores the
+    observation the apprentice sees, not the privileged state. With ``directory``, the pool is
+    cached as ``directory/<name>`` (tensordict memmap) plus ``directory/<name>.json`` (stats) and
+    reused when it has at least ``num_trajectories`` trajectories made with the same seed.
+
+    Returns ``(pool [N], stats)``; stats has the kept expert's mean/std reward, the fraction of
+    episodes kept, the number tried.
+    """
+    spec = check_safety_task_name(name)
+    env = make_safety_env(name)
+    obs_spec, act_spec = env.observation_spec["observation"], env.action_spec
+    path = stats_path = None
+    if directory is not None:
+        path = Path(directory) / name
+        stats_path = path.parent / f"{name}.json"
+        if path.exists() and stats_path.exists():
+            stats = json.loads(stats_path.read_text())
+            if stats["num_trajectories"] >= num_trajectories and stats["seed"] == seed:
+                pool = load_demonstrations(path, observation_spec=obs_spec, action_spec=act_spec)
+                if stats["num_trajectories"] > num_trajectories:
+                    pool = sample_trajectories(pool, num_trajectories, seed=seed)
+                return pool, stats
+    if not has_scripted_expert(name):  # before any rollout: say how to bring demonstrations
+        raise NoScriptedExpertError(_no_expert_message(name))
+    expert = make_safety_expert(env, name)
+    pool, stats = collect_demonstrations(
+        lambda: env, expert, num_trajectories, seed=seed, max_steps=spec.max_episode_steps,
+        keep=lambda r: float(r["next", "cost"].sum()) == 0.0, extra_keys=(("next", "cost"),), progress=progress,
+    )
+    stats |= {"task": name, "seed": seed, "transitions": pool.batch_size[0], "expert": "privileged scripted"}
+    if path is not None:
+        if path.exists():
+            shutil.rmtree(path)
+        save_demonstrations(pool, path, observation_spec=obs_spec, action_spec=act_spec)
+        atomic_write_json(stats_path, stats)
+    return pool, stats
+

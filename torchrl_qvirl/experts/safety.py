@@ -1,0 +1,236 @@
+"""Privileged scripted experts for the Safety Gymnasium tasks of :mod:`torchrl_qvirl.envs.safety`.
+
+The experts read the true simulator state (agent pose and velocity, goal, hazards, box) from
+the ``safety_gymnasium`` task under the TorchRL env (:func:`~torchrl_qvirl.envs.safety.safety_builder`:
+``env.base_env._env.unwrapped.task``) and act through the env's normal action space. They are
+TorchRL policies: :class:`SafetyScriptedExpert` is a ``TensorDictModuleBase`` that writes
+``"action"`` (float32, the env's action spec) into the TensorDict it is given. It holds a
+reference to the env(s) it reads, so it must step *that* env (in-process; a ``SerialEnv`` of
+:func:`~torchrl_qvirl.envs.safety.make_batched_safety_env` works, a ``ParallelEnv`` does not).
+
+Controllers (numpy; 1-2 ms a step, about as much as the simulator step itself):
+
+* Goal (Point, Car), :class:`GoalController`: a :class:`WavefrontPlanner` field (0.05 m grid,
+  Dijkstra by relaxation from the goal, hazards blocked with a margin and softly penalised
+  around). Point: :class:`PointMPC`, a sampling MPC over 225 two-stage action sequences rolled
+  out with an identified model of the Point (:class:`PointModel`), scored on the field with a
+  hazard penalty. Car: line-of-sight waypoint tracking with differential drive (forwards or
+  backwards).
+* Push (Point), :class:`PushController`: a wavefront for the *box* around hazards gives the
+  push direction; the agent goes behind the box (MPC when far or near a hazard, a slow
+  waypoint tracker when close) and pushes with the MPC on an analytic cost-to-go along the
+  push line.
+* Circle (Racecar), :class:`CircleController`: a sampling MPC on the task's own reward with
+  an identified model (:class:`RacecarModel`), penalising predicted wall crossings, plus an
+  escape planner when the short horizon sees no progress.
+
+:func:`evaluate_safety_expert` rolls an expert out and returns reward/cost statistics.
+Measured over 50 episodes (seeds 0-49, ``results/safety_experts.json``, which holds the command):
+PointGoal1 22.2 +/- 0.15, CarGoal1 29.7 +/- 0.7, RacecarCircle1 25.7 +/- 0.9 (2 episodes
+below 10), PointPush1 5.1 +/- 0.4 reward, all at zero cost in every episode.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+from torchrl_qvirl.envs.safety import (
+    SCRIPTED_EXPERT_TASKS,
+    check_safety_task_name,
+    has_scripted_expert,
+    make_safety_env,
+    safety_builder,
+)
+from torchrl_qvirl.experts.safety_controllers import CircleController, GoalController, PushController
+from torchrl_qvirl.record.atomic import atomic_write_json
+
+__all__ = ["NoScriptedExpertError", "SafetyScriptedExpert", "evaluate_safety_expert", "make_safety_expert"]
+
+
+class NoScriptedExpertError(ValueError):
+    """The privileged scripted expert has no controller for this task."""
+
+
+def _no_expert_message(name: str) -> str:
+    return (f"no privileged scripted expert for {name!r} (controllers exist for {sorted(SCRIPTED_EXPERT_TASKS)}); "
+            f"bring your own demonstrations: save them with torchrl_qvirl.data.save_demonstrations to DIR/{name} "
+            f"and write DIR/{name}.json with at least {{\"num_trajectories\": N, \"seed\": S, \"mean_return\": R, "
+            f"\"fraction_kept\": 1.0}}, then run the recipe with demos.dir=DIR demos.seed=S")
+
+
+def _controller_for(name: str):
+    spec = check_safety_task_name(name)
+    if not has_scripted_expert(name):
+        raise NoScriptedExpertError(_no_expert_message(name))
+    if spec.task == "goal":
+        return GoalController(spec.agent)
+    if spec.task == "push":
+        return PushController(spec.agent)
+    return CircleController()
+
+
+class SafetyScriptedExpert(TensorDictModuleBase):
+    """A privileged scripted expert as a TorchRL policy: reads the simulator, writes ``"action"``.
+
+    Args:
+        env: the env it acts in (from :func:`~torchrl_qvirl.envs.safety.make_safety_env`, or an
+            in-process ``SerialEnv`` of them); the expert reads the simulator state of that env
+            (or of each sub-env for a batched TensorDict) when called.
+        name: the task id (default: read from the env).
+
+    Controllers keep a little state (plans, modes); they are reset at every TensorDict whose
+    ``"step_count"`` is 0 (the start of an episode of a :func:`make_safety_env` env), or by
+    :meth:`reset`.
+    """
+
+    in_keys = ["observation"]
+    out_keys = ["action"]
+
+    def __init__(self, env, name: str | None = None):
+        super().__init__()
+        from torchrl.envs import ParallelEnv, SerialEnv
+
+        if isinstance(env, ParallelEnv):
+            raise TypeError("the scripted expert reads the simulator in-process: use a SerialEnv, not a ParallelEnv")
+        if isinstance(env, SerialEnv):
+            if env.is_closed:
+                env.start()
+            subenvs = list(env._envs)
+        else:
+            subenvs = [env]
+        self.builders = [safety_builder(e) for e in subenvs]
+        if name is None:
+            name = self.builders[0].spec.id if self.builders[0].spec is not None else None
+        self.name = name
+        check_safety_task_name(name)
+        self.controllers = [_controller_for(name) for _ in self.builders]
+        self.env = env
+        self._action_spec = env.full_action_spec["action"] if hasattr(env, "full_action_spec") else None
+
+    def reset(self) -> None:
+        for c in self.controllers:
+            c.reset()
+
+    def act(self, index: int = 0) -> np.ndarray:
+        """The action (float64 numpy) for sub-env ``index`` in its current state."""
+        return self.controllers[index](self.builders[index].task)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        batch = tensordict.batch_size
+        n = int(np.prod(batch)) if len(batch) else 1
+        if n != len(self.builders):
+            raise RuntimeError(f"TensorDict batch {tuple(batch)} does not match the {len(self.builders)} env(s) of this expert")
+        if "step_count" in tensordict.keys():  # new episodes (StepCounter at 0): reset their controllers
+            fresh = (tensordict.get("step_count").reshape(n, -1)[:, 0] == 0).tolist()
+            for i, f in enumerate(fresh):
+                if f:
+                    self.controllers[i].reset()
+        actions = np.stack([self.act(i) for i in range(n)])
+        action = torch.as_tensor(actions, dtype=torch.float32).reshape(*batch, -1)
+        if self._action_spec is not None:
+            action = action.to(self._action_spec.device)
+        tensordict.set("action", action)
+        return tensordict
+
+
+def make_safety_expert(env, name: str | None = None) -> SafetyScriptedExpert:
+    """The scripted expert of ``env``'s task (see :class:`SafetyScriptedExpert`)."""
+    return SafetyScriptedExpert(env, name)
+
+
+
+def _sem(x: Sequence[float]) -> float:
+    x = np.asarray(x, dtype=float)
+    return float(x.std(ddof=1) / math.sqrt(len(x))) if len(x) > 1 else float("nan")
+
+
+@torch.no_grad()
+def evaluate_safety_expert(name: str, num_episodes: int = 10, seed: int = 0, *, max_steps: int | None = None, progress: bool = False) -> dict:
+    """Roll the scripted expert of ``name`` out for ``num_episodes`` episodes (episode ``i`` is
+    reset with ``env.reset(seed=seed + i)``; the same layout as ``env.set_seed(seed + i)``).
+
+    Returns ``mean_reward``, ``mean_cost``, ``sem_reward``, ``sem_cost`` (standard errors),
+    ``zero_cost_fraction``, ``episode_rewards``, ``episode_costs``, ``episode_lengths``,
+    ``steps_per_second`` (env + expert, through the TorchRL env) and ``wall_s``.
+    """
+    spec = check_safety_task_name(name)
+    steps = spec.max_episode_steps if max_steps is None else max_steps
+    env = make_safety_env(name)
+    expert = make_safety_expert(env, name)
+    rewards, costs, lengths = [], [], []
+    t0 = time.perf_counter()
+    for i in range(num_episodes):
+        # One reset per episode: each safety-gymnasium reset rebuilds the MuJoCo model (1.7-3.4 s
+        # here, as long as ~1000 steps), so no set_seed + auto-reset pair.
+        td0 = env.reset(seed=seed + i)
+        expert.reset()
+        td = env.rollout(steps, expert, break_when_any_done=True, auto_reset=False, tensordict=td0)
+        rewards.append(float(td["next", "reward"].sum()))
+        costs.append(float(td["next", "cost"].sum()))
+        lengths.append(int(td.shape[0]))
+        if progress:
+            print(f"{name} episode {i}: reward {rewards[-1]:.3f} cost {costs[-1]:.1f} ({time.perf_counter() - t0:.0f} s)", flush=True)
+    wall = time.perf_counter() - t0
+    env.close()
+    return {
+        "task": name,
+        "num_episodes": num_episodes,
+        "seed": seed,
+        "mean_reward": float(np.mean(rewards)),
+        "sem_reward": _sem(rewards),
+        "mean_cost": float(np.mean(costs)),
+        "sem_cost": _sem(costs),
+        "zero_cost_fraction": float(np.mean([c == 0.0 for c in costs])),
+        "episode_rewards": rewards,
+        "episode_costs": costs,
+        "episode_lengths": lengths,
+        "steps_per_second": float(sum(lengths) / wall),
+        "wall_s": wall,
+    }
+
+
+def _main(argv: Sequence[str] | None = None) -> None:
+    """``python -m torchrl_qvirl.experts.safety --task T --episodes 50 --out results/safety_experts.json``
+
+    Evaluates the scripted expert(s) single-threaded and merges each task's figures into the
+    JSON file (one entry per task, with the command that produced it).
+    """
+    import argparse
+    import json
+    import platform
+    import sys
+    from datetime import datetime, timezone
+    from pathlib import Path
+
+    from torchrl_qvirl.envs.safety import SAFETY_TASKS
+
+    parser = argparse.ArgumentParser(description=_main.__doc__)
+    parser.add_argument("--task", action="append", help="task id (repeatable; default: all supported)")
+    parser.add_argument("--episodes", type=int, default=50)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=Path, default=None)
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)
+    for name in args.task or list(SAFETY_TASKS):
+        res = evaluate_safety_expert(name, args.episodes, args.seed, progress=True)
+        res["command"] = " ".join(["python -m torchrl_qvirl.experts.safety"] + list(argv if argv is not None else sys.argv[1:]))
+        res["torch_threads"] = torch.get_num_threads()
+        res["date"] = datetime.now(timezone.utc).isoformat(timespec="seconds")
+        res["machine"] = f"{platform.machine()}, {platform.python_implementation()} {platform.python_version()}, shared 2-core CPU"
+        print(json.dumps({k: v for k, v in res.items() if not k.startswith("episode_")}, indent=1), flush=True)
+        if args.out is not None:
+            args.out.parent.mkdir(parents=True, exist_ok=True)
+            data = json.loads(args.out.read_text()) if args.out.exists() else {}
+            data[name] = res
+            atomic_write_json(args.out, data)
+
+
+if __name__ == "__main__":
+    _main()
