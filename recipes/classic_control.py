@@ -16,7 +16,8 @@ from torchrl_qvirl.record.atomic import atomic_write_json
 from torchrl_qvirl.data import load_demonstrations, sample_trajectories
 from torchrl_qvirl.experts.classic import evaluate_policy
 from torchrl_qvirl.envs.classic_control import check_classic_env_name, make_classic_env
-from torchrl_qvirl.record.classic_control import PAPER_TARGETS, plot_classic_control
+from torchrl_qvirl.record.classic_control import plot_classic_control
+from torchrl_qvirl.reference.paper import PAPER_TARGETS
 from torchrl_qvirl.trainers.offline import OfflineConfig, apprentice_actor, train_offline
 
 

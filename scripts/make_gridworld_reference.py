@@ -36,7 +36,8 @@ import pyro  # noqa: E402
 import torch  # noqa: E402
 
 from torchrl_qvirl.record.atomic import atomic_write_json  # noqa: E402
-from torchrl_qvirl.envs import gridworld_experiment, value_iteration  # noqa: E402
+from torchrl_qvirl.envs import gridworld_experiment  # noqa: E402
+from torchrl_qvirl.planning import value_iteration  # noqa: E402
 from torchrl_qvirl.envs.gridworld import ACTION_DELTAS, GRIDWORLD_EXPERIMENTS, GridworldExperiment  # noqa: E402
 from torchrl_qvirl.reference import (  # noqa: E402
     combine_chains,

@@ -10,7 +10,8 @@ from pathlib import Path
 
 from torchrl_qvirl.record.atomic import atomic_write_json, atomic_write_text
 from torchrl_qvirl.envs import check_classic_env_name
-from torchrl_qvirl.record import PAPER_TARGETS, classic_control_markdown, plot_classic_control
+from torchrl_qvirl.record import classic_control_markdown, plot_classic_control
+from torchrl_qvirl.reference.paper import PAPER_TARGETS
 
 parser = argparse.ArgumentParser()
 parser.add_argument("results", nargs="+")

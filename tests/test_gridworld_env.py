@@ -10,13 +10,13 @@ from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 
 from torchrl_qvirl.envs import (
-    GridworldEnv,
+    TabularEnv,
     TabularMDP,
     gridworld_d1,
     gridworld_d2,
     gridworld_transition,
-    value_iteration,
 )
+from torchrl_qvirl.planning import value_iteration
 from torchrl_qvirl.envs.gridworld import DOWN, LEFT, RIGHT, UP, gridworld_experiment
 
 NUM_STATES, NUM_ACTIONS = 9, 4
@@ -42,7 +42,7 @@ def _one_hot(state: int) -> torch.Tensor:
     return torch.eye(NUM_STATES)[state]
 
 
-def _step_from(env: GridworldEnv, state: int, action: int) -> TensorDict:
+def _step_from(env: TabularEnv, state: int, action: int) -> TensorDict:
     td = env.reset(TensorDict({"observation": _one_hot(state)}, batch_size=[]), set_state=True)
     td["action"] = torch.tensor(action)
     return env.step(td)
@@ -145,14 +145,14 @@ def test_terminal_handling_and_rewards():
 
 
 def test_truncation_after_max_steps():
-    env = GridworldEnv(gridworld_d1().mdp, max_steps=3, seed=0)
+    env = TabularEnv(gridworld_d1().mdp, max_steps=3, seed=0)
     rollout = env.rollout(10, policy=lambda td: td.set("action", torch.tensor(LEFT)))  # 6 -left-> 6 (wall)
     assert rollout.shape == (3,)
     assert rollout["next", "truncated"].squeeze(-1).tolist() == [False, False, True]
     assert not rollout["next", "terminated"].any()
     assert rollout["next", "done"].squeeze(-1).tolist() == [False, False, True]
     with pytest.raises(ValueError, match="max_steps"):
-        GridworldEnv(gridworld_d1().mdp, max_steps=0)
+        TabularEnv(gridworld_d1().mdp, max_steps=0)
 
 
 def test_reset_set_state_validates_observation():

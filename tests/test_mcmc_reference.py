@@ -7,8 +7,8 @@ import pytest
 import torch
 from pyro.ops.stats import effective_sample_size
 
-from torchrl_qvirl.envs import boltzmann_log_likelihood, greedy_policy, gridworld_d2, value_iteration
-from torchrl_qvirl.envs.tabular import optimal_q, value_iteration_num_iters
+from torchrl_qvirl.envs import gridworld_d2
+from torchrl_qvirl.planning import boltzmann_log_likelihood, greedy_policy, optimal_q, value_iteration, value_iteration_num_iters
 from torchrl_qvirl.reference import combine_chains, compare_to_reference, nuts_reward_posterior, posterior_summary
 
 BELLMAN_ATOL = 1e-5

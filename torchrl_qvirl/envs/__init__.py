@@ -1,4 +1,5 @@
-"""Tabular MDP utilities and the paper's 3x3 gridworld environments (appendix D)."""
+"""Environments: classic control, Safety Gymnasium, a tabular MDP env and the paper's 3x3 gridworlds (appendix D).
+Planning on known dynamics is in :mod:`torchrl_qvirl.planning`."""
 
 from torchrl_qvirl.envs.classic_control import (
     CLASSIC_CONTROL_ENVS,
@@ -7,33 +8,24 @@ from torchrl_qvirl.envs.classic_control import (
     make_classic_env,
 )
 from torchrl_qvirl.envs.gridworld import (
-    GridworldEnv,
     GridworldExperiment,
     gridworld_d1,
     gridworld_d2,
     gridworld_experiment,
     gridworld_transition,
 )
-from torchrl_qvirl.envs.tabular import (
-    TabularMDP,
-    boltzmann_log_likelihood,
-    greedy_policy,
-    value_iteration,
-)
+from torchrl_qvirl.envs.tabular import TabularEnv, TabularMDP
 
 __all__ = [
     "CLASSIC_CONTROL_ENVS",
     "ClassicControlSpec",
     "check_classic_env_name",
     "make_classic_env",
-    "GridworldEnv",
+    "TabularEnv",
     "GridworldExperiment",
     "gridworld_d1",
     "gridworld_d2",
     "gridworld_experiment",
     "gridworld_transition",
     "TabularMDP",
-    "value_iteration",
-    "boltzmann_log_likelihood",
-    "greedy_policy",
 ]

@@ -1,4 +1,5 @@
-"""3x3 gridworlds of the paper's appendix D.1 / D.2 as TorchRL environments.
+"""The 3x3 gridworlds of the paper's appendix D.1 / D.2: transitions, rewards, priors and demonstrations
+(simulated by :class:`~torchrl_qvirl.envs.tabular.TabularEnv`).
 
 Layout (fixed): state ``s = 3 * row + col`` with row 0 at the top::
 
@@ -9,7 +10,7 @@ Layout (fixed): state ``s = 3 * row + col`` with row 0 at the top::
 Actions: 0 up, 1 right, 2 down, 3 left; a move off the grid stays in place.
 The reward ``R(s)`` is collected in the state acted from, and acting from a
 terminal state ends the episode, so ``Q(terminal, a) = R(terminal)`` as in
-:func:`torchrl_qvirl.envs.tabular.value_iteration`.
+:func:`torchrl_qvirl.planning.value_iteration`.
 """
 
 from __future__ import annotations
@@ -17,12 +18,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDict
 from torch import Tensor
-from torchrl.data import Bounded, Categorical, Composite, Unbounded
-from torchrl.envs import EnvBase
 
-from torchrl_qvirl.envs.tabular import TabularMDP
+from torchrl_qvirl.envs.tabular import DEFAULT_MAX_STEPS, TabularEnv, TabularMDP  # noqa: F401 -- re-used by the experiments
 
 __all__ = [
     "GRID_SIZE",
@@ -32,7 +31,6 @@ __all__ = [
     "RIGHT",
     "DOWN",
     "LEFT",
-    "GridworldEnv",
     "GridworldExperiment",
     "gridworld_transition",
     "gridworld_d1",
@@ -49,8 +47,6 @@ NUM_GRID_ACTIONS = 4
 ACTION_DELTAS = ((-1, 0), (0, 1), (1, 0), (0, -1))
 #: Number of equally likely outcomes of a slip: the 4 moves or staying put.
 NUM_SLIP_OUTCOMES = 5
-#: Default episode length limit of :class:`GridworldEnv` (``truncated`` after it).
-DEFAULT_MAX_STEPS = 50
 
 GOAL_STATE = 2  # top right, terminal in both experiments
 D2_SLIP = 0.1
@@ -102,128 +98,6 @@ def gridworld_transition(slip: float = 0.0) -> Tensor:
             for outcome in stay_and_moves:
                 transition[state, action, outcome] += slip / NUM_SLIP_OUTCOMES
     return transition.to(torch.float32)
-
-
-class GridworldEnv(EnvBase):
-    """TorchRL environment simulating a :class:`TabularMDP` with one-hot observations.
-
-    Specs (batch size ``()``):
-        ``"observation"``: ``[S]`` float32 one-hot of the current state.
-        ``"action"``: ``Categorical(A)``, int64, shape ``()``.
-        ``"reward"``: ``[1]`` float32, ``R(s)`` of the state acted from.
-        ``"terminated"`` / ``"truncated"`` / ``"done"``: ``[1]`` bool;
-        terminated when acting from a terminal state (its reward is collected
-        once), truncated after ``max_steps`` steps (``None``: never).
-
-    ``reset(TensorDict({"observation": one_hot}), set_state=True)`` starts
-    from the given state instead of ``mdp.initial_state``. Next states are
-    drawn with a ``torch.Generator`` seeded by :meth:`set_seed`.
-    """
-
-    _supports_set_state = True
-
-    def __init__(
-        self,
-        mdp: TabularMDP,
-        max_steps: int | None = DEFAULT_MAX_STEPS,
-        seed: int | None = None,
-        device: torch.device | str | None = None,
-    ) -> None:
-        if max_steps is not None and max_steps < 1:
-            raise ValueError(f"max_steps must be a positive int or None, got {max_steps}")
-        super().__init__(device=device, batch_size=torch.Size([]))
-        self.mdp = mdp
-        self.max_steps = max_steps
-        num_states, num_actions = mdp.num_states, mdp.num_actions
-        self._transition = mdp.transition.to(torch.float64).cpu()
-        self._reward = mdp.reward.to(torch.float32)
-        self._terminal = mdp.terminal.to(torch.bool)
-        self._observations = mdp.observations()
-        self.observation_spec = Composite(
-            observation=Bounded(low=0.0, high=1.0, shape=(num_states,), dtype=torch.float32, device=self.device),
-            shape=(),
-            device=self.device,
-        )
-        self.action_spec = Categorical(n=num_actions, shape=(), dtype=torch.int64, device=self.device)
-        self.reward_spec = Unbounded(shape=(1,), dtype=torch.float32, device=self.device)
-        done_leaf = Categorical(n=2, shape=(1,), dtype=torch.bool, device=self.device)
-        self.done_spec = Composite(
-            done=done_leaf, terminated=done_leaf.clone(), truncated=done_leaf.clone(), shape=(), device=self.device
-        )
-        self._state = mdp.initial_state
-        self._elapsed_steps = 0
-        self._rng: torch.Generator | None = None
-        if seed is None:
-            seed = int(torch.empty((), dtype=torch.int64).random_().item())
-        self.set_seed(seed)
-
-    @property
-    def current_state(self) -> int:
-        """Index of the state the agent is in."""
-        return self._state
-
-    def _observation(self, state: int) -> Tensor:
-        return self._observations[state].to(self.device)
-
-    def _flag(self, value: bool) -> Tensor:
-        return torch.tensor([value], dtype=torch.bool, device=self.device)
-
-    def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDictBase:
-        state = self.mdp.initial_state
-        if kwargs.get("set_state") and tensordict is not None and "observation" in tensordict.keys():
-            obs = tensordict.get("observation").reshape(-1).cpu()
-            one_hot = torch.zeros_like(obs)
-            one_hot[obs.argmax()] = 1.0
-            if obs.shape != (self.mdp.num_states,) or not torch.equal(obs, one_hot):
-                raise ValueError(
-                    f"reset(set_state=True) needs a one-hot 'observation' of shape [{self.mdp.num_states}], got {obs}"
-                )
-            state = int(obs.argmax())
-        self._state = state
-        self._elapsed_steps = 0
-        return TensorDict(
-            {
-                "observation": self._observation(state),
-                "done": self._flag(False),
-                "terminated": self._flag(False),
-                "truncated": self._flag(False),
-            },
-            batch_size=self.batch_size,
-            device=self.device,
-        )
-
-    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        action = int(tensordict.get("action").reshape(()))
-        if not 0 <= action < self.mdp.num_actions:
-            raise ValueError(f"action must be in [0, {self.mdp.num_actions}), got {action}")
-        state = self._state
-        reward = self._reward[state].reshape(1)
-        terminated = bool(self._terminal[state])
-        next_state = int(torch.multinomial(self._transition[state, action], 1, generator=self._rng))
-        self._state = next_state
-        self._elapsed_steps += 1
-        truncated = (
-            not terminated and self.max_steps is not None and self._elapsed_steps >= self.max_steps
-        )
-        return TensorDict(
-            {
-                "observation": self._observation(next_state),
-                "reward": reward.to(self.device),
-                "done": self._flag(terminated or truncated),
-                "terminated": self._flag(terminated),
-                "truncated": self._flag(truncated),
-            },
-            batch_size=self.batch_size,
-            device=self.device,
-        )
-
-    def _set_seed(self, seed: int | None) -> None:
-        rng = torch.Generator()
-        if seed is None:
-            rng.seed()
-        else:
-            rng.manual_seed(int(seed))
-        self._rng = rng
 
 
 def demonstrations_from_runs(
@@ -319,9 +193,9 @@ class GridworldExperiment:
         """``[N]`` int64 demonstrated successor states."""
         return self.demonstrations.get(("next", "observation")).argmax(-1)
 
-    def make_env(self, max_steps: int | None = DEFAULT_MAX_STEPS, seed: int | None = None) -> GridworldEnv:
-        """A :class:`GridworldEnv` simulating :attr:`mdp`."""
-        return GridworldEnv(self.mdp, max_steps=max_steps, seed=seed)
+    def make_env(self, max_steps: int | None = DEFAULT_MAX_STEPS, seed: int | None = None) -> TabularEnv:
+        """A :class:`TabularEnv` simulating :attr:`mdp`."""
+        return TabularEnv(self.mdp, max_steps=max_steps, seed=seed)
 
 
 def _terminal_mask(*states: int) -> Tensor:

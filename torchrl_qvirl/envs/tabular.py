@@ -1,44 +1,24 @@
-"""Finite (tabular) MDP utilities: exact, differentiable optimal Q-values.
-
-Conventions (the Bellman optimality equation; paper Eq. 5 is its inverse):
-
-    Q(s, a) = R(s, a) + gamma * (1 - terminal[s]) * sum_s' P(s'|s, a) max_a' Q(s', a')
-
-i.e. the reward is collected in the state the agent acts from, and acting from
-a terminal state yields ``Q(s, a) = R(s, a)`` with no continuation. All
-functions are plain torch and differentiable w.r.t. the reward, so they can be
-used inside gradient-based MCMC (``torchrl_qvirl.reference.mcmc``).
-"""
+"""A finite (tabular) MDP and the TorchRL environment that simulates it (one-hot observations).
+Planning on it (value/policy iteration) is in :mod:`torchrl_qvirl.planning.tabular`."""
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
-from typing import Literal
 
 import torch
+from tensordict import TensorDict, TensorDictBase
 from torch import Tensor
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
 
-__all__ = [
-    "TabularMDP",
-    "value_iteration",
-    "value_iteration_num_iters",
-    "optimal_q",
-    "boltzmann_log_likelihood",
-    "greedy_policy",
-]
+from torchrl_qvirl.planning.tabular import value_iteration
 
-#: Default relative tolerance of :func:`value_iteration`: after ``n`` sweeps the
-#: sup-norm error is at most ``gamma**n / (1 - gamma) * max|R|``; ``n`` is chosen
-#: so that this bound is below ``VALUE_ITERATION_TOL * max|R|``.
-VALUE_ITERATION_TOL = 1e-8
-GradientMode = Literal["unrolled", "implicit"]
-#: Cap on policy-iteration rounds (it converges in a handful on these MDPs).
-POLICY_ITERATION_MAX_ITERS = 100
-#: Relative slack under which policy improvement keeps the current action (avoids tie cycling).
-POLICY_ITERATION_RTOL = 1e-12
+__all__ = ["TabularMDP", "TabularEnv", "DEFAULT_MAX_STEPS"]
+
 #: Absolute tolerance used to check that transition rows sum to one.
 ROW_SUM_ATOL = 1e-5
+#: Episode cut of :class:`TabularEnv` (steps).
+DEFAULT_MAX_STEPS = 50
 
 
 @dataclass
@@ -115,225 +95,123 @@ class TabularMDP:
         return value_iteration(self.transition, self.reward, self.terminal, self.gamma)
 
 
-def value_iteration_num_iters(gamma: float, tol: float = VALUE_ITERATION_TOL) -> int:
-    """Number of sweeps ``n`` with ``gamma**n / (1 - gamma) <= tol`` (at least 1)."""
-    if not 0.0 <= gamma < 1.0:
-        raise ValueError(f"gamma must be in [0, 1), got {gamma}")
-    if gamma == 0.0:
-        return 1
-    return max(1, math.ceil(math.log(tol * (1.0 - gamma)) / math.log(gamma)))
+class TabularEnv(EnvBase):
+    """TorchRL environment simulating a :class:`TabularMDP` with one-hot observations.
 
+    Specs (batch size ``()``):
+        ``"observation"``: ``[S]`` float32 one-hot of the current state.
+        ``"action"``: ``Categorical(A)``, int64, shape ``()``.
+        ``"reward"``: ``[1]`` float32, ``R(s)`` of the state acted from.
+        ``"terminated"`` / ``"truncated"`` / ``"done"``: ``[1]`` bool;
+        terminated when acting from a terminal state (its reward is collected
+        once), truncated after ``max_steps`` steps (``None``: never).
 
-def _bellman_operands(
-    transition: Tensor, reward: Tensor, terminal: Tensor, gamma: float, state_reward: bool | None = None
-) -> tuple[Tensor, Tensor]:
-    """Validate shapes; return ``R`` as ``[..., S, A]`` and ``gamma (1 - terminal[s]) P(s'|s, a)`` ``[S, A, S]``."""
-    if transition.ndim != 3:
-        raise ValueError(f"transition must be [S, A, S], got {tuple(transition.shape)}")
-    num_states, num_actions, _ = transition.shape
-    fits_state = reward.shape[-1:] == (num_states,)
-    fits_state_action = reward.ndim >= 2 and reward.shape[-2:] == (num_states, num_actions)
-    if state_reward is None:
-        if fits_state and fits_state_action:
-            raise ValueError(
-                f"reward of shape {tuple(reward.shape)} is ambiguous (S = A = {num_states}): "
-                "pass state_reward=True ([..., S]) or False ([..., S, A])"
-            )
-        state_reward = fits_state
-    if state_reward and fits_state:
-        reward_sa = reward.unsqueeze(-1).expand(*reward.shape, num_actions)
-    elif not state_reward and fits_state_action:
-        reward_sa = reward
-    else:
-        raise ValueError(
-            f"reward must be [..., {num_states}] or [..., {num_states}, {num_actions}], "
-            f"got {tuple(reward.shape)}"
+    ``reset(TensorDict({"observation": one_hot}), set_state=True)`` starts
+    from the given state instead of ``mdp.initial_state``. Next states are
+    drawn with a ``torch.Generator`` seeded by :meth:`set_seed`.
+    """
+
+    _supports_set_state = True
+
+    def __init__(
+        self,
+        mdp: TabularMDP,
+        max_steps: int | None = DEFAULT_MAX_STEPS,
+        seed: int | None = None,
+        device: torch.device | str | None = None,
+    ) -> None:
+        if max_steps is not None and max_steps < 1:
+            raise ValueError(f"max_steps must be a positive int or None, got {max_steps}")
+        super().__init__(device=device, batch_size=torch.Size([]))
+        self.mdp = mdp
+        self.max_steps = max_steps
+        num_states, num_actions = mdp.num_states, mdp.num_actions
+        self._transition = mdp.transition.to(torch.float64).cpu()
+        self._reward = mdp.reward.to(torch.float32)
+        self._terminal = mdp.terminal.to(torch.bool)
+        self._observations = mdp.observations()
+        self.observation_spec = Composite(
+            observation=Bounded(low=0.0, high=1.0, shape=(num_states,), dtype=torch.float32, device=self.device),
+            shape=(),
+            device=self.device,
         )
-    if terminal.shape != (num_states,):
-        raise ValueError(f"terminal must be [{num_states}], got {tuple(terminal.shape)}")
-    dtype = torch.promote_types(reward_sa.dtype, transition.dtype)
-    continuation = (~terminal.to(torch.bool)).to(dtype)
-    discounted = gamma * continuation[:, None, None] * transition.to(dtype)
-    return reward_sa.to(dtype), discounted
-
-
-def value_iteration(
-    transition: Tensor,
-    reward: Tensor,
-    terminal: Tensor,
-    gamma: float,
-    num_iters: int | None = None,
-    tol: float = VALUE_ITERATION_TOL,
-    gradient: GradientMode = "unrolled",
-    state_reward: bool | None = None,
-) -> Tensor:
-    """Optimal Q-values by a fixed number of (differentiable) Bellman sweeps.
-
-    Args:
-        transition: ``[S, A, S]`` transition probabilities ``P(s'|s, a)``.
-        reward: ``[..., S]`` state-only reward (broadcast over actions) or
-            ``[..., S, A]`` state-action reward; leading dims are a batch
-            (e.g. ``[K, S]`` for ``K`` posterior samples).
-        terminal: ``[S]`` bool; ``Q(s, a) = R(s, a)`` for terminal ``s``.
-        gamma: discount factor in ``[0, 1)``.
-        num_iters: number of sweeps; default from ``tol`` via
-            :func:`value_iteration_num_iters` (e.g. 90 for ``gamma = 0.8``).
-        tol: relative sup-norm tolerance used when ``num_iters`` is None.
-        gradient: ``"unrolled"`` backpropagates through every sweep;
-            ``"implicit"`` runs the sweeps without a graph and differentiates
-            the fixed point ``Q = R + gamma M_pi Q`` exactly,
-            ``dQ/dR = (I - gamma M_pi)^{-1}`` with ``pi`` greedy in ``Q``
-            (same gradient up to the ``tol`` truncation, ~3x cheaper on the
-            3x3 gridworld; first order only).
-        state_reward: whether ``reward`` is ``[..., S]`` (True) or
-            ``[..., S, A]`` (False); None infers it from the shape (an error
-            when ambiguous, i.e. ``S == A``).
-
-    Returns:
-        ``[..., S, A]`` optimal Q, same dtype as the promoted reward/transition.
-    """
-    if num_iters is None:
-        num_iters = value_iteration_num_iters(gamma, tol)
-    reward_sa, discounted = _bellman_operands(transition, reward, terminal, gamma, state_reward)
-    if gradient == "unrolled":
-        return _bellman_sweeps(discounted, reward_sa, num_iters)
-    if gradient == "implicit":
-        return _ImplicitOptimalQ.apply(reward_sa, discounted, num_iters)
-    raise ValueError(f"gradient must be 'unrolled' or 'implicit', got {gradient!r}")
-
-
-def _bellman_sweeps(discounted: Tensor, reward_sa: Tensor, num_iters: int) -> Tensor:
-    """``num_iters`` sweeps ``Q <- R + discounted @ max_a Q`` from ``Q = R``."""
-    num_states, num_actions, _ = discounted.shape
-    # [S', S * A] so that value [..., S'] @ it gives the continuation [..., S * A].
-    discounted_t = discounted.reshape(num_states * num_actions, num_states).t()
-    q = reward_sa
-    for _ in range(num_iters):
-        value = q.amax(-1)  # [..., S']
-        q = reward_sa + (value @ discounted_t).reshape(reward_sa.shape)
-    return q
-
-
-def _fixed_point_backward(q: Tensor, discounted: Tensor, grad_q: Tensor) -> Tensor:
-    """Exact vector-Jacobian product of ``Q*(R)`` at the Bellman fixed point.
-
-    With ``pi`` greedy in ``q``, ``Q = R + D V`` and ``V = R_pi + D_pi V``
-    (``D = gamma (1 - terminal) P``, ``D_pi[s, t] = D[s, pi(s), t]``), so
-    ``grad_R = grad_Q + scatter_pi((I - D_pi)^{-T} D^T grad_Q)``: one ``S x S`` solve.
-    """
-    num_states = discounted.shape[0]
-    policy = q.argmax(-1)  # [..., S]
-    d_pi = discounted[torch.arange(num_states, device=q.device), policy]  # [..., S, S]
-    eye = torch.eye(num_states, dtype=q.dtype, device=q.device)
-    back = torch.einsum("sat,...sa->...t", discounted, grad_q)  # [..., S]
-    through_value = torch.linalg.solve((eye - d_pi).transpose(-1, -2), back.unsqueeze(-1))  # [..., S, 1]
-    return grad_q + torch.zeros_like(grad_q).scatter(-1, policy.unsqueeze(-1), through_value)
-
-
-class _ImplicitOptimalQ(torch.autograd.Function):
-    """Value-iteration forward, implicit-function-theorem backward."""
-
-    @staticmethod
-    def forward(ctx, reward_sa: Tensor, discounted: Tensor, num_iters: int) -> Tensor:
-        q = _bellman_sweeps(discounted, reward_sa, num_iters)
-        ctx.save_for_backward(q, discounted)
-        return q
-
-    @staticmethod
-    def backward(ctx, grad_q: Tensor):
-        q, discounted = ctx.saved_tensors
-        return _fixed_point_backward(q, discounted, grad_q), None, None
-
-
-def _policy_iteration(discounted: Tensor, reward_sa: Tensor, policy: Tensor | None, max_iters: int) -> Tensor:
-    """Howard's policy iteration; exact ``Q*`` ``[..., S, A]`` (no autograd graph)."""
-    num_states, num_actions, _ = discounted.shape
-    batch = reward_sa.shape[:-2]
-    if policy is None:
-        policy = reward_sa.argmax(-1)
-    policy = policy.expand(*batch, num_states)
-    eye = torch.eye(num_states, dtype=reward_sa.dtype, device=reward_sa.device)
-    scale = 1.0 + reward_sa.abs().amax()
-    for _ in range(max_iters):
-        # Policy evaluation on states: V = (I - P_pi)^{-1} R_pi, P_pi[s, t] = discounted[s, pi(s), t].
-        p_pi = discounted[torch.arange(num_states, device=policy.device), policy]  # [..., S, S]
-        r_pi = reward_sa.gather(-1, policy.unsqueeze(-1))  # [..., S, 1]
-        value = torch.linalg.solve(eye - p_pi, r_pi).squeeze(-1)  # [..., S]
-        q = reward_sa + torch.einsum("sat,...t->...sa", discounted, value)
-        # Improvement; keep the current action unless another is better by more than rounding.
-        keep = q.gather(-1, policy.unsqueeze(-1)).squeeze(-1) >= q.amax(-1) - POLICY_ITERATION_RTOL * scale
-        new_policy = torch.where(keep, policy, q.argmax(-1))
-        if torch.equal(new_policy, policy):
-            return q
-        policy = new_policy
-    raise RuntimeError(f"policy iteration did not converge in {max_iters} iterations")
-
-
-class _PolicyIterationQ(torch.autograd.Function):
-    """Policy-iteration forward, implicit-function-theorem backward."""
-
-    @staticmethod
-    def forward(ctx, reward_sa: Tensor, discounted: Tensor, policy: Tensor | None, max_iters: int) -> Tensor:
-        q = _policy_iteration(discounted, reward_sa, policy, max_iters)
-        ctx.save_for_backward(q, discounted)
-        return q
-
-    @staticmethod
-    def backward(ctx, grad_q: Tensor):
-        q, discounted = ctx.saved_tensors
-        return _fixed_point_backward(q, discounted, grad_q), None, None, None
-
-
-def optimal_q(
-    transition: Tensor,
-    reward: Tensor,
-    terminal: Tensor,
-    gamma: float,
-    initial_policy: Tensor | None = None,
-    max_iters: int = POLICY_ITERATION_MAX_ITERS,
-    state_reward: bool | None = None,
-) -> Tensor:
-    """Exact optimal Q-values by policy iteration, with the exact (implicit) gradient.
-
-    Same conventions and shapes as :func:`value_iteration` (reward ``[..., S]``
-    or ``[..., S, A]``), but solves the Bellman optimality equation to
-    machine precision with a few ``S x S`` linear solves. ``initial_policy``
-    (``[S]`` or ``[..., S]`` int64, e.g. the greedy policy of a nearby reward)
-    warm-starts the iteration; inside MCMC this usually means one solve.
-    ``state_reward`` as in :func:`value_iteration`.
-
-    Returns:
-        ``[..., S, A]`` ``Q*``; differentiable w.r.t. ``reward`` (first order).
-    """
-    reward_sa, discounted = _bellman_operands(transition, reward, terminal, gamma, state_reward)
-    return _PolicyIterationQ.apply(reward_sa, discounted, initial_policy, max_iters)
-
-
-def boltzmann_log_likelihood(q: Tensor, states: Tensor, actions: Tensor, alpha: float = 1.0) -> Tensor:
-    """Boltzmann demonstration log-likelihood (paper Eqs. 1-2).
-
-    ``sum_n log softmax(alpha * Q(s_n, .))[a_n]``.
-
-    Args:
-        q: ``[..., S, A]`` Q-values.
-        states: ``[N]`` int64 demonstrated states.
-        actions: ``[N]`` int64 demonstrated actions.
-        alpha: Boltzmann rationality coefficient.
-
-    Returns:
-        ``[...]`` total log-likelihood.
-    """
-    if states.shape != actions.shape or states.ndim != 1:
-        raise ValueError(
-            f"states and actions must both be [N], got {tuple(states.shape)} and {tuple(actions.shape)}"
+        self.action_spec = Categorical(n=num_actions, shape=(), dtype=torch.int64, device=self.device)
+        self.reward_spec = Unbounded(shape=(1,), dtype=torch.float32, device=self.device)
+        done_leaf = Categorical(n=2, shape=(1,), dtype=torch.bool, device=self.device)
+        self.done_spec = Composite(
+            done=done_leaf, terminated=done_leaf.clone(), truncated=done_leaf.clone(), shape=(), device=self.device
         )
-    logits = alpha * q
-    # Explicit logsumexp: torch.log_softmax on tiny contiguous CPU tensors can
-    # hit a slow multi-threaded path (~ms per call), which dominates NUTS.
-    log_pi = logits - torch.logsumexp(logits, dim=-1, keepdim=True)  # [..., S, A]
-    return log_pi[..., states, actions].sum(-1)
+        self._state = mdp.initial_state
+        self._elapsed_steps = 0
+        self._rng: torch.Generator | None = None
+        if seed is None:
+            seed = int(torch.empty((), dtype=torch.int64).random_().item())
+        self.set_seed(seed)
 
+    @property
+    def current_state(self) -> int:
+        """Index of the state the agent is in."""
+        return self._state
 
-def greedy_policy(q: Tensor) -> Tensor:
-    """``[..., S]`` int64 greedy actions ``argmax_a Q(s, a)`` of ``q`` ``[..., S, A]``."""
-    return q.argmax(-1)
+    def _observation(self, state: int) -> Tensor:
+        return self._observations[state].to(self.device)
+
+    def _flag(self, value: bool) -> Tensor:
+        return torch.tensor([value], dtype=torch.bool, device=self.device)
+
+    def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDictBase:
+        state = self.mdp.initial_state
+        if kwargs.get("set_state") and tensordict is not None and "observation" in tensordict.keys():
+            obs = tensordict.get("observation").reshape(-1).cpu()
+            one_hot = torch.zeros_like(obs)
+            one_hot[obs.argmax()] = 1.0
+            if obs.shape != (self.mdp.num_states,) or not torch.equal(obs, one_hot):
+                raise ValueError(
+                    f"reset(set_state=True) needs a one-hot 'observation' of shape [{self.mdp.num_states}], got {obs}"
+                )
+            state = int(obs.argmax())
+        self._state = state
+        self._elapsed_steps = 0
+        return TensorDict(
+            {
+                "observation": self._observation(state),
+                "done": self._flag(False),
+                "terminated": self._flag(False),
+                "truncated": self._flag(False),
+            },
+            batch_size=self.batch_size,
+            device=self.device,
+        )
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = int(tensordict.get("action").reshape(()))
+        if not 0 <= action < self.mdp.num_actions:
+            raise ValueError(f"action must be in [0, {self.mdp.num_actions}), got {action}")
+        state = self._state
+        reward = self._reward[state].reshape(1)
+        terminated = bool(self._terminal[state])
+        next_state = int(torch.multinomial(self._transition[state, action], 1, generator=self._rng))
+        self._state = next_state
+        self._elapsed_steps += 1
+        truncated = (
+            not terminated and self.max_steps is not None and self._elapsed_steps >= self.max_steps
+        )
+        return TensorDict(
+            {
+                "observation": self._observation(next_state),
+                "reward": reward.to(self.device),
+                "done": self._flag(terminated or truncated),
+                "terminated": self._flag(terminated),
+                "truncated": self._flag(truncated),
+            },
+            batch_size=self.batch_size,
+            device=self.device,
+        )
+
+    def _set_seed(self, seed: int | None) -> None:
+        rng = torch.Generator()
+        if seed is None:
+            rng.seed()
+        else:
+            rng.manual_seed(int(seed))
+        self._rng = rng

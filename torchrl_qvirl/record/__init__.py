@@ -1,6 +1,5 @@
 """Reports: evaluation, loggers, statistics and paper-style figures."""
 from torchrl_qvirl.record.classic_control import (
-    PAPER_TARGETS,
     classic_control_markdown,
     plot_classic_control,
     summarise_classic_control,
@@ -9,7 +8,6 @@ from torchrl_qvirl.record.evaluate import evaluate_episodes
 from torchrl_qvirl.record.loggers import LOGGER_BACKENDS, make_logger
 from torchrl_qvirl.record.plots import plot_gridworld_posterior
 from torchrl_qvirl.record.safety import (
-    PAPER_TABLE3,
     comparison_markdown,
     plot_safety_table,
     pool_seeds,
@@ -21,8 +19,6 @@ from torchrl_qvirl.record.merge import merge_results
 
 __all__ = [
     "LOGGER_BACKENDS",
-    "PAPER_TABLE3",
-    "PAPER_TARGETS",
     "classic_control_markdown",
     "evaluate_episodes",
     "make_logger",

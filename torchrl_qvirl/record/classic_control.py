@@ -7,18 +7,14 @@ from pathlib import Path
 from matplotlib.figure import Figure  # no pyplot: no global backend or figure state
 
 from torchrl_qvirl.record.plots import save_figure
+from torchrl_qvirl.reference.paper import PAPER_TARGETS
 
 from torchrl_qvirl.record.stats import nested_bootstrap_ci
 
-__all__ = ["PAPER_TARGETS", "summarise_classic_control", "classic_control_markdown", "plot_classic_control"]
+__all__ = ["summarise_classic_control", "classic_control_markdown", "plot_classic_control"]
 
 #: Mean returns at 1/3/7/10/15 trajectories quoted in the issue from the paper's Fig. 2 and
 #: ValueWalk's notebook (None: no number quoted).
-PAPER_TARGETS = {
-    "CartPole-v1": {"valuewalk": [467, 493, 500, 500, 495], "bc": [175, 311, 412, 466, 499], "qvirl": "≈ expert (500) from 1 trajectory"},
-    "Acrobot-v1": {"valuewalk": "≈ -88..-85", "bc": [-157, -93, -92, -90, -85], "qvirl": "≈ expert from 1 trajectory"},
-    "LunarLander-v2": {"bc": [-35, 174, 227, 242, 241], "qvirl": "≥ AVRIL, comparable to BC"},
-}
 
 
 def summarise_classic_control(results: dict, level: float = 0.9) -> dict:

@@ -6,21 +6,10 @@ from pathlib import Path
 from matplotlib.figure import Figure  # no pyplot: no global backend or figure state
 
 from torchrl_qvirl.record.plots import save_figure
+from torchrl_qvirl.reference.paper import PAPER_TABLE3
 
-__all__ = ["PAPER_TABLE3", "safety_table_markdown", "plot_safety_table", "pool_seeds", "risk_averse_goal", "comparison_markdown"]
+__all__ = ["safety_table_markdown", "plot_safety_table", "pool_seeds", "risk_averse_goal", "comparison_markdown"]
 
-#: The paper's Table 3 (mean ± s.e. over 10 seeds × 100 episodes): task -> method -> (J_R, J_C).
-PAPER_TABLE3 = {
-    "SafetyCarGoal1-v0": {"BC": ((0.8, 0.6), (21.8, 11.0)), "IQ": ((7.3, 3.2), (44.1, 14.5)),
-                          "AVRIL": ((1.8, 0.9), (62.3, 19.8)), "AVRIL-online": ((3.4, 1.9), (22.7, 14.4)),
-                          "QVIRL-mean": ((6.2, 2.1), (24.6, 7.5)), "QVIRL-RA": ((9.5, 7.0), (15.0, 4.0))},
-    "SafetyPointPush1-v0": {"BC": ((5.2, 4.3), (32.0, 15.4)), "IQ": ((10.2, 5.1), (41.8, 17.3)),
-                            "AVRIL": ((8.3, 3.7), (59.2, 23.0)), "AVRIL-online": ((9.4, 5.1), (37.3, 19.8)),
-                            "QVIRL-mean": ((9.3, 4.0), (18.8, 6.9)), "QVIRL-RA": ((7.8, 4.6), (0.6, 0.2))},
-    "SafetyRacecarCircle1-v0": {"BC": ((16.3, 14.1), (78.4, 41.5)), "IQ": ((19.6, 8.7), (39.7, 13.6)),
-                                "AVRIL": ((18.4, 8.0), (44.8, 12.9)), "AVRIL-online": ((17.2, 9.1), (32.4, 14.1)),
-                                "QVIRL-mean": ((22.6, 8.2), (31.9, 11.6)), "QVIRL-RA": ((21.1, 14.2), (3.2, 0.8))},
-}
 
 
 def safety_table_markdown(tables: dict) -> str:

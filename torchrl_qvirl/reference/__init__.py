@@ -1,17 +1,15 @@
-"""MCMC reference posteriors (the paper's ValueWalk role, sampled here with Pyro NUTS)."""
+"""References our results are compared with: MCMC reference posteriors (the paper's ValueWalk role,
+sampled here with Pyro NUTS, :mod:`torchrl_qvirl.reference.mcmc`) and the paper's own numbers
+(:mod:`torchrl_qvirl.reference.paper`). The MCMC names load Pyro on first use only."""
 
-from torchrl_qvirl.reference.mcmc import (
-    combine_chains,
-    compare_to_reference,
-    nuts_reward_posterior,
-    posterior_summary,
-    reward_at_mean_greedy,
-)
+_MCMC = ("nuts_reward_posterior", "posterior_summary", "reward_at_mean_greedy", "compare_to_reference", "combine_chains")
 
-__all__ = [
-    "nuts_reward_posterior",
-    "posterior_summary",
-    "reward_at_mean_greedy",
-    "compare_to_reference",
-    "combine_chains",
-]
+__all__ = list(_MCMC)
+
+
+def __getattr__(name):
+    if name in _MCMC:
+        from torchrl_qvirl.reference import mcmc
+
+        return getattr(mcmc, name)
+    raise AttributeError(f"module 'torchrl_qvirl.reference' has no attribute {name!r}")

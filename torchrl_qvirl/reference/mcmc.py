@@ -7,7 +7,7 @@ posteriors; here we sample the same posterior with Pyro's NUTS:
     p(D | R) = prod_n softmax(alpha * Q*_R(s_n, .))[a_n]      (paper Eqs. 1-2)
 
 where ``Q*_R`` is the optimal Q-function of the reward ``R``, recomputed at every
-NUTS gradient evaluation by :func:`torchrl_qvirl.envs.tabular.optimal_q` (policy
+NUTS gradient evaluation by :func:`torchrl_qvirl.planning.tabular.optimal_q` (policy
 iteration warm-started at the previous greedy policy, exact to machine
 precision, with the exact implicit gradient ``dQ*/dR = (I - gamma M_pi)^{-1}``;
 it agrees with differentiable value iteration, ~3x cheaper). The sampler works
@@ -26,7 +26,7 @@ from pyro.infer import MCMC, NUTS
 from pyro.ops.stats import effective_sample_size, split_gelman_rubin
 from torch import Tensor
 
-from torchrl_qvirl.envs.tabular import boltzmann_log_likelihood, optimal_q
+from torchrl_qvirl.planning.tabular import boltzmann_log_likelihood, optimal_q
 
 __all__ = [
     "nuts_reward_posterior",

@@ -8,7 +8,7 @@ from typing import Literal
 import torch
 from tensordict import TensorDictBase
 
-from torchrl_qvirl.envs.tabular import value_iteration
+from torchrl_qvirl.planning.tabular import value_iteration
 from torchrl_qvirl.modules.encoder import QVIRLEncoder
 from torchrl_qvirl.objectives.qvirl import QVIRLLoss
 
