@@ -8,6 +8,7 @@ from torchrl_qvirl import (InputStandardizer, PosteriorPolicyLoss, QVIRLActor, Q
 from torchrl_qvirl.data import QVIRLReplay
 from torchrl_qvirl.data.safety_demos import safety_demonstration_pool
 from torchrl_qvirl.envs.safety import check_safety_task_name
+from torchrl_qvirl.modules.action_box import action_box, face_share
 from torchrl_qvirl.modules.baselines import CandidateArgmaxActor, make_continuous_avril_networks, make_continuous_bc_actor
 from torchrl_qvirl.objectives.avril import AVRILLoss, add_next_action
 from omegaconf import OmegaConf
@@ -44,7 +45,8 @@ def check_config(cfg) -> None:
     c.integer("loss.num_proposed_contrast", 0, cfg.loss.get("num_contrast_actions") if isinstance(
         cfg.loss.get("num_contrast_actions"), int) else None)
     c.integer("loss.num_next_candidates", 1)
-    c.number("loss.contrast_boundary_prob", 0, 1)
+    if cfg.loss.get("contrast_boundary_prob") != "auto":
+        c.number("loss.contrast_boundary_prob", 0, 1)
     for key in ("iterations", "batch_size", "kl_batch_size", "collect_every", "frames_per_collect", "collect_envs",
                 "kl_segment_length", "online_capacity"):
         c.integer(f"train.{key}", 1)
@@ -61,7 +63,8 @@ def check_config(cfg) -> None:
     c.boolean("actor.propose")
     c.boolean("actor.compare_candidates")
     c.integer("actor.num_candidates", 1)
-    c.number("actor.boundary_prob", 0, 1)
+    if cfg.actor.get("boundary_prob") != "auto":
+        c.number("actor.boundary_prob", 0, 1)
     c.choice("actor.proposal", (None, "bc"))
     uses_proposals = cfg.actor.get("proposal") == "bc"  # else num_proposals is unused
     c.integer("actor.num_proposals", 0, cfg.actor.get("num_candidates") if uses_proposals and isinstance(
@@ -130,6 +133,16 @@ def make_apprentice_policies(cfg, action_spec, demos, encoder):
     return policies, losses
 
 
+def boundary_prob(value, demos, action_spec):
+    """A config's ``contrast_boundary_prob`` / ``boundary_prob``: a number as given, or ``"auto"``:
+    per action coordinate, the share of demonstrated actions on a face of the box (so a saturating
+    expert gets face atoms where it saturates, and one that never does gets the paper's uniform draws)."""
+    if value == "auto":
+        low, high = action_box(action_spec)
+        return face_share(demos["action"].reshape(-1, low.shape[-1]), low, high)
+    return value
+
+
 def make_qvirl(cfg, action_spec, demos, proposal=None):
     """Encoder, loss, replay (expert + online storage), the two apprentices (mean, RA) and their
     policy losses (``{}`` for candidate apprentices). ``cfg.actor.kind=candidates``: argmax over
@@ -152,14 +165,14 @@ def make_qvirl(cfg, action_spec, demos, proposal=None):
                      num_contrast_actions=cfg.loss.num_contrast_actions, kl=cfg.loss.get("kl", "meanfield"),
                      kl_contrast_actions=cfg.loss.get("kl_contrast_actions", 0),
                      kl_contrast_weight=cfg.loss.get("kl_contrast_weight", 1.0),
-                     contrast_boundary_prob=cfg.loss.get("contrast_boundary_prob", 0.0))
+                     contrast_boundary_prob=boundary_prob(cfg.loss.get("contrast_boundary_prob", 0.0), demos, action_spec))
     p = cfg.train.expert_kl_proportion
     replay = QVIRLReplay(demos, online_capacity=cfg.train.online_capacity, batch_size=cfg.train.batch_size,
                          kl_batch_size=cfg.train.kl_batch_size, proportions={"expert": p, "online": 1.0 - p},
                          seed=cfg.seed, kl_segment_length=cfg.train.get("kl_segment_length", 1),
                          kl_effective_size=(cfg.train.kl_size_factor * demos.batch_size[0]) if cfg.train.get("kl_size_factor") else None)
     candidates = dict(spec=action_spec, num_candidates=cfg.actor.num_candidates,
-                      boundary_prob=cfg.actor.get("boundary_prob", 0.0))
+                      boundary_prob=boundary_prob(cfg.actor.get("boundary_prob", 0.0), demos, action_spec))
     if proposal is not None:
         candidates |= dict(proposal=proposal, num_proposals=cfg.actor.num_proposals,
                            proposal_noise=cfg.actor.proposal_noise)

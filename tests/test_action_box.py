@@ -72,3 +72,35 @@ def test_actor_candidates_carry_the_faces_in_both_interaction_types():
         # one candidate set per state: the chosen actions sit on a face as often as argmax picks one
         draws = torch.stack([actor(td.clone())["action"] for _ in range(3)])
     assert bool(_on_face(draws).any()) and bool(((draws >= LOW) & (draws <= HIGH)).all())
+
+
+def test_per_coordinate_boundary_prob_and_face_share():
+    from torchrl_qvirl.modules.action_box import face_share
+
+    prob = torch.tensor([1.0, 0.0, 0.5])
+    x = uniform_box_actions(LOW, HIGH, (100,), 50, generator=torch.Generator().manual_seed(2), boundary_prob=prob)
+    share = face_share(x.reshape(-1, 3), LOW, HIGH)
+    assert share[0] == 1.0 and share[1] == 0.0 and abs(share[2].item() - 0.5) < 0.02
+    demos = torch.tensor([[1.0, -1.9, 0.0], [-1.0, 0.0, 2.0], [0.3, -2.0, 5.0], [1.0, -0.5, 1.0]])
+    torch.testing.assert_close(face_share(demos, LOW, HIGH), torch.tensor([0.75, 0.5, 0.5]))
+    with pytest.raises(ValueError, match="face_share needs actions"):
+        face_share(torch.zeros(0, 3), LOW, HIGH)
+    with pytest.raises(ValueError, match="boundary_prob must be in"):
+        check_boundary_prob(torch.tensor([0.5, 1.5]))
+
+
+def test_tensor_boundary_prob_in_the_loss_and_the_actor():
+    from torchrl_qvirl import QVIRLLoss
+
+    enc = QVIRLEncoder.mlp(2, None, action_dim=3, num_cells=(8,))
+    spec = Bounded(LOW, HIGH, shape=(3,))
+    prob = torch.tensor([1.0, 0.0, 0.0])
+    loss = QVIRLLoss(enc, action_spec=spec, contrast_boundary_prob=prob)
+    assert "contrast_boundary_prob" in dict(loss.named_buffers())
+    drawn = loss._uniform_actions((4,), 30)
+    assert bool(_on_face(drawn)[..., 0].all()) and not bool(_on_face(drawn)[..., 1:].any())
+    with pytest.raises(ValueError, match="entries, the action box"):
+        QVIRLLoss(enc, action_spec=spec, contrast_boundary_prob=torch.tensor([0.5, 0.5]))
+    actor = ContinuousQVIRLActor(enc, spec=spec, num_candidates=50, boundary_prob=prob)
+    fixed = actor.module[0].fixed_candidates
+    assert bool(_on_face(fixed)[:, 0].all()) and not bool(_on_face(fixed)[:, 1:].any())

@@ -106,3 +106,16 @@ def test_recipe_stops_before_any_work(tmp_path):
     assert proc.returncode != 0
     assert "2 config problem(s), nothing was run" in proc.stderr
     assert not demos.exists() and not (tmp_path / "results").exists()
+
+
+def test_boundary_prob_auto_is_the_demonstrations_face_share(monkeypatch):
+    import torch
+    from tensordict import TensorDict
+    from torchrl.data import Bounded
+
+    monkeypatch.chdir(ROOT)
+    safety_utils.check_config(_config("safety_online", "loss.contrast_boundary_prob=auto", "actor.boundary_prob=auto"))
+    demos = TensorDict(action=torch.tensor([[1.0, 0.2], [1.0, -1.0], [0.5, 0.0], [-1.0, 0.3]]), batch_size=[4])
+    prob = safety_utils.boundary_prob("auto", demos, Bounded(-1.0, 1.0, shape=(2,)))
+    torch.testing.assert_close(prob, torch.tensor([0.75, 0.25]))
+    assert safety_utils.boundary_prob(0.5, demos, None) == 0.5

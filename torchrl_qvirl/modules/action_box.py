@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["action_box", "canonical_action_space", "check_boundary_prob", "scores_state_action_pairs", "uniform_box_actions"]
+__all__ = ["action_box", "canonical_action_space", "check_boundary_prob", "face_share", "scores_state_action_pairs", "uniform_box_actions"]
 
 
 def action_box(spec) -> tuple[torch.Tensor, torch.Tensor]:
@@ -44,20 +44,40 @@ def canonical_action_space(action_space: str | None) -> str | None:
         raise ValueError(f"action_space must be 'categorical', 'one_hot' ('one-hot') or None, got {action_space!r}") from None
 
 
-def check_boundary_prob(boundary_prob: float, name: str = "boundary_prob") -> float:
-    """``boundary_prob`` as a float in [0, 1], else a ValueError naming ``name``."""
-    p = float(boundary_prob)
-    if not 0.0 <= p <= 1.0:  # also False for NaN
-        raise ValueError(f"{name} must be in [0, 1], got {boundary_prob!r}")
+def check_boundary_prob(boundary_prob, name: str = "boundary_prob"):
+    """``boundary_prob`` as a float, or a float32 tensor ``[act]`` (one probability per action
+    coordinate), with values in [0, 1]; else a ValueError naming ``name``."""
+    if isinstance(boundary_prob, (int, float)) and not isinstance(boundary_prob, bool):
+        p = float(boundary_prob)
+        if not 0.0 <= p <= 1.0:  # also False for NaN
+            raise ValueError(f"{name} must be in [0, 1], got {boundary_prob!r}")
+        return p
+    try:
+        p = torch.as_tensor(boundary_prob, dtype=torch.float32)
+    except (TypeError, ValueError, RuntimeError):
+        raise ValueError(f"{name} must be a number or one number per action coordinate in [0, 1], got {boundary_prob!r}") from None
+    if p.ndim != 1 or not bool(((p >= 0) & (p <= 1)).all()):
+        raise ValueError(f"{name} must be in [0, 1] (a number or a 1-D tensor of them), got {boundary_prob!r}")
     return p
 
 
+def face_share(actions: torch.Tensor, low: torch.Tensor, high: torch.Tensor, atol: float = 1e-6) -> torch.Tensor:
+    """``[act]``: the share of ``actions [N, act]`` lying on a face of the box in each coordinate
+    (within ``atol``) -- a demonstration set's own ``boundary_prob`` (0 where the expert never
+    saturates, e.g. SafetyCarGoal1's small actions; 0.75 / 0.30 for SafetyPointGoal1's two coordinates)."""
+    if actions.ndim != 2 or actions.shape[0] == 0:
+        raise ValueError(f"face_share needs actions [N > 0, act], got {tuple(actions.shape)}")
+    on_face = ((actions - low).abs() <= atol) | ((actions - high).abs() <= atol)
+    return on_face.float().mean(0)
+
+
 def uniform_box_actions(low: torch.Tensor, high: torch.Tensor, batch_shape, num: int,
-                        generator: torch.Generator | None = None, boundary_prob: float = 0.0) -> torch.Tensor:
+                        generator: torch.Generator | None = None, boundary_prob: float | torch.Tensor = 0.0) -> torch.Tensor:
     """``[*B, num, act]`` actions drawn uniformly from the box [low, high] (``[act]``; App. B.3),
     from ``generator`` (on ``low``'s device) when given, else from the global RNG.
 
-    ``boundary_prob`` > 0: each coordinate is independently moved to its nearer face (``low`` if the
+    ``boundary_prob`` > 0 (a number, or a tensor ``[act]`` with one per coordinate, see
+    :func:`face_share`): each coordinate is independently moved to its nearer face (``low`` if the
     uniform draw is below the middle, else ``high``) with that probability. Envs clip actions to the
     box (MuJoCo, Safety Gymnasium), so a saturating expert puts mass *on* the faces (75 % of the
     SafetyPointGoal1 scripted expert's first action coordinate is exactly ±1), where a uniform draw
@@ -65,7 +85,8 @@ def uniform_box_actions(low: torch.Tensor, high: torch.Tensor, batch_shape, num:
     next to the ones it took, and the candidate argmax cannot return them.
     """
     u = torch.rand(*batch_shape, num, low.shape[-1], device=low.device, generator=generator)
-    if boundary_prob > 0:
-        snap = torch.rand(u.shape, device=low.device, generator=generator) < boundary_prob
+    if isinstance(boundary_prob, torch.Tensor) or boundary_prob > 0:
+        prob = boundary_prob.to(low.device) if isinstance(boundary_prob, torch.Tensor) else boundary_prob
+        snap = torch.rand(u.shape, device=low.device, generator=generator) < prob
         u = torch.where(snap, (u >= 0.5).to(u.dtype), u)
     return low + (high - low) * u

@@ -154,10 +154,15 @@ class _CandidateSelector(TensorDictModuleBase):
         self.proposal, self.num_proposals, self.proposal_noise = proposal, int(num_proposals), float(proposal_noise)
         self.candidate_seed = int(candidate_seed)
         self.default_interaction_type = ExplorationType(default_interaction_type)
-        self.boundary_prob = float(boundary_prob)
+        if isinstance(boundary_prob, torch.Tensor):
+            if boundary_prob.shape != low.shape:
+                raise ValueError(f"boundary_prob has {tuple(boundary_prob.shape)} entries, the action box {tuple(low.shape)}")
+            self.register_buffer("boundary_prob", boundary_prob.to(low.device))
+        else:
+            self.boundary_prob = float(boundary_prob)
         gen = torch.Generator(device="cpu").manual_seed(self.candidate_seed)
-        fixed = uniform_box_actions(low.cpu(), high.cpu(), (), num_candidates, generator=gen,
-                                    boundary_prob=self.boundary_prob)
+        prob = self.boundary_prob.cpu() if isinstance(self.boundary_prob, torch.Tensor) else self.boundary_prob
+        fixed = uniform_box_actions(low.cpu(), high.cpu(), (), num_candidates, generator=gen, boundary_prob=prob)
         noise = torch.randn(self.num_proposals, low.shape[-1], generator=gen)
         self.register_buffer("fixed_candidates", fixed.to(low.device), persistent=False)
         self.register_buffer("fixed_proposal_noise", noise.to(low.device), persistent=False)
@@ -446,7 +451,7 @@ class ContinuousQVIRLActor(QVIRLActor, SafeSequential):
         num_proposals: int = 0,
         proposal_noise: float = 0.1,
         candidate_seed: int = 0,
-        boundary_prob: float = 0.0,
+        boundary_prob: float | torch.Tensor = 0.0,
     ):
         coef = risk_coefficient(mode, kappa, quantile)
         boundary_prob = check_boundary_prob(boundary_prob)

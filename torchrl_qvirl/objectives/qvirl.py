@@ -111,7 +111,8 @@ class QVIRLLoss(LossModule):
             the ``num_next_candidates`` (default C) candidates of Eq. 6's argmax.
         contrast_boundary_prob: continuous actions only: each coordinate of every sampled action
             (Eq. 9's contrasts, Eq. 6's candidates, the KL contrasts) sits on its nearer face of the
-            box with this probability (:func:`~torchrl_qvirl.modules.action_box.uniform_box_actions`);
+            box with this probability (a number, or a tensor ``[act]``, e.g. the demonstrations'
+            :func:`~torchrl_qvirl.modules.action_box.face_share`) (:func:`~torchrl_qvirl.modules.action_box.uniform_box_actions`);
             default 0, the paper's uniform draws. For envs that clip actions to the box, whose
             experts saturate.
 
@@ -195,7 +196,7 @@ class QVIRLLoss(LossModule):
         proposal: TensorDictModule | None = None,
         num_proposed_contrast: int = 0,
         num_next_candidates: int | None = None,
-        contrast_boundary_prob: float = 0.0,
+        contrast_boundary_prob: float | torch.Tensor = 0.0,
     ):
         super().__init__()
         self.continuous = scores_state_action_pairs(encoder, self.tensor_keys.action)
@@ -225,7 +226,7 @@ class QVIRLLoss(LossModule):
         if num_next_candidates is not None and num_next_candidates < 1:
             raise ValueError(f"num_next_candidates must be >= 1, got {num_next_candidates}")
         contrast_boundary_prob = check_boundary_prob(contrast_boundary_prob, "contrast_boundary_prob")
-        if contrast_boundary_prob and not self.continuous:
+        if (isinstance(contrast_boundary_prob, torch.Tensor) or contrast_boundary_prob) and not self.continuous:
             raise ValueError("contrast_boundary_prob needs a continuous-action encoder")
         if kl_contrast_weight < 0:
             raise ValueError(f"kl_contrast_weight must be >= 0, got {kl_contrast_weight}")
@@ -249,7 +250,6 @@ class QVIRLLoss(LossModule):
         self.num_contrast_actions = int(num_contrast_actions)
         self.kl_contrast_actions = int(kl_contrast_actions)
         self.kl_contrast_weight = float(kl_contrast_weight)
-        self.contrast_boundary_prob = contrast_boundary_prob
         self._proposal = [proposal]  # a reference, not a submodule: the policy is trained by its own loss
         self.num_proposed_contrast = int(num_proposed_contrast)
         self.num_next_candidates = int(num_next_candidates) if num_next_candidates is not None else self.num_contrast_actions
@@ -257,6 +257,13 @@ class QVIRLLoss(LossModule):
             low, high = action_box(action_spec)  # one action's box (batched-env specs are [*B, act])
             self.register_buffer("action_low", low)
             self.register_buffer("action_high", high)
+        if isinstance(contrast_boundary_prob, torch.Tensor):
+            if contrast_boundary_prob.shape != self.action_low.shape:
+                raise ValueError(f"contrast_boundary_prob has {tuple(contrast_boundary_prob.shape)} entries, the action "
+                                 f"box {tuple(self.action_low.shape)}")
+            self.register_buffer("contrast_boundary_prob", contrast_boundary_prob)
+        else:
+            self.contrast_boundary_prob = contrast_boundary_prob
         self.kernel = kernel if kernel is not None else RBFKernel()
         self.alpha = float(alpha)
         self.gamma = float(gamma)
