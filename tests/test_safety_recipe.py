@@ -56,13 +56,14 @@ def test_safety_online_recipe_rejects_broken_config(tmp_path, override, message)
 def test_safety_online_recipe_new_options_end_to_end(tmp_path):
     """A tiny run with this issue's options together: TanhNormal apprentices proposing contrasts and
     the next action, candidate apprentices compared on the same posterior, bf16 hidden layers, the
-    KL as an expectation (kl_size_factor)."""
+    KL as an expectation (kl_size_factor), face atoms from the demonstrations' face share (auto)."""
     cmd = [
         sys.executable, "recipes/safety_online.py",
         "train.iterations=60", "train.collect_every=30", "train.frames_per_collect=50", "bc.iterations=20",
         "eval.episodes=1", "eval.max_steps=30", "demos.num_trajectories=1", "loss.num_contrast_actions=8",
         "actor.num_candidates=8", "actor.kind=policy", "actor.compare_candidates=true", "loss.num_proposed_contrast=4",
         "loss.num_next_candidates=4", "model.matmul_dtype=bfloat16", "train.kl_size_factor=1.0",
+        "loss.contrast_boundary_prob=auto", "actor.boundary_prob=auto",
         f"demos.dir={tmp_path / 'demos'}", f"results_dir={tmp_path / 'results'}", "logger.backend=none", "progress=false",
     ]
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=900)
