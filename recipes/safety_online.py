@@ -12,7 +12,7 @@ from pathlib import Path
 import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
-from safety_utils import check_config, checkpointer, make_qvirl, safety_demonstrations, train_avril, train_bc
+from safety_utils import check_config, checkpointer, logger_run_id, make_qvirl, safety_demonstrations, train_avril, train_bc
 
 from torchrl_qvirl.record.atomic import atomic_write_json
 from torchrl_qvirl.envs.safety import check_safety_task_name, make_safety_env
@@ -31,7 +31,7 @@ def main(cfg: DictConfig) -> dict:
     action_spec = make_env().action_spec
     logger = make_logger(cfg.logger.backend, f"safety_online-{name}-seed{cfg.seed}", log_dir=cfg.logger.log_dir,
                          project=cfg.logger.project, mode=cfg.logger.mode,
-                         config=OmegaConf.to_container(cfg, resolve=True))
+                         config=OmegaConf.to_container(cfg, resolve=True), run_id=logger_run_id(cfg))
 
     demos, demo_stats = safety_demonstrations(cfg)
     print(f"{demo_stats['num_trajectories']} zero-cost demonstrations ({demos.batch_size[0]} transitions), "

@@ -106,6 +106,22 @@ def checkpointer(cfg, part: str):
     return Checkpointer(Path(cfg.checkpoint.dir) / part, every=cfg.checkpoint.every, tag=tag)
 
 
+def logger_run_id(cfg) -> str | None:
+    """With ``checkpoint.dir``: the logger run id kept in ``DIR/logger_run_id`` (made on the first
+    run), so a resumed run logs into the same run; else None."""
+    if not cfg.get("checkpoint", {}).get("dir"):
+        return None
+    import uuid
+    from pathlib import Path
+
+    from torchrl_qvirl.record.atomic import atomic_write_text
+
+    path = Path(cfg.checkpoint.dir) / "logger_run_id"
+    if not path.exists():
+        atomic_write_text(path, uuid.uuid4().hex[:16])
+    return path.read_text().strip()
+
+
 def safety_demonstrations(cfg):
     """The zero-cost expert pool of cfg.env.name, cached under cfg.demos.dir (made by the
     privileged scripted expert when absent)."""

@@ -119,3 +119,19 @@ def test_boundary_prob_auto_is_the_demonstrations_face_share(monkeypatch):
     prob = safety_utils.boundary_prob("auto", demos, Bounded(-1.0, 1.0, shape=(2,)))
     torch.testing.assert_close(prob, torch.tensor([0.75, 0.25]))
     assert safety_utils.boundary_prob(0.5, demos, None) == 0.5
+
+
+def test_a_resumed_run_logs_into_the_same_wandb_run(tmp_path):
+    from torchrl_qvirl.record import make_logger
+
+    cfg = _config("safety_online", f"checkpoint.dir={tmp_path / 'ckpt'}")
+    first, again = safety_utils.logger_run_id(cfg), safety_utils.logger_run_id(cfg)
+    assert first == again and len(first) == 16
+    assert safety_utils.logger_run_id(_config("safety_online")) is None
+    logger = make_logger("wandb", "t", log_dir=tmp_path / "logs", mode="offline", run_id=first)
+    try:
+        assert logger.experiment.id == first
+    finally:
+        import wandb
+
+        wandb.finish()

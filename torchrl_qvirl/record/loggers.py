@@ -18,10 +18,12 @@ def make_logger(
     project: str = "torchrl-qvirl",
     mode: str = "offline",
     config: dict | None = None,
+    run_id: str | None = None,
 ) -> Logger | None:
     """A TorchRL logger. ``backend="wandb"`` runs in ``mode="offline"`` by default (no account or
     network; the run directory lands under ``log_dir/wandb``); ``mode="online"`` uploads.
-    ``"none"`` returns ``None``."""
+    ``run_id`` (wandb): the run's id, resumed when it exists (``resume="allow"``), so a run resumed
+    from a checkpoint keeps logging into the same wandb run. ``"none"`` returns ``None``."""
     if backend not in LOGGER_BACKENDS:
         raise ValueError(f"logger backend must be one of {LOGGER_BACKENDS}, got {backend!r}")
     if backend == "none":
@@ -34,5 +36,6 @@ def make_logger(
         # mode goes to wandb.init directly: WandbLogger(offline=True) sets it too late when wandb
         # was imported earlier in the process (see ENVIRONMENT.md).
         return get_logger("wandb", logger_name=str(log_dir), experiment_name=experiment_name,
-                          wandb_kwargs={"mode": mode, "project": project, "config": config or {}, "dir": str(log_dir)})
+                          wandb_kwargs={"mode": mode, "project": project, "config": config or {}, "dir": str(log_dir),
+                                        **({"id": run_id, "resume": "allow"} if run_id else {})})
     return get_logger(backend, logger_name=str(log_dir), experiment_name=experiment_name)
