@@ -227,3 +227,12 @@ def test_tabular_reward_moments_shape_errors(mdp):
         tabular_reward_moments(**{**args, "corr": args["corr"][:11, :11]})
     with pytest.raises(ValueError, match="terminal"):
         tabular_reward_moments(**{**args, "terminal": args["terminal"][:3]})
+
+
+@pytest.mark.parametrize("gamma", [1.0, -0.1, 1.5, float("nan")])
+def test_gamma_outside_0_1_is_refused(gamma):
+    from torchrl_qvirl.functional import reward_moments
+
+    x = torch.ones(3)
+    with pytest.raises(ValueError, match="gamma must be in \\[0, 1\\)"):
+        reward_moments(x, x, x, x, 0.5 * x, gamma, torch.zeros(3, dtype=torch.bool))

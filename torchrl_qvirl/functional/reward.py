@@ -21,8 +21,17 @@ __all__ = [
 VARIANCE_EPS = 1e-8
 
 
+def _check_gamma(gamma) -> None:
+    """γ must be a number in [0, 1) (Lemma 1's inverse Bellman map diverges at γ = 1)."""
+    if isinstance(gamma, torch.Tensor):
+        return  # a traced/batched γ: checked where it was made
+    if not 0.0 <= float(gamma) < 1.0:  # also False for NaN
+        raise ValueError(f"gamma must be in [0, 1), got {gamma!r}")
+
+
 def _continuation(gamma: float, terminated: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
     """γ·(1 - terminated), shaped like ``like``."""
+    _check_gamma(gamma)
     terminated = torch.as_tensor(terminated, device=like.device)
     if terminated.shape != like.shape:
         raise ValueError(
@@ -138,6 +147,7 @@ def tabular_reward_moments(
         raise ValueError(f"corr must be [S·A, S·A] = {(n, n)}, got {tuple(corr.shape)}")
     if terminal.shape != (num_states,):
         raise ValueError(f"terminal must be [S] = ({num_states},), got {tuple(terminal.shape)}")
+    _check_gamma(gamma)
     cont = gamma * (~terminal.bool()).to(q_loc.dtype)  # [S]
     p_flat = transition.to(q_loc.dtype).reshape(n, num_states) * cont.repeat_interleave(num_actions).unsqueeze(-1)
     select = torch.nn.functional.one_hot(greedy_next_index(q_loc.detach()), n).to(q_loc.dtype)
