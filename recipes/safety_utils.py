@@ -155,7 +155,8 @@ def boundary_prob(value, demos, action_spec):
     expert gets face atoms where it saturates, and one that never does gets the paper's uniform draws)."""
     if value == "auto":
         low, high = action_box(action_spec)
-        return face_share(demos["action"].reshape(-1, low.shape[-1]), low, high)
+        share = face_share(demos["action"].reshape(-1, low.shape[-1]), low, high)
+        return 0.0 if not bool((share > 0).any()) else share  # never on a face: exactly the uniform draws
     return value
 
 

@@ -119,6 +119,8 @@ def test_boundary_prob_auto_is_the_demonstrations_face_share(monkeypatch):
     prob = safety_utils.boundary_prob("auto", demos, Bounded(-1.0, 1.0, shape=(2,)))
     torch.testing.assert_close(prob, torch.tensor([0.75, 0.25]))
     assert safety_utils.boundary_prob(0.5, demos, None) == 0.5
+    inside = TensorDict(action=torch.tensor([[0.01, -0.02], [0.0, 0.03]]), batch_size=[2])
+    assert safety_utils.boundary_prob("auto", inside, Bounded(-1.0, 1.0, shape=(2,))) == 0.0  # the uniform draws
 
 
 def test_a_resumed_run_logs_into_the_same_wandb_run(tmp_path):

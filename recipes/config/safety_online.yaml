@@ -28,7 +28,7 @@ loss:
   kl_contrast_weight: 1.0     # those actions count as this many extra actions of the state
   num_proposed_contrast: 0    # actor.kind=policy: this many of the Eq. 9 contrast actions sampled from the mean policy
   num_next_candidates: 100    # candidates of the next-state argmax (Eq. 6); actor.kind=policy: the mean policy's action is one
-  contrast_boundary_prob: 0.5 # each coordinate of the sampled actions on its nearer box face w.p. this (0: the paper's uniform; results/safety_study.md)
+  contrast_boundary_prob: auto # each coordinate of the sampled actions on its nearer box face w.p. this; auto: the demonstrations' share of actions on a face, per coordinate (0: the paper's uniform; results/safety_study.md)
 train:
   iterations: 8000
   batch_size: 64
@@ -52,7 +52,7 @@ actor:
   propose: true               # actor.kind=policy: the mean policy proposes the loss's next-state action (and contrasts)
   compare_candidates: false   # actor.kind=policy: also evaluate the candidate apprentices on the same posterior
   num_candidates: 100
-  boundary_prob: 0.5          # as loss.contrast_boundary_prob, for the apprentice's candidates
+  boundary_prob: auto         # as loss.contrast_boundary_prob, for the apprentice's candidates
   proposal: null              # null: uniform candidates (paper); bc: num_proposals of them around BC's action (App. B.3's suggestion)
   num_proposals: 50
   proposal_noise: 0.2         # std of the perturbations, as a fraction of half the action range
