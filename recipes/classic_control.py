@@ -4,12 +4,12 @@
 """
 from __future__ import annotations
 
+import sys
 import time
 from pathlib import Path
 
 import hydra
 import torch
-from classic_control_utils import check_config, checkpointer
 from omegaconf import DictConfig, OmegaConf
 
 from torchrl_qvirl.record.atomic import atomic_write_json
@@ -23,6 +23,11 @@ from torchrl_qvirl.trainers.offline import OfflineConfig, apprentice_actor, trai
 
 @hydra.main(config_path="config", config_name="classic_control", version_base="1.3")
 def main(cfg: DictConfig) -> dict:
+    # imported here, not at the top: a launcher that ships main() to another process (submitit)
+    # unpickles it where recipes/ is not on sys.path
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from classic_control_utils import check_config, checkpointer
+
     check_config(cfg)  # every problem at once, before any work
     torch.set_num_threads(cfg.threads)
     records, runs = [], []

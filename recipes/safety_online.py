@@ -6,13 +6,13 @@
 """
 from __future__ import annotations
 
+import sys
 import time
 from pathlib import Path
 
 import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
-from safety_utils import check_config, checkpointer, logger_run_id, make_qvirl, safety_demonstrations, train_avril, train_bc
 
 from torchrl_qvirl.record.atomic import atomic_write_json
 from torchrl_qvirl.envs.safety import check_safety_task_name, make_safety_env
@@ -23,6 +23,11 @@ from torchrl_qvirl.trainers.online import OnlineConfig, train_online
 @hydra.main(config_path="config", config_name="safety_online", version_base="1.3")
 def main(cfg: DictConfig) -> dict:
     start = time.perf_counter()
+    # imported here, not at the top: a launcher that ships main() to another process (submitit)
+    # unpickles it where recipes/ is not on sys.path
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from safety_utils import check_config, checkpointer, logger_run_id, make_qvirl, safety_demonstrations, train_avril, train_bc
+
     check_config(cfg)  # every problem at once, before any work
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.threads)
