@@ -1,6 +1,10 @@
 """Factories of recipes/safety_online.py (TorchRL sota-implementations style: the script stays short)."""
 from __future__ import annotations
 
+import uuid
+from pathlib import Path
+
+from omegaconf import OmegaConf
 from torchrl.objectives import BCLoss
 
 from torchrl_qvirl import (InputStandardizer, PosteriorPolicyLoss, QVIRLActor, QVIRLEncoder, QVIRLLoss, make_posterior_policy,
@@ -11,8 +15,7 @@ from torchrl_qvirl.envs.safety import check_safety_task_name
 from torchrl_qvirl.modules.action_box import action_box, face_share
 from torchrl_qvirl.modules.baselines import CandidateArgmaxActor, make_continuous_avril_networks, make_continuous_bc_actor
 from torchrl_qvirl.objectives.avril import AVRILLoss, add_next_action
-from omegaconf import OmegaConf
-
+from torchrl_qvirl.record.atomic import atomic_write_text
 from torchrl_qvirl.trainers.checkpoint import Checkpointer
 from torchrl_qvirl.trainers.config_check import ConfigChecker
 from torchrl_qvirl.trainers.online import OnlineConfig, train_online, train_steps
@@ -101,8 +104,6 @@ def checkpointer(cfg, part: str):
         return None
     tag = {k: v for k, v in OmegaConf.to_container(cfg, resolve=True).items()
            if k not in ("checkpoint", "progress", "logger", "results_dir")}
-    from pathlib import Path
-
     return Checkpointer(Path(cfg.checkpoint.dir) / part, every=cfg.checkpoint.every, tag=tag)
 
 
@@ -111,11 +112,6 @@ def logger_run_id(cfg) -> str | None:
     run), so a resumed run logs into the same run; else None."""
     if not cfg.get("checkpoint", {}).get("dir"):
         return None
-    import uuid
-    from pathlib import Path
-
-    from torchrl_qvirl.record.atomic import atomic_write_text
-
     path = Path(cfg.checkpoint.dir) / "logger_run_id"
     if not path.exists():
         atomic_write_text(path, uuid.uuid4().hex[:16])
@@ -155,8 +151,7 @@ def boundary_prob(value, demos, action_spec):
     expert gets face atoms where it saturates, and one that never does gets the paper's uniform draws)."""
     if value == "auto":
         low, high = action_box(action_spec)
-        share = face_share(demos["action"].reshape(-1, low.shape[-1]), low, high)
-        return 0.0 if not bool((share > 0).any()) else share  # never on a face: exactly the uniform draws
+        return face_share(demos["action"].reshape(-1, low.shape[-1]), low, high)
     return value
 
 

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["action_box", "canonical_action_space", "check_boundary_prob", "face_share", "scores_state_action_pairs", "uniform_box_actions"]
+__all__ = ["action_box", "canonical_action_space", "check_boundary_prob", "face_share", "scores_state_action_pairs", "set_boundary_prob",
+           "uniform_box_actions"]
 
 
 def action_box(spec) -> tuple[torch.Tensor, torch.Tensor]:
@@ -58,7 +59,19 @@ def check_boundary_prob(boundary_prob, name: str = "boundary_prob"):
         raise ValueError(f"{name} must be a number or one number per action coordinate in [0, 1], got {boundary_prob!r}") from None
     if p.ndim != 1 or not bool(((p >= 0) & (p <= 1)).all()):
         raise ValueError(f"{name} must be in [0, 1] (a number or a 1-D tensor of them), got {boundary_prob!r}")
-    return p
+    return 0.0 if not bool((p > 0).any()) else p  # all zero: exactly the uniform draws (no extra RNG draws)
+
+
+def set_boundary_prob(module, name: str, boundary_prob, low: torch.Tensor) -> None:
+    """Store a checked ``boundary_prob`` on ``module`` as ``name``: a per-coordinate tensor as a
+    buffer (so ``.to(device)`` moves it; its length must match the box ``low [act]``), a number as is."""
+    boundary_prob = check_boundary_prob(boundary_prob, name)
+    if isinstance(boundary_prob, torch.Tensor):
+        if boundary_prob.shape != low.shape:
+            raise ValueError(f"{name} has {tuple(boundary_prob.shape)} entries, the action box {tuple(low.shape)}")
+        module.register_buffer(name, boundary_prob.to(low.device))
+    else:
+        setattr(module, name, boundary_prob)
 
 
 def face_share(actions: torch.Tensor, low: torch.Tensor, high: torch.Tensor, atol: float = 1e-6) -> torch.Tensor:
@@ -86,7 +99,6 @@ def uniform_box_actions(low: torch.Tensor, high: torch.Tensor, batch_shape, num:
     """
     u = torch.rand(*batch_shape, num, low.shape[-1], device=low.device, generator=generator)
     if isinstance(boundary_prob, torch.Tensor) or boundary_prob > 0:
-        prob = boundary_prob.to(low.device) if isinstance(boundary_prob, torch.Tensor) else boundary_prob
-        snap = torch.rand(u.shape, device=low.device, generator=generator) < prob
+        snap = torch.rand(u.shape, device=low.device, generator=generator) < boundary_prob
         u = torch.where(snap, (u >= 0.5).to(u.dtype), u)
     return low + (high - low) * u

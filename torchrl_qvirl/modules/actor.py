@@ -22,7 +22,8 @@ from torchrl.envs.utils import ExplorationType, exploration_type
 from torchrl.modules.tensordict_module.actors import ProbabilisticActor
 from torchrl.modules.tensordict_module.sequence import SafeSequential
 
-from torchrl_qvirl.modules.action_box import action_box, canonical_action_space, check_boundary_prob, uniform_box_actions
+from torchrl_qvirl.modules.action_box import (action_box, canonical_action_space, check_boundary_prob, set_boundary_prob,
+                                              uniform_box_actions)
 from torchrl_qvirl.modules.distributions import OneHotQPosteriorThompson, QPosteriorThompson
 from torchrl_qvirl.modules.encoder import QVIRLEncoder
 from torchrl_qvirl.modules.kernels import RBFKernel
@@ -154,12 +155,7 @@ class _CandidateSelector(TensorDictModuleBase):
         self.proposal, self.num_proposals, self.proposal_noise = proposal, int(num_proposals), float(proposal_noise)
         self.candidate_seed = int(candidate_seed)
         self.default_interaction_type = ExplorationType(default_interaction_type)
-        if isinstance(boundary_prob, torch.Tensor):
-            if boundary_prob.shape != low.shape:
-                raise ValueError(f"boundary_prob has {tuple(boundary_prob.shape)} entries, the action box {tuple(low.shape)}")
-            self.register_buffer("boundary_prob", boundary_prob.to(low.device))
-        else:
-            self.boundary_prob = float(boundary_prob)
+        set_boundary_prob(self, "boundary_prob", boundary_prob, low)
         gen = torch.Generator(device="cpu").manual_seed(self.candidate_seed)
         prob = self.boundary_prob.cpu() if isinstance(self.boundary_prob, torch.Tensor) else self.boundary_prob
         fixed = uniform_box_actions(low.cpu(), high.cpu(), (), num_candidates, generator=gen, boundary_prob=prob)
@@ -233,7 +229,6 @@ def _discrete_space(spec: TensorSpec | None, action_space: str | None) -> str:
         if action_space is not None and action_space != space:
             raise ValueError(f"action_space={action_space!r} contradicts the {type(spec).__name__} spec")
         return space
-    action_space = canonical_action_space(action_space)
     return "categorical" if action_space is None else action_space
 
 
@@ -454,7 +449,7 @@ class ContinuousQVIRLActor(QVIRLActor, SafeSequential):
         boundary_prob: float | torch.Tensor = 0.0,
     ):
         coef = risk_coefficient(mode, kappa, quantile)
-        boundary_prob = check_boundary_prob(boundary_prob)
+        boundary_prob = check_boundary_prob(boundary_prob)  # before the spec checks: a bad value is named first
         if isinstance(spec, Composite):
             spec = spec[action_key]
         if not getattr(encoder, "continuous", False):

@@ -22,7 +22,7 @@ from torchrl_qvirl.functional import (
     transition_reward_covariance,
 )
 from torchrl_qvirl.modules.action_box import (action_box, canonical_action_space, check_boundary_prob,
-                                              scores_state_action_pairs, uniform_box_actions)
+                                              scores_state_action_pairs, set_boundary_prob, uniform_box_actions)
 from torchrl_qvirl.modules.kernels import RBFKernel
 
 __all__ = ["QVIRLLoss", "PriorValue"]
@@ -257,13 +257,9 @@ class QVIRLLoss(LossModule):
             low, high = action_box(action_spec)  # one action's box (batched-env specs are [*B, act])
             self.register_buffer("action_low", low)
             self.register_buffer("action_high", high)
-        if isinstance(contrast_boundary_prob, torch.Tensor):
-            if contrast_boundary_prob.shape != self.action_low.shape:
-                raise ValueError(f"contrast_boundary_prob has {tuple(contrast_boundary_prob.shape)} entries, the action "
-                                 f"box {tuple(self.action_low.shape)}")
-            self.register_buffer("contrast_boundary_prob", contrast_boundary_prob)
+            set_boundary_prob(self, "contrast_boundary_prob", contrast_boundary_prob, low)
         else:
-            self.contrast_boundary_prob = contrast_boundary_prob
+            self.contrast_boundary_prob = 0.0
         self.kernel = kernel if kernel is not None else RBFKernel()
         self.alpha = float(alpha)
         self.gamma = float(gamma)
