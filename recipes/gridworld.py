@@ -23,6 +23,8 @@ ACTIONS = ("up", "right", "down", "left")
 @hydra.main(config_path="config", config_name="gridworld", version_base="1.3")
 def main(cfg: DictConfig) -> dict:
     torch.manual_seed(cfg.seed)
+    # fit_tabular_qvirl's small LAPACK calls (the full KL's Cholesky) are much faster on one thread
+    torch.set_num_threads(1)
     exp = gridworld_experiment(cfg.experiment)
     mdp = exp.mdp
     fit = fit_tabular_qvirl(

@@ -4,18 +4,15 @@
     python recipes/train_expert.py env.name=Acrobot-v1
     nohup python recipes/train_expert.py env.name=LunarLander-v2 > /tmp/expert_lunar.log 2>&1 &
 
-Structure after TorchRL's ``sota-implementations/dqn``: a ``Collector`` runs an
-epsilon-greedy ``QValueActor`` on in-process vectorised envs, frames go to a
-``TensorDictReplayBuffer(LazyTensorStorage)``, and ``DQNLoss`` (double DQN, Huber) is
-optimised with Adam and a ``SoftUpdate`` target network. Every ``eval.interval_frames`` the
-greedy policy is evaluated on ``eval.episodes`` episodes; the best weights so far are kept
-(training stops early once ``eval.stop_return`` is reached). The selected weights are then
+The library's :func:`~torchrl_qvirl.trainers.dqn.train_dqn` (TorchRL's ``Collector``, ``DQNLoss``
+with double DQN and Huber loss, ``SoftUpdate``, ``TensorDictReplayBuffer``). Every
+``eval.interval_frames`` the greedy policy is evaluated on ``eval.episodes`` episodes of the env's
+return; the best weights so far are kept (training stops early once ``eval.stop_return`` is reached). The selected weights are then
 evaluated on ``eval.final_episodes`` fresh episodes and saved to ``output.checkpoint``
 together with ``output.results`` (JSON: mean/std return, frames, wall time, command).
 """
 from __future__ import annotations
 
-import copy
 import logging
 import shlex
 import sys
@@ -25,16 +22,11 @@ from pathlib import Path
 import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
-from tensordict.nn import TensorDictSequential
-from torchrl.collectors import Collector
-from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
-from torchrl.modules import EGreedyModule
-from torchrl.objectives import DQNLoss, SoftUpdate
-from tqdm import tqdm
 
+from torchrl_qvirl.envs.classic_control import check_classic_env_name
+from torchrl_qvirl.experts.classic import evaluate_policy, save_expert
 from torchrl_qvirl.record.atomic import atomic_write_json
-from torchrl_qvirl.experts.classic import evaluate_policy, make_expert_policy, save_expert
-from torchrl_qvirl.envs.classic_control import check_classic_env_name, make_classic_env
+from torchrl_qvirl.trainers.dqn import DQNConfig, train_dqn
 
 
 def _make_logger(cfg: DictConfig):
@@ -47,6 +39,22 @@ def _make_logger(cfg: DictConfig):
     return get_logger(cfg.logger.backend, logger_name="results/experts/logs", experiment_name=cfg.logger.exp_name, **kwargs)
 
 
+def dqn_config(cfg: DictConfig) -> DQNConfig:
+    """The recipe's config as the library's :class:`DQNConfig`."""
+    return DQNConfig(
+        total_frames=int(cfg.collector.total_frames), frames_per_batch=int(cfg.collector.frames_per_batch),
+        num_envs=int(cfg.env.num_envs), init_random_frames=int(cfg.collector.init_random_frames),
+        eps_start=float(cfg.collector.eps_start), eps_end=float(cfg.collector.eps_end),
+        annealing_frames=int(cfg.collector.annealing_frames), lr=float(cfg.optim.lr),
+        batch_size=int(cfg.buffer.batch_size), buffer_size=int(cfg.buffer.size), gamma=float(cfg.loss.gamma),
+        tau=float(cfg.loss.tau), updates_per_frame=float(cfg.loss.updates_per_frame),
+        max_grad_norm=float(cfg.optim.max_grad_norm), loss_function=cfg.loss.loss_function,
+        double_dqn=bool(cfg.loss.double_dqn), num_cells=tuple(cfg.network.num_cells), activation=cfg.network.activation,
+        eval_interval_frames=int(cfg.eval.interval_frames),
+        stop_score=float(cfg.eval.stop_return) if cfg.eval.stop_return is not None else None,
+    )
+
+
 @hydra.main(config_path="config", config_name="train_expert", version_base="1.3")
 def main(cfg: DictConfig) -> dict:
     logging.getLogger("torchrl").setLevel(logging.WARNING)  # one INFO line per eval env otherwise
@@ -54,116 +62,19 @@ def main(cfg: DictConfig) -> dict:
     env_name = cfg.env.name
     check_classic_env_name(env_name)
     torch.set_num_threads(int(cfg.num_threads))
-    torch.manual_seed(cfg.seed)
-    num_envs = int(cfg.env.num_envs)
-    frames_per_batch = int(cfg.collector.frames_per_batch)
-    if frames_per_batch % num_envs:
-        raise ValueError(f"collector.frames_per_batch ({frames_per_batch}) must be a multiple of env.num_envs ({num_envs})")
-
-    # --- model: greedy actor (the expert) + epsilon-greedy exploration for collection
-    actor = make_expert_policy(env_name, num_cells=cfg.network.num_cells, activation=cfg.network.activation)
-    greedy = EGreedyModule(
-        actor.spec["action"],
-        eps_init=cfg.collector.eps_start,
-        eps_end=cfg.collector.eps_end,
-        annealing_num_steps=int(cfg.collector.annealing_frames),
-    )
-    explore_policy = TensorDictSequential(actor, greedy)
-
-    # --- loss, target network, optimiser, buffer
-    loss_module = DQNLoss(
-        actor, loss_function=cfg.loss.loss_function, delay_value=True,
-        double_dqn=bool(cfg.loss.double_dqn), action_space="categorical",
-    )
-    loss_module.make_value_estimator(gamma=cfg.loss.gamma)
-    target_updater = SoftUpdate(loss_module, tau=cfg.loss.tau)
-    optimizer = torch.optim.Adam(loss_module.parameters(), lr=cfg.optim.lr)
-    buffer = TensorDictReplayBuffer(
-        storage=LazyTensorStorage(int(cfg.buffer.size)), batch_size=int(cfg.buffer.batch_size)
-    )
-
-    collector = Collector(
-        lambda: make_classic_env(env_name, seed=cfg.seed, num_envs=num_envs),
-        explore_policy,
-        frames_per_batch=frames_per_batch,
-        total_frames=int(cfg.collector.total_frames),
-        init_random_frames=int(cfg.collector.init_random_frames),
-        device="cpu",
-        auto_register_policy_transforms=False,  # an MLP Q-actor needs no InitTracker
-    )
+    dqn = dqn_config(cfg)
     logger = _make_logger(cfg)
 
-    # --- training loop
-    updates_per_batch = max(1, round(float(cfg.loss.updates_per_frame) * frames_per_batch))
-    eval_interval = int(cfg.eval.interval_frames)
-    stop_return = float(cfg.eval.stop_return) if cfg.eval.stop_return is not None else float("inf")
-    best = {"mean": -float("inf"), "frames": 0, "state_dict": copy.deepcopy(actor.state_dict())}
-    history: list[dict] = []
-    frames, updates, next_eval = 0, 0, eval_interval
-    recent_returns: list[float] = []
-    eval_seconds = 0.0
-    t0 = time.perf_counter()
-    pbar = tqdm(total=int(cfg.collector.total_frames), desc=env_name, mininterval=5.0)
+    def true_return(actor) -> float:  # model selection on the env's return (an expert may see it)
+        return evaluate_policy(env_name, actor, int(cfg.eval.episodes), seed=int(cfg.eval.seed))["mean"]
 
-    def periodic_eval():
-        nonlocal eval_seconds
-        te = time.perf_counter()
-        actor.eval()
-        res = evaluate_policy(env_name, actor, int(cfg.eval.episodes), seed=int(cfg.eval.seed))
-        actor.train()
-        eval_seconds += time.perf_counter() - te
-        entry = {"frames": frames, "updates": updates, "mean": res["mean"], "std": res["std"],
-                 "wall_s": round(time.perf_counter() - t0, 1)}
-        history.append(entry)
-        if res["mean"] > best["mean"]:
-            best.update(mean=res["mean"], frames=frames, state_dict=copy.deepcopy(actor.state_dict()))
-        tqdm.write(f"[{env_name}] frames {frames} updates {updates} eval {res['mean']:.1f} ± {res['std']:.1f} "
-                   f"(best {best['mean']:.1f} @ {best['frames']}) eps {greedy.eps.item():.3f} "
-                   f"t {entry['wall_s']:.0f}s")
-        if logger is not None:
-            logger.log_scalar("eval/return", res["mean"], step=frames)
-        return res["mean"]
-
-    stopped_early = False
-    for data in collector:
-        n = data.numel()
-        frames += n
-        pbar.update(n)
-        buffer.extend(data.reshape(-1))
-        done = data["next", "done"].squeeze(-1)
-        if done.any():
-            recent_returns = (recent_returns + data["next", "episode_reward"].squeeze(-1)[done].tolist())[-50:]
-        if frames >= int(cfg.collector.init_random_frames):
-            for _ in range(updates_per_batch):
-                batch = buffer.sample()
-                loss = loss_module(batch)["loss"]
-                optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                torch.nn.utils.clip_grad_norm_(loss_module.parameters(), cfg.optim.max_grad_norm)
-                optimizer.step()
-                target_updater.step()
-                updates += 1
-            greedy.step(n)
-            collector.update_policy_weights_()
-        if recent_returns:
-            train_ret = sum(recent_returns) / len(recent_returns)
-            pbar.set_postfix(train_return=f"{train_ret:.1f}", eps=f"{greedy.eps.item():.2f}", refresh=False)
-            if logger is not None:
-                logger.log_scalar("train/episode_return", train_ret, step=frames)
-        if frames >= next_eval:
-            next_eval += eval_interval
-            if periodic_eval() >= stop_return:
-                stopped_early = True
-                break
-    if not stopped_early and (not history or history[-1]["frames"] != frames):
-        periodic_eval()
-    pbar.close()
-    collector.shutdown()
-    train_seconds = time.perf_counter() - t0
+    actor, run = train_dqn(env_name, dqn, true_return, seed=int(cfg.seed), logger=logger)
+    frames, updates, train_seconds = run["frames"], run["updates"], run["train_seconds"]
+    stopped_early, eval_seconds = run["stopped_early"], run["score_seconds"]
+    best = {"frames": run["selected_at_frames"]}
+    history = [{"frames": h["frames"], "updates": h["updates"], "mean": h["score"], "wall_s": h["wall_s"]} for h in run["history"]]
 
     # --- final evaluation of the selected weights on fresh seeds, then save
-    actor.load_state_dict(best["state_dict"])
-    actor.eval()
     te = time.perf_counter()
     final = evaluate_policy(env_name, actor, int(cfg.eval.final_episodes), seed=int(cfg.eval.final_seed))
     final_eval_seconds = time.perf_counter() - te

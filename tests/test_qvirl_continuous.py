@@ -5,7 +5,6 @@ from __future__ import annotations
 import pytest
 import torch
 from tensordict import TensorDict
-from torch import nn
 from torchrl.data import Bounded
 
 from torchrl_qvirl import QVIRLEncoder, QVIRLLoss

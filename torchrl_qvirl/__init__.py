@@ -11,12 +11,14 @@ from torchrl_qvirl.modules import (
     QVIRLActor,
     QVIRLEncoder,
     RBFKernel,
+    RewardPosteriorNetwork,
     RiskAverseSelector,
     TabularQPosterior,
     make_posterior_policy,
     risk_coefficient,
 )
-from torchrl_qvirl.objectives import PosteriorPolicyLoss, QVIRLLoss
+from torchrl_qvirl.objectives import PosteriorPolicyLoss, QVIRLLoss, RewardDistillationLoss
+from torchrl_qvirl.serialization import ModelSpecError, load_model, save_model
 
 __version__ = "0.1.0"
 
@@ -25,6 +27,7 @@ __all__ = [
     "ContinuousQVIRLActor",
     "DiscreteQVIRLActor",
     "InputStandardizer",
+    "ModelSpecError",
     "OneHotQPosteriorThompson",
     "PosteriorPolicyLoss",
     "QPosteriorMLP",
@@ -33,9 +36,13 @@ __all__ = [
     "QVIRLEncoder",
     "QVIRLLoss",
     "RBFKernel",
+    "RewardDistillationLoss",
+    "RewardPosteriorNetwork",
     "RiskAverseSelector",
     "TabularQPosterior",
     "functional",
+    "load_model",
     "make_posterior_policy",
     "risk_coefficient",
+    "save_model",
 ]

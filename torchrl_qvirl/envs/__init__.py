@@ -1,5 +1,5 @@
-"""Environments: classic control, Safety Gymnasium, a tabular MDP env and the paper's 3x3 gridworlds (appendix D).
-Planning on known dynamics is in :mod:`torchrl_qvirl.planning`."""
+"""Environments: classic control, Safety Gymnasium, a tabular MDP env and the paper's 3x3 gridworlds (appendix D),
+and the learned reward as a transform (:class:`QVIRLReward`). Planning on known dynamics is in :mod:`torchrl_qvirl.planning`."""
 
 from torchrl_qvirl.envs.classic_control import (
     CLASSIC_CONTROL_ENVS,
@@ -14,6 +14,7 @@ from torchrl_qvirl.envs.gridworld import (
     gridworld_experiment,
     gridworld_transition,
 )
+from torchrl_qvirl.envs.qvirl_reward import QVIRLReward
 from torchrl_qvirl.envs.tabular import TabularEnv, TabularMDP
 
 __all__ = [
@@ -21,6 +22,7 @@ __all__ = [
     "ClassicControlSpec",
     "check_classic_env_name",
     "make_classic_env",
+    "QVIRLReward",
     "TabularEnv",
     "GridworldExperiment",
     "gridworld_d1",

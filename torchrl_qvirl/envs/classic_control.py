@@ -122,6 +122,7 @@ def make_classic_env(
     categorical_action_encoding: bool = True,
     device: str | torch.device = "cpu",
     num_envs: int | None = None,
+    reward_transform=None,
 ) -> EnvBase:
     """Build a classic-control TorchRL env: ``GymEnv`` + ``StepCounter`` + ``RewardSum``.
 
@@ -136,6 +137,9 @@ def make_classic_env(
         num_envs: if given, ``num_envs`` copies are stepped in-process by a
             ``gymnasium.vector.SyncVectorEnv`` and the env has batch size ``[num_envs]``
             (finished sub-envs are reset automatically by TorchRL).
+        reward_transform: a transform that rewrites the reward (e.g.
+            :class:`~torchrl_qvirl.envs.QVIRLReward`); a clone of it is placed before ``RewardSum``, so
+            ``"episode_reward"`` sums the rewritten reward.
 
     Returns:
         a ``TransformedEnv`` whose tensordicts carry ``"observation"``, ``"action"``,
@@ -156,6 +160,8 @@ def make_classic_env(
     # GymWrapper of a vector env is already a TransformedEnv (TorchRL's autoreset transform):
     # append to it rather than nesting TransformedEnvs.
     env = base if isinstance(base, TransformedEnv) else TransformedEnv(base)
+    if reward_transform is not None:
+        env.append_transform(reward_transform.clone())
     env.append_transform(StepCounter())
     env.append_transform(RewardSum())
     if seed is not None:

@@ -139,13 +139,17 @@ def evaluate_policy(
     *,
     num_envs: int | None = None,
     exploration_type: ExplorationType = ExplorationType.DETERMINISTIC,
+    reward_transform=None,
+    gamma: float | None = None,
 ) -> dict[str, Any]:
     """Run ``num_episodes`` full episodes of ``policy`` and report their returns.
 
     Episodes run in chunks of ``num_envs`` (default ``min(num_episodes, 50)``) in-process
     vectorised envs; chunk ``k`` is seeded with ``seed + k * num_envs`` (sub-env ``i`` with
     ``+ i``), so results are reproducible for a given ``seed``. Only the first episode of each
-    sub-env counts. The policy acts under ``exploration_type`` (greedy by default).
+    sub-env counts. The policy acts under ``exploration_type`` (greedy by default). With
+    ``reward_transform`` (e.g. :class:`~torchrl_qvirl.envs.QVIRLReward`) the returns are of the
+    rewritten reward. ``gamma``: report discounted returns Σ_t γ^t r_t instead of the sums.
 
     Returns:
         ``{"mean": float, "std": float, "returns": list[float], "lengths": list[int],
@@ -161,8 +165,8 @@ def evaluate_policy(
         start = 0
         while start < num_episodes:
             n = min(chunk, num_episodes - start)
-            env = make_classic_env(env_name, seed=seed + start, num_envs=n)
-            rets, lens = _first_episodes(env, policy, n, info.max_episode_steps)
+            env = make_classic_env(env_name, seed=seed + start, num_envs=n, reward_transform=reward_transform)
+            rets, lens = _first_episodes(env, policy, n, info.max_episode_steps, gamma)
             env.close()
             returns += rets
             lengths += lens
@@ -178,19 +182,24 @@ def evaluate_policy(
     }
 
 
-def _first_episodes(env, policy, n: int, max_steps: int) -> tuple[list[float], list[int]]:
-    """Step a batched env until each of its ``n`` sub-envs has finished one episode."""
+def _first_episodes(env, policy, n: int, max_steps: int, gamma: float | None = None) -> tuple[list[float], list[int]]:
+    """Step a batched env until each of its ``n`` sub-envs has finished one episode (returns
+    discounted by ``gamma`` when given)."""
     td = env.reset()
     finished = torch.zeros(n, dtype=torch.bool)
     rets = torch.full((n,), math.nan, dtype=torch.float64)
     lens = torch.zeros(n, dtype=torch.long)
-    for _ in range(max_steps + 1):  # TimeLimit guarantees termination within max_steps
+    discounted = torch.zeros(n, dtype=torch.float64)
+    for t in range(max_steps + 1):  # TimeLimit guarantees termination within max_steps
         td = policy(td)
         td, td_next = env.step_and_maybe_reset(td)
+        if gamma is not None:
+            discounted += (gamma ** t) * td["next", "reward"].reshape(n).double() * (~finished).double()
         done = td["next", "done"].reshape(n)
         new = done & ~finished
         if new.any():
-            rets[new] = td["next", "episode_reward"].reshape(n)[new].double()
+            total = discounted if gamma is not None else td["next", "episode_reward"].reshape(n).double()
+            rets[new] = total[new]
             lens[new] = td["next", "step_count"].reshape(n)[new]
             finished |= new
         if finished.all():

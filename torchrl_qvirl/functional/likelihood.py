@@ -11,11 +11,18 @@ __all__ = ["meanfield_log_prob", "meanfield_log_prob_at", "PROBIT_CONSTANT"]
 PROBIT_CONSTANT = 3.0 / math.pi**2
 
 
+def _check_alpha(alpha) -> None:
+    """A clear error for a non-positive number α (a tensor α is not inspected: no data-dependent
+    control flow, e.g. under :func:`torch.vmap`)."""
+    if not isinstance(alpha, torch.Tensor) and alpha <= 0:
+        raise ValueError(f"alpha must be positive, got {alpha}")
+
+
 def meanfield_log_prob(
     loc: torch.Tensor,
     scale: torch.Tensor,
     corr: torch.Tensor,
-    alpha: float = 1.0,
+    alpha: float | torch.Tensor = 1.0,
 ) -> torch.Tensor:
     """log p(a | s) for every action a under Q(s, ·) ~ N(loc, diag(scale) corr diag(scale)).
 
@@ -32,7 +39,8 @@ def meanfield_log_prob(
         loc: μ_Q, ``[..., A]``.
         scale: σ_Q > 0, ``[..., A]``.
         corr: kernel correlations k(e_a, e_a'), ``[..., A, A]`` (diagonal 1).
-        alpha: Boltzmann rationality α > 0.
+        alpha: Boltzmann rationality α > 0: a number, or a tensor broadcastable to ``[..., A]``
+            (e.g. a 0-d draw of an inferred α; tensors are not checked, so that they can be vmapped).
 
     Returns:
         ``[..., A]`` log-probabilities of every action; they sum (in prob space)
@@ -44,8 +52,7 @@ def meanfield_log_prob(
         raise ValueError(
             f"corr must be [..., A, A] with A={loc.shape[-1]}, got {tuple(corr.shape)}"
         )
-    if alpha <= 0:
-        raise ValueError(f"alpha must be positive, got {alpha}")
+    _check_alpha(alpha)
     mu_diff = loc.unsqueeze(-1) - loc.unsqueeze(-2)  # [..., a, a'] = μ_a - μ_a'
     s_a, s_b = scale.unsqueeze(-1), scale.unsqueeze(-2)
     one_minus_k = (1.0 - corr).clamp_min(0.0)
@@ -59,7 +66,7 @@ def meanfield_log_prob_at(
     scale: torch.Tensor,
     corr_row: torch.Tensor,
     index: torch.Tensor,
-    alpha: float = 1.0,
+    alpha: float | torch.Tensor = 1.0,
 ) -> torch.Tensor:
     """Eq. 9's log p(a | s) for one action a = ``index`` per row: the ``index`` row of
     :func:`meanfield_log_prob` in O(A) instead of O(A²) (each row only needs the pairs (a, ·)).
@@ -68,7 +75,8 @@ def meanfield_log_prob_at(
         loc, scale: ``[..., A]``.
         corr_row: k(e_a, e_a') for the chosen a against every a', ``[..., A]`` (1 at a' = a).
         index: ``[...]`` integer index of a.
-        alpha: Boltzmann rationality α > 0.
+        alpha: Boltzmann rationality α > 0: a number, or a tensor broadcastable to ``[..., A]``
+            (e.g. a 0-d draw of an inferred α; tensors are not checked, so that they can be vmapped).
 
     Returns:
         ``[...]`` log p(a | s).
@@ -77,8 +85,7 @@ def meanfield_log_prob_at(
         raise ValueError(f"loc {tuple(loc.shape)}, scale {tuple(scale.shape)} and corr_row {tuple(corr_row.shape)} must match")
     if index.shape != loc.shape[:-1]:
         raise ValueError(f"index must be {tuple(loc.shape[:-1])}, got {tuple(index.shape)}")
-    if alpha <= 0:
-        raise ValueError(f"alpha must be positive, got {alpha}")
+    _check_alpha(alpha)
     idx = index.long().unsqueeze(-1)
     mu_a, s_a = loc.gather(-1, idx), scale.gather(-1, idx)
     one_minus_k = (1.0 - corr_row).clamp_min(0.0)

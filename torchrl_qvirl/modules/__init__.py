@@ -1,4 +1,5 @@
-"""Modules: the Q-posterior encoder, kernels, its distributions over actions and apprentice actors."""
+"""Modules: the Q-posterior encoder, kernels, its distributions over actions, apprentice actors and the
+post-hoc reward network."""
 from torchrl_qvirl.modules.actor import (
     ContinuousQVIRLActor,
     DiscreteQVIRLActor,
@@ -11,6 +12,7 @@ from torchrl_qvirl.modules.encoder import QPosteriorMLP, QVIRLEncoder, TabularQP
 from torchrl_qvirl.modules.kernels import RBFKernel
 from torchrl_qvirl.modules.normalization import InputStandardizer
 from torchrl_qvirl.modules.policy import make_posterior_policy
+from torchrl_qvirl.modules.reward_network import RewardPosteriorNetwork
 
 __all__ = [
     "THOMPSON_NUGGET",
@@ -23,6 +25,7 @@ __all__ = [
     "QVIRLActor",
     "QVIRLEncoder",
     "RBFKernel",
+    "RewardPosteriorNetwork",
     "RiskAverseSelector",
     "TabularQPosterior",
     "make_posterior_policy",

@@ -37,6 +37,14 @@ DEFAULT_OUT_KEYS = ("q_loc", "q_scale", "q_embedding")
 _ACTIVATIONS = {"elu": nn.ELU, "relu": nn.ReLU, "tanh": nn.Tanh, "silu": nn.SiLU}
 
 
+def _activation_name(activation) -> str | None:
+    """The name of a built-in activation (``None`` for a custom class: such an encoder cannot be rebuilt
+    from its :attr:`QVIRLEncoder.build_config`)."""
+    if isinstance(activation, str):
+        return activation
+    return next((name for name, act in _ACTIVATIONS.items() if act is activation), None)
+
+
 def _scale_from_log(log_scale: torch.Tensor) -> torch.Tensor:
     return log_scale.clamp(LOG_SCALE_MIN, LOG_SCALE_MAX).exp()
 
@@ -205,6 +213,8 @@ class QVIRLEncoder(TensorDictModule):
         if len(out_keys) != 3:
             raise ValueError(f"out_keys must be (loc, scale, embedding) keys, got {out_keys}")
         super().__init__(module, in_keys=list(in_keys), out_keys=list(out_keys))
+        #: how :meth:`mlp` / :meth:`tabular` built this encoder (``None`` for a wrapped custom module)
+        self.build_config: dict | None = None
         self.num_actions = num_actions if num_actions is not None else getattr(module, "num_actions", None)
 
     @property
@@ -235,15 +245,26 @@ class QVIRLEncoder(TensorDictModule):
         bfloat16 (see :class:`QPosteriorMLP`)."""
         if standardizer is not None and standardizer.loc.shape[0] != obs_dim:
             raise ValueError(f"standardizer has {standardizer.loc.shape[0]} features, obs_dim is {obs_dim}")
+        build_config = {
+            "builder": "mlp", "obs_dim": int(obs_dim), "num_actions": num_actions, "action_dim": action_dim,
+            "embedding_dim": int(embedding_dim), "num_cells": [int(c) for c in num_cells],
+            "activation": _activation_name(activation), "init_scale": float(init_scale),
+            "observation_key": observation_key, "action_key": action_key,
+            "standardizer": standardizer is not None,
+            "matmul_dtype": None if _check_matmul_dtype(matmul_dtype) is None else "bfloat16",
+        }
         if num_actions is None:
             if action_dim is None:
                 raise ValueError("continuous encoder (num_actions=None) needs action_dim")
             net = QPosteriorMLP(obs_dim + action_dim, None, embedding_dim, num_cells, activation, init_scale, matmul_dtype)
-            return cls(_ConcatInputs(net, standardizer), in_keys=(observation_key, action_key), num_actions=None)
-        net = QPosteriorMLP(obs_dim, num_actions, embedding_dim, num_cells, activation, init_scale, matmul_dtype)
-        if standardizer is not None:
-            net = _Standardized(net, standardizer)
-        return cls(net, in_keys=(observation_key,), num_actions=num_actions)
+            encoder = cls(_ConcatInputs(net, standardizer), in_keys=(observation_key, action_key), num_actions=None)
+        else:
+            net = QPosteriorMLP(obs_dim, num_actions, embedding_dim, num_cells, activation, init_scale, matmul_dtype)
+            if standardizer is not None:
+                net = _Standardized(net, standardizer)
+            encoder = cls(net, in_keys=(observation_key,), num_actions=num_actions)
+        encoder.build_config = build_config
+        return encoder
 
     @classmethod
     def tabular(
@@ -259,7 +280,28 @@ class QVIRLEncoder(TensorDictModule):
     ) -> QVIRLEncoder:
         """Tabular encoder with free parameters per (s, a) for a finite MDP."""
         net = TabularQPosterior(num_states, num_actions, embedding_dim, init_scale, embedding_init_std, generator)
-        return cls(net, in_keys=(observation_key,), num_actions=num_actions)
+        encoder = cls(net, in_keys=(observation_key,), num_actions=num_actions)
+        encoder.build_config = {
+            "builder": "tabular", "num_states": int(num_states), "num_actions": int(num_actions),
+            "embedding_dim": int(embedding_dim), "init_scale": float(init_scale),
+            "embedding_init_std": float(embedding_init_std), "observation_key": observation_key,
+        }
+        return encoder
+
+    @classmethod
+    def from_build_config(cls, config: dict) -> QVIRLEncoder:
+        """A fresh encoder of the same architecture as the one whose :attr:`build_config` this is
+        (weights and standardizer statistics are then loaded from a ``state_dict``)."""
+        config = dict(config)
+        builder = config.pop("builder", None)
+        if builder == "tabular":
+            return cls.tabular(**config)
+        if builder != "mlp":
+            raise ValueError(f"unknown encoder builder {builder!r} (expected 'mlp' or 'tabular')")
+        obs_dim = config["obs_dim"]
+        if config.pop("standardizer"):
+            config["standardizer"] = InputStandardizer(torch.zeros(obs_dim), torch.ones(obs_dim))
+        return cls.mlp(**config)
 
 
 class _Standardized(nn.Module):

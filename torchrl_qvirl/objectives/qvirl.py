@@ -1,6 +1,7 @@
 """QVIRL loss: the negative ELBO of Eq. 4/10 over TensorDicts."""
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
@@ -37,6 +38,38 @@ def _get(td: TensorDictBase, key: NestedKey, what: str) -> torch.Tensor:
     if value is None:
         raise KeyError(f"QVIRLLoss: the {what} batch has no entry {key!r} (keys: {list(td.keys(True, True))})")
     return value
+
+
+#: Defaults of the ``alpha="learn"`` keyword arguments: prior LogNormal(0, 1²) (median α = 1, 90 %
+#: of its mass in [0.19, 5.2]) and q(α) initialised at median 1.
+ALPHA_DEFAULTS = {"alpha_prior_loc": 0.0, "alpha_prior_scale": 1.0, "alpha_init": 1.0}
+#: Initial std s of log α under q(α) (``log_alpha_log_scale = log ALPHA_INIT_SCALE``).
+ALPHA_INIT_SCALE = 0.1
+
+
+def _check_alpha(alpha, **alpha_kwargs) -> bool:
+    """Validate ``alpha`` (a positive number or ``"learn"``) and the ``alpha="learn"`` keyword arguments
+    (``alpha_prior_loc``, ``alpha_prior_scale``, ``alpha_init``; ``None`` = not given); True when α is learnt."""
+    given = {name: value for name, value in alpha_kwargs.items() if value is not None}
+    if not isinstance(alpha, str):
+        if given:
+            raise ValueError(f"{', '.join(given)} only apply with alpha='learn' (got alpha={alpha!r})")
+        try:
+            value = float(alpha)
+        except (TypeError, ValueError):
+            raise ValueError(f"alpha must be a positive number or 'learn', got {alpha!r}") from None
+        if isinstance(alpha, bool) or not math.isfinite(value) or value <= 0:
+            raise ValueError(f"alpha must be positive, got {alpha!r}")
+        return False
+    if alpha != "learn":
+        raise ValueError(f"alpha must be a positive number or 'learn', got {alpha!r}")
+    for name, value in given.items():
+        value = float(value)
+        if not math.isfinite(value):
+            raise ValueError(f"{name} must be finite, got {value}")
+        if name != "alpha_prior_loc" and value <= 0:
+            raise ValueError(f"{name} must be positive, got {value}")
+    return True
 
 
 #: Weight of the identity mixed into kernel matrices used as full covariances: keeps Σ_Q
@@ -76,7 +109,27 @@ class QVIRLLoss(LossModule):
 
     Keyword Args:
         kernel: correlation kernel over embeddings (default :class:`RBFKernel` ℓ = 1).
-        alpha: Boltzmann rationality α (default 1).
+        alpha: Boltzmann rationality α of Eq. 9 (default 1), or ``"learn"`` to infer it (Sec. 5.1's
+            "use Bayesian inference to infer also the rationality parameter"). With ``"learn"`` α gets
+            a log-normal variational posterior q(α) = LogNormal(m, s²) (learnable ``log_alpha_loc`` = m
+            and ``log_alpha_log_scale`` = log s, both ``[]``), trained jointly with the Q posterior
+            on the ELBO::
+
+                ELBO = E_q(α)[ Σ_D log p(a|s; α) ] - KL_R - KL( q(α) || p(α) ),  p(α) = LogNormal(m_0, s_0²)
+
+            Each forward draws one α = exp(m + s·ε), ε ~ N(0, 1) (reparameterised, the same α for
+            the whole batch) into Eq. 9, and adds ``loss_alpha_kl = KL(q(α) || p(α)) / N_E`` (closed
+            form: the Gaussian KL of log α), so that ``loss_likelihood + loss_kl + loss_alpha_kl``
+            is an unbiased estimate of -ELBO / N_E. Diagnostics (detached, ``[]``): ``alpha_mean``
+            = E_q[α] = exp(m + s²/2) and ``alpha_log_scale`` = log s; :meth:`alpha_posterior` and
+            :meth:`alpha_interval` read q(α). Identifiability: α multiplies Q in Eq. 9, so α and the
+            scale of Q (hence of R) trade off exactly in the likelihood (α·Q = (cα)·(Q/c)); only the
+            reward prior N(loc, scale²), which pins the reward scale, and p(α) make α identifiable, so
+            q(α) is only as meaningful as the reward prior's scale.
+        alpha_prior_loc, alpha_prior_scale: m_0 and s_0 > 0 of p(α) (default 0 and 1: median α = 1,
+            90 % prior mass in [0.19, 5.2]); ``alpha="learn"`` only.
+        alpha_init: initial median exp(m) > 0 of q(α) (default 1; s starts at 0.1);
+            ``alpha="learn"`` only.
         gamma: discount γ (default 0.99).
         prior_loc, prior_scale: reward prior N(loc, scale²) per KL point (default N(0, 1)); see
             :data:`PriorValue`.
@@ -132,6 +185,12 @@ class QVIRLLoss(LossModule):
         >>> (out["loss_likelihood"] + out["loss_kl"]).backward()    # -ELBO / N_E
         >>> out["expert_accuracy"].requires_grad                      # diagnostics are detached
         False
+        >>> inferred = QVIRLLoss(QVIRLEncoder.mlp(4, 2, num_cells=(16,)), alpha="learn", num_expert=1000)
+        >>> out = inferred(expert)                  # one draw α ~ q(α) in Eq. 9, plus KL(q(α) || p(α))
+        >>> sorted(k for k in out.keys() if k.startswith("loss_"))
+        ['loss_alpha_kl', 'loss_kl', 'loss_likelihood']
+        >>> round(float(inferred.alpha_posterior().mean), 4)       # q(α) starts at LogNormal(0, 0.1²)
+        1.005
     """
 
     @dataclass
@@ -177,7 +236,10 @@ class QVIRLLoss(LossModule):
         encoder: TensorDictModule,
         *,
         kernel: nn.Module | None = None,
-        alpha: float = 1.0,
+        alpha: float | Literal["learn"] = 1.0,
+        alpha_prior_loc: float | None = None,
+        alpha_prior_scale: float | None = None,
+        alpha_init: float | None = None,
         gamma: float = 0.99,
         prior_loc: PriorValue = 0.0,
         prior_scale: PriorValue = 1.0,
@@ -198,7 +260,10 @@ class QVIRLLoss(LossModule):
         num_next_candidates: int | None = None,
         contrast_boundary_prob: float | torch.Tensor = 0.0,
     ):
+        # the constructor's arguments, for save_model / load_model (torchrl_qvirl.serialization)
+        init_args = {k: v for k, v in locals().items() if k not in ("self", "encoder", "kernel", "__class__")}
         super().__init__()
+        self._init_args = init_args
         self.continuous = scores_state_action_pairs(encoder, self.tensor_keys.action)
         if self.continuous:
             if not isinstance(action_spec, Bounded):
@@ -232,8 +297,8 @@ class QVIRLLoss(LossModule):
             raise ValueError(f"kl_contrast_weight must be >= 0, got {kl_contrast_weight}")
         if kl_contrast_actions and (callable(prior_loc) or callable(prior_scale)):
             raise ValueError("kl_contrast_actions needs a constant reward prior (a callable prior sees only recorded actions)")
-        if alpha <= 0:
-            raise ValueError(f"alpha must be positive, got {alpha}")
+        alpha_kwargs = {"alpha_prior_loc": alpha_prior_loc, "alpha_prior_scale": alpha_prior_scale, "alpha_init": alpha_init}
+        learn_alpha = _check_alpha(alpha, **alpha_kwargs)
         if not 0.0 <= gamma < 1.0:
             raise ValueError(f"gamma must be in [0, 1), got {gamma}")
         if kl not in ("meanfield", "full"):
@@ -261,7 +326,17 @@ class QVIRLLoss(LossModule):
         else:
             self.contrast_boundary_prob = 0.0
         self.kernel = kernel if kernel is not None else RBFKernel()
-        self.alpha = float(alpha)
+        self.learn_alpha = learn_alpha
+        if learn_alpha:  # q(α) = LogNormal(m, s²), trained with the Q posterior; prior LogNormal(m_0, s_0²)
+            self.alpha = "learn"
+            init = ALPHA_DEFAULTS["alpha_init"] if alpha_init is None else float(alpha_init)
+            self.log_alpha_loc = nn.Parameter(torch.tensor(math.log(init)))
+            self.log_alpha_log_scale = nn.Parameter(torch.tensor(math.log(ALPHA_INIT_SCALE)))
+            for name, value in (("alpha_prior_loc", alpha_prior_loc), ("alpha_prior_scale", alpha_prior_scale)):
+                self.register_buffer(name, torch.tensor(ALPHA_DEFAULTS[name] if value is None else float(value)))
+            self.out_keys = [*self.out_keys, "loss_alpha_kl", "alpha_mean", "alpha_log_scale"]  # this instance only
+        else:
+            self.alpha = float(alpha)
         self.gamma = float(gamma)
         # tensor priors are buffers, so .to(device) moves them (callables and numbers stay as given)
         for name, value in (("prior_loc", prior_loc), ("prior_scale", prior_scale)):
@@ -399,16 +474,51 @@ class QVIRLLoss(LossModule):
         kl_actions = _get(kl_td, keys.action, "KL").unsqueeze(-2).to(self.action_low.dtype)
         if self.kl_contrast_actions:
             kl_actions = torch.cat([kl_actions, self._uniform_actions(kl_td.batch_size, self.kl_contrast_actions)], -2)
-        with torch.no_grad():
-            next_loc = self._score_groups([(next_td, next_candidates)])[0][0]
-        pick = next_loc.argmax(-1)[..., None, None].expand(*kl_td.batch_size, 1, next_candidates.shape[-1])
-        next_action = next_candidates.gather(-2, pick)  # â' [B_KL, 1, act]
+        next_action = self._greedy_next_action(next_td, next_candidates)
         scored = self._score_groups([(expert, expert_actions), (kl_td, kl_actions), (next_td, next_action)])
         expert_q, (k_loc, k_scale, k_e), (n_loc, n_scale, n_e) = scored
         taken = (k_loc[..., 0], k_scale[..., 0], k_e[..., 0, :])
         greedy_next = (n_loc[..., 0], n_scale[..., 0], n_e[..., 0, :])
         contrast = (k_loc[..., 1:], k_scale[..., 1:], k_e[..., 1:, :]) if self.kl_contrast_actions else None
         return expert_q, (taken, greedy_next, contrast)
+
+    def _greedy_next_action(self, next_td: TensorDictBase, candidates: torch.Tensor) -> torch.Tensor:
+        """Continuous actions: â' = argmax of μ_Q(s', ·) over ``candidates [B, N, act]`` (Eq. 6),
+        scored without autograd: ``[B, 1, act]``."""
+        with torch.no_grad():
+            next_loc = self._score_groups([(next_td, candidates)])[0][0]
+        pick = next_loc.argmax(-1)[..., None, None].expand(*next_td.batch_size, 1, candidates.shape[-1])
+        return candidates.gather(-2, pick)
+
+    def reward_posterior(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """Posterior moments of the reward of each transition (Lemma 1, Eq. 15): ``(μ_R, σ_R)``, each ``[*B]``.
+
+        ``td [*B]`` holds the state, the action, ``("next", <observation>)`` and ``("next", "terminated")``
+        (keys as set by :meth:`set_keys`). R(s, a) ≈ Q(s, a) − γ(1 − terminated) Q(s', â') with
+        â' = argmax μ_Q(s', ·) (Eq. 6): over all actions when they are discrete; for continuous actions
+        over ``num_next_candidates`` draws from the box (with ``contrast_boundary_prob``, the proposal's
+        deterministic action among them when a proposal is set), so two calls can differ where μ_Q(s', ·)
+        is flat. Differentiable; call it under ``torch.no_grad()`` to score data.
+        """
+        batch = td.batch_size
+        if batch.numel() == 0:
+            raise ValueError("reward_posterior: the transitions are empty")
+        flat = td.reshape(-1)
+        moments = None
+        if self.continuous:
+            next_td = _get(flat, "next", "transitions")
+            candidates = self._uniform_actions(flat.batch_size, self.num_next_candidates)
+            proposal = self._proposal[0]
+            if proposal is not None:
+                with torch.no_grad():
+                    greedy = proposal.get_dist(next_td.select(*proposal.in_keys).copy()).deterministic_sample
+                candidates = torch.cat([greedy.unsqueeze(-2), candidates[..., 1:, :]], -2)
+            next_action = self._greedy_next_action(next_td, candidates)
+            action = _get(flat, self.tensor_keys.action, "transitions").unsqueeze(-2).to(self.action_low.dtype)
+            (t_loc, t_scale, t_e), (n_loc, n_scale, n_e) = self._score_groups([(flat, action), (next_td, next_action)])
+            moments = ((t_loc[..., 0], t_scale[..., 0], t_e[..., 0, :]), (n_loc[..., 0], n_scale[..., 0], n_e[..., 0, :]), None)
+        _, r_loc, r_scale, _, _ = self._transition_rewards(flat, moments, covariance=False)
+        return r_loc.reshape(batch), r_scale.reshape(batch)
 
     def _action_index(self, action: torch.Tensor, num_actions: int, batch_shape) -> torch.Tensor:
         space = self.action_space
@@ -437,7 +547,7 @@ class QVIRLLoss(LossModule):
         return resolve(self.prior_loc), resolve(self.prior_scale)
 
     # ------------------------------------------------------------------ KL terms
-    def _transition_rewards(self, td: TensorDictBase, continuous_moments=None):
+    def _transition_rewards(self, td: TensorDictBase, continuous_moments=None, covariance: bool = True):
         """Reward moments (Eq. 15) of the transitions in ``td`` ``[B]``: (points, μ_R, σ_R, cov_R or None,
         the ``kl_contrast_actions``' ``(μ_R, σ_R)`` ``[B, M]`` or None). Continuous actions take the
         Q moments from :meth:`_continuous_moments` (``continuous_moments``)."""
@@ -464,7 +574,7 @@ class QVIRLLoss(LossModule):
         if contrast_q is not None:
             contrast = self._contrast_rewards(contrast_q, n_loc, n_scale, n_e, terminated)
         r_cov = None
-        if self.kl == "full":
+        if self.kl == "full" and covariance:
             joint = torch.cat([e, n_e], dim=-2)
             corr = self._nugget(self.kernel(joint, joint))
             r_cov = transition_reward_covariance(q_scale, n_scale, corr, self.gamma, terminated)
@@ -526,6 +636,39 @@ class QVIRLLoss(LossModule):
             kl = kl * weight.mean()
         return kl
 
+    # ------------------------------------------------------------------ inferred rationality
+    def _check_learn_alpha(self, what: str) -> None:
+        if not self.learn_alpha:
+            raise RuntimeError(f"{what} needs alpha='learn' (this loss has the fixed alpha={self.alpha})")
+
+    def _draw_alpha(self, like: torch.Tensor) -> torch.Tensor:
+        """One reparameterised draw α = exp(m + s·ε), ε ~ N(0, 1), shared by the whole batch: ``[]``."""
+        eps = torch.randn((), dtype=like.dtype, device=like.device)
+        m, log_s = self.log_alpha_loc.to(like.dtype), self.log_alpha_log_scale.to(like.dtype)
+        return torch.exp(m + log_s.exp() * eps)
+
+    def _alpha_kl(self) -> torch.Tensor:
+        """KL(q(α) || p(α)) between the two log-normals: the KL between the normals of log α (the
+        KL is invariant under the bijection α = exp(log α)): ``[]``."""
+        return gaussian_kl(self.log_alpha_loc, self.log_alpha_log_scale.exp(), self.alpha_prior_loc, self.alpha_prior_scale)
+
+    def alpha_posterior(self) -> torch.distributions.LogNormal:
+        """The variational posterior q(α) = LogNormal(m, s²) of ``alpha="learn"`` (detached)."""
+        self._check_learn_alpha("alpha_posterior")
+        return torch.distributions.LogNormal(self.log_alpha_loc.detach().clone(),
+                                             self.log_alpha_log_scale.detach().exp())
+
+    def alpha_interval(self, level: float = 0.9) -> tuple[float, float]:
+        """Central ``level`` credible interval of q(α): ``(exp(m - z s), exp(m + z s))`` with z the
+        ``(1 + level) / 2`` standard-normal quantile."""
+        self._check_learn_alpha("alpha_interval")
+        if not 0.0 < level < 1.0:
+            raise ValueError(f"level must be in (0, 1), got {level}")
+        z = torch.distributions.Normal(0.0, 1.0).icdf(torch.tensor((1.0 + level) / 2.0, dtype=torch.float64))
+        m = float(self.log_alpha_loc.detach())
+        s = float(self.log_alpha_log_scale.detach().exp())
+        return math.exp(m - float(z) * s), math.exp(m + float(z) * s)
+
     # ------------------------------------------------------------------ forward
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -563,7 +706,8 @@ class QVIRLLoss(LossModule):
         # Only the demonstrated action's row of Eq. 9 is needed: O(A) pairs, not O(A²).
         chosen_emb = emb.gather(-2, idx[..., None, None].expand(*idx.shape, 1, emb.shape[-1]))
         corr_row = self.kernel(chosen_emb, emb).squeeze(-2)
-        log_lik = meanfield_log_prob_at(loc, scale, corr_row, idx, self.alpha)
+        alpha = self._draw_alpha(loc) if self.learn_alpha else self.alpha
+        log_lik = meanfield_log_prob_at(loc, scale, corr_row, idx, alpha)
         loss_likelihood = -log_lik.mean()
 
         # KL to the reward prior (Eq. 10).
@@ -589,15 +733,18 @@ class QVIRLLoss(LossModule):
 
         with torch.no_grad():
             accuracy = (loc.argmax(-1) == idx).float().mean()
-        return TensorDict(
-            {
-                "loss_likelihood": loss_likelihood,
-                "loss_kl": loss_kl,
-                "log_likelihood": log_lik.detach().mean(),
-                "expert_accuracy": accuracy,
-                "q_scale_mean": scale.detach().mean(),
-                "reward_loc_mean": r_loc.detach().mean(),
-                "reward_scale_mean": r_scale.detach().mean(),
-            },
-            batch_size=[],
-        )
+        out = {
+            "loss_likelihood": loss_likelihood,
+            "loss_kl": loss_kl,
+            "log_likelihood": log_lik.detach().mean(),
+            "expert_accuracy": accuracy,
+            "q_scale_mean": scale.detach().mean(),
+            "reward_loc_mean": r_loc.detach().mean(),
+            "reward_scale_mean": r_scale.detach().mean(),
+        }
+        if self.learn_alpha:  # KL(q(α) || p(α)), once for the whole set: divided by N_E like loss_kl
+            out["loss_alpha_kl"] = self._alpha_kl() / n_expert
+            with torch.no_grad():
+                out["alpha_mean"] = (self.log_alpha_loc + 0.5 * self.log_alpha_log_scale.exp().pow(2)).exp()
+                out["alpha_log_scale"] = self.log_alpha_log_scale.detach().clone()
+        return TensorDict(out, batch_size=[])

@@ -52,7 +52,9 @@ class VmappedLoss(nn.Module):
     * ``"error"``: any random op raises (torch.vmap's default).
 
     Losses without random ops (the discrete QVIRLLoss, AVRILLoss and BCLoss) never consult the rule:
-    for them the output matches K separate calls exactly, whatever ``randomness`` is.
+    for them the output matches K separate calls exactly, whatever ``randomness`` is. A QVIRLLoss
+    with ``alpha="learn"`` draws its α ~ q(α) in every forward, so it needs ``"different"`` (each
+    member its own draw from its own q(α)) or ``"same"`` (one ε shared by the members' α = exp(m_k + s_k ε)).
 
     vmap also rules out data-dependent Python control flow inside the loss (``if tensor.any():``,
     ``tensor.nonzero()`` on a per-member tensor); such a loss raises a ``RuntimeError`` that names it.
@@ -71,6 +73,7 @@ class VmappedLoss(nn.Module):
         self.randomness = randomness
         self.params = TensorDict.from_modules(*losses, as_module=True)
         base = copy.deepcopy(losses[0])
+        self._template = [copy.deepcopy(losses[0])]  # real tensors: member() copies a member's values into them
         # the template holds no data of its own: every call swaps in one member's slice
         TensorDict.from_module(base).data.to("meta").to_module(base)
         self._base = [base]  # not a submodule: its (meta) parameters must not be trained
@@ -82,6 +85,12 @@ class VmappedLoss(nn.Module):
         try:
             return self._call(self.params, batch)
         except RuntimeError as err:
+            if "randomness error mode" in str(err):
+                raise RuntimeError(
+                    f"{type(self._base[0]).__name__} draws random numbers in forward (e.g. continuous-action candidates, "
+                    "or QVIRLLoss(alpha='learn')'s draw of α), which randomness='error' forbids: use "
+                    "randomness='different' (independent members) or 'same'"
+                ) from err
             if "data-dependent control flow" in str(err):
                 raise RuntimeError(
                     f"{type(self._base[0]).__name__} branches on per-member tensor values (Python `if` on a tensor, "
@@ -93,6 +102,9 @@ class VmappedLoss(nn.Module):
 
     def member(self, index: int) -> nn.Module:
         """A standalone copy of member ``index`` (e.g. to build its actor or save it)."""
-        module = copy.deepcopy(self._base[0])
-        self.params[index].detach().clone().to_module(module)
+        module = copy.deepcopy(self._template[0])
+        # in place, so every view of a tensor (a LossModule's TensorDictParams and its registered
+        # parameters/buffers, hence state_dict and .to()) holds member `index`'s values
+        with torch.no_grad():
+            TensorDict.from_module(module).update_(self.params[index].detach())
         return module

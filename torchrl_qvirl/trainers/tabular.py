@@ -11,6 +11,7 @@ from tensordict import TensorDictBase
 from torchrl_qvirl.planning.tabular import value_iteration
 from torchrl_qvirl.modules.encoder import QVIRLEncoder
 from torchrl_qvirl.objectives.qvirl import QVIRLLoss
+from torchrl_qvirl.trainers.update import sum_losses
 
 __all__ = ["TabularFit", "fit_tabular_qvirl", "state_prior", "tied_state_prior_covariance"]
 
@@ -23,6 +24,7 @@ class TabularFit:
 
     Per-state summaries are taken at the greedy action a*(s) = argmax_a μ_Q(s, a):
     V(s) = Q(s, a*(s)), and ``reward_loc``/``reward_scale`` are μ_R(s, a*(s)), σ_R(s, a*(s)).
+    ``alpha_posterior`` is q(α) of a fit with ``alpha="learn"`` (``None`` for a fixed α).
     """
 
     q_loc: torch.Tensor
@@ -34,6 +36,7 @@ class TabularFit:
     loss: QVIRLLoss
     history: list[dict] = field(default_factory=list)
     seconds: float = 0.0
+    alpha_posterior: torch.distributions.LogNormal | None = None
 
     @property
     def greedy_action(self) -> torch.Tensor:
@@ -71,7 +74,7 @@ class TabularFit:
         tolist = lambda t: [round(float(x), 6) for x in t.reshape(-1)]  # noqa: E731
         num_actions = self.q_loc.shape[-1]
         table = lambda t: [tolist(row) for row in t.reshape(-1, num_actions)]  # noqa: E731
-        return {
+        out = {
             "reward_parameterization": self.reward_parameterization,
             "kl": self.kl,
             "reward_loc": tolist(self.reward_loc),
@@ -84,6 +87,13 @@ class TabularFit:
             "reward_sa_scale": table(self.reward_sa_scale),
             "train_seconds": round(self.seconds, 3),
         }
+        if self.alpha_posterior is not None:  # alpha="learn": q(α) = LogNormal(m, s²)
+            low, high = self.loss.alpha_interval(0.9)
+            out["alpha_posterior"] = {"log_loc": round(float(self.alpha_posterior.loc), 6),
+                                      "log_scale": round(float(self.alpha_posterior.scale), 6),
+                                      "mean": round(float(self.alpha_posterior.mean), 6),
+                                      "interval_90": [round(low, 6), round(high, 6)]}
+        return out
 
 
 def _state_index(points: TensorDictBase, key="observation") -> torch.Tensor:
@@ -124,7 +134,10 @@ def fit_tabular_qvirl(
     prior_loc: torch.Tensor,
     prior_scale: torch.Tensor,
     *,
-    alpha: float = 1.0,
+    alpha: float | Literal["learn"] = 1.0,
+    alpha_prior_loc: float | None = None,
+    alpha_prior_scale: float | None = None,
+    alpha_init: float | None = None,
     kl: Literal["meanfield", "full"] = "meanfield",
     reward_parameterization: RewardParameterization = "state_action",
     tie_scale: float = 1.0,
@@ -143,6 +156,10 @@ def fit_tabular_qvirl(
         demonstrations: expert transitions ``[N]`` with one-hot ``observation`` ``[N, S]``,
             ``action`` ``[N]`` and ``("next", "terminated")``.
         prior_loc, prior_scale: state-only reward prior ``[S]``.
+        alpha: the expert's Boltzmann rationality α, or ``"learn"`` to infer it jointly (a log-normal
+            q(α); ``alpha_prior_loc``, ``alpha_prior_scale``, ``alpha_init`` as in :class:`QVIRLLoss`,
+            and the fit's ``alpha_posterior``). α trades off against the reward scale in Eq. 9: it is
+            identified only through the reward prior's scale (and p(α)).
         reward_parameterization: how the state-only prior enters the S·A KL of Eq. 10:
             ``"state_action"``: every R(s, a) gets the independent prior N(loc[s], scale[s]²);
             ``"state"``: R(s, a) are tied within a state (:func:`tied_state_prior_covariance`),
@@ -150,6 +167,11 @@ def fit_tabular_qvirl(
         tie_scale: std of the within-state deviations for ``"state"``.
         embedding_init_std: std of the initial embeddings (small: all Q-values start highly correlated).
         iterations, lr, final_lr_fraction: Adam steps with a cosine decay to ``lr · final_lr_fraction``.
+
+    Threads: this function leaves torch's thread count alone. Its small LAPACK calls (the full KL's
+    Cholesky of an S·A covariance) are much faster with one OpenMP thread than with several (on this
+    stack 0.015 ms vs 7.9 ms for 36x36), so callers should ``torch.set_num_threads(1)`` around it
+    (as ``recipes/gridworld.py`` does).
     """
     if reward_parameterization not in ("state", "state_action"):
         raise ValueError(f"reward_parameterization must be 'state' or 'state_action', got {reward_parameterization!r}")
@@ -167,6 +189,9 @@ def fit_tabular_qvirl(
     loss = QVIRLLoss(
         encoder,
         alpha=alpha,
+        alpha_prior_loc=alpha_prior_loc,
+        alpha_prior_scale=alpha_prior_scale,
+        alpha_init=alpha_init,
         gamma=gamma,
         prior_loc=state_prior(prior_loc.float()),
         prior_scale=state_prior(prior_scale.float()),
@@ -182,14 +207,10 @@ def fit_tabular_qvirl(
     scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, iterations, eta_min=lr * final_lr_fraction)
     history = []
     start = time.perf_counter()
-    threads = torch.get_num_threads()
-    # Small LAPACK calls (the full-covariance KL's Cholesky) are ~500x slower with several
-    # OpenMP threads than with one on this stack (7.9 ms vs 0.015 ms for 36x36).
-    torch.set_num_threads(1)
-    try:
+    # alpha="learn" draws α from the global generator: seed a fork of it (the caller's stream is left alone)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
         history = _optimise(loss, optimizer, scheduler, demonstrations, iterations, log_every)
-    finally:
-        torch.set_num_threads(threads)
     seconds = time.perf_counter() - start
     with torch.no_grad():
         _, r_loc, r_scale, _ = loss.tabular_rewards()
@@ -205,6 +226,7 @@ def fit_tabular_qvirl(
         loss=loss,
         history=history,
         seconds=seconds,
+        alpha_posterior=loss.alpha_posterior() if loss.learn_alpha else None,
     )
 
 
@@ -212,13 +234,14 @@ def _optimise(loss, optimizer, scheduler, demonstrations, iterations, log_every)
     history = []
     for it in range(iterations):
         out = loss(demonstrations)
-        total = out["loss_likelihood"] + out["loss_kl"]
+        total = sum_losses(out)  # every loss_* term (loss_alpha_kl too with alpha="learn")
         optimizer.zero_grad(set_to_none=True)
         total.backward()
         optimizer.step()
         scheduler.step()
         if it % log_every == 0 or it == iterations - 1:
-            history.append(
-                {"iteration": it, "loss": total.item(), "expert_accuracy": out["expert_accuracy"].item()}
-            )
+            entry = {"iteration": it, "loss": total.item(), "expert_accuracy": out["expert_accuracy"].item()}
+            if "alpha_mean" in out.keys():
+                entry["alpha_mean"] = out["alpha_mean"].item()
+            history.append(entry)
     return history

@@ -1,0 +1,118 @@
+"""save_model / load_model: one directory rebuilds an identical QVIRL posterior, and refuses a wrong env."""
+import json
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data import Bounded
+
+from torchrl_qvirl import InputStandardizer, ModelSpecError, QVIRLEncoder, QVIRLLoss, load_model, save_model
+from torchrl_qvirl.envs import make_classic_env
+from torchrl_qvirl.trainers.ensemble import VmappedLoss
+
+
+def _transitions(n, obs_dim, action):
+    return TensorDict(observation=torch.randn(n, obs_dim), action=action,
+                      next=TensorDict(observation=torch.randn(n, obs_dim),
+                                      terminated=torch.rand(n, 1) < 0.2, batch_size=[n]), batch_size=[n])
+
+
+def _trained(loss, td, steps=5):
+    opt = torch.optim.Adam(loss.parameters(), lr=0.05)
+    for _ in range(steps):
+        out = loss(td)
+        opt.zero_grad()
+        (out["loss_likelihood"] + out["loss_kl"]).backward()
+        opt.step()
+    return loss
+
+
+def test_discrete_round_trip_outputs_equal(tmp_path):
+    torch.manual_seed(0)
+    standardizer = InputStandardizer(torch.randn(4), torch.rand(4) + 0.5)
+    loss = QVIRLLoss(QVIRLEncoder.mlp(4, 2, num_cells=(16, 16), activation="tanh", standardizer=standardizer),
+                     alpha=2.0, gamma=0.9, prior_scale=3.0, kl="full", num_expert=321)
+    td = _transitions(12, 4, torch.randint(2, (12,)))
+    _trained(loss, td)
+    path = save_model(tmp_path / "model", loss, env=make_classic_env("CartPole-v1"), metadata={"note": "x"})
+    meta = json.loads((path / "model.json").read_text())
+    assert meta["specs"]["action"]["n"] == 2 and meta["specs"]["observation"]["shape"] == [4]
+    assert meta["versions"]["torchrl_qvirl"]
+    loaded = load_model(path, env=make_classic_env("CartPole-v1"))
+    assert loaded.num_expert == 321 and loaded.alpha == 2.0 and loaded.gamma == 0.9 and loaded.kl == "full"
+    assert loaded.saved_metadata == {"note": "x"}
+    assert loaded.saved_specs["action"].space.n == 2
+    torch.testing.assert_close(loaded.encoder_network.module.standardizer.loc, standardizer.loc)
+    for a, b in zip(loss.reward_posterior(td), loaded.reward_posterior(td)):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    out_a, out_b = loss(td), loaded(td)
+    for key in ("loss_likelihood", "loss_kl"):
+        torch.testing.assert_close(out_a[key], out_b[key], rtol=0, atol=0)
+
+
+def test_continuous_round_trip_keeps_box_and_sampler(tmp_path):
+    torch.manual_seed(1)
+    spec = Bounded(-torch.ones(2), torch.ones(2) * 2, shape=(2,))
+    loss = QVIRLLoss(QVIRLEncoder.mlp(3, None, action_dim=2, num_cells=(8,)), action_spec=spec,
+                     num_contrast_actions=7, contrast_boundary_prob=torch.tensor([0.5, 0.0]), num_expert=10)
+    td = _transitions(6, 3, torch.rand(6, 2))
+    save_model(tmp_path / "m", loss, action_spec=spec)
+    loaded = load_model(tmp_path / "m")
+    assert loaded.num_contrast_actions == 7
+    torch.testing.assert_close(loaded.action_high, torch.tensor([2.0, 2.0]))
+    torch.testing.assert_close(loaded.contrast_boundary_prob, torch.tensor([0.5, 0.0]))
+    torch.manual_seed(5)
+    a = loss(td)["loss_likelihood"]
+    torch.manual_seed(5)
+    b = loaded(td)["loss_likelihood"]
+    torch.testing.assert_close(a, b, rtol=0, atol=0)
+
+
+def test_tabular_round_trip(tmp_path):
+    loss = QVIRLLoss(QVIRLEncoder.tabular(5, 3, generator=torch.Generator().manual_seed(0)),
+                     prior_loc=torch.arange(5.0), num_expert=4)
+    save_model(tmp_path / "t", loss)
+    loaded = load_model(tmp_path / "t")
+    td = TensorDict(observation=torch.eye(5)[:4], batch_size=[4])
+    torch.testing.assert_close(loaded._posterior(td)[2], loss._posterior(td)[2])
+    torch.testing.assert_close(loaded.prior_loc, torch.arange(5.0))
+
+
+def test_vmapped_member_saves_its_own_values(tmp_path):
+    losses = [QVIRLLoss(QVIRLEncoder.mlp(4, 2, num_cells=(8,)), num_expert=10 + k) for k in range(3)]
+    vloss = VmappedLoss(losses)
+    member = vloss.member(2)
+    save_model(tmp_path / "m2", member)
+    loaded = load_model(tmp_path / "m2")
+    assert loaded.num_expert == 12
+    td = _transitions(5, 4, torch.randint(2, (5,)))
+    torch.testing.assert_close(loaded.reward_posterior(td)[0], losses[2].reward_posterior(td)[0])
+
+
+def test_spec_mismatch_and_damage_are_refused(tmp_path):
+    loss = QVIRLLoss(QVIRLEncoder.mlp(4, 2, num_cells=(8,)))
+    path = save_model(tmp_path / "m", loss, env=make_classic_env("CartPole-v1"))
+    with pytest.raises(ModelSpecError, match="observation spec .*shape \\[6\\] vs \\[4\\]"):
+        load_model(path, env=make_classic_env("Acrobot-v1"))
+    with pytest.raises(FileNotFoundError, match="no saved model"):
+        load_model(tmp_path / "nothing")
+    (path / "model.json").write_text('{"format_version": 1, "trunc')
+    with pytest.raises(ValueError, match="model.json: not valid JSON"):
+        load_model(path)
+
+
+def test_unsavable_models_say_why(tmp_path):
+    class Custom(torch.nn.Module):
+        num_actions = 2
+
+        def forward(self, obs):
+            return obs[..., :2], obs[..., :2].exp(), obs[..., :2, None].expand(*obs.shape[:-1], 2, 4)
+
+    loss = QVIRLLoss(QVIRLEncoder(Custom()))
+    with pytest.raises(TypeError, match="custom module"):
+        save_model(tmp_path / "c", loss)
+    callable_prior = QVIRLLoss(QVIRLEncoder.mlp(4, 2, num_cells=(8,)), prior_loc=lambda td: torch.zeros(td.shape))
+    with pytest.raises(TypeError, match="prior_loc is a callable"):
+        save_model(tmp_path / "p", callable_prior)
+    with pytest.raises(TypeError, match="expects a QVIRLLoss"):
+        save_model(tmp_path / "x", torch.nn.Linear(2, 2))

@@ -1,0 +1,64 @@
+"""Reports of the reward-transfer experiment (``recipes/reward_transfer.py``): agents trained on the learned reward."""
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+from torchrl_qvirl.record.stats import mean_and_sem
+
+__all__ = ["summarise_transfer", "reward_transfer_table", "transfer_goal_met"]
+
+#: The goals of the experiment: the agent's true return at least this fraction of the expert's
+#: (CartPole-v1), or within this relative distance of it (Acrobot-v1, negative returns).
+TRANSFER_GOALS = {"CartPole-v1": ("fraction", 0.95), "Acrobot-v1": ("within", 0.10)}
+
+
+def transfer_goal_met(env_name: str, true_return: float, expert_return: float) -> bool | None:
+    """Whether ``true_return`` meets the env's goal (:data:`TRANSFER_GOALS`); None where none is set."""
+    kind, value = TRANSFER_GOALS.get(env_name, (None, None))
+    if kind == "fraction":
+        return true_return >= value * expert_return
+    if kind == "within":
+        return abs(true_return - expert_return) <= value * abs(expert_return)
+    return None
+
+
+def summarise_transfer(runs: Sequence[dict], *, expert_return: float, random_return: float) -> dict:
+    """Mean ± s.e. over seeds of the agents' true return (and of the QVIRL apprentice's), the
+    normalised score 100·(return − random)/(expert − random), with the per-seed runs."""
+    if not runs:
+        raise ValueError("summarise_transfer needs at least one run")
+    true_mean, true_sem = mean_and_sem([r["true_return"] for r in runs])
+    app_mean, app_sem = mean_and_sem([r["qvirl_apprentice_return"] for r in runs])
+    norm = lambda x: 100.0 * (x - random_return) / (expert_return - random_return)  # noqa: E731
+    return {
+        "true_return": {"mean": true_mean, "sem": true_sem, "seeds": len(runs)},
+        "normalised_score": norm(true_mean),
+        "qvirl_apprentice_return": {"mean": app_mean, "sem": app_sem},
+        "expert_return": expert_return,
+        "random_return": random_return,
+        "runs": list(runs),
+    }
+
+
+def reward_transfer_table(results: dict) -> str:
+    """Markdown: per env, the DQN agent trained on the learned reward (true return, mean ± s.e. over
+    seeds), the QVIRL apprentice, the expert, and whether the goal is met."""
+    lines = [f"Command: `{results.get('command', '')}`", "",
+             "| env | DQN on learned reward (true return) | normalised | QVIRL apprentice | expert | random | goal | met |",
+             "|---|---|---|---|---|---|---|---|"]
+    for env_name, r in results["envs"].items():
+        t, a = r["true_return"], r["qvirl_apprentice_return"]
+        kind, value = TRANSFER_GOALS.get(env_name, (None, None))
+        goal = {"fraction": f"≥ {value:.0%} of expert", "within": f"within {value:.0%} of expert"}.get(kind, "—")
+        met = transfer_goal_met(env_name, t["mean"], r["expert_return"])
+        lines.append(f"| {env_name} | {t['mean']:.1f} ± {t['sem']:.1f} ({t['seeds']} seeds) | {r['normalised_score']:.1f} | "
+                     f"{a['mean']:.1f} ± {a['sem']:.1f} | {r['expert_return']:.1f} | {r['random_return']:.1f} | {goal} | "
+                     f"{'—' if met is None else ('yes' if met else 'no')} |")
+    lines.append("")
+    lines.append("Per seed (true return of the selected DQN weights / learned return used to select them / frame selected):")
+    lines.append("")
+    for env_name, r in results["envs"].items():
+        cells = ", ".join(f"seed {x['seed']}: {x['true_return']:.1f} / {x['learned_return']:.2f} / {x['selected_at_frames']}"
+                          for x in r["runs"])
+        lines.append(f"- {env_name}: {cells}")
+    return "\n".join(lines) + "\n"

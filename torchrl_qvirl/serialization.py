@@ -1,0 +1,236 @@
+"""Saving and loading a trained QVIRL posterior: one directory that rebuilds an identical model.
+
+A saved model is the :class:`~torchrl_qvirl.objectives.QVIRLLoss` (it holds everything the posterior
+needs: the encoder and its observation statistics, the kernel, α, γ, the reward prior, the action box,
+the sampling settings of App. B.3) plus the env's observation/action specs and the versions::
+
+    <dir>/model.json       format version, library / torch / torchrl versions, the encoder's
+                           build_config, the loss's constructor arguments, the kernel, the specs,
+                           user metadata (human-readable)
+    <dir>/state_dict.pt    the loss's state_dict (encoder parameters, standardizer statistics,
+                           kernel, dataset sizes, tensor priors and dynamics)
+    <dir>/init_tensors.pt  tensor constructor arguments (known dynamics, tensor priors, per-coordinate
+                           face probabilities), so the rebuilt loss has the same buffers
+
+``torch.save`` of the whole module would pickle code paths instead; this format loads with
+``torch.load(weights_only=True)``. The directory is written atomically (a crash leaves the previous
+save whole). Not saved: a ``proposal`` policy (trained by its own loss; pass it again), callable priors
+(a clear error says so).
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import torch
+from torchrl.data import Bounded, Categorical, OneHot, TensorSpec
+
+from torchrl_qvirl.modules.encoder import QVIRLEncoder
+from torchrl_qvirl.modules.kernels import RBFKernel
+from torchrl_qvirl.objectives.qvirl import QVIRLLoss
+from torchrl_qvirl.record.atomic import atomic_directory
+
+__all__ = ["save_model", "load_model", "FORMAT_VERSION", "ModelSpecError"]
+
+#: Version of the on-disk layout; :func:`load_model` refuses others.
+FORMAT_VERSION = 1
+
+
+class ModelSpecError(ValueError):
+    """A saved model does not fit the env it is loaded for (observation or action spec)."""
+
+
+def _versions() -> dict:
+    import torchrl
+
+    import torchrl_qvirl
+
+    return {"torchrl_qvirl": torchrl_qvirl.__version__, "torch": torch.__version__, "torchrl": torchrl.__version__}
+
+
+def _jsonable_key(key):
+    return list(key) if isinstance(key, tuple) else key
+
+
+def _key_from_json(key):
+    return tuple(key) if isinstance(key, list) else key
+
+
+def spec_summary(spec: TensorSpec | None, batch_dims: int = 0) -> dict | None:
+    """What :func:`load_model` compares: kind, shape of one item (the first ``batch_dims`` dims, a
+    batched env's, dropped), dtype, and ``n`` (discrete) or the box."""
+    if spec is None:
+        return None
+    space = getattr(spec, "space", None)
+    out: dict[str, Any] = {"kind": type(spec).__name__, "shape": list(spec.shape)[batch_dims:],
+                           "dtype": str(spec.dtype).replace("torch.", "")}
+    if isinstance(spec, (Categorical, OneHot)):
+        out["n"] = int(space.n)
+    elif hasattr(space, "low"):
+        low, high = space.low.reshape(-1, space.low.shape[-1])[0], space.high.reshape(-1, space.high.shape[-1])[0]
+        out["low"], out["high"] = low.tolist(), high.tolist()
+    return out
+
+
+def _spec_from_summary(summary: dict | None) -> TensorSpec | None:
+    if summary is None:
+        return None
+    dtype = getattr(torch, summary["dtype"])
+    if summary["kind"] in ("Categorical", "OneHot"):
+        cls = Categorical if summary["kind"] == "Categorical" else OneHot
+        return cls(summary["n"], shape=summary["shape"], dtype=dtype)
+    if "low" in summary:
+        return Bounded(torch.tensor(summary["low"], dtype=dtype), torch.tensor(summary["high"], dtype=dtype),
+                       shape=summary["shape"][-1:], dtype=dtype)
+    from torchrl.data import Unbounded
+
+    return Unbounded(shape=summary["shape"], dtype=dtype)
+
+
+def _env_summaries(env, observation_key) -> tuple[dict, dict]:
+    """Summaries of ``env``'s observation spec (at ``observation_key``) and action spec, per item."""
+    dims = len(env.batch_size)
+    try:
+        obs = env.observation_spec[observation_key]
+    except KeyError:
+        raise ModelSpecError(f"the env has no observation {observation_key!r} (the encoder reads it); "
+                             f"its observations: {list(env.observation_spec.keys(True, True))}") from None
+    return spec_summary(obs, dims), spec_summary(env.action_spec, dims)
+
+
+def _split_init_args(args: dict) -> tuple[dict, dict]:
+    """The loss's constructor arguments as (JSON-able, tensors); unsupported ones raise."""
+    plain, tensors = {}, {}
+    for name, value in args.items():
+        if name == "proposal":
+            continue  # trained by its own loss, not part of the posterior
+        if name == "action_spec":
+            plain[name] = spec_summary(value)
+        elif isinstance(value, torch.Tensor):
+            tensors[name] = value.detach().cpu().clone()
+        elif callable(value):
+            raise TypeError(f"save_model: the loss's {name} is a callable ({value!r}), which cannot be saved; "
+                            f"use a number or a tensor, or save the state_dict yourself")
+        else:
+            plain[name] = value
+    plain["num_proposed_contrast"] = 0  # the proposal is not saved
+    return plain, tensors
+
+
+def save_model(
+    path: str | Path,
+    loss: QVIRLLoss,
+    *,
+    env=None,
+    observation_spec: TensorSpec | None = None,
+    action_spec: TensorSpec | None = None,
+    metadata: dict | None = None,
+) -> Path:
+    """Save a trained :class:`QVIRLLoss` (its encoder, kernel, hyper-parameters, observation statistics)
+    with the env's specs into directory ``path`` (atomically). Specs come from ``env`` or are given;
+    ``metadata`` (JSON-able) is stored as is. Returns the directory."""
+    if not isinstance(loss, QVIRLLoss):
+        raise TypeError(f"save_model expects a QVIRLLoss, got {type(loss).__name__}")
+    encoder = loss.encoder_network
+    build = getattr(encoder, "build_config", None)
+    if build is None or build.get("builder") in (None,) or ("activation" in build and build["activation"] is None):
+        raise TypeError("save_model rebuilds the encoder from QVIRLEncoder.mlp / QVIRLEncoder.tabular (with a built-in "
+                        "activation); this encoder wraps a custom module: save loss.state_dict() yourself")
+    if type(loss.kernel) is not RBFKernel:
+        raise TypeError(f"save_model supports the RBFKernel, got {type(loss.kernel).__name__}")
+    obs_key = build["observation_key"]
+    if env is not None:
+        obs_summary, action_summary = _env_summaries(env, obs_key)
+    else:
+        obs_summary, action_summary = spec_summary(observation_spec), spec_summary(action_spec)
+    init_args, init_tensors = _split_init_args(loss._init_args)
+    init_args["num_expert"], init_args["num_kl"] = loss.num_expert, loss.num_kl
+    config = {
+        "format_version": FORMAT_VERSION,
+        "versions": _versions(),
+        "encoder": {k: _jsonable_key(v) if k.endswith("_key") else v for k, v in build.items()},
+        "encoder_keys": {"in_keys": [_jsonable_key(k) for k in encoder.in_keys],
+                         "out_keys": [_jsonable_key(k) for k in encoder.out_keys]},
+        "kernel": {"class": "RBFKernel", "learnable": isinstance(loss.kernel.log_lengthscale, torch.nn.Parameter)},
+        "loss": init_args,
+        "tensor_keys": {k: _jsonable_key(v) for k, v in loss.tensor_keys.__dict__.items()},
+        "specs": {"observation": obs_summary, "action": action_summary},
+        "metadata": metadata or {},
+    }
+    try:
+        text = json.dumps(config, indent=1)
+    except TypeError as err:
+        raise TypeError(f"save_model: metadata or a hyper-parameter is not JSON-serialisable ({err})") from None
+    state = {k: v.detach().cpu().clone() for k, v in loss.state_dict().items()}
+
+    def fill(folder: Path) -> None:
+        (folder / "model.json").write_text(text)
+        torch.save(state, folder / "state_dict.pt")
+        torch.save(init_tensors, folder / "init_tensors.pt")
+
+    return atomic_directory(path, fill)
+
+
+def _read(path: Path) -> dict:
+    if not path.is_dir():
+        raise FileNotFoundError(f"{path}: no saved model (a directory made by save_model)")
+    meta = path / "model.json"
+    try:
+        config = json.loads(meta.read_text())
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{meta}: missing (not a directory made by save_model?)") from None
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{meta}: not valid JSON ({err}); the save is damaged") from None
+    version = config.get("format_version")
+    if version != FORMAT_VERSION:
+        raise ValueError(f"{meta}: format version {version!r}, this library reads {FORMAT_VERSION}")
+    return config
+
+
+def _compare(what: str, saved: dict | None, got: dict) -> None:
+    if saved is None:
+        return
+    problems = []
+    if got["kind"] != saved["kind"]:
+        problems.append(f"kind {got['kind']} vs {saved['kind']}")
+    if got["shape"] != saved["shape"]:
+        problems.append(f"shape {got['shape']} vs {saved['shape']}")
+    if got["dtype"] != saved["dtype"]:
+        problems.append(f"dtype {got['dtype']} vs {saved['dtype']}")
+    for field in ("n", "low", "high"):
+        if field in saved and got.get(field) != saved[field]:
+            problems.append(f"{field} {got.get(field)} vs {saved[field]}")
+    if problems:
+        raise ModelSpecError(f"the env's {what} spec does not match the saved model's: " + "; ".join(problems))
+
+
+def load_model(path: str | Path, *, env=None, map_location: str | torch.device = "cpu") -> QVIRLLoss:
+    """Rebuild the :class:`QVIRLLoss` saved by :func:`save_model` (outputs equal the saved model's).
+
+    With ``env``, its observation spec (at the encoder's observation key) and action spec must match
+    the saved ones (kind, shape, dtype, number of actions or box), else :class:`ModelSpecError`.
+    The saved specs and metadata are on the returned loss as ``loss.saved_specs`` (``{"observation",
+    "action"}`` TorchRL specs or None) and ``loss.saved_metadata``.
+    """
+    path = Path(path)
+    config = _read(path)
+    specs = config["specs"]
+    obs_key = _key_from_json(config["encoder"]["observation_key"])
+    if env is not None:
+        obs_summary, action_summary = _env_summaries(env, obs_key)
+        _compare("observation", specs["observation"], obs_summary)
+        _compare("action", specs["action"], action_summary)
+    build = {k: _key_from_json(v) if k.endswith("_key") else v for k, v in config["encoder"].items()}
+    encoder = QVIRLEncoder.from_build_config(build)
+    args = dict(config["loss"])
+    args["action_spec"] = _spec_from_summary(args.get("action_spec"))
+    tensors = torch.load(path / "init_tensors.pt", map_location=map_location, weights_only=True)
+    args.update(tensors)
+    loss = QVIRLLoss(encoder, kernel=RBFKernel(learnable=config["kernel"]["learnable"]), **args)
+    loss.set_keys(**{k: _key_from_json(v) for k, v in config["tensor_keys"].items()})
+    state = torch.load(path / "state_dict.pt", map_location=map_location, weights_only=True)
+    loss.load_state_dict(state)
+    loss.saved_specs = {k: _spec_from_summary(v) for k, v in specs.items()}
+    loss.saved_metadata = config["metadata"]
+    return loss.to(map_location)
