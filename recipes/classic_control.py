@@ -12,7 +12,8 @@ import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from torchrl_qvirl.record.atomic import atomic_write_json
+from torchrl_qvirl import save_model
+from torchrl_qvirl.record.atomic import atomic_torch_save, atomic_write_json
 from torchrl_qvirl.data import load_demonstrations, sample_trajectories
 from torchrl_qvirl.experts.classic import evaluate_policy
 from torchrl_qvirl.envs.classic_control import check_classic_env_name, make_classic_env
@@ -46,6 +47,11 @@ def main(cfg: DictConfig) -> dict:
                                                checkpoint=checkpointer(cfg, f"{env_name}/{method}-{n_traj}traj"))
                 runs.append({"env": env_name, "method": method, "n_traj": n_traj, **{k: stats[k] for k in ("seconds", "iterations_per_second")}})
                 for seed, member in enumerate(members):
+                    model_path = Path(cfg.models_dir) / env_name / f"{method}-{n_traj}traj" / f"seed{seed}"
+                    if method == "qvirl":  # the posterior, reloadable with load_model(path, env=...)
+                        save_model(model_path, member, env=env, metadata={"env": env_name, "n_traj": n_traj, "seed": seed})
+                    else:
+                        atomic_torch_save(member.state_dict(), model_path.with_suffix(".pt"))
                     start = time.perf_counter()
                     ev = evaluate_policy(env_name, apprentice_actor(method, member, spec=env.action_spec),
                                          cfg.eval_episodes, seed=cfg.eval_seed + 1000 * seed)

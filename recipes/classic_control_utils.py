@@ -64,6 +64,7 @@ def check_config(cfg) -> None:
         c.problem(f"train: unknown keys {unknown} (known: {sorted(known)})")
     c.integer("threads", 1)
     c.boolean("progress")
+    c.output_dir("models_dir")
     c.output_file("results_path")
     c.output_file("plot_path")
     c.output_dir("checkpoint.dir", optional=True)

@@ -11,6 +11,7 @@ import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from torchrl_qvirl import save_model
 from torchrl_qvirl.record.atomic import atomic_write_json
 from torchrl_qvirl.envs import gridworld_experiment
 from torchrl_qvirl.record import plot_gridworld_posterior
@@ -66,6 +67,11 @@ def main(cfg: DictConfig) -> dict:
         plot_path, out["value_loc"], out["value_scale"], out["reward_loc"], out["reward_scale"],
         reference=ref_plot, title=f"{exp.name}: QVIRL ({cfg.kl} KL, {cfg.reward_parameterization}) vs MCMC",
     )
+    if cfg.get("models_dir"):
+        model_path = Path(cfg.models_dir) / results_path.stem
+        save_model(model_path, fit.loss, metadata={"experiment": exp.name, "kl": cfg.kl,
+                                                   "reward_parameterization": cfg.reward_parameterization})
+        print(f"saved the posterior to {model_path} (load_model)")
     print(f"wrote {results_path} and {plot_path} ({fit.seconds:.1f} s training)")
     return out
 

@@ -14,7 +14,8 @@ import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from torchrl_qvirl.record.atomic import atomic_write_json
+from torchrl_qvirl import save_model
+from torchrl_qvirl.record.atomic import atomic_torch_save, atomic_write_json
 from torchrl_qvirl.envs.safety import check_safety_task_name, make_safety_env
 from torchrl_qvirl.record import evaluate_episodes, make_logger, plot_safety_table, safety_table_markdown
 from torchrl_qvirl.trainers.online import OnlineConfig, train_online
@@ -58,6 +59,11 @@ def main(cfg: DictConfig) -> dict:
     if "avril_online" in cfg.baselines:
         apprentices["AVRIL-online"] = train_avril(cfg, action_spec, demos, make_env, logger, online=True)
 
+    models = Path(cfg.models_dir) / name / f"seed{cfg.seed}"
+    save_model(models / "qvirl", loss, action_spec=action_spec, metadata={"task": name, "seed": cfg.seed})
+    for method, policy in apprentices.items():  # every apprentice's weights (BC, AVRIL, policy actors, ...)
+        if policy.state_dict():
+            atomic_torch_save(policy.state_dict(), models / f"{method}.pt")
     table = {}
     for method, policy in apprentices.items():
         ev = evaluate_episodes(make_env, policy, cfg.eval.episodes, seed=cfg.eval.seed,

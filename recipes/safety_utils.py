@@ -92,6 +92,7 @@ def check_config(cfg) -> None:
     c.integer("threads", 1)
     c.boolean("progress")
     c.output_dir("results_dir")
+    c.output_dir("models_dir")
     c.output_dir("checkpoint.dir", optional=True)
     c.integer("checkpoint.every", 1, optional=True)
     c.raise_if_any()
@@ -103,7 +104,7 @@ def checkpointer(cfg, part: str):
     if not cfg.get("checkpoint", {}).get("dir"):
         return None
     tag = {k: v for k, v in OmegaConf.to_container(cfg, resolve=True).items()
-           if k not in ("checkpoint", "progress", "logger", "results_dir")}
+           if k not in ("checkpoint", "progress", "logger", "results_dir", "models_dir")}
     return Checkpointer(Path(cfg.checkpoint.dir) / part, every=cfg.checkpoint.every, tag=tag)
 
 

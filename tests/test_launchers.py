@@ -27,7 +27,7 @@ def tiny_sweep(tmp_path: Path, *launcher: str) -> tuple[subprocess.CompletedProc
         f"methods=[{SWEPT[0]}],[{SWEPT[1]}]", "envs=[CartPole-v1]", "num_trajectories=[1]", "seeds=1",
         "train.iterations=20", "eval_episodes=2", "progress=false",
         f"results_path={tmp_path}/cc_${{hydra:job.num}}.json", f"plot_path={tmp_path}/cc_${{hydra:job.num}}.png",
-        f"hydra.sweep.dir={tmp_path}/sweep",
+        f"hydra.sweep.dir={tmp_path}/sweep", f"models_dir={tmp_path}/models_${{hydra:job.num}}",
     ]
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300,
                           env={**os.environ, "OMP_NUM_THREADS": "1"})

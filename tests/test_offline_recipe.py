@@ -30,7 +30,7 @@ def test_classic_control_recipe_tiny_sweep(tmp_path):
         python, "recipes/classic_control.py",
         "envs=[CartPole-v1]", "methods=[qvirl,avril,bc]", "num_trajectories=[1]", "seeds=2",
         "train.iterations=100", "eval_episodes=3", "progress=false",
-        f"results_path={results}", f"plot_path={plot}",
+        f"results_path={results}", f"plot_path={plot}", f"models_dir={tmp_path / 'models'}",
     ]
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300,
                           env={**os.environ, "OMP_NUM_THREADS": "1"})
@@ -53,6 +53,16 @@ def test_classic_control_recipe_tiny_sweep(tmp_path):
         assert len(r["returns"]) == 3 and all(1.0 <= x <= 500.0 for x in r["returns"])
         assert r["mean_return"] == pytest.approx(sum(r["returns"]) / 3)
         assert isinstance(r["train_seconds"], float) and r["train_seconds"] > 0
+
+    # final models: the QVIRL posteriors reload with equal outputs' shapes, the baselines' weights are there
+    from torchrl_qvirl import load_model
+    from torchrl_qvirl.envs import make_classic_env
+
+    for seed in range(2):
+        loaded = load_model(tmp_path / "models" / "CartPole-v1" / "qvirl-1traj" / f"seed{seed}", env=make_classic_env("CartPole-v1"))
+        assert loaded.saved_metadata == {"env": "CartPole-v1", "n_traj": 1, "seed": seed}
+        for method in ("avril", "bc"):
+            assert (tmp_path / "models" / "CartPole-v1" / f"{method}-1traj" / f"seed{seed}.pt").stat().st_size > 0
 
     runs = out["runs"]
     assert [(r["env"], r["method"], r["n_traj"]) for r in runs] == [("CartPole-v1", m, 1) for m in METHODS]

@@ -131,3 +131,46 @@ def test_gaussian_kl_finite_nonnegative_with_finite_gradients(loc, log_scale, p_
     assert (kl >= -1e-5 * kl.abs().clamp_min(1.0)).all()
     kl.sum().backward()
     assert _finite(loc_t.grad, scale_t.grad)
+
+
+def test_functional_api_refuses_bad_scales_and_correlations():
+    """Negative scales, correlations outside [-1, 1] and NaNs get a clear error naming the argument."""
+    import pytest
+
+    from torchrl_qvirl import functional as F
+
+    loc, scale, corr = torch.zeros(1, 3), torch.ones(1, 3), torch.eye(3)[None]
+    bad_scale = torch.tensor([[1.0, -0.5, 1.0]])
+    with pytest.raises(ValueError, match="scale must be a non-negative standard deviation; got values such as \\[-0.5\\]"):
+        F.meanfield_log_prob(loc, bad_scale, corr)
+    with pytest.raises(ValueError, match="corr must be correlations in \\[-1, 1\\]"):
+        F.meanfield_log_prob(loc, scale, corr * 1.5)
+    with pytest.raises(ValueError, match="corr_row must be correlations"):
+        F.meanfield_log_prob_at(loc, scale, torch.tensor([[1.0, float("nan"), 0.0]]), torch.tensor([0]))
+    t = torch.zeros(2, dtype=torch.bool)
+    with pytest.raises(ValueError, match="next_q_scale must be"):
+        F.reward_moments(torch.zeros(2), torch.ones(2), torch.zeros(2), -torch.ones(2), torch.zeros(2), 0.9, t)
+    with pytest.raises(ValueError, match="cross_corr must be"):
+        F.reward_moments(torch.zeros(2), torch.ones(2), torch.zeros(2), torch.ones(2), torch.full((2,), -2.0), 0.9, t)
+    with pytest.raises(ValueError, match="prior_scale must be"):
+        F.gaussian_kl(torch.zeros(2), torch.ones(2), 0.0, -1.0)
+    # under vmap the values are not inspected (no data-dependent control flow), so a vmapped call runs
+    out = torch.vmap(lambda s: F.meanfield_log_prob(loc[0], s, corr[0]))(torch.ones(4, 3))
+    assert out.shape == (4, 3)
+
+
+def test_huge_scales_give_finite_values_not_nan():
+    """σ = 1e20 (σ² overflows float32): Eq. 9 and Lemma 1 stay finite or +inf, never NaN."""
+    from torchrl_qvirl import functional as F
+
+    loc = torch.tensor([[0.0, 1.0, 2.0]])
+    scale = torch.tensor([[1e20, 1.0, 1.0]])
+    corr = torch.eye(3)[None]
+    logp = F.meanfield_log_prob(loc, scale, corr)
+    assert torch.isfinite(logp).all(), logp
+    at = F.meanfield_log_prob_at(loc, scale, corr[:, 0], torch.tensor([0]))
+    torch.testing.assert_close(at, logp[:, 0])
+    huge = torch.full((2,), 1e20)
+    r_loc, r_scale = F.reward_moments(torch.zeros(2), huge, torch.zeros(2), huge, torch.ones(2), 0.99,
+                                      torch.zeros(2, dtype=torch.bool))
+    assert torch.isfinite(r_loc).all() and not torch.isnan(r_scale).any() and (r_scale > 0).all()

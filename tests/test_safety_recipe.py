@@ -15,7 +15,7 @@ def test_safety_online_recipe_end_to_end(tmp_path):
         "train.iterations=200", "train.collect_every=100", "train.frames_per_collect=100",
         "bc.iterations=100", "avril.iterations=100", "baselines=[bc,avril,avril_online]", "eval.episodes=3", "eval.num_envs=2", "train.collect_envs=2", "eval.max_steps=100", "demos.num_trajectories=1",
         "loss.num_contrast_actions=20", "actor.num_candidates=20",
-        f"demos.dir={tmp_path / 'demos'}", f"results_dir={tmp_path / 'results'}",
+        f"demos.dir={tmp_path / 'demos'}", f"results_dir={tmp_path / 'results'}", f"models_dir={tmp_path / 'models'}",
         f"logger.log_dir={tmp_path / 'logs'}", "progress=false",
     ]
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=900)
@@ -36,6 +36,14 @@ def test_safety_online_recipe_end_to_end(tmp_path):
     runs = list((tmp_path / "logs" / "wandb").glob("offline-run-*"))
     assert len(runs) == 1 and list(runs[0].glob("*.wandb")), "no offline wandb run directory with logged data"
     assert "J_R" in proc.stdout and "QVIRL-RA" in proc.stdout and "AVRIL-online" in proc.stdout
+    # the final models are saved: the posterior reloads, the baselines' weights are there
+    from torchrl_qvirl import load_model
+    from torchrl_qvirl.envs import make_safety_env
+
+    models = tmp_path / "models" / "SafetyPointGoal1-v0" / "seed0"
+    loaded = load_model(models / "qvirl", env=make_safety_env("SafetyPointGoal1-v0"))
+    assert loaded.continuous and loaded.num_contrast_actions == 20
+    assert {p.name for p in models.glob("*.pt")} >= {"BC.pt", "AVRIL.pt", "AVRIL-online.pt"}
 
 
 @pytest.mark.parametrize("override, message", [
@@ -64,7 +72,8 @@ def test_safety_online_recipe_new_options_end_to_end(tmp_path):
         "actor.num_candidates=8", "actor.kind=policy", "actor.compare_candidates=true", "loss.num_proposed_contrast=4",
         "loss.num_next_candidates=4", "model.matmul_dtype=bfloat16", "train.kl_size_factor=1.0",
         "loss.contrast_boundary_prob=auto", "actor.boundary_prob=auto",
-        f"demos.dir={tmp_path / 'demos'}", f"results_dir={tmp_path / 'results'}", "logger.backend=none", "progress=false",
+        f"demos.dir={tmp_path / 'demos'}", f"results_dir={tmp_path / 'results'}", f"models_dir={tmp_path / 'models'}",
+        "logger.backend=none", "progress=false",
     ]
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -87,7 +96,8 @@ def test_safety_online_recipe_resumes_after_a_kill(tmp_path):
     base = [sys.executable, "recipes/safety_online.py", "train.iterations=120", "train.collect_every=40",
             "train.frames_per_collect=40", "bc.iterations=30", "eval.episodes=2", "eval.max_steps=40",
             "demos.num_trajectories=1", "loss.num_contrast_actions=8", "actor.num_candidates=8",
-            f"demos.dir={tmp_path / 'demos'}", "logger.backend=none", "progress=false", "checkpoint.every=20"]
+            f"demos.dir={tmp_path / 'demos'}", f"models_dir={tmp_path / 'models'}", "logger.backend=none", "progress=false",
+            "checkpoint.every=20"]
     ref = subprocess.run(base + [f"results_dir={tmp_path / 'a'}"], cwd=ROOT, capture_output=True, text=True, timeout=900)
     assert ref.returncode == 0, ref.stderr[-3000:]
     cmd = base + [f"results_dir={tmp_path / 'b'}", f"checkpoint.dir={tmp_path / 'ckpt'}"]

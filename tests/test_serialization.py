@@ -116,3 +116,18 @@ def test_unsavable_models_say_why(tmp_path):
         save_model(tmp_path / "p", callable_prior)
     with pytest.raises(TypeError, match="expects a QVIRLLoss"):
         save_model(tmp_path / "x", torch.nn.Linear(2, 2))
+
+
+def test_tabular_fit_with_state_priors_round_trips(tmp_path):
+    from torchrl_qvirl.envs import gridworld_experiment
+    from torchrl_qvirl.trainers import fit_tabular_qvirl
+
+    exp = gridworld_experiment("d2")
+    mdp = exp.mdp
+    fit = fit_tabular_qvirl(mdp.transition, mdp.terminal, mdp.gamma, exp.demonstrations, exp.prior_loc, exp.prior_scale,
+                            kl="full", reward_parameterization="state", iterations=30)
+    save_model(tmp_path / "g", fit.loss)
+    loaded = load_model(tmp_path / "g")
+    a, b = fit.loss(exp.demonstrations), loaded(exp.demonstrations)
+    torch.testing.assert_close(a["loss_kl"], b["loss_kl"], rtol=0, atol=0)
+    torch.testing.assert_close(loaded.tabular_rewards()[1], fit.loss.tabular_rewards()[1])

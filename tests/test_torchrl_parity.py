@@ -124,3 +124,50 @@ assert dict.__getitem__(matplotlib.rcParams, "backend") == before
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert (tmp_path / "p.png").read_bytes()[:4] == b"\x89PNG"
+
+
+@pytest.mark.parametrize("kl", ["meanfield", "full"])
+def test_qvirl_reduction_like_bc_loss(kl):
+    """reduction='sum' is B_E times 'mean'; 'none' gives per-row terms whose sums are 'sum'."""
+    from torchrl_qvirl import QVIRLEncoder, QVIRLLoss
+
+    torch.manual_seed(0)
+    n = 6
+    td = TensorDict(observation=torch.randn(n, 4), action=torch.randint(2, (n,)),
+                    next=TensorDict(observation=torch.randn(n, 4), terminated=torch.zeros(n, 1, dtype=torch.bool),
+                                    batch_size=[n]), batch_size=[n])
+    batch = TensorDict(expert=td, kl=td[:4].clone(), batch_size=[])
+    encoder = QVIRLEncoder.mlp(4, 2, num_cells=(8,))
+    outs = {}
+    for reduction in (["mean", "sum", "none"] if kl == "meanfield" else ["mean", "sum"]):
+        loss = QVIRLLoss(encoder, kl=kl, num_expert=100, num_kl=50, reduction=reduction)
+        outs[reduction] = loss(batch)
+    for key in ("loss_likelihood", "loss_kl"):
+        torch.testing.assert_close(outs["sum"][key], outs["mean"][key] * n)
+        if kl == "meanfield":
+            assert outs["none"][key].shape == ((n,) if key == "loss_likelihood" else (4,))
+            torch.testing.assert_close(outs["none"][key].sum(), outs["sum"][key])
+    if kl == "full":
+        with pytest.raises(ValueError, match="reduction='none' needs per-point KL"):
+            QVIRLLoss(encoder, kl="full", reduction="none")
+    with pytest.raises(ValueError, match="reduction must be"):
+        QVIRLLoss(encoder, reduction="avg")
+
+
+def test_avril_reduction_like_bc_loss():
+    from torchrl_qvirl.modules.baselines import make_avril_networks
+    from torchrl_qvirl.objectives import AVRILLoss, add_next_action
+
+    torch.manual_seed(0)
+    n = 5
+    td = add_next_action(TensorDict(observation=torch.randn(n, 4), action=torch.randint(2, (n,)),
+                                    traj_id=torch.zeros(n, dtype=torch.long),
+                                    next=TensorDict(observation=torch.randn(n, 4), terminated=torch.zeros(n, 1, dtype=torch.bool),
+                                                    done=torch.zeros(n, 1, dtype=torch.bool), batch_size=[n]),
+                                    batch_size=[n]))
+    q, r = make_avril_networks(4, 2, num_cells=(8,))
+    outs = {red: AVRILLoss(q, r, reduction=red)(td) for red in ("mean", "sum", "none")}
+    for key in ("loss_likelihood", "loss_kl", "loss_td"):
+        torch.testing.assert_close(outs["sum"][key], outs["mean"][key] * n)
+        assert outs["none"][key].shape == (n,)
+        torch.testing.assert_close(outs["none"][key].sum(), outs["sum"][key])

@@ -15,7 +15,7 @@ the sampling settings of App. B.3) plus the env's observation/action specs and t
 ``torch.save`` of the whole module would pickle code paths instead; this format loads with
 ``torch.load(weights_only=True)``. The directory is written atomically (a crash leaves the previous
 save whole). Not saved: a ``proposal`` policy (trained by its own loss; pass it again), callable priors
-(a clear error says so).
+other than the library's (``StatePrior``, ``TiedStatePriorCovariance``; a clear error says so).
 """
 from __future__ import annotations
 
@@ -99,9 +99,17 @@ def _env_summaries(env, observation_key) -> tuple[dict, dict]:
     return spec_summary(obs, dims), spec_summary(env.action_spec, dims)
 
 
+def _saved_callables() -> dict:
+    """The library's callable priors that :func:`save_model` can save (they have ``saved_form()``)."""
+    from torchrl_qvirl.trainers.tabular import StatePrior, TiedStatePriorCovariance
+
+    return {cls.__name__: cls for cls in (StatePrior, TiedStatePriorCovariance)}
+
+
 def _split_init_args(args: dict) -> tuple[dict, dict]:
     """The loss's constructor arguments as (JSON-able, tensors); unsupported ones raise."""
     plain, tensors = {}, {}
+    known = _saved_callables()
     for name, value in args.items():
         if name == "proposal":
             continue  # trained by its own loss, not part of the posterior
@@ -109,6 +117,10 @@ def _split_init_args(args: dict) -> tuple[dict, dict]:
             plain[name] = spec_summary(value)
         elif isinstance(value, torch.Tensor):
             tensors[name] = value.detach().cpu().clone()
+        elif type(value).__name__ in known and isinstance(value, known[type(value).__name__]):
+            parts, numbers = value.saved_form()
+            plain[name] = {"callable": type(value).__name__, "numbers": numbers, "tensors": sorted(parts)}
+            tensors.update({f"{name}.{k}": v.detach().cpu().clone() for k, v in parts.items()})
         elif callable(value):
             raise TypeError(f"save_model: the loss's {name} is a callable ({value!r}), which cannot be saved; "
                             f"use a number or a tensor, or save the state_dict yourself")
@@ -226,6 +238,11 @@ def load_model(path: str | Path, *, env=None, map_location: str | torch.device =
     args = dict(config["loss"])
     args["action_spec"] = _spec_from_summary(args.get("action_spec"))
     tensors = torch.load(path / "init_tensors.pt", map_location=map_location, weights_only=True)
+    known = _saved_callables()
+    for name, value in list(args.items()):
+        if isinstance(value, dict) and "callable" in value:  # a library prior saved by its tensors
+            parts = {k: tensors.pop(f"{name}.{k}") for k in value["tensors"]}
+            args[name] = known[value["callable"]](**parts, **value["numbers"])
     args.update(tensors)
     loss = QVIRLLoss(encoder, kernel=RBFKernel(learnable=config["kernel"]["learnable"]), **args)
     loss.set_keys(**{k: _key_from_json(v) for k, v in config["tensor_keys"].items()})

@@ -31,6 +31,7 @@ checkpoint:
   every: 5000
 threads: 1
 progress: true
+models_dir: models/classic_control   # final models: QVIRL posteriors (save_model) and BC/AVRIL state_dicts
 results_path: results/classic_control.json
 plot_path: results/classic_control.png
 hydra:

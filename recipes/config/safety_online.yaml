@@ -82,6 +82,7 @@ seed: 0
 threads: 1
 progress: true
 results_dir: results
+models_dir: models/safety_online   # final models: <task>/seed<k>/qvirl (save_model) and <method>.pt state_dicts
 hydra:
   run:
     dir: .

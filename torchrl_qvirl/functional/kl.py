@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import torch
 
+from torchrl_qvirl.functional.checks import check_scale
+
 __all__ = ["gaussian_kl", "gaussian_kl_full", "CHOLESKY_JITTER"]
 
 #: Relative jitter added to covariance diagonals before a Cholesky factorisation.
@@ -21,6 +23,8 @@ def gaussian_kl(
     """
     prior_loc = torch.as_tensor(prior_loc, dtype=loc.dtype, device=loc.device)
     prior_scale = torch.as_tensor(prior_scale, dtype=loc.dtype, device=loc.device)
+    check_scale("scale", scale)
+    check_scale("prior_scale", prior_scale)
     var_ratio = (scale / prior_scale).pow(2)
     mean_term = ((loc - prior_loc) / prior_scale).pow(2)
     return 0.5 * (var_ratio + mean_term - 1.0) - torch.log(scale / prior_scale)

@@ -5,6 +5,8 @@ import math
 
 import torch
 
+from torchrl_qvirl.functional.checks import VARIANCE_MAX, check_correlation, check_scale
+
 __all__ = ["meanfield_log_prob", "meanfield_log_prob_at", "PROBIT_CONSTANT"]
 
 #: 3 / pi^2: the variance scaling of Lu et al. (2021)'s mean-field softmax approximation.
@@ -33,7 +35,9 @@ def meanfield_log_prob(
 
     computed as ``-logsumexp`` over a'. ``v`` is evaluated as
     ``(σ_a - σ_a')² + 2 σ_a σ_a' (1 - k_aa')`` so it stays non-negative without
-    cancellation when σ → 0 or k → 1.
+    cancellation when σ → 0 or k → 1, and capped at :data:`~torchrl_qvirl.functional.checks.VARIANCE_MAX`
+    (σ up to float32's range gives finite values, not NaN). Negative scales, correlations outside
+    [−1, 1] and NaNs raise a ``ValueError`` (outside vmap/compile).
 
     Args:
         loc: μ_Q, ``[..., A]``.
@@ -53,10 +57,13 @@ def meanfield_log_prob(
             f"corr must be [..., A, A] with A={loc.shape[-1]}, got {tuple(corr.shape)}"
         )
     _check_alpha(alpha)
+    check_scale("scale", scale)
+    check_correlation("corr", corr)
     mu_diff = loc.unsqueeze(-1) - loc.unsqueeze(-2)  # [..., a, a'] = μ_a - μ_a'
     s_a, s_b = scale.unsqueeze(-1), scale.unsqueeze(-2)
     one_minus_k = (1.0 - corr).clamp_min(0.0)
-    pair_var = (s_a - s_b).pow(2) + 2.0 * s_a * s_b * one_minus_k
+    # (σ_a (1 - k)) σ_b: 0 on the diagonal even where σ² overflows (inf · 0 would be NaN)
+    pair_var = ((s_a - s_b).pow(2) + 2.0 * (s_a * one_minus_k) * s_b).clamp_max(VARIANCE_MAX)
     denom = torch.sqrt(1.0 + PROBIT_CONSTANT * alpha**2 * pair_var)
     return -torch.logsumexp(-alpha * mu_diff / denom, dim=-1)
 
@@ -86,9 +93,11 @@ def meanfield_log_prob_at(
     if index.shape != loc.shape[:-1]:
         raise ValueError(f"index must be {tuple(loc.shape[:-1])}, got {tuple(index.shape)}")
     _check_alpha(alpha)
+    check_scale("scale", scale)
+    check_correlation("corr_row", corr_row)
     idx = index.long().unsqueeze(-1)
     mu_a, s_a = loc.gather(-1, idx), scale.gather(-1, idx)
     one_minus_k = (1.0 - corr_row).clamp_min(0.0)
-    pair_var = (s_a - scale).pow(2) + 2.0 * s_a * scale * one_minus_k
+    pair_var = ((s_a - scale).pow(2) + 2.0 * (s_a * one_minus_k) * scale).clamp_max(VARIANCE_MAX)
     denom = torch.sqrt(1.0 + PROBIT_CONSTANT * alpha**2 * pair_var)
     return -torch.logsumexp(-alpha * (mu_a - loc) / denom, dim=-1)

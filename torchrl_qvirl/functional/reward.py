@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import torch
 
+from torchrl_qvirl.functional.checks import VARIANCE_MAX, check_correlation, check_scale
+
 __all__ = [
     "reward_moments",
     "transition_reward_covariance",
@@ -56,8 +58,9 @@ def reward_moments(
         μ_R  = μ_Q(s, a) - c μ_Q(s', â')
         σ_R² = σ² - 2 c σ σ' k + c² σ'²        (A Σ Aᵀ with A = [1, -c])
 
-    evaluated as ``(σ - cσ')² + 2cσσ'(1 - k)`` (non-negative, no cancellation) and floored at
-    :data:`VARIANCE_EPS`.
+    evaluated as ``(σ - cσ')² + 2cσσ'(1 - k)`` (non-negative, no cancellation), floored at
+    :data:`VARIANCE_EPS` and capped at :data:`~torchrl_qvirl.functional.checks.VARIANCE_MAX`. Negative
+    scales, correlations outside [−1, 1] and NaNs raise a ``ValueError`` (outside vmap/compile).
 
     Args:
         q_loc, q_scale: μ_Q(s, a), σ_Q(s, a) of the taken action, ``[...]``.
@@ -70,10 +73,14 @@ def reward_moments(
         ``(r_loc, r_scale)``, each ``[...]``.
     """
     c = _continuation(gamma, terminated, q_loc)
+    check_scale("q_scale", q_scale)
+    check_scale("next_q_scale", next_q_scale)
+    check_correlation("cross_corr", cross_corr)
     r_loc = q_loc - c * next_q_loc
     one_minus_k = (1.0 - cross_corr).clamp_min(0.0)
-    var = (q_scale - c * next_q_scale).pow(2) + 2.0 * c * q_scale * next_q_scale * one_minus_k
-    return r_loc, var.clamp_min(VARIANCE_EPS).sqrt()
+    # (σ (1 - k)) σ' and the cap: finite, never NaN, where σ² would overflow float32
+    var = (q_scale - c * next_q_scale).pow(2) + 2.0 * c * (q_scale * one_minus_k) * next_q_scale
+    return r_loc, var.clamp(VARIANCE_EPS, VARIANCE_MAX).sqrt()
 
 
 def transition_reward_covariance(
@@ -98,6 +105,9 @@ def transition_reward_covariance(
         ``[B, B]`` covariance of R.
     """
     c = _continuation(gamma, terminated, q_scale)
+    check_scale("q_scale", q_scale)
+    check_scale("next_q_scale", next_q_scale)
+    check_correlation("joint_corr", joint_corr)
     a_mat = torch.cat([torch.diag_embed(torch.ones_like(c)), torch.diag_embed(-c)], dim=-1)
     scale = torch.cat([q_scale, next_q_scale], dim=-1)
     cov_q = scale.unsqueeze(-1) * scale.unsqueeze(-2) * joint_corr
@@ -148,6 +158,8 @@ def tabular_reward_moments(
     if terminal.shape != (num_states,):
         raise ValueError(f"terminal must be [S] = ({num_states},), got {tuple(terminal.shape)}")
     _check_gamma(gamma)
+    check_scale("q_scale", q_scale)
+    check_correlation("corr", corr)
     cont = gamma * (~terminal.bool()).to(q_loc.dtype)  # [S]
     p_flat = transition.to(q_loc.dtype).reshape(n, num_states) * cont.repeat_interleave(num_actions).unsqueeze(-1)
     select = torch.nn.functional.one_hot(greedy_next_index(q_loc.detach()), n).to(q_loc.dtype)

@@ -62,6 +62,8 @@ class AVRILLoss(LossModule):
         gamma: discount in the TD term (default 1.0, the code's; the paper writes γ).
         lambda_td: weight λ of the TD term (default 1.0).
         prior_scale: std of the N(0, prior_scale²) reward prior (default 1.0).
+        reduction: over the rows of each term, as TorchRL's ``BCLoss``: ``"mean"`` (default),
+            ``"sum"`` or ``"none"`` (``loss_likelihood [B_E]``, ``loss_kl`` / ``loss_td`` per TD row).
         next_action: ``"demonstrated"`` (default) or ``"max"``.
         action_spec, num_contrast_actions: continuous actions (the QVIRL paper's App. B.3 applied to
             AVRIL): ``q_network`` reads (s, a) and writes ``action_value [*B]`` or ``[*B, 1]``; the
@@ -122,8 +124,12 @@ class AVRILLoss(LossModule):
         next_action: Literal["demonstrated", "max"] = "demonstrated",
         action_spec=None,
         num_contrast_actions: int = 100,
+        reduction: Literal["mean", "sum", "none"] = "mean",
     ):
         super().__init__()
+        if reduction not in ("mean", "sum", "none"):
+            raise ValueError(f"reduction must be 'mean', 'sum' or 'none', got {reduction!r}")
+        self.reduction = reduction
         if not 0.0 <= gamma <= 1.0:
             raise ValueError(f"gamma must be in [0, 1], got {gamma}")
         if lambda_td < 0:
@@ -216,7 +222,7 @@ class AVRILLoss(LossModule):
         return has
 
     def _td_and_kl(self, td: TensorDictBase, use_demonstrated: bool):
-        """TD term −mean log q(R = Q(s, a) − γ Q(s', a')) and mean KL, plus the reward moments."""
+        """Per-row TD term −log q(R = Q(s, a) − γ Q(s', a')) and KL ``[B]``, plus the reward moments."""
         keys = self.tensor_keys
         next_td = td.get("next")
         if self.continuous:
@@ -248,7 +254,7 @@ class AVRILLoss(LossModule):
         loc, log_scale = self._reward(td, action)
         log_q = -0.5 * ((reward_sample - loc) / log_scale.exp()).pow(2) - log_scale - _HALF_LOG_2PI
         kl = gaussian_kl(loc, log_scale.exp(), 0.0, self.prior_scale)
-        return -log_q.mean(), kl.mean(), loc, log_scale.exp()
+        return -log_q, kl, loc, log_scale.exp()
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -266,7 +272,7 @@ class AVRILLoss(LossModule):
         else:
             action = self._action(expert, keys.action)
             q = self._q(expert)
-        nll = -torch.log_softmax(q, -1).gather(-1, action.unsqueeze(-1)).squeeze(-1).mean()
+        nll = -torch.log_softmax(q, -1).gather(-1, action.unsqueeze(-1)).squeeze(-1)
         kl_td = tensordict.get(keys.kl, default=None) if expert is not tensordict else None
         if kl_td is not None and kl_td.batch_size.numel() > 0:  # AVRIL-online (App. D.3)
             td_term, kl, loc, scale = self._td_and_kl(kl_td, use_demonstrated=False)
@@ -274,11 +280,12 @@ class AVRILLoss(LossModule):
             td_term, kl, loc, scale = self._td_and_kl(expert, use_demonstrated=self.next_action == "demonstrated")
         with torch.no_grad():
             accuracy = (q.argmax(-1) == action).float().mean()
+        reduce = {"mean": torch.mean, "sum": torch.sum, "none": lambda x: x}[self.reduction]
         return TensorDict(
             {
-                "loss_likelihood": nll,
-                "loss_kl": kl,
-                "loss_td": self.lambda_td * td_term,
+                "loss_likelihood": reduce(nll),
+                "loss_kl": reduce(kl),
+                "loss_td": self.lambda_td * reduce(td_term),
                 "expert_accuracy": accuracy,
                 "reward_loc_mean": loc.detach().mean(),
                 "reward_scale_mean": scale.detach().mean(),

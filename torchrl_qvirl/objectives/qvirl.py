@@ -168,6 +168,10 @@ class QVIRLLoss(LossModule):
             :func:`~torchrl_qvirl.modules.action_box.face_share`) (:func:`~torchrl_qvirl.modules.action_box.uniform_box_actions`);
             default 0, the paper's uniform draws. For envs that clip actions to the box, whose
             experts saturate.
+        reduction: ``"mean"`` (default): ``loss_likelihood + loss_kl = -ELBO / N_E``; ``"sum"``: both
+            times B_E (−ELBO's minibatch estimate over B_E rows); ``"none"``: ``loss_likelihood [B_E]``
+            and ``loss_kl [B_KL]`` (``[S·A]`` with known dynamics), the per-row terms whose sums are
+            ``"sum"``'s (mean-field KL only). ``loss_alpha_kl`` stays one term.
 
     Examples:
         >>> import torch
@@ -259,6 +263,7 @@ class QVIRLLoss(LossModule):
         num_proposed_contrast: int = 0,
         num_next_candidates: int | None = None,
         contrast_boundary_prob: float | torch.Tensor = 0.0,
+        reduction: Literal["mean", "sum", "none"] = "mean",
     ):
         # the constructor's arguments, for save_model / load_model (torchrl_qvirl.serialization)
         init_args = {k: v for k, v in locals().items() if k not in ("self", "encoder", "kernel", "__class__")}
@@ -311,6 +316,11 @@ class QVIRLLoss(LossModule):
                 raise ValueError(f"{name} must be a positive dataset size, got {value}")
         if not callable(prior_scale) and bool((torch.as_tensor(prior_scale) <= 0).any()):
             raise ValueError("prior_scale must be positive")
+        if reduction not in ("mean", "sum", "none"):
+            raise ValueError(f"reduction must be 'mean', 'sum' or 'none', got {reduction!r}")
+        if reduction == "none" and kl == "full":
+            raise ValueError("reduction='none' needs per-point KL terms: kl='meanfield' (the full KL is one joint term)")
+        self.reduction = reduction
         self.convert_to_functional(encoder, "encoder_network")
         self.num_contrast_actions = int(num_contrast_actions)
         self.kl_contrast_actions = int(kl_contrast_actions)
@@ -621,12 +631,13 @@ class QVIRLLoss(LossModule):
         )
         return points, r_loc, r_scale, r_cov
 
-    def _kl_sum(self, points, r_loc, r_scale, r_cov, weight=None):
-        """Σ_i KL_i (mean-field; Σ_i w_i KL_i with weights) or the joint KL (full; times mean w)."""
+    def _kl_terms(self, points, r_loc, r_scale, r_cov, weight=None):
+        """Per-point KL_i (mean-field, ``[N]``; w_i KL_i with weights) or the joint KL (full, a scalar;
+        times mean w)."""
         prior_loc, prior_scale = self._prior_moments(points, r_loc)
         if self.kl == "meanfield":
             kl = gaussian_kl(r_loc, r_scale, prior_loc, prior_scale)
-            return (kl * weight).sum() if weight is not None else kl.sum()
+            return kl * weight if weight is not None else kl
         if self.prior_covariance is not None:
             prior_cov = self.prior_covariance(points).to(r_cov.dtype)
         else:
@@ -708,28 +719,35 @@ class QVIRLLoss(LossModule):
         corr_row = self.kernel(chosen_emb, emb).squeeze(-2)
         alpha = self._draw_alpha(loc) if self.learn_alpha else self.alpha
         log_lik = meanfield_log_prob_at(loc, scale, corr_row, idx, alpha)
-        loss_likelihood = -log_lik.mean()
 
-        # KL to the reward prior (Eq. 10).
+        # KL to the reward prior (Eq. 10): per KL point (mean-field) or one joint term (full).
         if self.known_dynamics:
             points, r_loc, r_scale, r_cov = self.tabular_rewards()
             r_loc, r_scale = r_loc.reshape(-1), r_scale.reshape(-1)
-            kl_total = self._kl_sum(points, r_loc, r_scale, r_cov)
+            kl_rows = self._kl_terms(points, r_loc, r_scale, r_cov)
         else:
             weight = kl_td.get(keys.kl_weight, default=None)
             points, r_loc, r_scale, r_cov, contrast = self._transition_rewards(kl_td, continuous_kl)
             if weight is not None:
                 weight = weight.reshape(r_loc.shape).to(r_loc.dtype)
-                kl_total = self._kl_sum(points, r_loc, r_scale, r_cov, weight)
+                kl_rows = self._kl_terms(points, r_loc, r_scale, r_cov, weight)
             else:
-                kl_total = self._kl_sum(points, r_loc, r_scale, r_cov) * (n_kl / r_loc.shape[0])
+                kl_rows = self._kl_terms(points, r_loc, r_scale, r_cov) * (n_kl / r_loc.shape[0])
             if contrast is not None:  # Eq. 10 over sampled actions too (App. B.3)
                 c_loc, c_scale = contrast
                 prior_loc, prior_scale = self._prior_moments(points, r_loc)
                 c_kl = gaussian_kl(c_loc, c_scale, prior_loc.unsqueeze(-1), prior_scale.unsqueeze(-1)).mean(-1)
                 row_weight = weight if weight is not None else torch.full_like(c_kl, n_kl / c_kl.shape[0])
-                kl_total = kl_total + self.kl_contrast_weight * (c_kl * row_weight).sum()
-        loss_kl = kl_total / n_expert
+                c_rows = self.kl_contrast_weight * (c_kl * row_weight)
+                kl_rows = kl_rows + (c_rows if kl_rows.ndim else c_rows.sum())
+        # reduction (as TorchRL's BCLoss): "mean" = -ELBO / N_E; "sum" = B_E times it (the minibatch
+        # estimate of -ELBO over B_E rows); "none" = the per-row terms of "sum"
+        if self.reduction == "mean":
+            loss_likelihood, loss_kl = -log_lik.mean(), kl_rows.sum() / n_expert
+        elif self.reduction == "sum":
+            loss_likelihood, loss_kl = -log_lik.sum(), kl_rows.sum() * (batch_e / n_expert)
+        else:
+            loss_likelihood, loss_kl = -log_lik, kl_rows * (batch_e / n_expert)
 
         with torch.no_grad():
             accuracy = (loc.argmax(-1) == idx).float().mean()
@@ -743,7 +761,7 @@ class QVIRLLoss(LossModule):
             "reward_scale_mean": r_scale.detach().mean(),
         }
         if self.learn_alpha:  # KL(q(α) || p(α)), once for the whole set: divided by N_E like loss_kl
-            out["loss_alpha_kl"] = self._alpha_kl() / n_expert
+            out["loss_alpha_kl"] = self._alpha_kl() / n_expert * (1.0 if self.reduction == "mean" else batch_e)
             with torch.no_grad():
                 out["alpha_mean"] = (self.log_alpha_loc + 0.5 * self.log_alpha_log_scale.exp().pow(2)).exp()
                 out["alpha_log_scale"] = self.log_alpha_log_scale.detach().clone()

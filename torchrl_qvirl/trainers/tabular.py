@@ -13,7 +13,8 @@ from torchrl_qvirl.modules.encoder import QVIRLEncoder
 from torchrl_qvirl.objectives.qvirl import QVIRLLoss
 from torchrl_qvirl.trainers.update import sum_losses
 
-__all__ = ["TabularFit", "fit_tabular_qvirl", "state_prior", "tied_state_prior_covariance"]
+__all__ = ["StatePrior", "TabularFit", "TiedStatePriorCovariance", "fit_tabular_qvirl", "state_prior",
+           "tied_state_prior_covariance"]
 
 RewardParameterization = Literal["state", "state_action"]
 
@@ -100,30 +101,50 @@ def _state_index(points: TensorDictBase, key="observation") -> torch.Tensor:
     return points.get(key).argmax(-1)
 
 
-def state_prior(values: torch.Tensor):
-    """Per-(s, a) prior moment from a per-state tensor ``[S]`` (a callable for :class:`QVIRLLoss`)."""
+class StatePrior:
+    """Per-(s, a) prior moment from a per-state tensor ``values [S]`` (a callable prior for
+    :class:`QVIRLLoss`; :func:`~torchrl_qvirl.save_model` saves it by its tensor)."""
 
-    def prior(points: TensorDictBase) -> torch.Tensor:
-        return values.to(points.get("observation").device)[_state_index(points)]
+    def __init__(self, values: torch.Tensor):
+        self.values = torch.as_tensor(values)
 
-    return prior
+    def __call__(self, points: TensorDictBase) -> torch.Tensor:
+        return self.values.to(points.get("observation").device)[_state_index(points)]
+
+    def saved_form(self) -> tuple[dict, dict]:
+        """``(tensors, numbers)`` that rebuild it: ``StatePrior(**tensors, **numbers)``."""
+        return {"values": self.values}, {}
 
 
-def tied_state_prior_covariance(prior_scale: torch.Tensor, tie_scale: float):
+class TiedStatePriorCovariance:
     """Prior covariance of R(s, a) for a state-only reward R(s) ~ N(·, prior_scale[s]²).
 
     R(s, a) = R(s) + ε(s, a) with ε ~ N(0, tie_scale²): Cov = σ_s² [s = s'] + tie² [(s,a) = (s',a')].
     ``tie_scale → 0`` recovers the exact state-only model (a degenerate Gaussian over S·A).
     """
 
-    def cov(points: TensorDictBase) -> torch.Tensor:
-        s = _state_index(points)
-        same_state = (s.unsqueeze(-1) == s.unsqueeze(-2)).to(prior_scale.dtype)
-        scale = prior_scale.to(s.device)[s]
-        eye = torch.eye(s.shape[0], dtype=prior_scale.dtype, device=s.device)
-        return same_state * scale.unsqueeze(-1) * scale.unsqueeze(-2) + tie_scale**2 * eye
+    def __init__(self, prior_scale: torch.Tensor, tie_scale: float):
+        self.prior_scale, self.tie_scale = torch.as_tensor(prior_scale), float(tie_scale)
 
-    return cov
+    def __call__(self, points: TensorDictBase) -> torch.Tensor:
+        s = _state_index(points)
+        same_state = (s.unsqueeze(-1) == s.unsqueeze(-2)).to(self.prior_scale.dtype)
+        scale = self.prior_scale.to(s.device)[s]
+        eye = torch.eye(s.shape[0], dtype=self.prior_scale.dtype, device=s.device)
+        return same_state * scale.unsqueeze(-1) * scale.unsqueeze(-2) + self.tie_scale**2 * eye
+
+    def saved_form(self) -> tuple[dict, dict]:
+        return {"prior_scale": self.prior_scale}, {"tie_scale": self.tie_scale}
+
+
+def state_prior(values: torch.Tensor) -> StatePrior:
+    """Per-(s, a) prior moment from a per-state tensor ``[S]`` (a callable for :class:`QVIRLLoss`)."""
+    return StatePrior(values)
+
+
+def tied_state_prior_covariance(prior_scale: torch.Tensor, tie_scale: float) -> TiedStatePriorCovariance:
+    """:class:`TiedStatePriorCovariance` (a callable ``prior_covariance`` for :class:`QVIRLLoss`)."""
+    return TiedStatePriorCovariance(prior_scale, tie_scale)
 
 
 def fit_tabular_qvirl(
