@@ -6,10 +6,10 @@ from collections.abc import Callable
 import torch
 from tensordict import TensorDictBase
 from torchrl.envs import EnvBase
-from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm.auto import tqdm
 
 from torchrl_qvirl.data.demonstrations import REQUIRED_KEYS, concat_rollouts
+from torchrl_qvirl.record.evaluate import seeded_episodes
 
 __all__ = ["collect_demonstrations"]
 
@@ -40,20 +40,16 @@ def collect_demonstrations(
     kept, returns, tried_returns = [], [], []
     keys = [k for k in REQUIRED_KEYS if k not in ("traj_id", "step")] + list(extra_keys)
     bar = tqdm(total=num_trajectories, desc="demonstrations", disable=not progress)
-    with set_exploration_type(ExplorationType.DETERMINISTIC):
-        for i in range(attempts):
-            if len(kept) == num_trajectories:
-                break
-            env.set_seed(seed + i)
-            if hasattr(policy, "reset"):  # stateful (e.g. scripted) experts start each episode afresh
-                policy.reset()
-            rollout = env.rollout(max_steps, policy, break_when_any_done=True)
-            ret = float(rollout["next", "reward"].sum())
-            tried_returns.append(ret)
-            if keep is None or keep(rollout):
-                kept.append(rollout.select(*keys))
-                returns.append(ret)
-                bar.update(1)
+    # stateful (e.g. scripted) experts are reset before each episode by seeded_episodes
+    for rollout in seeded_episodes(env, policy, range(seed, seed + attempts), max_steps):
+        ret = float(rollout["next", "reward"].sum())
+        tried_returns.append(ret)
+        if keep is None or keep(rollout):
+            kept.append(rollout.select(*keys))
+            returns.append(ret)
+            bar.update(1)
+        if len(kept) == num_trajectories:
+            break
     bar.close()
     env.close()
     if len(kept) < num_trajectories:

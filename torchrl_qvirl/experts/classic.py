@@ -31,17 +31,17 @@ dict (env name, architecture, training frames, measured mean return); a 2x256 ML
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 from typing import Any, Sequence
 
 import torch
 from torch import nn
 from torchrl.data import Categorical
-from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.envs.utils import ExplorationType
 from torchrl.modules import MLP, QValueActor
 
 from torchrl_qvirl.record.atomic import atomic_torch_save
+from torchrl_qvirl.record.evaluate import first_episodes
 from torchrl_qvirl.envs.classic_control import check_classic_env_name, make_classic_env
 
 __all__ = ["UniformRandomPolicy", "evaluate_policy", "load_expert", "make_expert_policy", "save_expert"]
@@ -161,16 +161,18 @@ def evaluate_policy(
     chunk = int(num_envs or min(num_episodes, 50))
     returns: list[float] = []
     lengths: list[int] = []
-    with set_exploration_type(exploration_type):
-        start = 0
-        while start < num_episodes:
-            n = min(chunk, num_episodes - start)
-            env = make_classic_env(env_name, seed=seed + start, num_envs=n, reward_transform=reward_transform)
-            rets, lens = _first_episodes(env, policy, n, info.max_episode_steps, gamma)
-            env.close()
-            returns += rets
-            lengths += lens
-            start += n
+    start = 0
+    while start < num_episodes:
+        n = min(chunk, num_episodes - start)
+        env = make_classic_env(env_name, seed=seed + start, num_envs=n, reward_transform=reward_transform)
+        # TimeLimit ends every episode within max_episode_steps (+1 step for the reset)
+        totals, lens = first_episodes(env, policy, n, info.max_episode_steps + 1, sum_keys=("reward",) if gamma else (),
+                                      episode_keys={} if gamma else {"reward": "episode_reward"}, gamma=gamma,
+                                      exploration_type=exploration_type, must_finish=True)
+        env.close()
+        returns += totals["reward"]
+        lengths += lens
+        start += n
     t = torch.tensor(returns, dtype=torch.float64)
     return {
         "mean": float(t.mean()),
@@ -182,29 +184,3 @@ def evaluate_policy(
     }
 
 
-def _first_episodes(env, policy, n: int, max_steps: int, gamma: float | None = None) -> tuple[list[float], list[int]]:
-    """Step a batched env until each of its ``n`` sub-envs has finished one episode (returns
-    discounted by ``gamma`` when given)."""
-    td = env.reset()
-    finished = torch.zeros(n, dtype=torch.bool)
-    rets = torch.full((n,), math.nan, dtype=torch.float64)
-    lens = torch.zeros(n, dtype=torch.long)
-    discounted = torch.zeros(n, dtype=torch.float64)
-    for t in range(max_steps + 1):  # TimeLimit guarantees termination within max_steps
-        td = policy(td)
-        td, td_next = env.step_and_maybe_reset(td)
-        if gamma is not None:
-            discounted += (gamma ** t) * td["next", "reward"].reshape(n).double() * (~finished).double()
-        done = td["next", "done"].reshape(n)
-        new = done & ~finished
-        if new.any():
-            total = discounted if gamma is not None else td["next", "episode_reward"].reshape(n).double()
-            rets[new] = total[new]
-            lens[new] = td["next", "step_count"].reshape(n)[new]
-            finished |= new
-        if finished.all():
-            break
-        td = td_next
-    if not finished.all():
-        raise RuntimeError(f"{int((~finished).sum())} episodes did not end within {max_steps} steps")
-    return rets.tolist(), lens.tolist()

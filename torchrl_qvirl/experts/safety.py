@@ -50,6 +50,7 @@ from torchrl_qvirl.envs.safety import (
 )
 from torchrl_qvirl.experts.safety_controllers import CircleController, GoalController, PushController
 from torchrl_qvirl.record.atomic import atomic_write_json
+from torchrl_qvirl.record.evaluate import seeded_episodes
 
 __all__ = ["NoScriptedExpertError", "SafetyScriptedExpert", "evaluate_safety_expert", "make_safety_expert"]
 
@@ -166,12 +167,9 @@ def evaluate_safety_expert(name: str, num_episodes: int = 10, seed: int = 0, *, 
     expert = make_safety_expert(env, name)
     rewards, costs, lengths = [], [], []
     t0 = time.perf_counter()
-    for i in range(num_episodes):
-        # One reset per episode: each safety-gymnasium reset rebuilds the MuJoCo model (1.7-3.4 s
-        # here, as long as ~1000 steps), so no set_seed + auto-reset pair.
-        td0 = env.reset(seed=seed + i)
-        expert.reset()
-        td = env.rollout(steps, expert, break_when_any_done=True, auto_reset=False, tensordict=td0)
+    # One reset per episode: each safety-gymnasium reset rebuilds the MuJoCo model (1.7-3.4 s
+    # here, as long as ~1000 steps), so no set_seed + auto-reset pair.
+    for i, td in enumerate(seeded_episodes(env, expert, range(seed, seed + num_episodes), steps, reset_with_seed=True)):
         rewards.append(float(td["next", "reward"].sum()))
         costs.append(float(td["next", "cost"].sum()))
         lengths.append(int(td.shape[0]))

@@ -1,4 +1,11 @@
-"""Evaluation of a policy over seeded test episodes: per-episode sums of reward (J_R) and cost (J_C)."""
+"""The one evaluation helper: seeded episodes of a policy under ``set_exploration_type(DETERMINISTIC)``.
+
+Two loops serve every caller: :func:`seeded_episodes` (one env, one ``env.rollout`` per seed:
+``evaluate_episodes(num_envs=1)``, the scripted Safety experts, demonstration collection) and
+:func:`first_episodes` (the first episode of each sub-env of a batched env, stepped together:
+``evaluate_episodes(num_envs>1)`` over a ``SerialEnv``, the classic-control ``evaluate_policy`` over
+gymnasium's vector env). :func:`evaluate_episodes` reports per-episode sums of reward (J_R) and cost (J_C).
+"""
 from __future__ import annotations
 
 import time
@@ -11,7 +18,26 @@ from tqdm.auto import tqdm
 
 from torchrl_qvirl.record.stats import mean_and_sem
 
-__all__ = ["evaluate_episodes"]
+__all__ = ["evaluate_episodes", "first_episodes", "seeded_episodes"]
+
+
+def seeded_episodes(env: EnvBase, policy, seeds, max_steps: int, *, reset_with_seed: bool = False,
+                    exploration_type: ExplorationType = ExplorationType.DETERMINISTIC):
+    """Yield one ``env.rollout`` (cut at ``max_steps`` or the first done) per seed of ``seeds``, the
+    policy (``reset()`` first when it has one, e.g. a stateful scripted expert) acting under
+    ``exploration_type``. The env is seeded with ``env.set_seed(seed)`` (then reset by the rollout),
+    or with one ``env.reset(seed=seed)`` when ``reset_with_seed`` (for envs whose reset is costly)."""
+    for seed in seeds:
+        with torch.no_grad(), set_exploration_type(exploration_type):
+            if hasattr(policy, "reset"):
+                policy.reset()
+            if reset_with_seed:
+                td0 = env.reset(seed=seed)
+                rollout = env.rollout(max_steps, policy, break_when_any_done=True, auto_reset=False, tensordict=td0)
+            else:
+                env.set_seed(seed)
+                rollout = env.rollout(max_steps, policy, break_when_any_done=True)
+        yield rollout
 
 
 @torch.no_grad()
@@ -45,28 +71,29 @@ def evaluate_episodes(
     sums = {k: [] for k in sum_keys}
     lengths = []
     start = time.perf_counter()
-    with set_exploration_type(ExplorationType.DETERMINISTIC):
-        if num_envs == 1:
-            env = make_env()
-            for i in tqdm(range(num_episodes), desc=desc, disable=not progress):
-                env.set_seed(seed + i)
-                if hasattr(policy, "reset"):
-                    policy.reset()
-                rollout = env.rollout(max_steps, policy, break_when_any_done=True)
-                for k in sum_keys:
-                    sums[k].append(float(rollout["next", k].sum()))
-                lengths.append(rollout.shape[0])
+    if num_envs == 1:
+        env = make_env()
+        episodes = seeded_episodes(env, policy, range(seed, seed + num_episodes), max_steps)
+        for rollout in tqdm(episodes, desc=desc, disable=not progress, total=num_episodes):
+            for k in sum_keys:
+                sums[k].append(float(rollout["next", k].sum()))
+            lengths.append(rollout.shape[0])
+        env.close()
+    else:
+        bar = tqdm(total=num_episodes, desc=desc, disable=not progress)
+        for first in range(0, num_episodes, num_envs):
+            n = min(num_envs, num_episodes - first)
+            env = SerialEnv(n, make_env)
+            env.start()
+            for j, sub in enumerate(env._envs):  # the same per-episode seeds as the sequential loop
+                sub.set_seed(seed + first + j)
+            chunk_sums, chunk_lengths = first_episodes(env, policy, n, max_steps, sum_keys=sum_keys)
             env.close()
-        else:
-            bar = tqdm(total=num_episodes, desc=desc, disable=not progress)
-            for first in range(0, num_episodes, num_envs):
-                n = min(num_envs, num_episodes - first)
-                chunk_sums, chunk_lengths = _first_episodes(make_env, policy, n, seed + first, max_steps, sum_keys)
-                for k in sum_keys:
-                    sums[k] += chunk_sums[k]
-                lengths += chunk_lengths
-                bar.update(n)
-            bar.close()
+            for k in sum_keys:
+                sums[k] += chunk_sums[k]
+            lengths += chunk_lengths
+            bar.update(n)
+        bar.close()
     out = {"num_episodes": num_episodes, "seed": seed, "episode_lengths": lengths,
            "wall_s": time.perf_counter() - start}
     for k, values in sums.items():
@@ -75,28 +102,49 @@ def evaluate_episodes(
     return out
 
 
-def _first_episodes(make_env, policy, n: int, seed: int, max_steps: int, sum_keys) -> tuple[dict, list[int]]:
-    """The first episode (cut at ``max_steps``) of each of ``n`` seeded sub-envs of a ``SerialEnv``:
-    per-episode sums of ``("next", k)`` and lengths."""
-    env = SerialEnv(n, make_env)
-    env.start()
-    for j, sub in enumerate(env._envs):  # the same per-episode seeds as the sequential loop
-        sub.set_seed(seed + j)
+@torch.no_grad()
+def first_episodes(
+    env: EnvBase,
+    policy,
+    n: int,
+    max_steps: int,
+    *,
+    sum_keys: Sequence[str] = ("reward",),
+    episode_keys: dict[str, str] | None = None,
+    gamma: float | None = None,
+    exploration_type: ExplorationType = ExplorationType.DETERMINISTIC,
+    must_finish: bool = False,
+) -> tuple[dict, list[int]]:
+    """The first episode (cut at ``max_steps``) of each of the ``n`` sub-envs of a batched, already
+    seeded ``env`` (finished sub-envs are reset and ignored): per-episode float64 sums of
+    ``("next", k)`` for ``k`` in ``sum_keys`` (discounted Σ_t γ^t r_t when ``gamma`` is given), and
+    lengths. ``episode_keys`` maps a name to an entry read at the episode's done instead (e.g.
+    ``{"reward": "episode_reward"}``, a ``RewardSum``'s running sum). ``must_finish``: an episode still
+    running after ``max_steps`` is an error (an env with a time limit). Returns ``({name: [n]}, [n])``."""
+    episode_keys = dict(episode_keys or {})
     if hasattr(policy, "reset"):
         policy.reset()
-    td = env.reset()
-    finished = torch.zeros(n, dtype=torch.bool)
-    totals = {k: torch.zeros(n, dtype=torch.float64) for k in sum_keys}
-    lengths = torch.zeros(n, dtype=torch.long)
-    for _ in range(max_steps):
-        td, td_next = env.step_and_maybe_reset(policy(td))
-        running = ~finished
-        for k in sum_keys:
-            totals[k] += torch.where(running, td["next", k].reshape(n, -1).sum(-1).double(), 0.0)
-        lengths += running.long()
-        finished |= td["next", "done"].reshape(n)
-        if finished.all():
-            break
-        td = td_next
-    env.close()
-    return {k: v.tolist() for k, v in totals.items()}, lengths.tolist()
+    with set_exploration_type(exploration_type):
+        td = env.reset()
+        finished = torch.zeros(n, dtype=torch.bool)
+        totals = {k: torch.zeros(n, dtype=torch.float64) for k in sum_keys}
+        at_done = {k: torch.full((n,), float("nan"), dtype=torch.float64) for k in episode_keys}
+        lengths = torch.zeros(n, dtype=torch.long)
+        for t in range(max_steps):
+            td, td_next = env.step_and_maybe_reset(policy(td))
+            running = ~finished
+            weight = running.double() * (gamma ** t if gamma is not None else 1.0)
+            for k in sum_keys:
+                totals[k] += weight * td["next", k].reshape(n, -1).sum(-1).double()
+            lengths += running.long()
+            done = td["next", "done"].reshape(n)
+            new = done & running
+            for k, key in episode_keys.items():
+                at_done[k] = torch.where(new, td["next", key].reshape(n).double(), at_done[k])
+            finished |= done
+            if finished.all():
+                break
+            td = td_next
+    if must_finish and not finished.all():
+        raise RuntimeError(f"{int((~finished).sum())} episodes did not end within {max_steps} steps")
+    return {**{k: v.tolist() for k, v in totals.items()}, **{k: v.tolist() for k, v in at_done.items()}}, lengths.tolist()
