@@ -7,7 +7,8 @@ For each env and seed: QVIRL (the paper's classic-control settings) on ``num_tra
 trajectories; the posterior is saved (``save_model``); DQN trains on the env with its reward replaced by
 :class:`~torchrl_qvirl.envs.QVIRLReward` and keeps the weights with the best *learned* return; those
 weights' true return is measured on ``eval.episodes`` fresh episodes. Results: ``results_path`` (JSON)
-and ``table_path`` (markdown, mean ± s.e. over seeds beside the expert and the QVIRL apprentice).
+``table_path`` (markdown, mean ± s.e. over seeds beside the expert and the QVIRL apprentice) and
+``plot_path`` (``record.plot_reward_transfer``).
 """
 from __future__ import annotations
 
@@ -25,7 +26,7 @@ from torchrl_qvirl.data import load_demonstrations, sample_trajectories
 from torchrl_qvirl.envs import QVIRLReward, check_classic_env_name, make_classic_env
 from torchrl_qvirl.experts.classic import evaluate_policy, save_expert
 from torchrl_qvirl.record.atomic import atomic_write_json, atomic_write_text
-from torchrl_qvirl.record.reward_transfer import reward_transfer_table, summarise_transfer
+from torchrl_qvirl.record.reward_transfer import plot_reward_transfer, reward_transfer_table, summarise_transfer
 from torchrl_qvirl.trainers.dqn import DQNConfig, train_dqn
 from torchrl_qvirl.trainers.offline import OfflineConfig, apprentice_actor, train_offline
 
@@ -82,8 +83,9 @@ def main(cfg: DictConfig) -> dict:
         out["envs"][env_name]["qvirl_seconds"] = qvirl_stats["seconds"]
         atomic_write_json(Path(cfg.results_path), out)  # after every env: a crash keeps the finished ones
     atomic_write_text(Path(cfg.table_path), reward_transfer_table(out))
+    plot_reward_transfer(out, cfg.plot_path)
     print(reward_transfer_table(out))
-    print(f"wrote {cfg.results_path} and {cfg.table_path}")
+    print(f"wrote {cfg.results_path}, {cfg.table_path} and {cfg.plot_path}")
     return out
 
 

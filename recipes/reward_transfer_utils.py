@@ -62,4 +62,5 @@ def check_config(cfg) -> None:
     c.output_dir("models_dir")
     c.output_file("results_path")
     c.output_file("table_path")
+    c.output_file("plot_path")
     c.raise_if_any()

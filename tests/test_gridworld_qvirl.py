@@ -18,6 +18,7 @@ def _fit(exp, **kwargs):
                              exp.prior_scale, alpha=exp.alpha, iterations=20_000, lr=0.1, **kwargs)
 
 
+@pytest.mark.slow  # 20k full-batch steps (~25 s idle): run by make test-slow / .ci/run
 def test_d1_reproduces_the_two_decisions():
     """Mean-reward apprentice cuts through the unknown state 5 (up from 8); mean - 2 std goes around."""
     exp = gridworld_d1()
@@ -32,6 +33,7 @@ def test_d1_reproduces_the_two_decisions():
     assert r5 > 3.0 and bool((fit.reward_scale[[0, 1, 3, 4, 6, 7]] < 0.3).all())
 
 
+@pytest.mark.slow  # 20k full-batch steps with the full KL (~30 s idle)
 def test_d2_full_kl_posterior_close_to_the_nuts_reference():
     """D.2 with the prior N(0, 66^2) on every R(s, a) and the full-covariance KL, against Pyro NUTS
     (results/gridworld_reference_d2.json, made by scripts/make_gridworld_reference.py).

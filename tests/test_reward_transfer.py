@@ -3,13 +3,19 @@ from __future__ import annotations
 
 import json
 import subprocess
+import tempfile
 import sys
 from pathlib import Path
 
 import pytest
 from omegaconf import OmegaConf
 
-from torchrl_qvirl.record.reward_transfer import reward_transfer_table, summarise_transfer, transfer_goal_met
+from torchrl_qvirl.record.reward_transfer import (
+    plot_reward_transfer,
+    reward_transfer_table,
+    summarise_transfer,
+    transfer_goal_met,
+)
 from torchrl_qvirl.trainers.config_check import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -54,6 +60,10 @@ def test_summary_and_goals():
     assert transfer_goal_met("Acrobot-v1", -87.0, -80.0) and not transfer_goal_met("Acrobot-v1", -89.0, -80.0)
     table = reward_transfer_table({"command": "python x", "envs": {"CartPole-v1": summary}})
     assert "| CartPole-v1 | 483.3 ± 8.8 (3 seeds) |" in table and "| yes |" in table
+    for run in runs:
+        run["score_history"] = [{"frames": 10, "score": 1.0}, {"frames": 20, "score": 1.5}]
+    with tempfile.TemporaryDirectory() as folder:
+        assert plot_reward_transfer({"envs": {"CartPole-v1": summary}}, Path(folder) / "p.png").stat().st_size > 0
     with pytest.raises(ValueError, match="at least one run"):
         summarise_transfer([], expert_return=1.0, random_return=0.0)
 
@@ -63,7 +73,8 @@ def test_reward_transfer_recipe_end_to_end(tmp_path):
     cmd = [sys.executable, "recipes/reward_transfer.py", "envs=[CartPole-v1]", "seeds=2", "num_trajectories=1",
            "qvirl.iterations=200", "dqn.CartPole-v1.total_frames=1024", "dqn.CartPole-v1.init_random_frames=256",
            "dqn.CartPole-v1.eval_interval_frames=512", "eval.episodes=3", "score.episodes=2", "progress=false",
-           f"models_dir={tmp_path / 'models'}", f"results_path={tmp_path / 'rt.json'}", f"table_path={tmp_path / 'rt.md'}"]
+           f"models_dir={tmp_path / 'models'}", f"results_path={tmp_path / 'rt.json'}", f"table_path={tmp_path / 'rt.md'}",
+           f"plot_path={tmp_path / 'rt.png'}"]
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr[-3000:]
     out = json.loads((tmp_path / "rt.json").read_text())
@@ -74,6 +85,7 @@ def test_reward_transfer_recipe_end_to_end(tmp_path):
         assert [h["frames"] for h in run["score_history"]] == [512, 1024]  # scored on the learned reward
         assert run["selected_at_frames"] in (512, 1024)
     assert "CartPole-v1" in (tmp_path / "rt.md").read_text()
+    assert (tmp_path / "rt.png").stat().st_size > 0
     from torchrl_qvirl import load_model
     from torchrl_qvirl.envs import make_classic_env
     from torchrl_qvirl.experts.classic import load_expert

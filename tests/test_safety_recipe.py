@@ -9,6 +9,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.slow  # the whole recipe with every baseline (~1-2 min)
 def test_safety_online_recipe_end_to_end(tmp_path):
     cmd = [
         sys.executable, "recipes/safety_online.py",
@@ -38,7 +39,7 @@ def test_safety_online_recipe_end_to_end(tmp_path):
     assert "J_R" in proc.stdout and "QVIRL-RA" in proc.stdout and "AVRIL-online" in proc.stdout
     # the final models are saved: the posterior reloads, the baselines' weights are there
     from torchrl_qvirl import load_model
-    from torchrl_qvirl.envs import make_safety_env
+    from torchrl_qvirl.envs.safety import make_safety_env
 
     models = tmp_path / "models" / "SafetyPointGoal1-v0" / "seed0"
     loaded = load_model(models / "qvirl", env=make_safety_env("SafetyPointGoal1-v0"))

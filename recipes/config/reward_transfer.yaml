@@ -55,6 +55,7 @@ progress: true
 models_dir: models/reward_transfer   # QVIRL posteriors (save_model) and DQN agents, per env and seed
 results_path: results/reward_transfer.json
 table_path: results/reward_transfer.md
+plot_path: results/reward_transfer.png
 hydra:
   run:
     dir: .

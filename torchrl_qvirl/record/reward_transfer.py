@@ -2,10 +2,14 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from pathlib import Path
 
+from matplotlib.figure import Figure
+
+from torchrl_qvirl.record.plots import save_figure
 from torchrl_qvirl.record.stats import mean_and_sem
 
-__all__ = ["summarise_transfer", "reward_transfer_table", "transfer_goal_met"]
+__all__ = ["summarise_transfer", "reward_transfer_table", "transfer_goal_met", "plot_reward_transfer"]
 
 #: The goals of the experiment: the agent's true return at least this fraction of the expert's
 #: (CartPole-v1), or within this relative distance of it (Acrobot-v1, negative returns).
@@ -62,3 +66,33 @@ def reward_transfer_table(results: dict) -> str:
                           for x in r["runs"])
         lines.append(f"- {env_name}: {cells}")
     return "\n".join(lines) + "\n"
+
+
+def plot_reward_transfer(results: dict, path: str | Path) -> Path:
+    """Per env: the true return of the DQN agents trained on the learned reward (per seed and mean ±
+    s.e.), beside the QVIRL apprentice, the expert and the random policy; and each agent's learned
+    (discounted) score over training, the only signal its weights were selected by."""
+    envs = list(results["envs"])
+    fig = Figure(figsize=(4.5 * len(envs), 6.5))
+    axes = fig.subplots(2, len(envs), squeeze=False)
+    for j, name in enumerate(envs):
+        r = results["envs"][name]
+        ax = axes[0][j]
+        labels = ["DQN on\nlearned reward", "QVIRL\napprentice"]
+        means = [r["true_return"]["mean"], r["qvirl_apprentice_return"]["mean"]]
+        sems = [r["true_return"]["sem"], r["qvirl_apprentice_return"]["sem"]]
+        ax.bar(labels, means, yerr=sems, color=["tab:blue", "tab:orange"], alpha=0.8, capsize=4)
+        ax.scatter([0] * len(r["runs"]), [x["true_return"] for x in r["runs"]], color="k", s=12, zorder=3)
+        ax.axhline(r["expert_return"], color="tab:green", ls="--", label="expert")
+        ax.axhline(r["random_return"], color="tab:gray", ls=":", label="random")
+        ax.set_title(f"{name}: true return")
+        ax.legend(loc="lower right", fontsize=8)
+        ax = axes[1][j]
+        for run in r["runs"]:
+            hist = run.get("score_history", [])
+            ax.plot([h["frames"] for h in hist], [h["score"] for h in hist], marker=".", label=f"seed {run['seed']}")
+        ax.set_xlabel("frames")
+        ax.set_title("learned (discounted) return of the greedy agent")
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    return save_figure(fig, path)
