@@ -5,6 +5,7 @@
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 import hydra
@@ -23,6 +24,10 @@ ACTIONS = ("up", "right", "down", "left")
 
 @hydra.main(config_path="config", config_name="gridworld", version_base="1.3")
 def main(cfg: DictConfig) -> dict:
+    sys.path.insert(0, str(Path(__file__).resolve().parent))  # see classic_control.py
+    from config_checks import check_gridworld
+
+    check_gridworld(cfg)  # every problem at once, before any work
     torch.manual_seed(cfg.seed)
     # fit_tabular_qvirl's small LAPACK calls (the full KL's Cholesky) are much faster on one thread
     torch.set_num_threads(1)

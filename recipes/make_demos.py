@@ -7,7 +7,7 @@ scripted experts (zero-cost episodes only) for Safety Gymnasium tasks.
 from __future__ import annotations
 
 import json
-import shutil
+import sys
 from pathlib import Path
 
 import hydra
@@ -24,6 +24,10 @@ from torchrl_qvirl.envs.safety import SAFETY_TASKS
 
 @hydra.main(config_path="config", config_name="make_demos", version_base="1.3")
 def main(cfg: DictConfig) -> None:
+    sys.path.insert(0, str(Path(__file__).resolve().parent))  # see classic_control.py
+    from config_checks import check_make_demos
+
+    check_make_demos(cfg)  # every problem at once, before any work
     for name in cfg.envs:
         if name in SAFETY_TASKS:
             pool, stats = safety_demonstration_pool(name, cfg.num_trajectories, seed=cfg.seed, directory=cfg.out_dir,
@@ -36,9 +40,7 @@ def main(cfg: DictConfig) -> None:
             lambda: make_classic_env(name), policy, cfg.num_trajectories,
             seed=cfg.seed, max_steps=info.max_episode_steps,
         )
-        out = Path(cfg.out_dir) / name
-        if out.exists():
-            shutil.rmtree(out)
+        out = Path(cfg.out_dir) / name  # replaced atomically by save_demonstrations (the old pool survives a crash)
         env = make_classic_env(name)
         save_demonstrations(pool, out, observation_spec=env.observation_spec["observation"], action_spec=env.action_spec)
         stats |= {"env": name, "transitions": pool.batch_size[0], "seed": cfg.seed, "path": str(out)}

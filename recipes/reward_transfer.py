@@ -34,7 +34,7 @@ from torchrl_qvirl.trainers.offline import OfflineConfig, apprentice_actor, trai
 @hydra.main(config_path="config", config_name="reward_transfer", version_base="1.3")
 def main(cfg: DictConfig) -> dict:
     sys.path.insert(0, str(Path(__file__).resolve().parent))  # see classic_control.py
-    from reward_transfer_utils import check_config
+    from reward_transfer_utils import check_config, checkpointer
 
     check_config(cfg)  # every problem at once, before any work
     command = "python " + " ".join(shlex.quote(a) for a in sys.argv)
@@ -49,7 +49,8 @@ def main(cfg: DictConfig) -> dict:
         qvirl_cfg = OfflineConfig(**{**OmegaConf.to_container(cfg.qvirl), "prior_scale": info.prior_scale})
         qvirl_cfg.num_cells = tuple(qvirl_cfg.num_cells)
         members, qvirl_stats = train_offline("qvirl", demos, info.obs_dim, info.num_actions, qvirl_cfg,
-                                             seed=cfg.num_trajectories, progress=cfg.progress)
+                                             seed=cfg.num_trajectories, progress=cfg.progress,
+                                             checkpoint=checkpointer(cfg, f"{env_name}/qvirl"))
         dqn_cfg = DQNConfig(gamma=qvirl_cfg.gamma, **OmegaConf.to_container(cfg.dqn[env_name]))
         runs = []
         for seed, member in enumerate(members):
@@ -68,7 +69,8 @@ def main(cfg: DictConfig) -> dict:
             apprentice_learned = learned_return(apprentice_actor("qvirl", member, spec=env.action_spec))
             start = time.perf_counter()
             agent, run = train_dqn(env_name, dqn_cfg, learned_return, seed=seed, reward_transform=reward,
-                                   progress=cfg.progress, desc=f"DQN on learned reward {env_name} seed {seed}")
+                                   progress=cfg.progress, desc=f"DQN on learned reward {env_name} seed {seed}",
+                                   checkpoint=checkpointer(cfg, f"{env_name}/dqn-seed{seed}"))
             true = evaluate_policy(env_name, agent, cfg.eval.episodes, seed=cfg.eval.seed)
             save_expert(agent, model_dir / "dqn.pt", {"env_name": env_name, "seed": seed, "trained_on": "QVIRLReward",
                                                       "reward_mode": cfg.reward.mode, "mean_return": true["mean"]})

@@ -4,12 +4,25 @@ from __future__ import annotations
 from dataclasses import fields
 from pathlib import Path
 
+from omegaconf import OmegaConf
+
 from torchrl_qvirl.envs.classic_control import check_classic_env_name
+from torchrl_qvirl.trainers.checkpoint import Checkpointer
 from torchrl_qvirl.trainers.config_check import ConfigChecker
 from torchrl_qvirl.trainers.dqn import DQNConfig
 from torchrl_qvirl.trainers.offline import OfflineConfig
 
 REWARD_MODES = ("mean", "lcb", "sample")
+
+
+def checkpointer(cfg, part: str):
+    """``Checkpointer(cfg.checkpoint.dir/<part>)`` (the QVIRL fit per env, each DQN agent) when
+    ``checkpoint.dir`` is set, else None; tagged with the settings so only the same command resumes."""
+    if not cfg.get("checkpoint", {}).get("dir"):
+        return None
+    full = OmegaConf.to_container(cfg, resolve=True)
+    tag = {k: full[k] for k in ("seeds", "num_trajectories", "demo_dir", "reward", "qvirl", "dqn", "score")}
+    return Checkpointer(Path(cfg.checkpoint.dir) / part, every=cfg.checkpoint.every, tag=tag)
 
 
 def check_config(cfg) -> None:
@@ -60,6 +73,8 @@ def check_config(cfg) -> None:
     c.integer("eval.seed")
     c.boolean("progress")
     c.output_dir("models_dir")
+    c.output_dir("checkpoint.dir", optional=True)
+    c.integer("checkpoint.every", 1, optional=True)
     c.output_file("results_path")
     c.output_file("table_path")
     c.output_file("plot_path")

@@ -2,7 +2,7 @@
 
     python recipes/train_expert.py env.name=CartPole-v1
     python recipes/train_expert.py env.name=Acrobot-v1
-    nohup python recipes/train_expert.py env.name=LunarLander-v2 > /tmp/expert_lunar.log 2>&1 &
+    nohup python recipes/train_expert.py env.name=LunarLander-v2 checkpoint.dir=ckpt/lunar > /tmp/expert_lunar.log 2>&1 &   # re-run to resume
 
 The library's :func:`~torchrl_qvirl.trainers.dqn.train_dqn` (TorchRL's ``Collector``, ``DQNLoss``
 with double DQN and Huber loss, ``SoftUpdate``, ``TensorDictReplayBuffer``). Every
@@ -26,6 +26,7 @@ from omegaconf import DictConfig, OmegaConf
 from torchrl_qvirl.envs.classic_control import check_classic_env_name
 from torchrl_qvirl.experts.classic import evaluate_policy, save_expert
 from torchrl_qvirl.record.atomic import atomic_write_json
+from torchrl_qvirl.trainers.checkpoint import Checkpointer
 from torchrl_qvirl.trainers.dqn import DQNConfig, train_dqn
 
 
@@ -57,6 +58,10 @@ def dqn_config(cfg: DictConfig) -> DQNConfig:
 
 @hydra.main(config_path="config", config_name="train_expert", version_base="1.3")
 def main(cfg: DictConfig) -> dict:
+    sys.path.insert(0, str(Path(__file__).resolve().parent))  # see classic_control.py
+    from config_checks import check_train_expert
+
+    check_train_expert(cfg)  # every problem at once, before any work
     logging.getLogger("torchrl").setLevel(logging.WARNING)  # one INFO line per eval env otherwise
     command = "python " + " ".join(shlex.quote(a) for a in sys.argv)
     env_name = cfg.env.name
@@ -68,7 +73,11 @@ def main(cfg: DictConfig) -> dict:
     def true_return(actor) -> float:  # model selection on the env's return (an expert may see it)
         return evaluate_policy(env_name, actor, int(cfg.eval.episodes), seed=int(cfg.eval.seed))["mean"]
 
-    actor, run = train_dqn(env_name, dqn, true_return, seed=int(cfg.seed), logger=logger)
+    checkpoint = None
+    if cfg.checkpoint.dir:  # the same command resumes (a checkpoint of another config is refused)
+        tag = {k: v for k, v in OmegaConf.to_container(cfg, resolve=True).items() if k not in ("checkpoint", "logger", "output")}
+        checkpoint = Checkpointer(Path(cfg.checkpoint.dir), every=int(cfg.checkpoint.every), tag=tag)
+    actor, run = train_dqn(env_name, dqn, true_return, seed=int(cfg.seed), logger=logger, checkpoint=checkpoint)
     frames, updates, train_seconds = run["frames"], run["updates"], run["train_seconds"]
     stopped_early, eval_seconds = run["stopped_early"], run["score_seconds"]
     best = {"frames": run["selected_at_frames"]}
@@ -111,6 +120,7 @@ def main(cfg: DictConfig) -> dict:
         "selected_at_frames": best["frames"],
         "gradient_updates": updates,
         "stopped_early": stopped_early,
+        "resumed_from": run["resumed_from"],
         "train_wall_time_s": round(train_seconds, 1),
         "periodic_eval_wall_time_s": round(eval_seconds, 1),
         "final_eval_wall_time_s": round(final_eval_seconds, 1),

@@ -93,6 +93,7 @@ def _thinned(x: torch.Tensor, max_samples: int) -> list:
 
 def run_chain(name: str, parameterization: str, chain: int, settings: dict) -> dict:
     """One NUTS chain (seed ``settings["seed"] + chain``); runs in a worker process."""
+    torch.set_num_threads(1)  # tiny [S, A] tensors: threads only add overhead (one worker per core)
     experiment = gridworld_experiment(name)
     mdp = experiment.mdp
     print(f"[{time.strftime('%H:%M:%S')}] start {name}/{parameterization} chain {chain}", flush=True)

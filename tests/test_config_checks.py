@@ -143,3 +143,39 @@ def test_a_resumed_run_logs_into_the_same_wandb_run(tmp_path):
         import wandb
 
         wandb.finish()
+
+
+def _small(name, *overrides):
+    cfg = OmegaConf.load(ROOT / "recipes" / "config" / f"{name}.yaml")
+    cfg.pop("defaults", None)
+    cfg.pop("hydra", None)
+    return OmegaConf.merge(cfg, OmegaConf.from_dotlist(list(overrides)))
+
+
+def test_small_recipe_configs_pass_and_list_every_problem(monkeypatch, tmp_path):
+    import config_checks
+
+    monkeypatch.chdir(ROOT)
+    cfg = OmegaConf.load(ROOT / "recipes" / "config" / "train_expert.yaml")
+    config_checks.check_train_expert(OmegaConf.merge(cfg, {"hydra": None}))
+    config_checks.check_gridworld(_small("gridworld"))
+    config_checks.check_make_demos(_small("make_demos"))
+    a_file = tmp_path / "f"
+    a_file.write_text("x")
+    with pytest.raises(ConfigError, match="NoSuchEnv-v0.*no entry under presets"):
+        config_checks.check_train_expert(OmegaConf.merge(cfg, OmegaConf.from_dotlist(["env.name=NoSuchEnv-v0"])))
+    with pytest.raises(ConfigError) as err:
+        config_checks.check_train_expert(OmegaConf.merge(cfg, OmegaConf.from_dotlist(
+            ["collector.eps_end=2", "loss.gamma=1.0", f"output.results={a_file}/r.json", "checkpoint.every=0"])))
+    for fragment in ("collector.eps_end=2", "loss.gamma=1.0", "output.results=", "checkpoint.every=0"):
+        assert fragment in str(err.value), str(err.value)
+    with pytest.raises(ConfigError) as err:
+        config_checks.check_gridworld(_small("gridworld", "experiment=d3", "kl=meanfield", "reward_parameterization=state",
+                                             "iterations=0"))
+    for fragment in ("experiment='d3'", "needs kl=full", "iterations=0"):
+        assert fragment in str(err.value), str(err.value)
+    with pytest.raises(ConfigError) as err:
+        config_checks.check_make_demos(_small("make_demos", "envs=[CartPole-v1,Pong-v5]", "expert_dir=nowhere",
+                                              "num_trajectories=0"))
+    for fragment in ("no expert checkpoint at nowhere/CartPole-v1.pt", "Pong-v5", "num_trajectories=0"):
+        assert fragment in str(err.value), str(err.value)

@@ -50,6 +50,9 @@ score:                     # model selection: greedy episodes scored by the LEAR
 eval:                      # the reported true return of the selected weights
   episodes: 100
   seed: 2000000
+checkpoint:
+  dir: null                # DIR: the QVIRL fit and each DQN agent checkpoint under DIR; the same command resumes
+  every: 5000
 threads: 1
 progress: true
 models_dir: models/reward_transfer   # QVIRL posteriors (save_model) and DQN agents, per env and seed

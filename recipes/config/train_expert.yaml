@@ -52,6 +52,10 @@ output:
   checkpoint: experts/${env.name}.pt
   results: results/experts/${env.name}.json
 
+checkpoint:
+  dir: null                    # DIR: checkpoint every `every` gradient updates and at SIGINT/SIGTERM; the same command resumes
+  every: 5000
+
 logger:
   backend: null                # null | csv | wandb (offline) -- torchrl.record.loggers.get_logger
   exp_name: dqn_expert_${env.name}

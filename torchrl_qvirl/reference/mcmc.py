@@ -71,6 +71,10 @@ def nuts_reward_posterior(
 ) -> dict:
     """Sample the Bayesian IRL posterior over rewards with NUTS.
 
+    The per-step tensors are tiny ([S, A]): intra-op threading only adds overhead, so call it with
+    ``torch.set_num_threads(1)`` (``scripts/make_gridworld_reference.py`` does; the library leaves the
+    global thread count alone).
+
     Args:
         mdp_transition: ``[S, A, S]`` transition probabilities.
         terminal: ``[S]`` bool terminal mask.
@@ -167,50 +171,44 @@ def nuts_reward_posterior(
         + " mass matrix; exact Q* by policy iteration with implicit gradient",
     }
     chains = []
-    num_threads = torch.get_num_threads()
-    # The per-step tensors are tiny ([S, A]); intra-op threading only adds overhead.
-    torch.set_num_threads(1)
-    try:
-        for chain_seed in settings["chain_seeds"]:
-            counter = _CountingPotential(potential_fn)
-            chain_start = time.perf_counter()
-            pyro.set_rng_seed(chain_seed)
-            kernel = NUTS(
-                potential_fn=counter,
-                full_mass=full_mass,
-                max_tree_depth=max_tree_depth,
-                target_accept_prob=target_accept_prob,
-            )
-            accept_stat = _AcceptStatistic()
-            mcmc = MCMC(
-                kernel,
-                num_samples=num_samples,
-                warmup_steps=warmup_steps,
-                initial_params={"z": torch.zeros(reward_shape, dtype=SAMPLING_DTYPE)},
-                disable_progbar=True,
-                hook_fn=accept_stat,
-            )
-            mcmc.run()
-            runtime = time.perf_counter() - chain_start
-            diag = mcmc.diagnostics()
-            reward = loc + scale * mcmc.get_samples()["z"].detach()
-            with torch.no_grad():
-                q = optimal_q(transition, reward, terminal, gamma, state_reward=state_reward)
-            chains.append(
-                {
-                    "seed": chain_seed,
-                    "reward": reward,
-                    "q": q,
-                    "accept_rate": float(diag["acceptance rate"]["chain 0"]),
-                    "mean_accept_prob": accept_stat.value,
-                    "divergences": len(diag["divergences"]["chain 0"]),
-                    "step_size": float(kernel.step_size),
-                    "potential_evals_per_iteration": counter.calls / (num_samples + warmup_steps),
-                    "runtime_s": runtime,
-                }
-            )
-    finally:
-        torch.set_num_threads(num_threads)
+    for chain_seed in settings["chain_seeds"]:
+        counter = _CountingPotential(potential_fn)
+        chain_start = time.perf_counter()
+        pyro.set_rng_seed(chain_seed)
+        kernel = NUTS(
+            potential_fn=counter,
+            full_mass=full_mass,
+            max_tree_depth=max_tree_depth,
+            target_accept_prob=target_accept_prob,
+        )
+        accept_stat = _AcceptStatistic()
+        mcmc = MCMC(
+            kernel,
+            num_samples=num_samples,
+            warmup_steps=warmup_steps,
+            initial_params={"z": torch.zeros(reward_shape, dtype=SAMPLING_DTYPE)},
+            disable_progbar=True,
+            hook_fn=accept_stat,
+        )
+        mcmc.run()
+        runtime = time.perf_counter() - chain_start
+        diag = mcmc.diagnostics()
+        reward = loc + scale * mcmc.get_samples()["z"].detach()
+        with torch.no_grad():
+            q = optimal_q(transition, reward, terminal, gamma, state_reward=state_reward)
+        chains.append(
+            {
+                "seed": chain_seed,
+                "reward": reward,
+                "q": q,
+                "accept_rate": float(diag["acceptance rate"]["chain 0"]),
+                "mean_accept_prob": accept_stat.value,
+                "divergences": len(diag["divergences"]["chain 0"]),
+                "step_size": float(kernel.step_size),
+                "potential_evals_per_iteration": counter.calls / (num_samples + warmup_steps),
+                "runtime_s": runtime,
+            }
+        )
     return _assemble(chains, settings)
 
 

@@ -8,8 +8,8 @@ Structure after TorchRL's ``sota-implementations/dqn``: a ``Collector`` runs an 
 (training stops once ``stop_score`` is reached). The score is the caller's: the env's true return for
 an expert, the return under the learned reward for reward transfer (the true reward is never seen there).
 
-Not :func:`~torchrl_qvirl.trainers.loop.run_loop`: DQN's step is a collector batch followed by several
-updates and an epsilon schedule, TorchRL's own loop shape; the experts are trained once and committed.
+The steps run in the library's one loop (:func:`~torchrl_qvirl.trainers.loop.run_loop`), so a run
+checkpoints and resumes (``checkpoint=``) like the QVIRL trainers.
 """
 from __future__ import annotations
 
@@ -28,6 +28,8 @@ from tqdm.auto import tqdm
 
 from torchrl_qvirl.envs.classic_control import make_classic_env
 from torchrl_qvirl.experts.classic import make_expert_policy
+from torchrl_qvirl.trainers.checkpoint import Checkpointer
+from torchrl_qvirl.trainers.loop import run_loop
 
 __all__ = ["DQNConfig", "train_dqn"]
 
@@ -67,6 +69,26 @@ class DQNConfig:
             raise ValueError(f"gamma must be in [0, 1), got {self.gamma}")
 
 
+class _Selection:
+    """The periodic scores, the best weights so far and the collection bookkeeping, as one
+    checkpointable object (``state_dict`` / ``load_state_dict``)."""
+
+    def __init__(self, actor):
+        self.actor = actor
+        self.best = {"score": -float("inf"), "frames": 0, "state_dict": copy.deepcopy(actor.state_dict())}
+        self.history: list[dict] = []
+        self.frames, self.updates, self.next_eval, self.pending, self.score_seconds, self.reached = 0, 0, 0, 0, 0.0, False
+
+    def state_dict(self) -> dict:
+        return {"best": self.best, "history": self.history, "frames": self.frames, "updates": self.updates,
+                "next_eval": self.next_eval, "pending": self.pending, "score_seconds": self.score_seconds,
+                "reached": self.reached}
+
+    def load_state_dict(self, state: dict) -> None:
+        for key, value in state.items():
+            setattr(self, key, value)
+
+
 def train_dqn(
     env_name: str,
     cfg: DQNConfig,
@@ -77,6 +99,7 @@ def train_dqn(
     progress: bool = True,
     logger=None,
     desc: str | None = None,
+    checkpoint: Checkpointer | None = None,
 ) -> tuple[torch.nn.Module, dict]:
     """Train a DQN agent; return the greedy actor with the best-scoring weights and the run's record.
 
@@ -84,8 +107,16 @@ def train_dqn(
     training (:func:`~torchrl_qvirl.envs.make_classic_env`); ``score(actor)`` is called every
     ``eval_interval_frames`` on the greedy actor (in eval mode) and at the end.
 
+    Through the library's one loop (:func:`~torchrl_qvirl.trainers.loop.run_loop`): one iteration is one
+    gradient update, and a collector batch of ``frames_per_batch`` frames comes before every
+    ``updates_per_frame · frames_per_batch`` updates (the first batches, up to ``init_random_frames``,
+    without updates). ``checkpoint`` saves the Q-network, its target, the optimiser, the replay buffer,
+    the epsilon schedule, the scores and the best weights; a resumed run continues the learner exactly,
+    while its env restarts from fresh episodes seeded ``seed + frames`` (the vectorised gym env's state
+    is not serialisable; an expert's training does not need its episodes bit-identical).
+
     Returns ``(actor, {"history", "frames", "updates", "selected_at_frames", "best_score",
-    "stopped_early", "train_seconds", "score_seconds"})``.
+    "stopped_early", "train_seconds", "score_seconds", "resumed_from"})``.
     """
     torch.manual_seed(seed)
     actor = make_expert_policy(env_name, num_cells=cfg.num_cells, activation=cfg.activation)
@@ -97,72 +128,95 @@ def train_dqn(
     target_updater = SoftUpdate(loss_module, tau=cfg.tau)
     optimizer = torch.optim.Adam(loss_module.parameters(), lr=cfg.lr)
     buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(int(cfg.buffer_size)), batch_size=int(cfg.batch_size))
+    fpb = int(cfg.frames_per_batch)
+    updates_per_batch = max(1, round(float(cfg.updates_per_frame) * fpb))
+    num_batches = -(-int(cfg.total_frames) // fpb)
+    warmup_batches = max(1, -(-int(cfg.init_random_frames) // fpb))
+    if warmup_batches > num_batches:
+        raise ValueError(f"init_random_frames ({cfg.init_random_frames}) leaves no frames to train on (total_frames {cfg.total_frames})")
+    iterations = (num_batches - warmup_batches + 1) * updates_per_batch
+    stop_at = float(cfg.stop_score) if cfg.stop_score is not None else float("inf")
+    sel = _Selection(actor)
+    sel.next_eval = int(cfg.eval_interval_frames)
+    stateful = {"loss": loss_module, "optimizer": optimizer, "replay": buffer, "egreedy": greedy, "selection": sel}
+    resumed = checkpoint.load(stateful) if checkpoint is not None else None  # before the collector exists
+    explore = TensorDictSequential(actor, greedy)
+    env_seed = seed + sel.frames  # fresh episodes after a resume
     collector = Collector(
-        lambda: make_classic_env(env_name, seed=seed, num_envs=int(cfg.num_envs), reward_transform=reward_transform),
-        TensorDictSequential(actor, greedy),
-        frames_per_batch=int(cfg.frames_per_batch),
-        total_frames=int(cfg.total_frames),
-        init_random_frames=int(cfg.init_random_frames),
-        device="cpu",
+        lambda: make_classic_env(env_name, seed=env_seed, num_envs=int(cfg.num_envs), reward_transform=reward_transform),
+        explore, frames_per_batch=fpb, total_frames=-1, device="cpu",
+        init_random_frames=max(0, int(cfg.init_random_frames) - sel.frames),
         auto_register_policy_transforms=False,  # an MLP Q-actor needs no InitTracker
     )
-    updates_per_batch = max(1, round(float(cfg.updates_per_frame) * int(cfg.frames_per_batch)))
-    stop = float(cfg.stop_score) if cfg.stop_score is not None else float("inf")
-    best = {"score": -float("inf"), "frames": 0, "state_dict": copy.deepcopy(actor.state_dict())}
-    history: list[dict] = []
-    frames, updates, next_eval, score_seconds = 0, 0, int(cfg.eval_interval_frames), 0.0
+    batches = iter(collector)
     t0 = time.perf_counter()
-    pbar = tqdm(total=int(cfg.total_frames), desc=desc or env_name, mininterval=5.0, disable=not progress)
 
-    def evaluate() -> float:
-        nonlocal score_seconds
+    def evaluate() -> None:
         start = time.perf_counter()
         actor.eval()
         value = float(score(actor))
         actor.train()
-        score_seconds += time.perf_counter() - start
-        history.append({"frames": frames, "updates": updates, "score": value, "wall_s": round(time.perf_counter() - t0, 1)})
-        if value > best["score"]:
-            best.update(score=value, frames=frames, state_dict=copy.deepcopy(actor.state_dict()))
+        sel.score_seconds += time.perf_counter() - start
+        sel.history.append({"frames": sel.frames, "updates": sel.updates, "score": value,
+                            "wall_s": round(time.perf_counter() - t0, 1)})
+        if value > sel.best["score"]:
+            sel.best = {"score": value, "frames": sel.frames, "state_dict": copy.deepcopy(actor.state_dict())}
+        sel.reached = value >= stop_at
         if progress:
-            tqdm.write(f"[{desc or env_name}] frames {frames} score {value:.2f} (best {best['score']:.2f} @ {best['frames']}) "
-                       f"eps {greedy.eps.item():.3f}")
+            tqdm.write(f"[{desc or env_name}] frames {sel.frames} score {value:.2f} "
+                       f"(best {sel.best['score']:.2f} @ {sel.best['frames']}) eps {greedy.eps.item():.3f}")
         if logger is not None:
-            logger.log_scalar("eval/score", value, step=frames)
-        return value
+            logger.log_scalar("eval/score", value, step=sel.frames)
 
-    stopped_early = False
-    try:
-        for data in collector:
-            n = data.numel()
-            frames += n
-            pbar.update(n)
-            buffer.extend(data.reshape(-1))
-            if frames >= int(cfg.init_random_frames):
-                for _ in range(updates_per_batch):
-                    loss = loss_module(buffer.sample())["loss"]
-                    optimizer.zero_grad(set_to_none=True)
-                    loss.backward()
-                    torch.nn.utils.clip_grad_norm_(loss_module.parameters(), cfg.max_grad_norm)
-                    optimizer.step()
-                    target_updater.step()
-                    updates += 1
-            greedy.step(n)
+    def finish_batch() -> None:
+        """After a batch's updates: the epsilon schedule, the collector's weights, a due evaluation."""
+        if sel.pending:
+            greedy.step(sel.pending)
             collector.update_policy_weights_()
-            if frames >= next_eval:
-                next_eval += int(cfg.eval_interval_frames)
-                if evaluate() >= stop:
-                    stopped_early = True
-                    break
-        if not stopped_early and (not history or history[-1]["frames"] != frames):
+            sel.pending = 0
+            if sel.frames >= sel.next_eval:
+                sel.next_eval += int(cfg.eval_interval_frames)
+                evaluate()
+
+    def collect() -> int:
+        added = 0
+        while True:  # the warm-up batches (no updates) and then the batch the next updates train on
+            data = next(batches)
+            buffer.extend(data.reshape(-1))
+            sel.frames += data.numel()
+            added += data.numel()
+            sel.pending = data.numel()
+            if sel.frames >= int(cfg.init_random_frames):
+                return added
+            finish_batch()
+
+    def update(batch):
+        out = loss_module(batch)
+        optimizer.zero_grad(set_to_none=True)
+        out["loss"].backward()
+        torch.nn.utils.clip_grad_norm_(loss_module.parameters(), cfg.max_grad_norm)
+        optimizer.step()
+        target_updater.step()
+        sel.updates += 1
+        if sel.updates % updates_per_batch == 0:  # the batch's last update
+            finish_batch()
+        return out.select("loss"), None
+
+    try:
+        run_loop(update, buffer.sample, iterations, stateful=stateful, collect=collect,
+                 collect_every=updates_per_batch, checkpoint=checkpoint, progress=progress,
+                 summarise=lambda it, out, extra: {"loss": out["loss"].item(), "frames": sel.frames},
+                 log_every=10 * updates_per_batch, logger=logger, prefix="dqn", desc=desc or env_name,
+                 stop=lambda: sel.reached)
+        if not sel.reached and (not sel.history or sel.history[-1]["frames"] != sel.frames):
             evaluate()
     finally:
-        pbar.close()
         collector.shutdown()
-    actor.load_state_dict(best["state_dict"])
+    actor.load_state_dict(sel.best["state_dict"])
     actor.eval()
     return actor, {
-        "history": history, "frames": frames, "updates": updates, "selected_at_frames": best["frames"],
-        "best_score": best["score"], "stopped_early": stopped_early,
-        "train_seconds": time.perf_counter() - t0, "score_seconds": score_seconds,
+        "history": sel.history, "frames": sel.frames, "updates": sel.updates, "selected_at_frames": sel.best["frames"],
+        "best_score": sel.best["score"], "stopped_early": sel.reached,
+        "train_seconds": time.perf_counter() - t0, "score_seconds": sel.score_seconds,
+        "resumed_from": None if resumed is None else resumed["iteration"],
     }

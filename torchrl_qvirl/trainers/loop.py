@@ -60,6 +60,7 @@ def run_loop(
     log_every: int = 500,
     progress: bool = True,
     desc: str | None = None,
+    stop: Callable[[], bool] | None = None,
 ) -> dict:
     """``iterations`` steps of ``update(sample())``; ``collect()`` (returning the frames it added)
     before every ``collect_every``-th step. ``summarise(it, out, extra)`` turns a step's outputs into
@@ -72,7 +73,11 @@ def run_loop(
     the collector's env back to where it was (before the RNGs are restored), and continues: the
     result equals an uninterrupted run's.
 
-    Returns ``{"seconds", "history", "online_frames", "resumed_from"}``.
+    ``stop()`` (checked after every step) ends the loop early, with a final checkpoint (e.g. once an
+    evaluation reaches its target).
+
+    Returns ``{"seconds", "history", "online_frames", "resumed_from", "stopped_at"}`` (``stopped_at``:
+    the step count at an early stop, else None).
     """
     if iterations < 1:
         raise ValueError(f"iterations must be >= 1, got {iterations}")
@@ -89,7 +94,8 @@ def run_loop(
             set_rng_state(restored["rng"])
     summarise = summarise or (lambda it, out, extra: {k: v.item() for k, v in out.items()})
     start = time.perf_counter()
-    with _StopSignals(checkpoint is not None) as stop:
+    stopped_at = None
+    with _StopSignals(checkpoint is not None) as signals:
         for it in tqdm(range(start_it, iterations), desc=desc or prefix, disable=not progress, mininterval=2,
                        initial=start_it, total=iterations):
             if collect is not None and it % collect_every == 0:
@@ -104,9 +110,13 @@ def run_loop(
                         if k != "iteration":
                             logger.log_scalar(f"{prefix}/{k}", v, step=it)
             done = it + 1
-            if checkpoint is not None and (done % checkpoint.every == 0 or stop.received or done == iterations):
-                checkpoint.save(done, stateful, {"history": history, "frames": frames})
-            if stop.received:
-                raise SystemExit(128 + stop.received)
+            early = stop is not None and stop()
+            if checkpoint is not None and (done % checkpoint.every == 0 or signals.received or early or done == iterations):
+                checkpoint.save(done if not early else iterations, stateful, {"history": history, "frames": frames})
+            if signals.received:
+                raise SystemExit(128 + signals.received)
+            if early:
+                stopped_at = done
+                break
     return {"seconds": time.perf_counter() - start, "history": history, "online_frames": frames,
-            "resumed_from": resumed_from}
+            "resumed_from": resumed_from, "stopped_at": stopped_at}

@@ -1,0 +1,86 @@
+"""Config checks of the small recipes (``train_expert.py``, ``gridworld.py``, ``make_demos.py``): every
+problem at once (a ``ConfigError``), before any work. The large recipes have theirs in ``<recipe>_utils.py``."""
+from __future__ import annotations
+
+from pathlib import Path
+
+from torchrl_qvirl.envs.classic_control import check_classic_env_name
+from torchrl_qvirl.envs.gridworld import GRIDWORLD_EXPERIMENTS
+from torchrl_qvirl.envs.safety import SAFETY_TASKS
+from torchrl_qvirl.trainers.config_check import ConfigChecker
+
+
+def _classic(name):
+    try:
+        check_classic_env_name(name)
+    except ValueError as err:
+        return str(err)
+    return None
+
+
+def check_train_expert(cfg) -> None:
+    c = ConfigChecker(cfg, "train_expert")
+    c.valid("env.name", lambda name: check_classic_env_name(name))
+    name = cfg.get("env", {}).get("name")
+    if name not in (cfg.get("presets") or {}):
+        c.problem(f"env.name={name!r}: no entry under presets (the per-env settings): known {sorted(cfg.get('presets') or {})}")
+        c.raise_if_any()  # the other entries interpolate the preset: they cannot be read
+    for key in ("env.num_envs", "collector.total_frames", "collector.frames_per_batch", "collector.annealing_frames",
+                "buffer.size", "buffer.batch_size", "eval.interval_frames", "eval.episodes", "eval.final_episodes", "num_threads"):
+        c.integer(key, 1)
+    c.integer("collector.init_random_frames", 0)
+    c.integer("seed")
+    for key in ("collector.eps_start", "collector.eps_end"):
+        c.number(key, 0, 1)
+    c.number("optim.lr", 0, open_min=True)
+    c.number("optim.max_grad_norm", 0, open_min=True)
+    c.number("loss.gamma", 0, 1, open_max=True)
+    c.number("loss.tau", 0, 1, open_min=True)
+    c.number("loss.updates_per_frame", 0, open_min=True)
+    c.number("eval.stop_return", optional=True, allow_none=True)
+    c.int_entries("network.num_cells", 1)
+    c.output_file("output.checkpoint")
+    c.output_file("output.results")
+    c.output_dir("checkpoint.dir", optional=True)
+    c.integer("checkpoint.every", 1, optional=True)
+    c.raise_if_any()
+
+
+def check_gridworld(cfg) -> None:
+    c = ConfigChecker(cfg, "gridworld")
+    c.choice("experiment", sorted(GRIDWORLD_EXPERIMENTS))
+    c.choice("kl", ["meanfield", "full"])
+    c.choice("reward_parameterization", ["state_action", "state"])
+    if cfg.get("reward_parameterization") == "state" and cfg.get("kl") != "full":
+        c.problem("reward_parameterization=state ties R(s, ·) through a prior covariance: it needs kl=full")
+    for key in ("iterations", "embedding_dim"):
+        c.integer(key, 1)
+    c.integer("seed")
+    c.number("lr", 0, open_min=True)
+    c.number("tie_scale", 0, open_min=True)
+    c.number("risk_kappa", 0)
+    c.output_file("results_path")
+    c.output_file("plot_path", optional=True)
+    c.output_dir("models_dir", optional=True)
+    c.raise_if_any()
+
+
+def check_make_demos(cfg) -> None:
+    c = ConfigChecker(cfg, "make_demos")
+
+    def env_problem(name):
+        if name in SAFETY_TASKS:
+            return None
+        problem = _classic(name)
+        if problem:
+            return f"{problem} (or a Safety task: {sorted(SAFETY_TASKS)})"
+        expert = Path(str(cfg.get("expert_dir", "experts"))) / f"{name}.pt"
+        if not expert.exists():
+            return f"no expert checkpoint at {expert} (train it: python recipes/train_expert.py env.name={name})"
+        return None
+
+    c.entries("envs", env_problem)
+    c.integer("num_trajectories", 1)
+    c.integer("seed")
+    c.output_dir("out_dir")
+    c.raise_if_any()
