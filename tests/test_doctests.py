@@ -14,6 +14,9 @@ MODULES = [
     "torchrl_qvirl.objectives.posterior_policy",
     "torchrl_qvirl.objectives.qvirl",
     "torchrl_qvirl.objectives.avril",
+    "torchrl_qvirl.objectives.reward_distillation",
+    "torchrl_qvirl.modules.reward_network",
+    "torchrl_qvirl.envs.qvirl_reward",
 ]
 
 

@@ -26,6 +26,20 @@ class RewardDistillationLoss(LossModule):
 
     Input: transitions ``[B]`` (observation, action, ``("next", observation)``, ``("next", "terminated")``).
     Output: ``loss_reward_fit`` and detached ``loc_abs_error``, ``scale_abs_error`` (means over the batch).
+
+    Examples:
+        >>> from torchrl_qvirl import QVIRLEncoder, QVIRLLoss, RewardPosteriorNetwork
+        >>> posterior = QVIRLLoss(QVIRLEncoder.mlp(4, 2, num_cells=(16,)))        # a trained posterior
+        >>> loss = RewardDistillationLoss(RewardPosteriorNetwork.mlp(4, 2, num_cells=(16,)), posterior)
+        >>> n = 8
+        >>> td = TensorDict(observation=torch.randn(n, 4), action=torch.randint(2, (n,)),
+        ...                 next=TensorDict(observation=torch.randn(n, 4),
+        ...                                 terminated=torch.zeros(n, 1, dtype=torch.bool), batch_size=[n]),
+        ...                 batch_size=[n])
+        >>> out = loss(td)
+        >>> out["loss_reward_fit"].backward()                 # trains the network only
+        >>> sorted(out.keys())
+        ['loc_abs_error', 'loss_reward_fit', 'scale_abs_error']
     """
 
     @dataclass
