@@ -725,27 +725,31 @@ class QVIRLLoss(LossModule):
             points, r_loc, r_scale, r_cov = self.tabular_rewards()
             r_loc, r_scale = r_loc.reshape(-1), r_scale.reshape(-1)
             kl_rows = self._kl_terms(points, r_loc, r_scale, r_cov)
+            kl_total = kl_rows.sum()
         else:
             weight = kl_td.get(keys.kl_weight, default=None)
             points, r_loc, r_scale, r_cov, contrast = self._transition_rewards(kl_td, continuous_kl)
             if weight is not None:
                 weight = weight.reshape(r_loc.shape).to(r_loc.dtype)
                 kl_rows = self._kl_terms(points, r_loc, r_scale, r_cov, weight)
+                kl_total = kl_rows.sum()
             else:
-                kl_rows = self._kl_terms(points, r_loc, r_scale, r_cov) * (n_kl / r_loc.shape[0])
+                kl_rows = self._kl_terms(points, r_loc, r_scale, r_cov)
+                kl_total = kl_rows.sum() * (n_kl / r_loc.shape[0])
+                kl_rows = kl_rows * (n_kl / r_loc.shape[0])
             if contrast is not None:  # Eq. 10 over sampled actions too (App. B.3)
                 c_loc, c_scale = contrast
                 prior_loc, prior_scale = self._prior_moments(points, r_loc)
                 c_kl = gaussian_kl(c_loc, c_scale, prior_loc.unsqueeze(-1), prior_scale.unsqueeze(-1)).mean(-1)
                 row_weight = weight if weight is not None else torch.full_like(c_kl, n_kl / c_kl.shape[0])
-                c_rows = self.kl_contrast_weight * (c_kl * row_weight)
-                kl_rows = kl_rows + (c_rows if kl_rows.ndim else c_rows.sum())
+                kl_total = kl_total + self.kl_contrast_weight * (c_kl * row_weight).sum()
+                kl_rows = kl_rows + self.kl_contrast_weight * (c_kl * row_weight)
         # reduction (as TorchRL's BCLoss): "mean" = -ELBO / N_E; "sum" = B_E times it (the minibatch
         # estimate of -ELBO over B_E rows); "none" = the per-row terms of "sum"
         if self.reduction == "mean":
-            loss_likelihood, loss_kl = -log_lik.mean(), kl_rows.sum() / n_expert
+            loss_likelihood, loss_kl = -log_lik.mean(), kl_total / n_expert
         elif self.reduction == "sum":
-            loss_likelihood, loss_kl = -log_lik.sum(), kl_rows.sum() * (batch_e / n_expert)
+            loss_likelihood, loss_kl = -log_lik.sum(), kl_total * (batch_e / n_expert)
         else:
             loss_likelihood, loss_kl = -log_lik, kl_rows * (batch_e / n_expert)
 
