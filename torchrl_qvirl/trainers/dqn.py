@@ -13,23 +13,19 @@ checkpoints and resumes (``checkpoint=``) like the QVIRL trainers.
 """
 from __future__ import annotations
 
-import copy
-import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import torch
 from tensordict.nn import TensorDictSequential
-from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.modules import EGreedyModule
 from torchrl.objectives import DQNLoss, SoftUpdate
-from tqdm.auto import tqdm
 
 from torchrl_qvirl.envs.classic_control import make_classic_env
 from torchrl_qvirl.experts.classic import make_expert_policy
 from torchrl_qvirl.trainers.checkpoint import Checkpointer
-from torchrl_qvirl.trainers.loop import run_loop
+from torchrl_qvirl.trainers.off_policy import run_off_policy
 
 __all__ = ["DQNConfig", "train_dqn"]
 
@@ -69,26 +65,6 @@ class DQNConfig:
             raise ValueError(f"gamma must be in [0, 1), got {self.gamma}")
 
 
-class _Selection:
-    """The periodic scores, the best weights so far and the collection bookkeeping, as one
-    checkpointable object (``state_dict`` / ``load_state_dict``)."""
-
-    def __init__(self, actor):
-        self.actor = actor
-        self.best = {"score": -float("inf"), "frames": 0, "state_dict": copy.deepcopy(actor.state_dict())}
-        self.history: list[dict] = []
-        self.frames, self.updates, self.next_eval, self.pending, self.score_seconds, self.reached = 0, 0, 0, 0, 0.0, False
-
-    def state_dict(self) -> dict:
-        return {"best": self.best, "history": self.history, "frames": self.frames, "updates": self.updates,
-                "next_eval": self.next_eval, "pending": self.pending, "score_seconds": self.score_seconds,
-                "reached": self.reached}
-
-    def load_state_dict(self, state: dict) -> None:
-        for key, value in state.items():
-            setattr(self, key, value)
-
-
 def train_dqn(
     env_name: str,
     cfg: DQNConfig,
@@ -107,13 +83,10 @@ def train_dqn(
     training (:func:`~torchrl_qvirl.envs.make_classic_env`); ``score(actor)`` is called every
     ``eval_interval_frames`` on the greedy actor (in eval mode) and at the end.
 
-    Through the library's one loop (:func:`~torchrl_qvirl.trainers.loop.run_loop`): one iteration is one
-    gradient update, and a collector batch of ``frames_per_batch`` frames comes before every
-    ``updates_per_frame · frames_per_batch`` updates (the first batches, up to ``init_random_frames``,
-    without updates). ``checkpoint`` saves the Q-network, its target, the optimiser, the replay buffer,
-    the epsilon schedule, the scores and the best weights; a resumed run continues the learner exactly,
-    while its env restarts from fresh episodes seeded ``seed + frames`` (the vectorised gym env's state
-    is not serialisable; an expert's training does not need its episodes bit-identical).
+    Through :func:`~torchrl_qvirl.trainers.off_policy.run_off_policy` (the library's one loop): a
+    collector batch of ``frames_per_batch`` frames comes before every ``updates_per_frame ·
+    frames_per_batch`` updates, then the epsilon schedule steps. ``checkpoint`` saves the Q-network,
+    its target, the optimiser, the replay buffer, the epsilon schedule, the scores and the best weights.
 
     Returns ``(actor, {"history", "frames", "updates", "selected_at_frames", "best_score",
     "stopped_early", "train_seconds", "score_seconds", "resumed_from"})``.
@@ -128,95 +101,23 @@ def train_dqn(
     target_updater = SoftUpdate(loss_module, tau=cfg.tau)
     optimizer = torch.optim.Adam(loss_module.parameters(), lr=cfg.lr)
     buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(int(cfg.buffer_size)), batch_size=int(cfg.batch_size))
-    fpb = int(cfg.frames_per_batch)
-    updates_per_batch = max(1, round(float(cfg.updates_per_frame) * fpb))
-    num_batches = -(-int(cfg.total_frames) // fpb)
-    warmup_batches = max(1, -(-int(cfg.init_random_frames) // fpb))
-    if warmup_batches > num_batches:
-        raise ValueError(f"init_random_frames ({cfg.init_random_frames}) leaves no frames to train on (total_frames {cfg.total_frames})")
-    iterations = (num_batches - warmup_batches + 1) * updates_per_batch
-    stop_at = float(cfg.stop_score) if cfg.stop_score is not None else float("inf")
-    sel = _Selection(actor)
-    sel.next_eval = int(cfg.eval_interval_frames)
-    stateful = {"loss": loss_module, "optimizer": optimizer, "replay": buffer, "egreedy": greedy, "selection": sel}
-    resumed = checkpoint.load(stateful) if checkpoint is not None else None  # before the collector exists
-    explore = TensorDictSequential(actor, greedy)
-    env_seed = seed + sel.frames  # fresh episodes after a resume
-    collector = Collector(
-        lambda: make_classic_env(env_name, seed=env_seed, num_envs=int(cfg.num_envs), reward_transform=reward_transform),
-        explore, frames_per_batch=fpb, total_frames=-1, device="cpu",
-        init_random_frames=max(0, int(cfg.init_random_frames) - sel.frames),
-        auto_register_policy_transforms=False,  # an MLP Q-actor needs no InitTracker
-    )
-    batches = iter(collector)
-    t0 = time.perf_counter()
 
-    def evaluate() -> None:
-        start = time.perf_counter()
-        actor.eval()
-        value = float(score(actor))
-        actor.train()
-        sel.score_seconds += time.perf_counter() - start
-        sel.history.append({"frames": sel.frames, "updates": sel.updates, "score": value,
-                            "wall_s": round(time.perf_counter() - t0, 1)})
-        if value > sel.best["score"]:
-            sel.best = {"score": value, "frames": sel.frames, "state_dict": copy.deepcopy(actor.state_dict())}
-        sel.reached = value >= stop_at
-        if progress:
-            tqdm.write(f"[{desc or env_name}] frames {sel.frames} score {value:.2f} "
-                       f"(best {sel.best['score']:.2f} @ {sel.best['frames']}) eps {greedy.eps.item():.3f}")
-        if logger is not None:
-            logger.log_scalar("eval/score", value, step=sel.frames)
-
-    def finish_batch() -> None:
-        """After a batch's updates: the epsilon schedule, the collector's weights, a due evaluation."""
-        if sel.pending:
-            greedy.step(sel.pending)
-            collector.update_policy_weights_()
-            sel.pending = 0
-            if sel.frames >= sel.next_eval:
-                sel.next_eval += int(cfg.eval_interval_frames)
-                evaluate()
-
-    def collect() -> int:
-        added = 0
-        while True:  # the warm-up batches (no updates) and then the batch the next updates train on
-            data = next(batches)
-            buffer.extend(data.reshape(-1))
-            sel.frames += data.numel()
-            added += data.numel()
-            sel.pending = data.numel()
-            if sel.frames >= int(cfg.init_random_frames):
-                return added
-            finish_batch()
-
-    def update(batch):
+    def update_step(batch):
         out = loss_module(batch)
         optimizer.zero_grad(set_to_none=True)
         out["loss"].backward()
         torch.nn.utils.clip_grad_norm_(loss_module.parameters(), cfg.max_grad_norm)
         optimizer.step()
         target_updater.step()
-        sel.updates += 1
-        if sel.updates % updates_per_batch == 0:  # the batch's last update
-            finish_batch()
-        return out.select("loss"), None
+        return out.select("loss")
 
-    try:
-        run_loop(update, buffer.sample, iterations, stateful=stateful, collect=collect,
-                 collect_every=updates_per_batch, checkpoint=checkpoint, progress=progress,
-                 summarise=lambda it, out, extra: {"loss": out["loss"].item(), "frames": sel.frames},
-                 log_every=10 * updates_per_batch, logger=logger, prefix="dqn", desc=desc or env_name,
-                 stop=lambda: sel.reached)
-        if not sel.reached and (not sel.history or sel.history[-1]["frames"] != sel.frames):
-            evaluate()
-    finally:
-        collector.shutdown()
-    actor.load_state_dict(sel.best["state_dict"])
-    actor.eval()
-    return actor, {
-        "history": sel.history, "frames": sel.frames, "updates": sel.updates, "selected_at_frames": sel.best["frames"],
-        "best_score": sel.best["score"], "stopped_early": sel.reached,
-        "train_seconds": time.perf_counter() - t0, "score_seconds": sel.score_seconds,
-        "resumed_from": None if resumed is None else resumed["iteration"],
-    }
+    return run_off_policy(
+        create_env=lambda s: make_classic_env(env_name, seed=s, num_envs=int(cfg.num_envs), reward_transform=reward_transform),
+        explore_policy=TensorDictSequential(actor, greedy), actor=actor, update_step=update_step, buffer=buffer,
+        stateful={"loss": loss_module, "optimizer": optimizer, "egreedy": greedy}, score=score,
+        total_frames=int(cfg.total_frames), frames_per_batch=int(cfg.frames_per_batch),
+        init_random_frames=int(cfg.init_random_frames),
+        updates_per_batch=max(1, round(float(cfg.updates_per_frame) * int(cfg.frames_per_batch))),
+        eval_interval_frames=int(cfg.eval_interval_frames), stop_score=cfg.stop_score, seed=seed,
+        after_batch=greedy.step, checkpoint=checkpoint, progress=progress, logger=logger, desc=desc or env_name,
+    )
