@@ -2,12 +2,15 @@
 problem at once (a ``ConfigError``), before any work. The large recipes have theirs in ``<recipe>_utils.py``."""
 from __future__ import annotations
 
+from dataclasses import fields
 from pathlib import Path
 
 from torchrl_qvirl.envs.classic_control import check_classic_env_name
 from torchrl_qvirl.envs.gridworld import GRIDWORLD_EXPERIMENTS
+from torchrl_qvirl.envs.mujoco import MUJOCO_ENVS
 from torchrl_qvirl.envs.safety import SAFETY_TASKS
 from torchrl_qvirl.trainers.config_check import ConfigChecker
+from torchrl_qvirl.trainers.sac import SACConfig
 
 
 def _classic(name):
@@ -20,13 +23,23 @@ def _classic(name):
 
 def check_train_expert(cfg) -> None:
     c = ConfigChecker(cfg, "train_expert")
-    c.valid("env.name", lambda name: check_classic_env_name(name))
     name = cfg.get("env", {}).get("name")
+    if name in MUJOCO_ENVS:  # SAC: the `sac` section, not the DQN ones
+        sac = {k: v for k, v in (cfg.get("sac") or {}).items() if k != "eval_episodes"}
+        known = {f.name for f in fields(SACConfig)}
+        if set(sac) - known:
+            c.problem(f"sac: unknown keys {sorted(set(sac) - known)} (known: {sorted(known)})")
+        else:
+            c.valid("sac", lambda _: SACConfig(**sac))
+        c.integer("sac.eval_episodes", 1)
+        _common_train_expert(c)
+        return
+    c.valid("env.name", lambda name: check_classic_env_name(name))
     if name not in (cfg.get("presets") or {}):
         c.problem(f"env.name={name!r}: no entry under presets (the per-env settings): known {sorted(cfg.get('presets') or {})}")
         c.raise_if_any()  # the other entries interpolate the preset: they cannot be read
     for key in ("env.num_envs", "collector.total_frames", "collector.frames_per_batch", "collector.annealing_frames",
-                "buffer.size", "buffer.batch_size", "eval.interval_frames", "eval.episodes", "eval.final_episodes", "num_threads"):
+                "buffer.size", "buffer.batch_size", "eval.interval_frames", "eval.episodes"):
         c.integer(key, 1)
     c.integer("collector.init_random_frames", 0)
     c.integer("seed")
@@ -39,6 +52,14 @@ def check_train_expert(cfg) -> None:
     c.number("loss.updates_per_frame", 0, open_min=True)
     c.number("eval.stop_return", optional=True, allow_none=True)
     c.int_entries("network.num_cells", 1)
+    _common_train_expert(c)
+
+
+def _common_train_expert(c: ConfigChecker) -> None:
+    for key in ("eval.final_episodes", "num_threads"):
+        c.integer(key, 1)
+    c.integer("eval.seed")
+    c.integer("eval.final_seed")
     c.output_file("output.checkpoint")
     c.output_file("output.results")
     c.output_dir("checkpoint.dir", optional=True)

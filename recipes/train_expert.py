@@ -1,7 +1,9 @@
-"""Train a DQN expert for a classic-control env (paper Sec. 4.1 demonstration pools).
+"""Train an expert: DQN for a classic-control env (Sec. 4.1 demonstration pools), SAC for a MuJoCo
+task (Sec. 4.2, Table 1; hours here, so checkpointed and resumed).
 
     python recipes/train_expert.py env.name=CartPole-v1
     python recipes/train_expert.py env.name=Acrobot-v1
+    nohup python recipes/train_expert.py env.name=Hopper-v4 checkpoint.dir=ckpt/hopper > logs/hopper.log 2>&1 &   # re-run to resume
     nohup python recipes/train_expert.py env.name=LunarLander-v2 checkpoint.dir=ckpt/lunar > /tmp/expert_lunar.log 2>&1 &   # re-run to resume
 
 The library's :func:`~torchrl_qvirl.trainers.dqn.train_dqn` (TorchRL's ``Collector``, ``DQNLoss``
@@ -23,11 +25,29 @@ import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from torchrl_qvirl.envs.classic_control import check_classic_env_name
+from torchrl_qvirl.envs.mujoco import MUJOCO_ENVS, check_mujoco_env_name, make_mujoco_env
 from torchrl_qvirl.experts.classic import evaluate_policy, save_expert
+from torchrl_qvirl.experts.mujoco import save_sac_expert
+from torchrl_qvirl.record.evaluate import evaluate_episodes
 from torchrl_qvirl.record.atomic import atomic_write_json
 from torchrl_qvirl.trainers.checkpoint import Checkpointer
 from torchrl_qvirl.trainers.dqn import DQNConfig, train_dqn
+from torchrl_qvirl.trainers.sac import SACConfig, train_sac
+
+
+def _resolved(cfg: DictConfig) -> dict:
+    """The config as a plain dict; for a MuJoCo task without the DQN sections (they interpolate the
+    classic-control presets, which have no entry for it)."""
+    mujoco = cfg.env.name in MUJOCO_ENVS
+    drop = ("collector", "buffer", "optim", "loss", "network", "presets") if mujoco else ("sac", "presets")
+    out = {}
+    for key, value in cfg.items():
+        if key in drop:
+            continue
+        if key == "eval" and mujoco:  # interval_frames / stop_return are classic-control presets' (sac.* here)
+            value = {k: value[k] for k in ("seed", "final_episodes", "final_seed")}
+        out[key] = OmegaConf.to_container(value, resolve=True) if OmegaConf.is_config(value) else value
+    return out
 
 
 def _make_logger(cfg: DictConfig):
@@ -35,9 +55,20 @@ def _make_logger(cfg: DictConfig):
         return None
     from torchrl.record.loggers import get_logger
 
-    kwargs = {"wandb_kwargs": {"mode": "offline", "config": OmegaConf.to_container(cfg, resolve=True)}} \
-        if cfg.logger.backend == "wandb" else {}
+    kwargs = {"wandb_kwargs": {"mode": "offline", "config": _resolved(cfg)}} if cfg.logger.backend == "wandb" else {}
     return get_logger(cfg.logger.backend, logger_name="results/experts/logs", experiment_name=cfg.logger.exp_name, **kwargs)
+
+
+def _returns(env_name: str, actor, num_episodes: int, seed: int) -> dict:
+    """Greedy episodes' returns: classic control in vectorised chunks, MuJoCo one episode per seed."""
+    if env_name not in MUJOCO_ENVS:
+        return evaluate_policy(env_name, actor, num_episodes, seed=seed)
+    spec = check_mujoco_env_name(env_name)
+    ev = evaluate_episodes(lambda: make_mujoco_env(env_name), actor, num_episodes, seed=seed,
+                           max_steps=spec.max_episode_steps, sum_keys=("reward",))
+    t = torch.tensor(ev["episode_reward"], dtype=torch.float64)
+    return {"mean": float(t.mean()), "std": float(t.std(unbiased=False)), "returns": ev["episode_reward"],
+            "lengths": ev["episode_lengths"], "num_episodes": num_episodes, "seed": seed}
 
 
 def dqn_config(cfg: DictConfig) -> DQNConfig:
@@ -65,19 +96,25 @@ def main(cfg: DictConfig) -> dict:
     logging.getLogger("torchrl").setLevel(logging.WARNING)  # one INFO line per eval env otherwise
     command = "python " + " ".join(shlex.quote(a) for a in sys.argv)
     env_name = cfg.env.name
-    check_classic_env_name(env_name)
+    mujoco = env_name in MUJOCO_ENVS
     torch.set_num_threads(int(cfg.num_threads))
-    dqn = dqn_config(cfg)
     logger = _make_logger(cfg)
+    periodic_episodes = int(cfg.sac.eval_episodes) if mujoco else int(cfg.eval.episodes)
 
     def true_return(actor) -> float:  # model selection on the env's return (an expert may see it)
-        return evaluate_policy(env_name, actor, int(cfg.eval.episodes), seed=int(cfg.eval.seed))["mean"]
+        return _returns(env_name, actor, periodic_episodes, int(cfg.eval.seed))["mean"]
 
     checkpoint = None
     if cfg.checkpoint.dir:  # the same command resumes (a checkpoint of another config is refused)
-        tag = {k: v for k, v in OmegaConf.to_container(cfg, resolve=True).items() if k not in ("checkpoint", "logger", "output")}
+        tag = {k: v for k, v in _resolved(cfg).items() if k not in ("checkpoint", "logger", "output")}
         checkpoint = Checkpointer(Path(cfg.checkpoint.dir), every=int(cfg.checkpoint.every), tag=tag)
-    actor, run = train_dqn(env_name, dqn, true_return, seed=int(cfg.seed), logger=logger, checkpoint=checkpoint)
+    if mujoco:
+        sac = {k: v for k, v in OmegaConf.to_container(cfg.sac, resolve=True).items() if k != "eval_episodes"}
+        actor, run = train_sac(env_name, SACConfig(**sac), true_return, seed=int(cfg.seed), logger=logger,
+                               checkpoint=checkpoint)
+    else:
+        actor, run = train_dqn(env_name, dqn_config(cfg), true_return, seed=int(cfg.seed), logger=logger,
+                               checkpoint=checkpoint)
     frames, updates, train_seconds = run["frames"], run["updates"], run["train_seconds"]
     stopped_early, eval_seconds = run["stopped_early"], run["score_seconds"]
     best = {"frames": run["selected_at_frames"]}
@@ -85,16 +122,16 @@ def main(cfg: DictConfig) -> dict:
 
     # --- final evaluation of the selected weights on fresh seeds, then save
     te = time.perf_counter()
-    final = evaluate_policy(env_name, actor, int(cfg.eval.final_episodes), seed=int(cfg.eval.final_seed))
+    final = _returns(env_name, actor, int(cfg.eval.final_episodes), int(cfg.eval.final_seed))
     final_eval_seconds = time.perf_counter() - te
     print(f"[{env_name}] selected weights from frame {best['frames']}: {final['mean']:.2f} ± {final['std']:.2f} "
           f"over {final['num_episodes']} episodes (train {train_seconds:.0f}s, final eval {final_eval_seconds:.0f}s)")
 
     metadata = {
         "env_name": env_name,
-        "algorithm": "DQN (double, Huber, SoftUpdate)",
-        "num_cells": list(cfg.network.num_cells),
-        "activation": cfg.network.activation,
+        "algorithm": "SAC (TorchRL SACLoss, 2 Q-nets, auto-tuned temperature)" if mujoco else "DQN (double, Huber, SoftUpdate)",
+        "num_cells": list(cfg.sac.num_cells if mujoco else cfg.network.num_cells),
+        "activation": "relu" if mujoco else cfg.network.activation,
         "training_frames": frames,
         "selected_at_frames": best["frames"],
         "gradient_updates": updates,
@@ -104,7 +141,7 @@ def main(cfg: DictConfig) -> dict:
         "eval_seed": int(cfg.eval.final_seed),
         "seed": int(cfg.seed),
     }
-    ckpt = save_expert(actor, cfg.output.checkpoint, metadata)
+    ckpt = (save_sac_expert if mujoco else save_expert)(actor, cfg.output.checkpoint, metadata)
     out = {
         "env_name": env_name,
         "algorithm": metadata["algorithm"],
@@ -129,9 +166,8 @@ def main(cfg: DictConfig) -> dict:
         "checkpoint_bytes": ckpt.stat().st_size,
         "command": command,
         "eval_history": history,
-        "config": OmegaConf.to_container(cfg, resolve=True),
+        "config": _resolved(cfg),
     }
-    out["config"].pop("presets", None)
     results_path = Path(cfg.output.results)
     results_path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_json(results_path, out)

@@ -1,4 +1,4 @@
-# DQN experts for the classic-control experiment (paper Sec. 4.1), one env per run:
+# Experts, one env per run: DQN for classic control (paper Sec. 4.1), SAC for MuJoCo (Sec. 4.2, the `sac` section):
 #   python recipes/train_expert.py env.name=CartPole-v1
 #   python recipes/train_expert.py env.name=Acrobot-v1 collector.total_frames=200_000 seed=1
 # Per-env hyperparameters live in `presets` below; the top-level entries read them through
@@ -51,6 +51,21 @@ eval:
 output:
   checkpoint: experts/${env.name}.pt
   results: results/experts/${env.name}.json
+
+sac:                           # MuJoCo tasks (Hopper-v4, HalfCheetah-v4, Walker2d-v4): SAC instead of DQN
+  total_frames: 1_000_000
+  frames_per_batch: 1000
+  init_random_frames: 10_000
+  utd_ratio: 1.0               # gradient updates per collected frame
+  lr: 3.0e-4
+  batch_size: 256
+  buffer_size: 1_000_000
+  gamma: 0.99
+  tau: 0.005
+  num_cells: [256, 256]
+  eval_interval_frames: 10_000
+  eval_episodes: 5             # greedy episodes per periodic evaluation (eval.episodes is classic control's)
+  stop_score: null
 
 checkpoint:
   dir: null                    # DIR: checkpoint every `every` gradient updates and at SIGINT/SIGTERM; the same command resumes

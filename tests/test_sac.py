@@ -1,0 +1,58 @@
+"""SAC experts for the MuJoCo tasks (Table 1): the actor, its checkpoint, and a tiny resumable run."""
+from __future__ import annotations
+
+import pytest
+import torch
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from torchrl_qvirl.envs.mujoco import MUJOCO_ENVS, check_mujoco_env_name, make_mujoco_env
+from torchrl_qvirl.experts.mujoco import load_sac_expert, make_sac_actor, save_sac_expert
+from torchrl_qvirl.trainers.checkpoint import Checkpointer
+from torchrl_qvirl.trainers.sac import SACConfig, train_sac
+
+TINY = dict(total_frames=600, frames_per_batch=200, init_random_frames=400, batch_size=32, num_cells=(16,),
+            eval_interval_frames=200, buffer_size=1000)
+
+
+def _score(actor) -> float:
+    return float(sum(p.detach().abs().sum() for p in actor.parameters()))
+
+
+def test_envs_and_actor():
+    assert set(MUJOCO_ENVS) == {"Hopper-v4", "HalfCheetah-v4", "Walker2d-v4"}
+    with pytest.raises(ValueError, match="supported"):
+        check_mujoco_env_name("Ant-v4")
+    env = make_mujoco_env("Hopper-v4", seed=0)
+    actor = make_sac_actor("Hopper-v4", num_cells=(16,))
+    td = env.reset()
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        a1 = actor(td.clone())["action"]
+        a2 = actor(td.clone())["action"]
+    assert torch.equal(a1, a2) and a1.shape == (3,) and bool((a1.abs() <= 1).all())
+    assert td["observation"].dtype == torch.float32
+
+
+def test_checkpoint_round_trip(tmp_path):
+    actor = make_sac_actor("Hopper-v4", num_cells=(8, 8))
+    path = save_sac_expert(actor, tmp_path / "e.pt", {"env_name": "Hopper-v4", "num_cells": [8, 8]})
+    loaded = load_sac_expert(path)
+    for a, b in zip(actor.parameters(), loaded.parameters()):
+        assert torch.equal(a, b)
+    with pytest.raises(ValueError, match="lacks"):
+        save_sac_expert(actor, tmp_path / "x.pt", {"env_name": "Hopper-v4"})
+    torch.save({"format": "other"}, tmp_path / "y.pt")
+    with pytest.raises(ValueError, match="not a SAC expert"):
+        load_sac_expert(tmp_path / "y.pt")
+
+
+def test_tiny_run_trains_and_resumes_from_its_checkpoint(tmp_path):
+    ckpt = Checkpointer(tmp_path, every=50, tag="sac")
+    actor, run = train_sac("Hopper-v4", SACConfig(**TINY), _score, seed=0, progress=False, checkpoint=ckpt)
+    assert run["frames"] == 600 and run["updates"] == 2 * 200  # updates from the last warm-up batch on
+    assert [h["frames"] for h in run["history"]] == [200, 400, 600]  # warm-up batches are scored too
+    again, rerun = train_sac("Hopper-v4", SACConfig(**TINY), _score, seed=0, progress=False, checkpoint=ckpt)
+    assert rerun["resumed_from"] == run["updates"] and rerun["history"] == run["history"]
+    for a, b in zip(actor.parameters(), again.parameters()):
+        assert torch.equal(a, b)
+    with pytest.raises(ValueError, match="utd_ratio"):
+        SACConfig(utd_ratio=0)
