@@ -1,7 +1,7 @@
 """The paper's reference numbers that our results are compared with (its Fig. 2 read-outs and Table 3).
 Numbers quoted from the paper, not measured here."""
 
-__all__ = ["PAPER_TABLE3", "PAPER_TARGETS"]
+__all__ = ["PAPER_TABLE1", "PAPER_TABLE1_TOTALS", "PAPER_TABLE3", "PAPER_TARGETS"]
 
 #: Fig. 2 (classic control, returns by number of demonstration trajectories 1, 3, 7, 10, 15), as read
 #: from the paper's figure and text.
@@ -23,3 +23,19 @@ PAPER_TABLE3 = {
                                 "AVRIL": ((18.4, 8.0), (44.8, 12.9)), "AVRIL-online": ((17.2, 9.1), (32.4, 14.1)),
                                 "QVIRL-mean": ((22.6, 8.2), (31.9, 11.6)), "QVIRL-RA": ((21.1, 14.2), (3.2, 0.8))},
 }
+
+
+#: Table 1 (Sec. 4.2): normalised scores on D4RL (mean ± std over the final 10 evaluation episodes),
+#: QVIRL and the best baseline (SEABO, on IQL), per task and dataset; totals over the 9 rows.
+PAPER_TABLE1 = {
+    ("halfcheetah", "medium"): {"QVIRL": (43.2, 1.6), "SEABO": (44.8, 0.3)},
+    ("hopper", "medium"): {"QVIRL": (79.8, 2.3), "SEABO": (80.9, 3.2)},
+    ("walker2d", "medium"): {"QVIRL": (83.8, 0.4), "SEABO": (80.9, 0.6)},
+    ("halfcheetah", "medium-replay"): {"QVIRL": (44.8, 0.3), "SEABO": (42.3, 0.1)},
+    ("hopper", "medium-replay"): {"QVIRL": (95.8, 1.4), "SEABO": (92.7, 2.9)},
+    ("walker2d", "medium-replay"): {"QVIRL": (79.2, 2.8), "SEABO": (74.0, 2.7)},
+    ("halfcheetah", "medium-expert"): {"QVIRL": (92.1, 3.1), "SEABO": (89.3, 2.5)},
+    ("hopper", "medium-expert"): {"QVIRL": (89.9, 5.2), "SEABO": (97.5, 5.8)},
+    ("walker2d", "medium-expert"): {"QVIRL": (112.5, 0.3), "SEABO": (110.9, 0.2)},
+}
+PAPER_TABLE1_TOTALS = {"QVIRL": 721.1, "SEABO": 713.3, "PWIL-action": 626.1, "DemoDICE": 585.3, "SMODICE": 450.6}

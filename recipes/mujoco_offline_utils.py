@@ -1,0 +1,102 @@
+"""Factories and checks of recipes/mujoco_offline.py (TorchRL sota-implementations style)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from omegaconf import OmegaConf
+from torchrl.objectives import BCLoss
+
+from torchrl_qvirl import InputStandardizer, QVIRLEncoder, QVIRLLoss
+from torchrl_qvirl.data import QVIRLReplay
+from torchrl_qvirl.envs.mujoco import MUJOCO_ENVS, check_mujoco_env_name
+from torchrl_qvirl.modules.baselines import make_continuous_bc_actor
+from torchrl_qvirl.trainers.checkpoint import Checkpointer
+from torchrl_qvirl.trainers.config_check import ConfigChecker
+from torchrl_qvirl.trainers.online import train_steps
+
+DATASETS = ("medium", "medium-replay", "medium-expert")
+
+
+def checkpointer(cfg, part: str):
+    if not cfg.get("checkpoint", {}).get("dir"):
+        return None
+    full = OmegaConf.to_container(cfg, resolve=True)
+    tag = {k: full[k] for k in ("seeds", "num_expert_trajectories", "qvirl", "bc", "actor")}
+    return Checkpointer(Path(cfg.checkpoint.dir) / part, every=cfg.checkpoint.every, tag=tag)
+
+
+def check_config(cfg) -> None:
+    """Every problem of a ``recipes/config/mujoco_offline.yaml`` config at once, before any work."""
+    c = ConfigChecker(cfg, "mujoco_offline")
+
+    def task_problem(name):
+        if name not in MUJOCO_ENVS:
+            return f"must be one of {sorted(MUJOCO_ENVS)}"
+        pool = Path(str(cfg.get("expert_dir", "demos"))) / name
+        if not pool.exists():
+            return f"no expert pool at {pool} (train the expert, then python recipes/make_demos.py envs=[{name}])"
+        for kind in cfg.get("datasets") or []:
+            data = Path(str(cfg.get("dataset_dir", "datasets"))) / f"{name}-{kind}"
+            if kind in DATASETS and not data.exists():
+                return f"no {kind} dataset at {data} (python recipes/make_demos.py envs=[{name}] dataset={kind})"
+        return None
+
+    c.entries("tasks", task_problem)
+    c.entries("datasets", lambda k: None if k in DATASETS else f"must be one of {list(DATASETS)}")
+    for key in ("seeds", "num_expert_trajectories", "qvirl.iterations", "qvirl.batch_size", "qvirl.kl_batch_size",
+                "qvirl.embedding_dim", "qvirl.num_contrast_actions", "actor.num_candidates", "bc.iterations",
+                "eval.episodes", "threads"):
+        c.integer(key, 1)
+    c.integer("eval.seed")
+    c.number("qvirl.expert_kl_proportion", 0, 1)
+    for key in ("qvirl.lr", "qvirl.prior_scale", "qvirl.alpha", "bc.lr"):
+        c.number(key, 0, open_min=True)
+    c.number("qvirl.weight_decay", 0)
+    c.number("qvirl.gamma", 0, 1, open_max=True)
+    c.int_entries("qvirl.num_cells", 1)
+    c.choice("qvirl.activation", ["relu", "elu", "tanh", "silu"])
+    c.boolean("progress")
+    c.output_dir("models_dir")
+    c.output_file("results_path")
+    c.output_file("table_path")
+    c.output_dir("checkpoint.dir", optional=True)
+    c.integer("checkpoint.every", 1, optional=True)
+    c.raise_if_any()
+
+
+def standardizer(demos, unlabelled) -> InputStandardizer:
+    """Observation statistics of the demonstration and the unlabelled data together."""
+    return InputStandardizer.from_data(torch.cat([demos["observation"], unlabelled["observation"]]))
+
+
+def train_qvirl(cfg, task: str, action_spec, demos, unlabelled, seed: int, part: str):
+    """QVIRL over (s, a) (App. B.3: contrast actions from the box) with the unlabelled transitions in
+    the KL set (App. B.2): returns the loss (its encoder is the posterior)."""
+    info = check_mujoco_env_name(task)
+    q = cfg.qvirl
+    torch.manual_seed(seed)
+    encoder = QVIRLEncoder.mlp(info.obs_dim, None, action_dim=info.action_dim, embedding_dim=q.embedding_dim,
+                               num_cells=tuple(q.num_cells), activation=q.activation,
+                               standardizer=standardizer(demos, unlabelled))
+    loss = QVIRLLoss(encoder, alpha=q.alpha, gamma=q.gamma, prior_loc=0.0, prior_scale=q.prior_scale,
+                     num_expert=demos.batch_size[0], action_spec=action_spec, num_contrast_actions=q.num_contrast_actions)
+    p = float(q.expert_kl_proportion)
+    replay = QVIRLReplay(demos, unlabelled=unlabelled, batch_size=q.batch_size, kl_batch_size=q.kl_batch_size,
+                         proportions={"expert": p, "unlabelled": 1.0 - p}, seed=seed)
+    stats = train_steps(loss, replay.sample, q.iterations, lr=q.lr, weight_decay=q.weight_decay, prefix="qvirl",
+                        progress=cfg.progress, checkpoint=checkpointer(cfg, part), stateful={"replay": replay})
+    return loss, stats
+
+
+def train_bc(cfg, task: str, action_spec, demos, unlabelled, seed: int, part: str):
+    """Behavioural cloning (TorchRL's BCLoss, L2) on the demonstration only."""
+    info = check_mujoco_env_name(task)
+    torch.manual_seed(seed)
+    actor = make_continuous_bc_actor(info.obs_dim, action_spec, num_cells=tuple(cfg.qvirl.num_cells),
+                                     activation=cfg.qvirl.activation, standardizer=standardizer(demos, unlabelled))
+    replay = QVIRLReplay(demos, batch_size=cfg.qvirl.batch_size, seed=seed + 1)
+    stats = train_steps(BCLoss(actor, loss_function="l2"), lambda: replay.expert.sample(cfg.qvirl.batch_size),
+                        cfg.bc.iterations, lr=cfg.bc.lr, weight_decay=cfg.qvirl.weight_decay, prefix="bc",
+                        progress=cfg.progress, checkpoint=checkpointer(cfg, part), stateful={"replay": replay})
+    return actor, stats

@@ -1,0 +1,40 @@
+"""Reports of the MuJoCo offline-imitation experiment (Table 1): normalised scores beside the paper's."""
+from __future__ import annotations
+
+import numpy as np
+
+from torchrl_qvirl.reference.paper import PAPER_TABLE1, PAPER_TABLE1_TOTALS
+
+__all__ = ["normalised_score", "mujoco_table_markdown"]
+
+DATASETS_NOTE = ("Our datasets are not D4RL's: D4RL cannot be downloaded here, so the experts (SAC), the "
+                 "medium policies and the datasets were made here following D4RL's definitions; the paper's "
+                 "numbers are on D4RL's own datasets.")
+
+
+def normalised_score(ret: float, random_return: float, expert_return: float) -> float:
+    """100 · (return − random) / (expert − random) (D4RL's normalisation)."""
+    return 100.0 * (ret - random_return) / (expert_return - random_return)
+
+
+def mujoco_table_markdown(results: dict) -> str:
+    """Per (task, dataset): QVIRL and BC normalised scores (D4RL references; mean ± std over seeds of
+    each seed's mean over its evaluation episodes), beside the paper's QVIRL and SEABO; a total row."""
+    lines = [f"Command: `{results.get('command', '')}`", "", DATASETS_NOTE, "",
+             "| task | dataset | QVIRL (ours) | BC (ours) | QVIRL (paper) | SEABO (paper) |", "|---|---|---|---|---|---|"]
+    totals = {"QVIRL": 0.0, "BC": 0.0}
+    rows = 0
+    for row in results["rows"]:
+        cells = []
+        for method in ("QVIRL", "BC"):
+            scores = np.asarray(row[method]["normalised_d4rl"], dtype=float)
+            cells.append(f"{scores.mean():.1f} ± {scores.std():.1f}")
+            totals[method] += float(scores.mean())
+        rows += 1
+        paper = PAPER_TABLE1.get((row["task"].split("-")[0].lower(), row["dataset"]), {})
+        ref = [f"{paper[m][0]:.1f} ± {paper[m][1]:.1f}" if m in paper else "–" for m in ("QVIRL", "SEABO")]
+        lines.append(f"| {row['task']} | {row['dataset']} | {cells[0]} | {cells[1]} | {ref[0]} | {ref[1]} |")
+    full = rows == len(PAPER_TABLE1)
+    lines.append(f"| total ({rows} rows) | | {totals['QVIRL']:.1f} | {totals['BC']:.1f} | "
+                 f"{PAPER_TABLE1_TOTALS['QVIRL'] if full else '–'} | {PAPER_TABLE1_TOTALS['SEABO'] if full else '–'} |")
+    return "\n".join(lines) + "\n"
