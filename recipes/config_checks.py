@@ -26,6 +26,9 @@ def check_train_expert(cfg) -> None:
     name = cfg.get("env", {}).get("name")
     if name in MUJOCO_ENVS:  # SAC: the `sac` section, not the DQN ones
         sac = {k: v for k, v in (cfg.get("sac") or {}).items() if k != "eval_episodes"}
+        if sac.get("snapshot_score") == "auto":
+            sac["snapshot_score"] = MUJOCO_ENVS[name].medium_return
+        c.output_dir("output.snapshot_dir", optional=True)
         known = {f.name for f in fields(SACConfig)}
         if set(sac) - known:
             c.problem(f"sac: unknown keys {sorted(set(sac) - known)} (known: {sorted(known)})")

@@ -110,8 +110,10 @@ def main(cfg: DictConfig) -> dict:
         checkpoint = Checkpointer(Path(cfg.checkpoint.dir), every=int(cfg.checkpoint.every), tag=tag)
     if mujoco:
         sac = {k: v for k, v in OmegaConf.to_container(cfg.sac, resolve=True).items() if k != "eval_episodes"}
+        if sac.get("snapshot_score") == "auto":
+            sac["snapshot_score"] = check_mujoco_env_name(env_name).medium_return
         actor, run = train_sac(env_name, SACConfig(**sac), true_return, seed=int(cfg.seed), logger=logger,
-                               checkpoint=checkpoint)
+                               checkpoint=checkpoint, snapshot_dir=cfg.output.snapshot_dir)
     else:
         actor, run = train_dqn(env_name, dqn_config(cfg), true_return, seed=int(cfg.seed), logger=logger,
                                checkpoint=checkpoint)

@@ -519,3 +519,25 @@ def test_trajectory_must_end_with_done_and_only_there():
     merged["next", "done"][6] = True
     with pytest.raises(DemonstrationError, match="'next.done' at row 6 is not the last row of traj_id 2"):
         validate(merged)
+
+
+def test_transitions_to_pool_keeps_complete_trajectories_in_order():
+    import pytest as _pytest
+    from tensordict import TensorDict as _TD
+
+    from torchrl_qvirl.data import DemonstrationError, transitions_to_pool
+
+    n = 7
+    done = torch.tensor([0, 0, 1, 0, 1, 0, 0], dtype=torch.bool)[:, None]  # the last trajectory is cut
+    td = _TD(observation=torch.arange(n, dtype=torch.float32)[:, None], action=torch.zeros(n, 1),
+             collector=_TD(traj_ids=torch.tensor([4, 4, 4, 5, 5, 6, 6]), batch_size=[n]),
+             next=_TD(observation=torch.arange(1, n + 1, dtype=torch.float32)[:, None], reward=torch.ones(n, 1),
+                      terminated=done.clone(), truncated=torch.zeros(n, 1, dtype=torch.bool), done=done, batch_size=[n]),
+             batch_size=[n])
+    pool = transitions_to_pool(td)
+    assert pool["traj_id"].tolist() == [0, 0, 0, 1, 1] and pool["step"].tolist() == [0, 1, 2, 0, 1]
+    assert pool["observation"].squeeze(-1).tolist() == [0, 1, 2, 3, 4]
+    with _pytest.raises(DemonstrationError, match="no complete trajectory"):
+        transitions_to_pool(td[5:])
+    with _pytest.raises(DemonstrationError, match="no \\('collector', 'traj_ids'\\) entry"):
+        transitions_to_pool(td.exclude(("collector", "traj_ids")))

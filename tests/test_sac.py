@@ -56,3 +56,19 @@ def test_tiny_run_trains_and_resumes_from_its_checkpoint(tmp_path):
         assert torch.equal(a, b)
     with pytest.raises(ValueError, match="utd_ratio"):
         SACConfig(utd_ratio=0)
+
+
+def test_snapshot_saves_the_medium_policy_and_its_replay(tmp_path):
+    from torchrl_qvirl.data import load_demonstrations
+
+    cfg = SACConfig(**TINY, snapshot_score=-1e9)  # the first evaluation takes it
+    actor, run = train_sac("Hopper-v4", cfg, _score, seed=0, progress=False, snapshot_dir=tmp_path / "snap")
+    note = __import__("json").loads((tmp_path / "snap" / "snapshot.json").read_text())
+    assert note["frames"] == 200 and note["score"] == run["history"][0]["score"]
+    policy = load_sac_expert(tmp_path / "snap" / "policy.pt")
+    assert sum(p.numel() for p in policy.parameters()) == sum(p.numel() for p in actor.parameters())
+    pool = load_demonstrations(tmp_path / "snap" / "replay")
+    assert 0 < pool.batch_size[0] <= 200 and bool(pool["next", "done"][-1])  # complete trajectories only
+    assert pool.batch_size[0] == note["replay_transitions"]
+    with pytest.raises(ValueError, match="snapshot_score"):
+        train_sac("Hopper-v4", SACConfig(**TINY), _score, snapshot_dir=tmp_path / "x")

@@ -50,6 +50,7 @@ eval:
 
 output:
   checkpoint: experts/${env.name}.pt
+  snapshot_dir: datasets/${env.name}-medium-snapshot   # MuJoCo only (large: kept out of git)
   results: results/experts/${env.name}.json
 
 sac:                           # MuJoCo tasks (Hopper-v4, HalfCheetah-v4, Walker2d-v4): SAC instead of DQN
@@ -66,6 +67,8 @@ sac:                           # MuJoCo tasks (Hopper-v4, HalfCheetah-v4, Walker
   eval_interval_frames: 10_000
   eval_episodes: 5             # greedy episodes per periodic evaluation (eval.episodes is classic control's)
   stop_score: null
+  snapshot_score: auto         # auto: the task's medium return (a third of the target); the first evaluation at or
+                               # above it saves the policy and the replay (D4RL's medium / medium-replay) to output.snapshot_dir
 
 checkpoint:
   dir: null                    # DIR: checkpoint every `every` gradient updates and at SIGINT/SIGTERM; the same command resumes

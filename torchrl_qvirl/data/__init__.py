@@ -8,6 +8,7 @@ from torchrl_qvirl.data.demonstrations import (
     sample_trajectories,
     save_demonstrations,
     trajectory_ids,
+    transitions_to_pool,
     validate_demonstrations,
 )
 from torchrl_qvirl.data.replay import SOURCES, QVIRLReplay
@@ -25,5 +26,6 @@ __all__ = [
     "sample_trajectories",
     "save_demonstrations",
     "trajectory_ids",
+    "transitions_to_pool",
     "validate_demonstrations",
 ]

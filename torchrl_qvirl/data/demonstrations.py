@@ -29,6 +29,7 @@ from torchrl_qvirl.record.atomic import atomic_directory
 __all__ = [
     "DemonstrationError",
     "concat_rollouts",
+    "transitions_to_pool",
     "NPZ_KEYS",
     "REQUIRED_KEYS",
     "check_memmap_files",
@@ -366,3 +367,26 @@ def concat_rollouts(rollouts: Sequence[TensorDictBase], start_traj_id: int = 0) 
         r.set("step", torch.arange(t))
         out.append(r)
     return torch.cat(out, 0)
+
+
+def transitions_to_pool(td: TensorDictBase, traj_key: NestedKey = ("collector", "traj_ids")) -> TensorDict:
+    """Collected transitions ``[N]`` (e.g. a replay buffer's storage, in collection order) as a
+    demonstration pool: rows grouped by ``traj_key`` (a TorchRL collector's trajectory ids), only the
+    trajectories that end with ``("next", "done")`` kept (one cut at the end of collection is dropped),
+    ``traj_id`` renumbered from 0 and ``step`` from 0 within each; the keys of :data:`REQUIRED_KEYS`."""
+    if td.batch_dims != 1 or td.batch_size[0] == 0:
+        raise DemonstrationError(f"transitions must be a non-empty [N] TensorDict, got batch_size={tuple(td.batch_size)}")
+    ids = td.get(traj_key, default=None)
+    if ids is None:
+        raise DemonstrationError(f"transitions have no {traj_key!r} entry to group trajectories by")
+    ids = ids.reshape(-1)
+    done = td.get(("next", "done")).reshape(-1)
+    keys = [k for k in REQUIRED_KEYS if k not in ("traj_id", "step")]
+    rollouts = []
+    for value in torch.unique_consecutive(ids):
+        rows = (ids == value).nonzero().reshape(-1)
+        if rows.numel() and bool(done[rows[-1]]) and not bool(done[rows[:-1]].any()):
+            rollouts.append(td[rows].select(*keys))
+    if not rollouts:
+        raise DemonstrationError("no complete trajectory (ending with done) among the transitions")
+    return concat_rollouts(rollouts)

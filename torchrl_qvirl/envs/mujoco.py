@@ -12,19 +12,22 @@ __all__ = ["MUJOCO_ENVS", "MujocoSpec", "check_mujoco_env_name", "make_mujoco_en
 @dataclass(frozen=True)
 class MujocoSpec:
     """Static facts about one MuJoCo task: sizes, episode limit, D4RL's reference returns (for the
-    normalised score 100 · (return − random) / (expert − random))."""
+    normalised score 100 · (return − random) / (expert − random)), the expert's target return and the
+    medium policy's (a third of the target, D4RL's definition)."""
 
     obs_dim: int
     action_dim: int
     max_episode_steps: int
     d4rl_random_return: float
     d4rl_expert_return: float
+    target_return: float   # the expert aimed at (SAC's usual return at ~1M steps)
+    medium_return: float   # a third of it: where the "medium" policy of D4RL's definitions is taken
 
 
 MUJOCO_ENVS: dict[str, MujocoSpec] = {
-    "Hopper-v4": MujocoSpec(11, 3, 1000, -20.272305, 3234.3),
-    "HalfCheetah-v4": MujocoSpec(17, 6, 1000, -280.178953, 12135.0),
-    "Walker2d-v4": MujocoSpec(17, 6, 1000, 1.629008, 4592.3),
+    "Hopper-v4": MujocoSpec(11, 3, 1000, -20.272305, 3234.3, 3000.0, 1000.0),
+    "HalfCheetah-v4": MujocoSpec(17, 6, 1000, -280.178953, 12135.0, 8000.0, 2700.0),
+    "Walker2d-v4": MujocoSpec(17, 6, 1000, 1.629008, 4592.3, 3500.0, 1200.0),
 }
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import torch
 from tensordict.nn import TensorDictModule
@@ -18,8 +19,10 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.modules import MLP
 from torchrl.objectives import SACLoss, SoftUpdate
 
+from torchrl_qvirl.data.demonstrations import save_demonstrations, transitions_to_pool
 from torchrl_qvirl.envs.mujoco import check_mujoco_env_name, make_mujoco_env
-from torchrl_qvirl.experts.mujoco import make_sac_actor
+from torchrl_qvirl.experts.mujoco import make_sac_actor, save_sac_expert
+from torchrl_qvirl.record.atomic import atomic_write_json
 from torchrl_qvirl.trainers.checkpoint import Checkpointer
 from torchrl_qvirl.trainers.off_policy import run_off_policy
 
@@ -42,6 +45,7 @@ class SACConfig:
     num_cells: Sequence[int] = (256, 256)
     eval_interval_frames: int = 10_000
     stop_score: float | None = None
+    snapshot_score: float | None = None   # the first evaluation at or above it saves the policy and the replay (D4RL's medium / medium-replay)
 
     def __post_init__(self):
         for name in ("total_frames", "frames_per_batch", "batch_size", "buffer_size", "eval_interval_frames"):
@@ -71,9 +75,19 @@ def train_sac(
     progress: bool = True,
     logger=None,
     checkpoint: Checkpointer | None = None,
+    snapshot_dir: str | Path | None = None,
 ) -> tuple[torch.nn.Module, dict]:
     """Train a SAC agent on ``env_name``; return the actor with the best-scoring weights (``score(actor)``
-    every ``eval_interval_frames``) and the run's record (see :func:`run_off_policy`)."""
+    every ``eval_interval_frames``) and the run's record (see :func:`run_off_policy`).
+
+    With ``snapshot_dir`` and ``cfg.snapshot_score``: the first evaluation scoring at or above it writes
+    ``snapshot_dir/policy.pt`` (the policy then: D4RL's "medium" policy), ``snapshot_dir/replay`` (the
+    replay buffer's complete trajectories then, a demonstration pool: "medium-replay") and
+    ``snapshot_dir/snapshot.json`` (frames, score); once written it is kept (a resumed run does not redo it).
+    """
+    snapshot_dir = Path(snapshot_dir) if snapshot_dir is not None else None
+    if snapshot_dir is not None and cfg.snapshot_score is None:
+        raise ValueError("snapshot_dir needs cfg.snapshot_score (the score at which to take the snapshot)")
     info = check_mujoco_env_name(env_name)
     torch.manual_seed(seed)
     actor = make_sac_actor(env_name, num_cells=cfg.num_cells)
@@ -95,12 +109,31 @@ def train_sac(
         target_updater.step()
         return out.select("loss_actor", "loss_qvalue", "loss_alpha").set("loss", total.detach())
 
+    def scored(policy) -> float:
+        value = float(score(policy))
+        if snapshot_dir is not None and value >= cfg.snapshot_score and not (snapshot_dir / "snapshot.json").exists():
+            _snapshot(snapshot_dir, env_name, policy, buffer, cfg, value)
+        return value
+
     return run_off_policy(
         create_env=lambda s: make_mujoco_env(env_name, seed=s), explore_policy=actor, actor=actor,
-        update_step=update_step, buffer=buffer, stateful={"loss": loss_module, "optimizer": optimizer}, score=score,
+        update_step=update_step, buffer=buffer, stateful={"loss": loss_module, "optimizer": optimizer}, score=scored,
         total_frames=int(cfg.total_frames), frames_per_batch=int(cfg.frames_per_batch),
         init_random_frames=int(cfg.init_random_frames),
         updates_per_batch=max(1, round(float(cfg.utd_ratio) * int(cfg.frames_per_batch))),
         eval_interval_frames=int(cfg.eval_interval_frames), stop_score=cfg.stop_score, seed=seed,
         checkpoint=checkpoint, progress=progress, logger=logger, desc=f"SAC {env_name}",
     )
+
+
+def _snapshot(folder: Path, env_name: str, policy, buffer: TensorDictReplayBuffer, cfg: SACConfig, value: float) -> None:
+    """The policy, the replay's complete trajectories and a note, each written atomically (note last)."""
+    env = make_mujoco_env(env_name)
+    n = len(buffer)
+    save_sac_expert(policy, folder / "policy.pt", {"env_name": env_name, "num_cells": list(cfg.num_cells),
+                                                   "score": value, "frames": n})
+    pool = transitions_to_pool(buffer[:n])
+    save_demonstrations(pool, folder / "replay", observation_spec=env.observation_spec["observation"],
+                        action_spec=env.action_spec)
+    atomic_write_json(folder / "snapshot.json", {"env_name": env_name, "score": value, "frames": n,
+                                                 "replay_transitions": pool.batch_size[0]})
