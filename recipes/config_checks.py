@@ -95,6 +95,12 @@ def check_make_demos(cfg) -> None:
     def env_problem(name):
         if name in SAFETY_TASKS:
             return None
+        if name in MUJOCO_ENVS:
+            expert = Path(str(cfg.get("expert_dir", "experts"))) / f"{name}.pt"
+            snapshot = Path(str(cfg.mujoco.snapshot_dir).format(task=name))
+            missing = [str(p) for p in (expert, snapshot / "policy.pt", snapshot / "replay") if not p.exists()]
+            return (f"missing {missing} (train the expert: python recipes/train_expert.py env.name={name})"
+                    if missing else None)
         problem = _classic(name)
         if problem:
             return f"{problem} (or a Safety task: {sorted(SAFETY_TASKS)})"
@@ -106,5 +112,7 @@ def check_make_demos(cfg) -> None:
     c.entries("envs", env_problem)
     c.integer("num_trajectories", 1)
     c.integer("seed")
+    c.integer("mujoco.dataset_steps", 1)
     c.output_dir("out_dir")
+    c.output_dir("mujoco.dataset_dir")
     c.raise_if_any()

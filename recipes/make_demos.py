@@ -3,6 +3,11 @@ scripted experts (zero-cost episodes only) for Safety Gymnasium tasks.
 
     python recipes/make_demos.py envs=[CartPole-v1] num_trajectories=100 seed=0
     python recipes/make_demos.py envs=[SafetyCarGoal1-v0,SafetyPointPush1-v0] num_trajectories=10
+    python recipes/make_demos.py envs=[Hopper-v4] num_trajectories=10 mujoco.dataset_steps=1000000
+
+MuJoCo tasks (Table 1): the SAC expert's demonstration pool plus the D4RL-style datasets
+``<mujoco.dataset_dir>/<task>-{medium,medium-replay,medium-expert}`` from the expert, the medium snapshot
+policy and its replay (saved by ``recipes/train_expert.py``; ``torchrl_qvirl.data.mujoco_datasets``).
 """
 from __future__ import annotations
 
@@ -14,12 +19,38 @@ import hydra
 from omegaconf import DictConfig
 
 from torchrl_qvirl.record.atomic import atomic_write_json
-from torchrl_qvirl.data import save_demonstrations
+from torchrl_qvirl.data import load_demonstrations, save_demonstrations
+from torchrl_qvirl.data.mujoco_datasets import d4rl_style_datasets
 from torchrl_qvirl.experts.classic import load_expert
 from torchrl_qvirl.data.rollouts import collect_demonstrations
 from torchrl_qvirl.data.safety_demos import safety_demonstration_pool
 from torchrl_qvirl.envs.classic_control import check_classic_env_name, make_classic_env
+from torchrl_qvirl.envs.mujoco import MUJOCO_ENVS, check_mujoco_env_name, make_mujoco_env
 from torchrl_qvirl.envs.safety import SAFETY_TASKS
+from torchrl_qvirl.experts.mujoco import load_sac_expert
+
+
+def _mujoco_pools(cfg: DictConfig, name: str) -> dict:
+    """The SAC expert's demonstration pool (``num_trajectories`` greedy episodes) and the three
+    D4RL-style datasets from the expert, the medium snapshot policy and its replay."""
+    info = check_mujoco_env_name(name)
+    env = make_mujoco_env(name)
+    specs = dict(observation_spec=env.observation_spec["observation"], action_spec=env.action_spec)
+    expert = load_sac_expert(Path(cfg.expert_dir) / f"{name}.pt")
+    snapshot = Path(cfg.mujoco.snapshot_dir.format(task=name))
+    medium = load_sac_expert(snapshot / "policy.pt")
+    replay = load_demonstrations(snapshot / "replay", **specs)
+    demos, stats = collect_demonstrations(lambda: make_mujoco_env(name), expert, cfg.num_trajectories, seed=cfg.seed,
+                                          max_steps=info.max_episode_steps)
+    save_demonstrations(demos, Path(cfg.out_dir) / name, **specs)
+    pools, data_stats = d4rl_style_datasets(lambda: make_mujoco_env(name), expert, medium, replay,
+                                            int(cfg.mujoco.dataset_steps), seed=cfg.seed, max_steps=info.max_episode_steps)
+    for kind, pool in pools.items():
+        save_demonstrations(pool, Path(cfg.mujoco.dataset_dir) / f"{name}-{kind}", **specs)
+    out = {"env": name, "demonstrations": stats, "datasets": data_stats, "seed": cfg.seed,
+           "dataset_steps": int(cfg.mujoco.dataset_steps)}
+    atomic_write_json(Path(cfg.mujoco.dataset_dir) / f"{name}.json", out)
+    return out
 
 
 @hydra.main(config_path="config", config_name="make_demos", version_base="1.3")
@@ -33,6 +64,9 @@ def main(cfg: DictConfig) -> None:
             pool, stats = safety_demonstration_pool(name, cfg.num_trajectories, seed=cfg.seed, directory=cfg.out_dir,
                                                     progress=cfg.get("progress", True))
             print(json.dumps(stats))
+            continue
+        if name in MUJOCO_ENVS:
+            print(json.dumps(_mujoco_pools(cfg, name)))
             continue
         info = check_classic_env_name(name)
         policy = load_expert(Path(cfg.expert_dir) / f"{name}.pt")

@@ -78,3 +78,47 @@ def test_recipe_end_to_end_on_a_small_generated_dataset(tmp_path):
     from torchrl_qvirl import load_model
 
     assert load_model(tmp_path / "models" / "Hopper-v4-medium" / "seed1" / "qvirl", env=make_mujoco_env("Hopper-v4")).continuous
+
+
+def test_d4rl_style_datasets_follow_the_definitions():
+    from torchrl_qvirl.data import validate_demonstrations
+    from torchrl_qvirl.data.mujoco_datasets import concat_pools, d4rl_style_datasets
+    from torchrl_qvirl.data.rollouts import collect_transitions
+
+    torch.manual_seed(0)
+    expert, medium = make_sac_actor("Hopper-v4", num_cells=(8,)), make_sac_actor("Hopper-v4", num_cells=(8,))
+    replay, _ = collect_transitions(lambda: make_mujoco_env("Hopper-v4"), medium, 30, seed=5, progress=False)
+    pools, stats = d4rl_style_datasets(lambda: make_mujoco_env("Hopper-v4"), expert, medium, replay, 60, progress=False)
+    assert set(pools) == {"medium", "medium-replay", "medium-expert"}
+    assert pools["medium"].batch_size[0] >= 60 and pools["medium-replay"] is replay
+    n_med = pools["medium"].batch_size[0]
+    assert pools["medium-expert"].batch_size[0] == n_med + stats["expert_half"]["transitions"]
+    torch.testing.assert_close(pools["medium-expert"][:n_med]["observation"], pools["medium"]["observation"])
+    ids = pools["medium-expert"]["traj_id"]
+    assert ids[n_med] == pools["medium"]["traj_id"].max() + 1  # trajectories stay distinct
+    env = make_mujoco_env("Hopper-v4")
+    for pool in pools.values():  # every dataset is a valid pool
+        validate_demonstrations(pool, observation_spec=env.observation_spec["observation"], action_spec=env.action_spec)
+    assert concat_pools(replay)["traj_id"].min() == 0
+
+
+@pytest.mark.slow
+def test_make_demos_builds_the_mujoco_pools(tmp_path):
+    from torchrl_qvirl.experts.mujoco import save_sac_expert
+
+    actor = make_sac_actor("Hopper-v4", num_cells=(8,))
+    save_sac_expert(actor, tmp_path / "experts" / "Hopper-v4.pt", {"env_name": "Hopper-v4", "num_cells": [8]})
+    snap = tmp_path / "datasets" / "Hopper-v4-medium-snapshot"
+    save_sac_expert(actor, snap / "policy.pt", {"env_name": "Hopper-v4", "num_cells": [8]})
+    _pool(snap / "replay", seed=3, num=2)
+    cmd = [sys.executable, "recipes/make_demos.py", "envs=[Hopper-v4]", "num_trajectories=2", "mujoco.dataset_steps=50",
+           f"expert_dir={tmp_path / 'experts'}", f"out_dir={tmp_path / 'demos'}", f"mujoco.dataset_dir={tmp_path / 'datasets'}",
+           f"mujoco.snapshot_dir='{tmp_path}/datasets/{{task}}-medium-snapshot'"]
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    from torchrl_qvirl.data import load_demonstrations
+
+    assert load_demonstrations(tmp_path / "demos" / "Hopper-v4")["traj_id"].unique().numel() == 2
+    for kind in ("medium", "medium-replay", "medium-expert"):
+        assert load_demonstrations(tmp_path / "datasets" / f"Hopper-v4-{kind}").batch_size[0] > 0
+    assert json.loads((tmp_path / "datasets" / "Hopper-v4.json").read_text())["dataset_steps"] == 50

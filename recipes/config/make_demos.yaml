@@ -9,6 +9,10 @@ num_trajectories: 100
 seed: 0
 expert_dir: experts
 out_dir: demos
+mujoco:                            # MuJoCo tasks: D4RL-style datasets (large: kept out of git)
+  dataset_steps: 1000000           # transitions of medium and of each half of medium-expert (D4RL: 1M)
+  dataset_dir: datasets
+  snapshot_dir: "datasets/{task}-medium-snapshot"   # the medium policy and replay saved by train_expert.py
 hydra:
   run:
     dir: .

@@ -1,17 +1,19 @@
 """Roll a policy out into a demonstration pool (the layout of :mod:`torchrl_qvirl.data.demonstrations`)."""
 from __future__ import annotations
 
+import itertools
 from collections.abc import Callable
 
 import torch
 from tensordict import TensorDictBase
 from torchrl.envs import EnvBase
+from torchrl.envs.utils import ExplorationType
 from tqdm.auto import tqdm
 
 from torchrl_qvirl.data.demonstrations import REQUIRED_KEYS, concat_rollouts
 from torchrl_qvirl.record.evaluate import seeded_episodes
 
-__all__ = ["collect_demonstrations"]
+__all__ = ["collect_demonstrations", "collect_transitions"]
 
 
 @torch.no_grad()
@@ -63,3 +65,36 @@ def collect_demonstrations(
         "mean_return_tried": float(torch.tensor(tried_returns).mean()),
     }
     return concat_rollouts(kept), stats
+
+
+@torch.no_grad()
+def collect_transitions(
+    make_env: Callable[[], EnvBase],
+    policy,
+    num_steps: int,
+    *,
+    seed: int = 0,
+    max_steps: int = 1000,
+    exploration_type: ExplorationType = ExplorationType.RANDOM,
+    progress: bool = True,
+) -> tuple[TensorDictBase, dict]:
+    """Whole episodes of ``policy`` (acting under ``exploration_type``: by default its random mode, as
+    D4RL's datasets were rolled out) until at least ``num_steps`` transitions: a pool ``[N ≥ num_steps]``
+    and ``{"episodes", "transitions", "mean_return"}``. Episode i is seeded ``seed + i``."""
+    if num_steps < 1:
+        raise ValueError(f"num_steps must be >= 1, got {num_steps}")
+    env = make_env()
+    keys = [k for k in REQUIRED_KEYS if k not in ("traj_id", "step")]
+    kept, returns, total = [], [], 0
+    bar = tqdm(total=num_steps, desc="transitions", disable=not progress)
+    for rollout in seeded_episodes(env, policy, itertools.count(seed), max_steps, exploration_type=exploration_type):
+        kept.append(rollout.select(*keys))
+        returns.append(float(rollout["next", "reward"].sum()))
+        total += rollout.shape[0]
+        bar.update(rollout.shape[0])
+        if total >= num_steps:
+            break
+    bar.close()
+    env.close()
+    return concat_rollouts(kept), {"episodes": len(kept), "transitions": total,
+                                   "mean_return": float(torch.tensor(returns).mean())}
