@@ -2,12 +2,9 @@
 from __future__ import annotations
 
 from dataclasses import fields
-from pathlib import Path
 
-from omegaconf import OmegaConf
-
-from torchrl_qvirl.envs.classic_control import check_classic_env_name
-from torchrl_qvirl.trainers.checkpoint import Checkpointer
+from config_checks import classic_env_problem
+from torchrl_qvirl.trainers.checkpoint import config_checkpointer
 from torchrl_qvirl.trainers.config_check import ConfigChecker
 from torchrl_qvirl.trainers.offline import METHODS, OfflineConfig
 
@@ -15,14 +12,10 @@ ACTIVATIONS = ("elu", "relu", "tanh", "silu")
 
 
 def checkpointer(cfg, part: str):
-    """``Checkpointer(cfg.checkpoint.dir/<part>)`` (one per env, method and trajectory count) when
-    ``checkpoint.dir`` is set, else None; tagged with the training settings so only the same command
-    resumes (a finished part is restored without training)."""
-    if not cfg.get("checkpoint", {}).get("dir"):
-        return None
-    tag = {k: OmegaConf.to_container(cfg, resolve=True)[k] for k in ("train", "seeds", "demo_dir")}
-    return Checkpointer(Path(cfg.checkpoint.dir) / part, every=cfg.checkpoint.every, tag=tag)
-
+    """One checkpoint per env, method and trajectory count under ``checkpoint.dir`` (None without it),
+    tagged with the training settings so only the same command resumes (a finished part is restored
+    without training)."""
+    return config_checkpointer(cfg, part, keys=("train", "seeds", "demo_dir"))
 
 def check_config(cfg) -> None:
     """Every problem of a ``recipes/config/classic_control.yaml`` config at once (a ``ConfigError``),
@@ -30,17 +23,7 @@ def check_config(cfg) -> None:
     each trajectory count, ranges and types of ``train.*``, the output paths."""
     c = ConfigChecker(cfg, "classic_control")
 
-    def env_problem(name):
-        try:
-            check_classic_env_name(name)
-        except ValueError as err:
-            return str(err)
-        pool = Path(str(cfg.get("demo_dir", "demos"))) / name
-        if not pool.exists():
-            return f"no demonstration pool at {pool} (make it: python recipes/make_demos.py envs=[{name}])"
-        return None
-
-    c.entries("envs", env_problem)
+    c.entries("envs", lambda name: classic_env_problem(name, cfg.get("demo_dir", "demos")))
     c.entries("methods", lambda m: None if m in METHODS else f"must be one of {list(METHODS)}")
     c.int_entries("num_trajectories", 1)
     c.integer("seeds", 1)

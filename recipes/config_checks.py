@@ -13,6 +13,17 @@ from torchrl_qvirl.trainers.config_check import ConfigChecker
 from torchrl_qvirl.trainers.sac import SACConfig
 
 
+def classic_env_problem(name, demo_dir) -> str | None:
+    """A classic-control env name and its demonstration pool under ``demo_dir``: the problem, or None."""
+    problem = _classic(name)
+    if problem:
+        return problem
+    pool = Path(str(demo_dir)) / name
+    if not pool.exists():
+        return f"no demonstration pool at {pool} (make it: python recipes/make_demos.py envs=[{name}])"
+    return None
+
+
 def _classic(name):
     try:
         check_classic_env_name(name)

@@ -4,14 +4,13 @@ from __future__ import annotations
 from pathlib import Path
 
 import torch
-from omegaconf import OmegaConf
 from torchrl.objectives import BCLoss
 
 from torchrl_qvirl import InputStandardizer, QVIRLEncoder, QVIRLLoss
 from torchrl_qvirl.data import QVIRLReplay
 from torchrl_qvirl.envs.mujoco import MUJOCO_ENVS, check_mujoco_env_name
 from torchrl_qvirl.modules.baselines import make_continuous_bc_actor
-from torchrl_qvirl.trainers.checkpoint import Checkpointer
+from torchrl_qvirl.trainers.checkpoint import config_checkpointer
 from torchrl_qvirl.trainers.config_check import ConfigChecker
 from torchrl_qvirl.trainers.online import train_steps
 
@@ -19,12 +18,8 @@ DATASETS = ("medium", "medium-replay", "medium-expert")
 
 
 def checkpointer(cfg, part: str):
-    if not cfg.get("checkpoint", {}).get("dir"):
-        return None
-    full = OmegaConf.to_container(cfg, resolve=True)
-    tag = {k: full[k] for k in ("seeds", "num_expert_trajectories", "qvirl", "bc", "actor")}
-    return Checkpointer(Path(cfg.checkpoint.dir) / part, every=cfg.checkpoint.every, tag=tag)
-
+    """Each (task, dataset, seed, method) under ``checkpoint.dir`` (None without it)."""
+    return config_checkpointer(cfg, part, keys=("seeds", "num_expert_trajectories", "qvirl", "bc", "actor"))
 
 def check_config(cfg) -> None:
     """Every problem of a ``recipes/config/mujoco_offline.yaml`` config at once, before any work."""

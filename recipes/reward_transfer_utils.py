@@ -2,12 +2,10 @@
 from __future__ import annotations
 
 from dataclasses import fields
-from pathlib import Path
 
-from omegaconf import OmegaConf
 
-from torchrl_qvirl.envs.classic_control import check_classic_env_name
-from torchrl_qvirl.trainers.checkpoint import Checkpointer
+from config_checks import classic_env_problem
+from torchrl_qvirl.trainers.checkpoint import config_checkpointer
 from torchrl_qvirl.trainers.config_check import ConfigChecker
 from torchrl_qvirl.trainers.dqn import DQNConfig
 from torchrl_qvirl.trainers.offline import OfflineConfig
@@ -16,14 +14,9 @@ REWARD_MODES = ("mean", "lcb", "sample")
 
 
 def checkpointer(cfg, part: str):
-    """``Checkpointer(cfg.checkpoint.dir/<part>)`` (the QVIRL fit per env, each DQN agent) when
-    ``checkpoint.dir`` is set, else None; tagged with the settings so only the same command resumes."""
-    if not cfg.get("checkpoint", {}).get("dir"):
-        return None
-    full = OmegaConf.to_container(cfg, resolve=True)
-    tag = {k: full[k] for k in ("seeds", "num_trajectories", "demo_dir", "reward", "qvirl", "dqn", "score")}
-    return Checkpointer(Path(cfg.checkpoint.dir) / part, every=cfg.checkpoint.every, tag=tag)
-
+    """The QVIRL fit per env and each DQN agent under ``checkpoint.dir`` (None without it), tagged
+    with the settings so only the same command resumes."""
+    return config_checkpointer(cfg, part, keys=("seeds", "num_trajectories", "demo_dir", "reward", "qvirl", "dqn", "score"))
 
 def check_config(cfg) -> None:
     """Every problem of a ``recipes/config/reward_transfer.yaml`` config at once (a ``ConfigError``),
@@ -32,13 +25,9 @@ def check_config(cfg) -> None:
     dqn_known = {f.name for f in fields(DQNConfig)} - {"gamma"}
 
     def env_problem(name):
-        try:
-            check_classic_env_name(name)
-        except ValueError as err:
-            return str(err)
-        pool = Path(str(cfg.get("demo_dir", "demos"))) / name
-        if not pool.exists():
-            return f"no demonstration pool at {pool} (make it: python recipes/make_demos.py envs=[{name}])"
+        problem = classic_env_problem(name, cfg.get("demo_dir", "demos"))
+        if problem:
+            return problem
         dqn = (cfg.get("dqn") or {}).get(name)
         if dqn is None:
             return f"no dqn.{name} section (DQN settings per env)"

@@ -4,7 +4,6 @@ from __future__ import annotations
 import uuid
 from pathlib import Path
 
-from omegaconf import OmegaConf
 from torchrl.objectives import BCLoss
 
 from torchrl_qvirl import (InputStandardizer, PosteriorPolicyLoss, QVIRLActor, QVIRLEncoder, QVIRLLoss, make_posterior_policy,
@@ -16,7 +15,7 @@ from torchrl_qvirl.modules.action_box import action_box, face_share
 from torchrl_qvirl.modules.baselines import CandidateArgmaxActor, make_continuous_avril_networks, make_continuous_bc_actor
 from torchrl_qvirl.objectives.avril import AVRILLoss, add_next_action
 from torchrl_qvirl.record.atomic import atomic_write_text
-from torchrl_qvirl.trainers.checkpoint import Checkpointer
+from torchrl_qvirl.trainers.checkpoint import config_checkpointer
 from torchrl_qvirl.trainers.config_check import ConfigChecker
 from torchrl_qvirl.trainers.online import OnlineConfig, train_online, train_steps
 
@@ -99,14 +98,9 @@ def check_config(cfg) -> None:
 
 
 def checkpointer(cfg, part: str):
-    """``Checkpointer(cfg.checkpoint.dir/<part>)`` when ``checkpoint.dir`` is set (else None), tagged
-    with the config minus the keys that do not change the run, so only the same command resumes."""
-    if not cfg.get("checkpoint", {}).get("dir"):
-        return None
-    tag = {k: v for k, v in OmegaConf.to_container(cfg, resolve=True).items()
-           if k not in ("checkpoint", "progress", "logger", "results_dir", "models_dir")}
-    return Checkpointer(Path(cfg.checkpoint.dir) / part, every=cfg.checkpoint.every, tag=tag)
-
+    """``checkpoint.dir/<part>`` (None without it), tagged with the config minus the keys that do not
+    change the run, so only the same command resumes."""
+    return config_checkpointer(cfg, part, exclude=("checkpoint", "progress", "logger", "results_dir", "models_dir"))
 
 def logger_run_id(cfg) -> str | None:
     """With ``checkpoint.dir``: the logger run id kept in ``DIR/logger_run_id`` (made on the first

@@ -16,7 +16,7 @@ import torch
 
 from torchrl_qvirl.record.atomic import atomic_torch_save
 
-__all__ = ["Checkpointer", "get_rng_state", "set_rng_state", "CHECKPOINT_FILE"]
+__all__ = ["config_checkpointer", "Checkpointer", "get_rng_state", "set_rng_state", "CHECKPOINT_FILE"]
 
 CHECKPOINT_FILE = "checkpoint.pt"
 CHECKPOINT_FORMAT = "torchrl_qvirl.loop/1"
@@ -76,3 +76,16 @@ class Checkpointer:
         for name, obj in stateful.items():
             obj.load_state_dict(state["stateful"][name])
         return {"iteration": state["iteration"], "extra": state["extra"], "rng": state["rng"]}
+
+
+def config_checkpointer(cfg, part: str, *, keys=None, exclude=()) -> Checkpointer | None:
+    """The recipes' ``checkpoint.dir=DIR``: ``Checkpointer(DIR/<part>, every=checkpoint.every)`` when
+    ``cfg.checkpoint.dir`` is set (else None), tagged with the resolved config entries ``keys`` (or all
+    but ``exclude``), so only the same command resumes."""
+    from omegaconf import OmegaConf
+
+    if not (cfg.get("checkpoint") or {}).get("dir"):
+        return None
+    full = OmegaConf.to_container(cfg, resolve=True)
+    tag = {k: full[k] for k in keys} if keys is not None else {k: v for k, v in full.items() if k not in exclude}
+    return Checkpointer(Path(cfg.checkpoint.dir) / part, every=cfg.checkpoint.every, tag=tag)
