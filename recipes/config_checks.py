@@ -97,6 +97,8 @@ def check_gridworld(cfg) -> None:
     c.output_file("results_path")
     c.output_file("plot_path", optional=True)
     c.output_dir("models_dir", optional=True)
+    c.output_dir("checkpoint.dir", optional=True)
+    c.integer("checkpoint.every", 1, optional=True)
     c.raise_if_any()
 
 

@@ -18,6 +18,7 @@ from torchrl_qvirl.envs import gridworld_experiment
 from torchrl_qvirl.record import plot_gridworld_posterior
 from torchrl_qvirl.reference import compare_to_reference
 from torchrl_qvirl.trainers import fit_tabular_qvirl
+from torchrl_qvirl.trainers.checkpoint import config_checkpointer
 
 ACTIONS = ("up", "right", "down", "left")
 
@@ -38,6 +39,8 @@ def main(cfg: DictConfig) -> dict:
         alpha=exp.alpha, kl=cfg.kl, reward_parameterization=cfg.reward_parameterization,
         tie_scale=cfg.tie_scale, embedding_dim=cfg.embedding_dim, iterations=cfg.iterations,
         lr=cfg.lr, seed=cfg.seed,
+        checkpoint=config_checkpointer(cfg, f"{cfg.experiment}-{cfg.kl}-{cfg.reward_parameterization}",
+                                       exclude=("checkpoint", "results_path", "plot_path", "models_dir", "reference_path")),
     )
     out = {"experiment": exp.name, "description": exp.description, **fit.summary()}
     out["config"] = OmegaConf.to_container(cfg, resolve=True)

@@ -134,3 +134,47 @@ def test_sigterm_checkpoints_the_current_step_and_exits(tmp_path, uninterrupted)
     assert 10 <= stopped_at < ITERATIONS  # saved at the step where the signal arrived
     _run("online", ckpt, tmp_path / "resumed.pt")
     assert _same(uninterrupted["online"], tmp_path / "resumed.pt")["resumed_from"] == stopped_at
+
+
+def test_tabular_fit_resumes_from_its_checkpoint(tmp_path):
+    """fit_tabular_qvirl runs in the one loop: a fit stopped at a checkpoint and run again with the same
+    checkpoint ends equal to an uninterrupted fit."""
+    import torch
+
+    from torchrl_qvirl.envs import gridworld_experiment
+    from torchrl_qvirl.trainers import fit_tabular_qvirl
+    from torchrl_qvirl.trainers.checkpoint import Checkpointer
+
+    exp = gridworld_experiment("d1")
+    mdp = exp.mdp
+    args = (mdp.transition, mdp.terminal, mdp.gamma, exp.demonstrations, exp.prior_loc, exp.prior_scale)
+    full = fit_tabular_qvirl(*args, iterations=120, log_every=20)
+    # the first 60 steps with a checkpoint, then the rest from it (the cosine schedule is over 120 steps both times)
+    ckpt = Checkpointer(tmp_path, every=30, tag="d1")
+    import torchrl_qvirl.trainers.loop as loop
+
+    original = loop.run_loop
+
+    def stop_at_60(update, sample, iterations, **kwargs):
+        calls = {"n": 0}
+
+        def counting(batch):
+            calls["n"] += 1
+            if calls["n"] > 60:
+                raise KeyboardInterrupt
+            return update(batch)
+
+        return original(counting, sample, iterations, **kwargs)
+
+    import torchrl_qvirl.trainers.tabular as tabular
+
+    tabular.run_loop = stop_at_60
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            fit_tabular_qvirl(*args, iterations=120, log_every=20, checkpoint=ckpt)
+    finally:
+        tabular.run_loop = original
+    assert torch.load(ckpt.path, weights_only=False)["iteration"] == 60
+    resumed = fit_tabular_qvirl(*args, iterations=120, log_every=20, checkpoint=ckpt)
+    assert torch.equal(resumed.q_loc, full.q_loc) and torch.equal(resumed.reward_sa_scale, full.reward_sa_scale)
+    assert resumed.history == full.history

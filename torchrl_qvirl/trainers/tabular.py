@@ -11,6 +11,7 @@ from tensordict import TensorDictBase
 from torchrl_qvirl.planning.tabular import value_iteration
 from torchrl_qvirl.modules.encoder import QVIRLEncoder
 from torchrl_qvirl.objectives.qvirl import QVIRLLoss
+from torchrl_qvirl.trainers.loop import run_loop
 from torchrl_qvirl.trainers.update import sum_losses
 
 __all__ = ["StatePrior", "TabularFit", "TiedStatePriorCovariance", "fit_tabular_qvirl", "state_prior",
@@ -169,6 +170,7 @@ def fit_tabular_qvirl(
     final_lr_fraction: float = 0.01,
     seed: int = 0,
     log_every: int = 500,
+    checkpoint=None,
 ) -> TabularFit:
     """Fit tabular QVIRL with known dynamics by full-batch Adam on -ELBO (Eq. 10).
 
@@ -188,6 +190,8 @@ def fit_tabular_qvirl(
         tie_scale: std of the within-state deviations for ``"state"``.
         embedding_init_std: std of the initial embeddings (small: all Q-values start highly correlated).
         iterations, lr, final_lr_fraction: Adam steps with a cosine decay to ``lr · final_lr_fraction``.
+        checkpoint: a :class:`~torchrl_qvirl.trainers.checkpoint.Checkpointer`: the fit runs in the library's
+            one loop (:func:`~torchrl_qvirl.trainers.loop.run_loop`) and resumes from it.
 
     Threads: this function leaves torch's thread count alone. Its small LAPACK calls (the full KL's
     Cholesky of an S·A covariance) are much faster with one OpenMP thread than with several (on this
@@ -231,7 +235,7 @@ def fit_tabular_qvirl(
     # alpha="learn" draws α from the global generator: seed a fork of it (the caller's stream is left alone)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
-        history = _optimise(loss, optimizer, scheduler, demonstrations, iterations, log_every)
+        history = _optimise(loss, optimizer, scheduler, demonstrations, iterations, log_every, checkpoint)
     seconds = time.perf_counter() - start
     with torch.no_grad():
         _, r_loc, r_scale, _ = loss.tabular_rewards()
@@ -251,18 +255,25 @@ def fit_tabular_qvirl(
     )
 
 
-def _optimise(loss, optimizer, scheduler, demonstrations, iterations, log_every) -> list[dict]:
-    history = []
-    for it in range(iterations):
-        out = loss(demonstrations)
+def _optimise(loss, optimizer, scheduler, demonstrations, iterations, log_every, checkpoint=None) -> list[dict]:
+    """Full-batch Adam steps with the cosine schedule, in the library's one loop (checkpointed when asked)."""
+
+    def update(batch):
+        out = loss(batch)
         total = sum_losses(out)  # every loss_* term (loss_alpha_kl too with alpha="learn")
         optimizer.zero_grad(set_to_none=True)
         total.backward()
         optimizer.step()
         scheduler.step()
-        if it % log_every == 0 or it == iterations - 1:
-            entry = {"iteration": it, "loss": total.item(), "expert_accuracy": out["expert_accuracy"].item()}
-            if "alpha_mean" in out.keys():
-                entry["alpha_mean"] = out["alpha_mean"].item()
-            history.append(entry)
-    return history
+        return out, total
+
+    def summarise(it, out, total):
+        entry = {"loss": total.item(), "expert_accuracy": out["expert_accuracy"].item()}
+        if "alpha_mean" in out.keys():
+            entry["alpha_mean"] = out["alpha_mean"].item()
+        return entry
+
+    stats = run_loop(update, lambda: demonstrations, iterations, stateful={"loss": loss, "optimizer": optimizer,
+                     "scheduler": scheduler}, checkpoint=checkpoint, summarise=summarise, log_every=log_every,
+                     progress=False)
+    return stats["history"]
