@@ -66,6 +66,7 @@ def uninterrupted(tmp_path_factory):
     return outs
 
 
+@pytest.mark.slow  # three subprocess runs per loop (~15 s each)
 @pytest.mark.parametrize("kind", ["batch", "online"])
 def test_sigkill_after_a_checkpoint_then_resume_is_bit_identical(kind, tmp_path, uninterrupted):
     ckpt = tmp_path / "ckpt"

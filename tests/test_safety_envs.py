@@ -186,6 +186,7 @@ class _Linear(torch.nn.Module):
         return torch.tanh(obs @ self.weight)
 
 
+@pytest.mark.slow  # 2 x 3 Safety episodes (~15-30 s)
 def test_batched_evaluation_matches_sequential():
     """evaluate_episodes(num_envs=2) in a SerialEnv gives the same episodes (same seeds, sums and
     lengths) as the sequential loop, with a last chunk smaller than num_envs."""
