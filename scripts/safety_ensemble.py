@@ -1,0 +1,64 @@
+"""The Safety issue's H3 (epistemic ensemble), measured post hoc: the K posteriors of K seeds of the
+default main job (saved by ``recipes/safety_online.py`` under ``models_dir``) scored as one mixture
+(``torchrl_qvirl.modules.posterior_ensemble``), its mean and 0.1-quantile apprentices evaluated on the
+main job's 20 test episodes; each member alone too (which reproduces its run's QVIRL-mean figures).
+
+    python scripts/safety_ensemble.py --models models/safety_rerun --seeds 0 1 2 --out results/safety_study/ensemble3.json
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import shlex
+import sys
+from pathlib import Path
+
+import torch
+from omegaconf import OmegaConf
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--models", type=Path, required=True)
+    parser.add_argument("--task", default="SafetyPointGoal1-v0")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--members-alone", action="store_true", help="also evaluate each member's mean apprentice")
+    parser.add_argument("--out", type=Path, required=True)
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)
+    from torchrl_qvirl import QVIRLActor, load_model
+    from torchrl_qvirl.envs.safety import check_safety_task_name, make_safety_env
+    from torchrl_qvirl.modules.posterior_ensemble import ensemble_encoder
+    from torchrl_qvirl.record import evaluate_episodes
+    from torchrl_qvirl.record.atomic import atomic_write_json
+
+    cfg = OmegaConf.load(ROOT / "recipes" / "config" / "safety_online.yaml")
+    spec = check_safety_task_name(args.task)
+    env = make_safety_env(args.task)
+    losses = [load_model(args.models / args.task / f"seed{k}" / "qvirl", env=env) for k in args.seeds]
+    # the apprentices' candidates as in the recipe (`auto`: the demonstrations' face share, = the loss's)
+    candidates = dict(spec=env.action_spec, num_candidates=cfg.actor.num_candidates,
+                      boundary_prob=losses[0].contrast_boundary_prob)
+    actors = {"ensemble-mean": QVIRLActor(ensemble_encoder(losses), mode="mean", **candidates),
+              "ensemble-RA": QVIRLActor(ensemble_encoder(losses), mode="quantile", quantile=cfg.actor.quantile, **candidates)}
+    if args.members_alone:
+        for k, loss in zip(args.seeds, losses):
+            network = copy.deepcopy(loss.encoder_network)  # the member's own posterior, as its run's apprentice
+            loss.encoder_network_params.detach().clone().to_module(network)
+            actors[f"seed{k}-mean"] = QVIRLActor(network, mode="mean", **candidates)
+    table = {}
+    for name, actor in actors.items():
+        ev = evaluate_episodes(lambda: make_safety_env(args.task), actor, cfg.eval.episodes, seed=cfg.eval.seed,
+                               max_steps=spec.max_episode_steps, progress=False)
+        table[name] = {k: ev[k] for k in ("mean_reward", "sem_reward", "mean_cost", "sem_cost", "episode_reward", "episode_cost")}
+        print(f"{name}: J_R {ev['mean_reward']:.2f} ± {ev['sem_reward']:.2f}, J_C {ev['mean_cost']:.1f} ± {ev['sem_cost']:.1f}", flush=True)
+    out = {"command": "python " + " ".join(shlex.quote(a) for a in [sys.argv[0], *(argv or sys.argv[1:])]),
+           "task": args.task, "seeds": args.seeds, "models": str(args.models), "table": table}
+    atomic_write_json(args.out, out)
+    return out
+
+
+if __name__ == "__main__":
+    main()
