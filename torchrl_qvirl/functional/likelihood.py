@@ -62,9 +62,10 @@ def meanfield_log_prob(
     mu_diff = loc.unsqueeze(-1) - loc.unsqueeze(-2)  # [..., a, a'] = μ_a - μ_a'
     s_a, s_b = scale.unsqueeze(-1), scale.unsqueeze(-2)
     one_minus_k = (1.0 - corr).clamp_min(0.0)
-    # where k = 1 the cross term is 0 even if σσ' overflows (inf · 0 would be NaN); elsewhere the same
-    # arithmetic as always (results of finite inputs unchanged bit for bit)
-    cross = torch.where(one_minus_k > 0, 2.0 * s_a * s_b * one_minus_k, torch.zeros((), dtype=loc.dtype))
+    # inf · 0 (σσ' overflowing where k = 1) is NaN: read as 0. Forward and gradient of finite inputs are
+    # those of the plain product, bit for bit (a `where` on k = 1 would drop the gradient that reaches
+    # the embeddings where k rounds to exactly 1 for nearly equal embeddings).
+    cross = torch.nan_to_num(2.0 * s_a * s_b * one_minus_k, nan=0.0)
     pair_var = ((s_a - s_b).pow(2) + cross).clamp_max(VARIANCE_MAX)
     denom = torch.sqrt(1.0 + PROBIT_CONSTANT * alpha**2 * pair_var)
     return -torch.logsumexp(-alpha * mu_diff / denom, dim=-1)
@@ -100,7 +101,7 @@ def meanfield_log_prob_at(
     idx = index.long().unsqueeze(-1)
     mu_a, s_a = loc.gather(-1, idx), scale.gather(-1, idx)
     one_minus_k = (1.0 - corr_row).clamp_min(0.0)
-    cross = torch.where(one_minus_k > 0, 2.0 * s_a * scale * one_minus_k, torch.zeros((), dtype=loc.dtype))
+    cross = torch.nan_to_num(2.0 * s_a * scale * one_minus_k, nan=0.0)  # as in meanfield_log_prob
     pair_var = ((s_a - scale).pow(2) + cross).clamp_max(VARIANCE_MAX)
     denom = torch.sqrt(1.0 + PROBIT_CONSTANT * alpha**2 * pair_var)
     return -torch.logsumexp(-alpha * (mu_a - loc) / denom, dim=-1)

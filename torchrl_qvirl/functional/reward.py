@@ -78,9 +78,9 @@ def reward_moments(
     check_correlation("cross_corr", cross_corr)
     r_loc = q_loc - c * next_q_loc
     one_minus_k = (1.0 - cross_corr).clamp_min(0.0)
-    # where k = 1 the cross term is 0 even if σσ' overflows (inf · 0 would be NaN), and the cap keeps
-    # σ_R finite; finite inputs give the same bits as always
-    cross = torch.where(one_minus_k > 0, 2.0 * c * q_scale * next_q_scale * one_minus_k, torch.zeros((), dtype=q_loc.dtype))
+    # inf · 0 (σσ' overflowing where k = 1) is NaN: read as 0, and the cap keeps σ_R finite; finite
+    # inputs give the plain product's value and gradient, bit for bit
+    cross = torch.nan_to_num(2.0 * c * q_scale * next_q_scale * one_minus_k, nan=0.0)
     var = (q_scale - c * next_q_scale).pow(2) + cross
     return r_loc, var.clamp(VARIANCE_EPS, VARIANCE_MAX).sqrt()
 
