@@ -174,3 +174,29 @@ def test_huge_scales_give_finite_values_not_nan():
     r_loc, r_scale = F.reward_moments(torch.zeros(2), huge, torch.zeros(2), huge, torch.ones(2), 0.99,
                                       torch.zeros(2, dtype=torch.bool))
     assert torch.isfinite(r_loc).all() and not torch.isnan(r_scale).any() and (r_scale > 0).all()
+
+
+def test_nan_guard_keeps_the_plain_gradient_where_the_kernel_rounds_to_one():
+    """Nearly equal embeddings give k == 1.0 exactly in float32 while their gradient is not 0: the guard
+    against inf·0 must not drop it (it did once, and changed the Safety runs' training)."""
+    from torchrl_qvirl import RBFKernel
+    from torchrl_qvirl import functional as F
+
+    emb = torch.tensor([[[0.3, -0.2], [0.3 + 1e-5, -0.2], [1.0, 0.5]]], requires_grad=True)
+    loc, scale = torch.tensor([[0.1, 0.4, -0.3]]), torch.tensor([[0.5, 0.8, 1.2]], requires_grad=True)
+    kernel = RBFKernel()
+
+    def plain(corr_row):  # Eq. 9 at index 0 without any guard
+        s_a = scale[..., :1]
+        var = (s_a - scale).pow(2) + 2.0 * s_a * scale * (1.0 - corr_row).clamp_min(0.0)
+        denom = torch.sqrt(1.0 + F.PROBIT_CONSTANT * var)
+        return -torch.logsumexp(-(loc[..., :1] - loc) / denom, dim=-1)
+
+    corr = kernel(emb[:, :1], emb).squeeze(-2)
+    assert corr[0, 1].item() == 1.0  # rounds to exactly one
+    got = torch.autograd.grad(F.meanfield_log_prob_at(loc, scale, corr, torch.tensor([0])).sum(), (emb, scale))
+    corr = kernel(emb[:, :1], emb).squeeze(-2)
+    want = torch.autograd.grad(plain(corr).sum(), (emb, scale))
+    for g, w in zip(got, want):
+        assert torch.equal(g, w)
+    assert got[0][0, 1].abs().sum() > 0  # the gradient that a `where` on k = 1 would drop
