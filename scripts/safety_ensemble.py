@@ -8,7 +8,6 @@ main job's 20 test episodes; each member alone too (which reproduces its run's Q
 from __future__ import annotations
 
 import argparse
-import copy
 import shlex
 import sys
 from pathlib import Path
@@ -45,9 +44,8 @@ def main(argv=None) -> dict:
               "ensemble-RA": QVIRLActor(ensemble_encoder(losses), mode="quantile", quantile=cfg.actor.quantile, **candidates)}
     if args.members_alone:
         for k, loss in zip(args.seeds, losses):
-            network = copy.deepcopy(loss.encoder_network)  # the member's own posterior, as its run's apprentice
-            loss.encoder_network_params.detach().clone().to_module(network)
-            actors[f"seed{k}-mean"] = QVIRLActor(network, mode="mean", **candidates)
+            # the member's own posterior, as its run's apprentice
+            actors[f"seed{k}-mean"] = QVIRLActor(loss.standalone_encoder(), mode="mean", **candidates)
     table = {}
     for name, actor in actors.items():
         ev = evaluate_episodes(lambda: make_safety_env(args.task), actor, cfg.eval.episodes, seed=cfg.eval.seed,

@@ -146,7 +146,7 @@ def save_model(
         raise TypeError(f"save_model expects a QVIRLLoss, got {type(loss).__name__}")
     encoder = loss.encoder_network
     build = getattr(encoder, "build_config", None)
-    if build is None or build.get("builder") in (None,) or ("activation" in build and build["activation"] is None):
+    if build is None or ("activation" in build and build["activation"] is None):
         raise TypeError("save_model rebuilds the encoder from QVIRLEncoder.mlp / QVIRLEncoder.tabular (with a built-in "
                         "activation); this encoder wraps a custom module: save loss.state_dict() yourself")
     if type(loss.kernel) is not RBFKernel:

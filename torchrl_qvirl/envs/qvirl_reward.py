@@ -82,37 +82,26 @@ class QVIRLReward(Transform):
         from torchrl_qvirl.modules.reward_network import RewardPosteriorNetwork
         from torchrl_qvirl.objectives.qvirl import QVIRLLoss
 
-        if isinstance(loss, RewardPosteriorNetwork):  # (s, a) only: no next state needed
-            if mode not in _MODES:
-                raise ValueError(f"mode must be one of {_MODES}, got {mode!r}")
-            self._state_keys = list(loss.in_keys)
-            if loss.action_key not in self._state_keys:
-                self._state_keys.append(loss.action_key)
-            self._next_keys, self._terminated_key = [], None
-            self._init_rest(loss, mode, kappa, out_key, seed)
-            return
-        if not isinstance(loss, QVIRLLoss):
-            raise TypeError(f"QVIRLReward needs a trained QVIRLLoss or a RewardPosteriorNetwork, got {type(loss).__name__}")
-        if loss.known_dynamics:
-            raise ValueError("QVIRLReward scores sampled transitions; a loss with known tabular dynamics has "
-                             "its rewards in loss.tabular_rewards()")
-        keys = loss.tensor_keys
-        self._state_keys = list(loss.encoder_network.in_keys)
-        if keys.action not in self._state_keys:
-            self._state_keys.append(keys.action)
-        self._next_keys = [k for k in loss.encoder_network.in_keys if k != keys.action]
-        self._terminated_key = keys.terminated
-        self._init_rest(loss, mode, kappa, out_key, seed)
-
-    def _init_rest(self, source, mode, kappa, out_key, seed) -> None:
         if mode not in _MODES:
             raise ValueError(f"mode must be one of {_MODES}, got {mode!r}")
         if not (isinstance(kappa, (int, float)) and kappa >= 0):
             raise ValueError(f"kappa must be a number >= 0, got {kappa!r}")
-        state_keys, next_keys, terminated_key = self._state_keys, self._next_keys, self._terminated_key
+        if isinstance(loss, RewardPosteriorNetwork):  # (s, a) only: no next state needed
+            state_keys, action_key, next_keys, terminated_key = list(loss.in_keys), loss.action_key, [], None
+        elif isinstance(loss, QVIRLLoss):
+            if loss.known_dynamics:
+                raise ValueError("QVIRLReward scores sampled transitions; a loss with known tabular dynamics has "
+                                 "its rewards in loss.tabular_rewards()")
+            action_key, terminated_key = loss.tensor_keys.action, loss.tensor_keys.terminated
+            state_keys = list(loss.encoder_network.in_keys)
+            next_keys = [k for k in state_keys if k != action_key]
+        else:
+            raise TypeError(f"QVIRLReward needs a trained QVIRLLoss or a RewardPosteriorNetwork, got {type(loss).__name__}")
+        if action_key not in state_keys:
+            state_keys.append(action_key)
         super().__init__(in_keys=state_keys, out_keys=[out_key])
         self._state_keys, self._next_keys, self._terminated_key = state_keys, next_keys, terminated_key
-        self.posterior = source
+        self.posterior = loss
         self.mode, self.kappa, self.out_key = mode, float(kappa), out_key
         self._generator = torch.Generator().manual_seed(int(seed)) if seed is not None else None
         self._z: torch.Tensor | None = None  # "sample": the current episode's draw per env

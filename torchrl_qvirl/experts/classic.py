@@ -166,8 +166,9 @@ def evaluate_policy(
         n = min(chunk, num_episodes - start)
         env = make_classic_env(env_name, seed=seed + start, num_envs=n, reward_transform=reward_transform)
         # TimeLimit ends every episode within max_episode_steps (+1 step for the reset)
-        totals, lens = first_episodes(env, policy, n, info.max_episode_steps + 1, sum_keys=("reward",) if gamma else (),
-                                      episode_keys={} if gamma else {"reward": "episode_reward"}, gamma=gamma,
+        discounted = gamma is not None
+        totals, lens = first_episodes(env, policy, n, info.max_episode_steps + 1, sum_keys=("reward",) if discounted else (),
+                                      episode_keys={} if discounted else {"reward": "episode_reward"}, gamma=gamma,
                                       exploration_type=exploration_type, must_finish=True)
         env.close()
         returns += totals["reward"]

@@ -6,7 +6,6 @@ so a risk-averse apprentice (μ̄ − κσ̄) is also averse to where the member
 """
 from __future__ import annotations
 
-import copy
 from collections.abc import Sequence
 
 import torch
@@ -55,11 +54,7 @@ class QPosteriorEnsemble(nn.Module):
 def ensemble_encoder(losses: Sequence) -> QVIRLEncoder:
     """A :class:`QVIRLEncoder` over the mixture of trained continuous-action :class:`QVIRLLoss` es'
     posteriors (each member a standalone copy of its loss's encoder with its trained parameters)."""
-    members = []
-    for loss in losses:
-        network = copy.deepcopy(loss.encoder_network)
-        loss.encoder_network_params.detach().clone().to_module(network)
-        members.append(network)
+    members = [loss.standalone_encoder() for loss in losses]
     keys = list(members[0].in_keys)
     if any(list(m.in_keys) != keys for m in members):
         raise ValueError("the members read different keys")

@@ -1,6 +1,8 @@
 """QVIRL loss: the negative ELBO of Eq. 4/10 over TensorDicts."""
 from __future__ import annotations
 
+import copy
+
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -471,20 +473,16 @@ class QVIRLLoss(LossModule):
         action = _get(expert, keys.action, "expert")
         contrast = self._uniform_actions(expert.batch_size)
         next_td = _get(kl_td, "next", "KL")
-        next_candidates = self._uniform_actions(kl_td.batch_size, self.num_next_candidates)
+        next_action = self._greedy_next_action(next_td)
         proposal = self._proposal[0]
-        if proposal is not None:  # App. B.3's suggestion: the apprentice policy proposes candidates
+        if proposal is not None and self.num_proposed_contrast:  # App. B.3: the apprentice proposes contrasts
             with torch.no_grad():
-                if self.num_proposed_contrast:
-                    drawn = proposal.get_dist(expert.select(*proposal.in_keys).copy()).sample((self.num_proposed_contrast,))
-                    contrast = torch.cat([drawn.movedim(0, -2), contrast[..., self.num_proposed_contrast:, :]], -2)
-                greedy = proposal.get_dist(next_td.select(*proposal.in_keys).copy()).deterministic_sample
-                next_candidates = torch.cat([greedy.unsqueeze(-2), next_candidates[..., 1:, :]], -2)
+                drawn = proposal.get_dist(expert.select(*proposal.in_keys).copy()).sample((self.num_proposed_contrast,))
+            contrast = torch.cat([drawn.movedim(0, -2), contrast[..., self.num_proposed_contrast:, :]], -2)
         expert_actions = torch.cat([action.unsqueeze(-2).to(self.action_low.dtype), contrast.to(self.action_low.dtype)], -2)
         kl_actions = _get(kl_td, keys.action, "KL").unsqueeze(-2).to(self.action_low.dtype)
         if self.kl_contrast_actions:
             kl_actions = torch.cat([kl_actions, self._uniform_actions(kl_td.batch_size, self.kl_contrast_actions)], -2)
-        next_action = self._greedy_next_action(next_td, next_candidates)
         scored = self._score_groups([(expert, expert_actions), (kl_td, kl_actions), (next_td, next_action)])
         expert_q, (k_loc, k_scale, k_e), (n_loc, n_scale, n_e) = scored
         taken = (k_loc[..., 0], k_scale[..., 0], k_e[..., 0, :])
@@ -492,10 +490,22 @@ class QVIRLLoss(LossModule):
         contrast = (k_loc[..., 1:], k_scale[..., 1:], k_e[..., 1:, :]) if self.kl_contrast_actions else None
         return expert_q, (taken, greedy_next, contrast)
 
-    def _greedy_next_action(self, next_td: TensorDictBase, candidates: torch.Tensor) -> torch.Tensor:
-        """Continuous actions: â' = argmax of μ_Q(s', ·) over ``candidates [B, N, act]`` (Eq. 6),
-        scored without autograd: ``[B, 1, act]``."""
+    def standalone_encoder(self) -> TensorDictModule:
+        """A copy of the encoder holding the trained parameters (e.g. for an apprentice or an ensemble)."""
+        network = copy.deepcopy(self.encoder_network)
+        self.encoder_network_params.detach().clone().to_module(network)
+        return network
+
+    def _greedy_next_action(self, next_td: TensorDictBase) -> torch.Tensor:
+        """Continuous actions: â' = argmax of μ_Q(s', ·) (Eq. 6) over ``num_next_candidates`` box draws, the
+        first replaced by the ``proposal``'s deterministic action at s' when one is set (App. B.3), scored
+        without autograd: ``[B, 1, act]``."""
+        candidates = self._uniform_actions(next_td.batch_size, self.num_next_candidates)
+        proposal = self._proposal[0]
         with torch.no_grad():
+            if proposal is not None:
+                greedy = proposal.get_dist(next_td.select(*proposal.in_keys).copy()).deterministic_sample
+                candidates = torch.cat([greedy.unsqueeze(-2), candidates[..., 1:, :]], -2)
             next_loc = self._score_groups([(next_td, candidates)])[0][0]
         pick = next_loc.argmax(-1)[..., None, None].expand(*next_td.batch_size, 1, candidates.shape[-1])
         return candidates.gather(-2, pick)
@@ -517,13 +527,7 @@ class QVIRLLoss(LossModule):
         moments = None
         if self.continuous:
             next_td = _get(flat, "next", "transitions")
-            candidates = self._uniform_actions(flat.batch_size, self.num_next_candidates)
-            proposal = self._proposal[0]
-            if proposal is not None:
-                with torch.no_grad():
-                    greedy = proposal.get_dist(next_td.select(*proposal.in_keys).copy()).deterministic_sample
-                candidates = torch.cat([greedy.unsqueeze(-2), candidates[..., 1:, :]], -2)
-            next_action = self._greedy_next_action(next_td, candidates)
+            next_action = self._greedy_next_action(next_td)
             action = _get(flat, self.tensor_keys.action, "transitions").unsqueeze(-2).to(self.action_low.dtype)
             (t_loc, t_scale, t_e), (n_loc, n_scale, n_e) = self._score_groups([(flat, action), (next_td, next_action)])
             moments = ((t_loc[..., 0], t_scale[..., 0], t_e[..., 0, :]), (n_loc[..., 0], n_scale[..., 0], n_e[..., 0, :]), None)
@@ -736,14 +740,17 @@ class QVIRLLoss(LossModule):
             else:
                 kl_rows = self._kl_terms(points, r_loc, r_scale, r_cov)
                 kl_total = kl_rows.sum() * (n_kl / r_loc.shape[0])
-                kl_rows = kl_rows * (n_kl / r_loc.shape[0])
+                if self.reduction == "none":
+                    kl_rows = kl_rows * (n_kl / r_loc.shape[0])
             if contrast is not None:  # Eq. 10 over sampled actions too (App. B.3)
                 c_loc, c_scale = contrast
                 prior_loc, prior_scale = self._prior_moments(points, r_loc)
                 c_kl = gaussian_kl(c_loc, c_scale, prior_loc.unsqueeze(-1), prior_scale.unsqueeze(-1)).mean(-1)
                 row_weight = weight if weight is not None else torch.full_like(c_kl, n_kl / c_kl.shape[0])
-                kl_total = kl_total + self.kl_contrast_weight * (c_kl * row_weight).sum()
-                kl_rows = kl_rows + self.kl_contrast_weight * (c_kl * row_weight)
+                c_rows = c_kl * row_weight
+                kl_total = kl_total + self.kl_contrast_weight * c_rows.sum()
+                if self.reduction == "none":
+                    kl_rows = kl_rows + self.kl_contrast_weight * c_rows
         # reduction (as TorchRL's BCLoss): "mean" = -ELBO / N_E; "sum" = B_E times it (the minibatch
         # estimate of -ELBO over B_E rows); "none" = the per-row terms of "sum"
         if self.reduction == "mean":

@@ -87,14 +87,20 @@ def run_off_policy(
     sel = _Selection(actor)
     sel.next_eval = int(eval_interval_frames)
     stateful = {**stateful, "replay": buffer, "selection": sel}
-    resumed = checkpoint.load(stateful) if checkpoint is not None else None  # before the collector exists
-    env_seed = seed + sel.frames  # fresh episodes after a resume
-    collector = Collector(
-        lambda: create_env(env_seed), explore_policy, frames_per_batch=frames_per_batch, total_frames=-1, device="cpu",
-        init_random_frames=max(0, int(init_random_frames) - sel.frames),
-        auto_register_policy_transforms=False,  # MLP policies need no InitTracker
-    )
-    batches = iter(collector)
+    # the collector starts at the first collection, i.e. after run_loop restored a checkpoint: its env is
+    # seeded seed + frames (fresh episodes after a resume) and its random warm-up covers what is left
+    collection: dict = {}
+
+    def batches():
+        if "collector" not in collection:
+            collection["collector"] = Collector(
+                lambda: create_env(seed + sel.frames), explore_policy, frames_per_batch=frames_per_batch,
+                total_frames=-1, device="cpu", init_random_frames=max(0, int(init_random_frames) - sel.frames),
+                auto_register_policy_transforms=False,  # MLP policies need no InitTracker
+            )
+            collection["batches"] = iter(collection["collector"])
+        return collection["batches"]
+
     t0 = time.perf_counter()
 
     def evaluate() -> None:
@@ -118,7 +124,7 @@ def run_off_policy(
         if sel.pending:
             if after_batch is not None:
                 after_batch(sel.pending)
-            collector.update_policy_weights_()
+            collection["collector"].update_policy_weights_()
             sel.pending = 0
             if sel.frames >= sel.next_eval:
                 sel.next_eval += int(eval_interval_frames)
@@ -127,7 +133,7 @@ def run_off_policy(
     def collect() -> int:
         added = 0
         while True:  # the warm-up batches (no updates) and then the batch the next updates train on
-            data = next(batches)
+            data = next(batches())
             buffer.extend(data.reshape(-1))
             sel.frames += data.numel()
             added += data.numel()
@@ -144,20 +150,21 @@ def run_off_policy(
         return out, None
 
     try:
-        run_loop(update, buffer.sample, iterations, stateful=stateful, collect=collect,
-                 collect_every=updates_per_batch, checkpoint=checkpoint, progress=progress,
-                 summarise=lambda it, out, extra: {"loss": out["loss"].item(), "frames": sel.frames},
-                 log_every=10 * updates_per_batch, logger=logger, prefix=desc, desc=desc,
-                 stop=lambda: sel.reached)
+        stats = run_loop(update, buffer.sample, iterations, stateful=stateful, collect=collect,
+                         collect_every=updates_per_batch, checkpoint=checkpoint, progress=progress,
+                         summarise=lambda it, out, extra: {"loss": out["loss"].item(), "frames": sel.frames},
+                         log_every=10 * updates_per_batch, logger=logger, prefix=desc, desc=desc,
+                         stop=lambda: sel.reached)
         if not sel.reached and (not sel.history or sel.history[-1]["frames"] != sel.frames):
             evaluate()
     finally:
-        collector.shutdown()
+        if "collector" in collection:
+            collection["collector"].shutdown()
     actor.load_state_dict(sel.best["state_dict"])
     actor.eval()
     return actor, {
         "history": sel.history, "frames": sel.frames, "updates": sel.updates, "selected_at_frames": sel.best["frames"],
         "best_score": sel.best["score"], "stopped_early": sel.reached,
         "train_seconds": time.perf_counter() - t0, "score_seconds": sel.score_seconds,
-        "resumed_from": None if resumed is None else resumed["iteration"],
+        "resumed_from": stats["resumed_from"],
     }

@@ -94,7 +94,7 @@ def train_sac(
     qvalue = TensorDictModule(_QValue(info.obs_dim, info.action_dim, cfg.num_cells),
                               in_keys=["observation", "action"], out_keys=["state_action_value"])
     loss_module = SACLoss(actor, qvalue, num_qvalue_nets=2, loss_function="l2", delay_qvalue=True,
-                          action_spec=actor.spec["action"] if "action" in actor.spec.keys() else actor.spec)
+                          action_spec=actor.spec["action"])
     loss_module.make_value_estimator(gamma=cfg.gamma)
     target_updater = SoftUpdate(loss_module, tau=cfg.tau)
     optimizer = torch.optim.Adam(loss_module.parameters(), lr=cfg.lr)

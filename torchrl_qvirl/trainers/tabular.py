@@ -230,7 +230,6 @@ def fit_tabular_qvirl(
     )
     optimizer = torch.optim.Adam(loss.parameters(), lr=lr)
     scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, iterations, eta_min=lr * final_lr_fraction)
-    history = []
     start = time.perf_counter()
     # alpha="learn" draws α from the global generator: seed a fork of it (the caller's stream is left alone)
     with torch.random.fork_rng(devices=[]):
