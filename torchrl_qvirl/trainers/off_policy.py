@@ -124,7 +124,8 @@ def run_off_policy(
         if sel.pending:
             if after_batch is not None:
                 after_batch(sel.pending)
-            collection["collector"].update_policy_weights_()
+            if "collector" in collection:  # after a resume mid-batch it starts later, with the current weights
+                collection["collector"].update_policy_weights_()
             sel.pending = 0
             if sel.frames >= sel.next_eval:
                 sel.next_eval += int(eval_interval_frames)
