@@ -129,3 +129,42 @@ def check_make_demos(cfg) -> None:
     c.output_dir("out_dir")
     c.output_dir("mujoco.dataset_dir")
     c.raise_if_any()
+
+
+def check_safety_reward_sac(cfg) -> None:
+    """``recipes/config/safety_reward_sac.yaml``: every problem at once, including a missing posterior
+    (``posteriors_dir/<task>/seed<k>/qvirl``, made by ``recipes/safety_online.py``)."""
+    from torchrl_qvirl.envs.safety import check_safety_task_name
+
+    c = ConfigChecker(cfg, "safety_reward_sac")
+    c.valid("env.name", check_safety_task_name)
+    c.int_entries("seeds", 0)
+    agents = cfg.get("agents") or {}
+    if not agents:
+        c.problem("agents: give at least one `name: kappa` (kappa >= 0 of mu_R - kappa sigma_R)")
+    for name, kappa in agents.items():
+        c.number(f"agents.{name}", 0)
+    sac = dict(cfg.get("sac") or {})
+    known = {f.name for f in fields(SACConfig)}
+    if set(sac) - known:
+        c.problem(f"sac: unknown keys {sorted(set(sac) - known)} (known: {sorted(known)})")
+    else:
+        c.valid("sac", lambda _: SACConfig(**sac))
+    name = cfg.get("env", {}).get("name")
+    for seed in cfg.get("seeds") or []:
+        folder = Path(str(cfg.get("posteriors_dir"))) / str(name) / f"seed{seed}" / "qvirl"
+        if not (folder / "model.json").exists():
+            c.problem(f"no posterior at {folder} (train it: python recipes/safety_online.py env.name={name} seed={seed} "
+                      f"models_dir={cfg.get('posteriors_dir')})")
+    for key in ("score.episodes", "eval.episodes", "threads"):
+        c.integer(key, 1)
+    c.integer("score.seed")
+    c.integer("eval.seed")
+    c.integer("eval.max_steps", 1, allow_none=True)
+    c.choice("logger.backend", ("wandb", "csv", "tensorboard", "none"))
+    c.boolean("progress")
+    c.output_dir("results_dir")
+    c.output_dir("models_dir")
+    c.output_dir("checkpoint.dir", optional=True)
+    c.integer("checkpoint.every", 1, optional=True)
+    c.raise_if_any()

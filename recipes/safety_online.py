@@ -27,7 +27,8 @@ def main(cfg: DictConfig) -> dict:
     # imported here, not at the top: a launcher that ships main() to another process (submitit)
     # unpickles it where recipes/ is not on sys.path
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from safety_utils import check_config, checkpointer, logger_run_id, make_qvirl, safety_demonstrations, train_avril, train_bc
+    from safety_utils import (check_config, checkpointer, collection_env, logger_run_id, make_qvirl, safety_demonstrations,
+                              train_avril, train_bc)
 
     check_config(cfg)  # every problem at once, before any work
     torch.manual_seed(cfg.seed)
@@ -50,7 +51,7 @@ def main(cfg: DictConfig) -> dict:
                           collect_every=cfg.train.collect_every, frames_per_collect=cfg.train.frames_per_collect,
                           action_noise=cfg.train.action_noise, num_envs=cfg.train.get("collect_envs", 1), seed=cfg.seed,
                           policy_lr=cfg.actor.policy_lr)
-    train_stats = train_online(loss, replay, make_env, apprentices["QVIRL-mean"], online, logger=logger,
+    train_stats = train_online(loss, replay, collection_env(cfg, demos, action_spec), apprentices["QVIRL-mean"], online, logger=logger,
                                progress=cfg.progress, policy_losses=policy_losses, checkpoint=checkpointer(cfg, "qvirl"))
     if "bc" in cfg.baselines:
         apprentices["BC"] = bc

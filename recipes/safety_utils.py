@@ -10,7 +10,8 @@ from torchrl_qvirl import (InputStandardizer, PosteriorPolicyLoss, QVIRLActor, Q
                            risk_coefficient)
 from torchrl_qvirl.data import QVIRLReplay
 from torchrl_qvirl.data.safety_demos import safety_demonstration_pool
-from torchrl_qvirl.envs.safety import check_safety_task_name
+from torchrl_qvirl.envs import SimulatedContrastActions
+from torchrl_qvirl.envs.safety import check_safety_task_name, make_safety_env
 from torchrl_qvirl.modules.action_box import action_box, face_share
 from torchrl_qvirl.modules.baselines import CandidateArgmaxActor, make_continuous_avril_networks, make_continuous_bc_actor
 from torchrl_qvirl.objectives.avril import AVRILLoss, add_next_action
@@ -44,6 +45,9 @@ def check_config(cfg) -> None:
     c.choice("loss.kl", ("full", "meanfield"))
     c.integer("loss.kl_contrast_actions", 0)
     c.number("loss.kl_contrast_weight", 0)
+    c.choice("loss.kl_contrast_next", ("recorded", "simulated"), optional=True)
+    if cfg.loss.get("kl_contrast_next") == "simulated" and not cfg.loss.get("kl_contrast_actions"):
+        c.problem("loss.kl_contrast_next=simulated needs loss.kl_contrast_actions=M > 0 (the simulator branches per state)")
     c.integer("loss.num_proposed_contrast", 0, cfg.loss.get("num_contrast_actions") if isinstance(
         cfg.loss.get("num_contrast_actions"), int) else None)
     c.integer("loss.num_next_candidates", 1)
@@ -172,6 +176,7 @@ def make_qvirl(cfg, action_spec, demos, proposal=None):
                      num_contrast_actions=cfg.loss.num_contrast_actions, kl=cfg.loss.get("kl", "meanfield"),
                      kl_contrast_actions=cfg.loss.get("kl_contrast_actions", 0),
                      kl_contrast_weight=cfg.loss.get("kl_contrast_weight", 1.0),
+                     kl_contrast_next=cfg.loss.get("kl_contrast_next", "recorded"),
                      contrast_boundary_prob=boundary_prob(cfg.loss.get("contrast_boundary_prob", 0.0), demos, action_spec))
     p = cfg.train.expert_kl_proportion
     replay = QVIRLReplay(demos, online_capacity=cfg.train.online_capacity, batch_size=cfg.train.batch_size,
@@ -233,3 +238,20 @@ def train_avril(cfg, action_spec, demos, make_env, logger=None, online: bool = F
     train_online(loss, replay, make_env, actor, run, logger=logger, progress=cfg.progress, prefix="avril_online",
                  checkpoint=checkpointer(cfg, "avril_online"))
     return actor
+
+
+def collection_env(cfg, demos, action_spec):
+    """The env factory the apprentice collects from: the task, plus (``loss.kl_contrast_next=simulated``,
+    H2) :class:`~torchrl_qvirl.envs.SimulatedContrastActions` branching ``loss.kl_contrast_actions``
+    actions (with the loss's face share) from every state it reaches."""
+    name = cfg.env.name
+    if cfg.loss.get("kl_contrast_next", "recorded") != "simulated":
+        return lambda: make_safety_env(name)
+    p = boundary_prob(cfg.loss.get("contrast_boundary_prob", 0.0), demos, action_spec)
+
+    def make():
+        env = make_safety_env(name)
+        env.append_transform(SimulatedContrastActions(int(cfg.loss.kl_contrast_actions), boundary_prob=p, seed=cfg.seed))
+        return env
+
+    return make

@@ -72,3 +72,75 @@ def test_snapshot_saves_the_medium_policy_and_its_replay(tmp_path):
     assert pool.batch_size[0] == note["replay_transitions"]
     with pytest.raises(ValueError, match="snapshot_score"):
         train_sac("Hopper-v4", SACConfig(**TINY), _score, snapshot_dir=tmp_path / "x")
+
+
+def test_sac_on_any_box_env_with_a_postproc_that_rewrites_every_stored_batch():
+    """create_env= trains on any continuous-action env (here Pendulum); postproc= sees every collected
+    batch, warm-up included, before it is stored: the buffer holds only its rewards."""
+    from torchrl.envs import GymEnv, TransformedEnv
+    from torchrl.envs.transforms import DoubleToFloat
+
+    seen = []
+
+    def relabel(batch):
+        seen.append(batch.numel())
+        return batch.set(("next", "reward"), torch.full_like(batch["next", "reward"], 7.0))
+
+    def make_env(seed):
+        env = TransformedEnv(GymEnv("Pendulum-v1"), DoubleToFloat())
+        env.set_seed(seed)
+        return env
+
+    scores = []
+
+    def score(actor):  # sees the actor SAC trains: the library's TanhNormal actor on Pendulum's box
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            action = actor(make_env(0).reset())["action"]
+        scores.append(action.shape)
+        return -float(len(scores))
+
+    actor, run = train_sac("Pendulum", SACConfig(**TINY), score, seed=0, progress=False, create_env=make_env,
+                           postproc=relabel)
+    assert seen == [200, 200, 200] and run["frames"] == 600 and scores[0] == (1,)
+    assert run["selected_at_frames"] == 200  # the best (first) score's weights come back
+    with pytest.raises(ValueError, match="actor= goes with create_env="):
+        train_sac("Hopper-v4", SACConfig(**TINY), score, actor=actor)
+    with pytest.raises(ValueError, match="snapshot_dir"):
+        train_sac("Pendulum", SACConfig(**TINY), score, create_env=make_env, snapshot_dir="x")
+
+
+def test_sac_refuses_a_discrete_env_by_name():
+    from torchrl.envs import GymEnv
+
+    with pytest.raises(ValueError, match="CartPole: SAC needs a box"):
+        train_sac("CartPole", SACConfig(**TINY), _score, create_env=lambda s: GymEnv("CartPole-v1"))
+
+
+def test_off_policy_loop_stores_the_postprocessed_batches_only():
+    from tensordict import TensorDict
+    from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+    from torchrl.envs import GymEnv, TransformedEnv
+    from torchrl.envs.transforms import DoubleToFloat
+
+    from torchrl_qvirl.modules import make_posterior_policy
+    from torchrl_qvirl.trainers.off_policy import run_off_policy
+
+    def make_env(seed):
+        env = TransformedEnv(GymEnv("Pendulum-v1"), DoubleToFloat())
+        env.set_seed(seed)
+        return env
+
+    actor = make_posterior_policy(3, make_env(0).action_spec, num_cells=(8,))
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(1000), batch_size=16)
+    sampled = []
+
+    def update_step(batch):
+        sampled.append(batch["next", "reward"].clone())
+        return TensorDict(loss=torch.zeros(()))
+
+    relabel = lambda b: b.set(("next", "reward"), b["next", "observation"][..., :1] * 0 + 3.0)  # noqa: E731
+    run_off_policy(create_env=make_env, explore_policy=actor, actor=actor, update_step=update_step, buffer=buffer,
+                   stateful={}, score=lambda a: 0.0, total_frames=300, frames_per_batch=100, init_random_frames=100,
+                   updates_per_batch=2, eval_interval_frames=100, progress=False, postproc=relabel)
+    assert len(buffer) == 300 and bool((buffer[:300]["next", "reward"] == 3.0).all())
+    assert len(sampled) == 6 and all(bool((r == 3.0).all()) for r in sampled)

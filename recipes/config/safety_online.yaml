@@ -26,6 +26,7 @@ loss:
   kl: full                    # full: joint Gaussian KL over each KL minibatch | meanfield (Eq. 10)
   kl_contrast_actions: 0      # >0: Eq. 10 also at this many uniform actions per KL state (App. B.3), next state of the row
   kl_contrast_weight: 1.0     # those actions count as this many extra actions of the state
+  kl_contrast_next: recorded   # simulated (H2): each of the kl_contrast_actions reaches its own next state, stepped in the simulator at collection (envs.SimulatedContrastActions)
   num_proposed_contrast: 0    # actor.kind=policy: this many of the Eq. 9 contrast actions sampled from the mean policy
   num_next_candidates: 100    # candidates of the next-state argmax (Eq. 6); actor.kind=policy: the mean policy's action is one
   contrast_boundary_prob: auto # each coordinate of the sampled actions on its nearer box face w.p. this; auto: the demonstrations' share of actions on a face, per coordinate (0: the paper's uniform; results/safety_study.md)

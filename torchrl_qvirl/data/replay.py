@@ -154,6 +154,7 @@ class QVIRLReplay:
             rows.set("source", torch.full((count,), SOURCES.index(name), dtype=torch.long))
             rows.set("kl_weight", torch.full((count,), scale * len(rb) / count))
             parts.append(rows)
+        _pad_simulated_contrasts(parts)
         keys = set.intersection(*(set(p.keys(True, True)) for p in parts))
         return torch.cat([p.select(*keys) for p in parts], 0)
 
@@ -189,3 +190,24 @@ class QVIRLReplay:
         for rb in self.sources.values():
             rb.set_rng(self.generator)
         self.proportions = dict(state["proportions"])
+
+
+def _pad_simulated_contrasts(parts: list) -> None:
+    """Where some sources' rows carry simulator branches (:class:`~torchrl_qvirl.envs.SimulatedContrastActions`:
+    the apprentice's online transitions) and others do not (the demonstrations), give the latter zeros and
+    every row a ``"contrast_valid"`` flag, so the KL batch keeps the branches (instead of the keys that not
+    every source has being dropped) and the loss knows which rows have them."""
+    from torchrl_qvirl.envs.simulated_contrasts import CONTRAST_ACTION_KEY, CONTRAST_NEXT_OBSERVATION_KEY
+
+    sim_keys = (CONTRAST_ACTION_KEY, CONTRAST_NEXT_OBSERVATION_KEY)
+    having = [p for p in parts if all(k in p.keys() for k in sim_keys)]
+    if not having:
+        return
+    template = having[0]
+    for p in parts:
+        has = any(p is h for h in having)
+        if not has:
+            for k in sim_keys:
+                ref = template.get(k)
+                p.set(k, torch.zeros((p.batch_size[0], *ref.shape[1:]), dtype=ref.dtype, device=ref.device))
+        p.set("contrast_valid", torch.full((p.batch_size[0],), has, dtype=torch.bool))

@@ -15,6 +15,7 @@ from torchrl_qvirl.envs.gridworld import (
     gridworld_transition,
 )
 from torchrl_qvirl.envs.qvirl_reward import QVIRLReward
+from torchrl_qvirl.envs.simulated_contrasts import SimulatedContrastActions
 from torchrl_qvirl.envs.tabular import TabularEnv, TabularMDP
 
 __all__ = [
@@ -23,6 +24,7 @@ __all__ = [
     "check_classic_env_name",
     "make_classic_env",
     "QVIRLReward",
+    "SimulatedContrastActions",
     "TabularEnv",
     "GridworldExperiment",
     "gridworld_d1",

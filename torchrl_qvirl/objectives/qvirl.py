@@ -157,6 +157,14 @@ class QVIRLLoss(LossModule):
             recorded transition standing in for that of a_m (one short control step apart), weighted
             ``kl_contrast_weight`` / M per row (so the M actions count as ``kl_contrast_weight``
             extra actions of the state). Default 0: the KL runs over recorded (s, a) only.
+        kl_contrast_next: ``"recorded"`` (above: the row's next state stands in for each a_m's) or
+            ``"simulated"`` (the Safety issue's H2): the M actions and the next state each reaches are
+            read from the KL rows' ``"contrast_action"`` ``[B, M, act]`` and
+            ``"contrast_next_observation"`` ``[B, M, obs]`` entries (recorded at collection time by
+            :class:`~torchrl_qvirl.envs.SimulatedContrastActions`), so R(s, a_m) = Q(s, a_m) − γ Q(s'_m, â'_m)
+            with â'_m the argmax of Eq. 6 at s'_m (branches are non-terminal). Rows without such entries
+            (``"contrast_valid"`` False, as :class:`~torchrl_qvirl.data.QVIRLReplay` pads the
+            demonstrations' rows; or a batch of expert rows only) add no contrast term.
         proposal, num_proposed_contrast, num_next_candidates: continuous actions only (App. B.3's
             suggested improvement). ``proposal``, a probabilistic actor (e.g. the mean apprentice of
             :func:`~torchrl_qvirl.modules.make_posterior_policy`, trained by
@@ -261,6 +269,7 @@ class QVIRLLoss(LossModule):
         num_contrast_actions: int = 100,
         kl_contrast_actions: int = 0,
         kl_contrast_weight: float = 1.0,
+        kl_contrast_next: Literal["recorded", "simulated"] = "recorded",
         proposal: TensorDictModule | None = None,
         num_proposed_contrast: int = 0,
         num_next_candidates: int | None = None,
@@ -300,6 +309,10 @@ class QVIRLLoss(LossModule):
         contrast_boundary_prob = check_boundary_prob(contrast_boundary_prob, "contrast_boundary_prob")
         if (isinstance(contrast_boundary_prob, torch.Tensor) or contrast_boundary_prob) and not self.continuous:
             raise ValueError("contrast_boundary_prob needs a continuous-action encoder")
+        if kl_contrast_next not in ("recorded", "simulated"):
+            raise ValueError(f"kl_contrast_next must be 'recorded' or 'simulated', got {kl_contrast_next!r}")
+        if kl_contrast_next == "simulated" and not kl_contrast_actions:
+            raise ValueError("kl_contrast_next='simulated' needs kl_contrast_actions = M > 0 (the branches per state)")
         if kl_contrast_weight < 0:
             raise ValueError(f"kl_contrast_weight must be >= 0, got {kl_contrast_weight}")
         if kl_contrast_actions and (callable(prior_loc) or callable(prior_scale)):
@@ -327,6 +340,7 @@ class QVIRLLoss(LossModule):
         self.num_contrast_actions = int(num_contrast_actions)
         self.kl_contrast_actions = int(kl_contrast_actions)
         self.kl_contrast_weight = float(kl_contrast_weight)
+        self.kl_contrast_next = kl_contrast_next
         self._proposal = [proposal]  # a reference, not a submodule: the policy is trained by its own loss
         self.num_proposed_contrast = int(num_proposed_contrast)
         self.num_next_candidates = int(num_next_candidates) if num_next_candidates is not None else self.num_contrast_actions
@@ -481,14 +495,55 @@ class QVIRLLoss(LossModule):
             contrast = torch.cat([drawn.movedim(0, -2), contrast[..., self.num_proposed_contrast:, :]], -2)
         expert_actions = torch.cat([action.unsqueeze(-2).to(self.action_low.dtype), contrast.to(self.action_low.dtype)], -2)
         kl_actions = _get(kl_td, keys.action, "KL").unsqueeze(-2).to(self.action_low.dtype)
-        if self.kl_contrast_actions:
+        if self.kl_contrast_actions and self.kl_contrast_next == "recorded":
             kl_actions = torch.cat([kl_actions, self._uniform_actions(kl_td.batch_size, self.kl_contrast_actions)], -2)
-        scored = self._score_groups([(expert, expert_actions), (kl_td, kl_actions), (next_td, next_action)])
-        expert_q, (k_loc, k_scale, k_e), (n_loc, n_scale, n_e) = scored
+        groups = [(expert, expert_actions), (kl_td, kl_actions), (next_td, next_action)]
+        simulated = self._simulated_contrast_groups(kl_td) if self.kl_contrast_next == "simulated" else None
+        if simulated is not None:
+            groups += simulated[1:]
+        scored = self._score_groups(groups)
+        expert_q, (k_loc, k_scale, k_e), (n_loc, n_scale, n_e) = scored[:3]
         taken = (k_loc[..., 0], k_scale[..., 0], k_e[..., 0, :])
         greedy_next = (n_loc[..., 0], n_scale[..., 0], n_e[..., 0, :])
-        contrast = (k_loc[..., 1:], k_scale[..., 1:], k_e[..., 1:, :]) if self.kl_contrast_actions else None
+        contrast = None
+        if simulated is not None:
+            rows, (c_loc, c_scale, c_e), (s_loc, s_scale, s_e) = simulated[0], scored[3], scored[4]
+            shape = c_loc.shape  # [V, M]
+            contrast = ("simulated", rows, (c_loc, c_scale, c_e),
+                        (s_loc.reshape(shape), s_scale.reshape(shape), s_e.reshape(*shape, -1)))
+        elif self.kl_contrast_actions and self.kl_contrast_next == "recorded":
+            contrast = (k_loc[..., 1:], k_scale[..., 1:], k_e[..., 1:, :])
         return expert_q, (taken, greedy_next, contrast)
+
+    def _simulated_contrast_groups(self, kl_td: TensorDictBase):
+        """``kl_contrast_next="simulated"``: ``(rows [V], (td [V], a_m [V, M, act]), (s'_m td [V·M], â'_m [V·M, 1, act]))``
+        for the V rows that carry simulator branches, or None when none does."""
+        from torchrl_qvirl.envs.simulated_contrasts import CONTRAST_ACTION_KEY, CONTRAST_NEXT_OBSERVATION_KEY
+
+        actions = kl_td.get(CONTRAST_ACTION_KEY, default=None)
+        if actions is None:
+            source = kl_td.get("source", default=None)
+            if source is not None and bool((source == 0).all()):  # demonstrations only: no simulator branches
+                return None
+            raise KeyError(f"kl_contrast_next='simulated' needs {CONTRAST_ACTION_KEY!r} and {CONTRAST_NEXT_OBSERVATION_KEY!r} "
+                           "entries in the KL batch (collect with torchrl_qvirl.envs.SimulatedContrastActions)")
+        valid = kl_td.get("contrast_valid", default=None)
+        rows = (valid.reshape(-1).nonzero().squeeze(-1) if valid is not None
+                else torch.arange(kl_td.batch_size[0], device=actions.device))
+        if rows.numel() == 0:
+            return None
+        if actions.shape[-2] != self.kl_contrast_actions:
+            raise ValueError(f"the KL rows carry {actions.shape[-2]} simulated contrast actions, the loss has "
+                             f"kl_contrast_actions={self.kl_contrast_actions}")
+        obs_keys = [k for k in self.encoder_network.in_keys if k != self.tensor_keys.action]
+        if len(obs_keys) != 1:
+            raise ValueError("kl_contrast_next='simulated' needs an encoder over one observation entry and the action")
+        sub = kl_td[rows]
+        next_obs = _get(sub, CONTRAST_NEXT_OBSERVATION_KEY, "KL")
+        num_rows, num = next_obs.shape[:2]
+        branch_td = TensorDict({obs_keys[0]: next_obs.reshape(num_rows * num, *next_obs.shape[2:])},
+                               batch_size=[num_rows * num])
+        return rows, (sub, actions[rows].to(self.action_low.dtype)), (branch_td, self._greedy_next_action(branch_td))
 
     def standalone_encoder(self) -> TensorDictModule:
         """A copy of the encoder holding the trained parameters (e.g. for an apprentice or an ensemble)."""
@@ -563,7 +618,8 @@ class QVIRLLoss(LossModule):
     # ------------------------------------------------------------------ KL terms
     def _transition_rewards(self, td: TensorDictBase, continuous_moments=None, covariance: bool = True):
         """Reward moments (Eq. 15) of the transitions in ``td`` ``[B]``: (points, μ_R, σ_R, cov_R or None,
-        the ``kl_contrast_actions``' ``(μ_R, σ_R)`` ``[B, M]`` or None). Continuous actions take the
+        the ``kl_contrast_actions``' ``(μ_R, σ_R, rows)``: ``[B, M]`` each and None, or ``[V, M]`` for the
+        rows ``[V]`` with simulator branches; or None). Continuous actions take the
         Q moments from :meth:`_continuous_moments` (``continuous_moments``)."""
         take = lambda x, i: x.gather(-1, i.unsqueeze(-1)).squeeze(-1)  # noqa: E731
         take_emb = lambda x, i: x.gather(-2, i[..., None, None].expand(*i.shape, 1, x.shape[-1])).squeeze(-2)  # noqa: E731
@@ -585,8 +641,13 @@ class QVIRLLoss(LossModule):
         cross = self.kernel(e.unsqueeze(-2), n_e.unsqueeze(-2)).squeeze(-1).squeeze(-1)
         r_loc, r_scale = reward_moments(q_loc, q_scale, n_loc, n_scale, cross, self.gamma, terminated)
         contrast = None
-        if contrast_q is not None:
-            contrast = self._contrast_rewards(contrast_q, n_loc, n_scale, n_e, terminated)
+        if contrast_q is not None and contrast_q[0] == "simulated":
+            _, rows, (c_loc, c_scale, c_e), (s_loc, s_scale, s_e) = contrast_q
+            cross_m = self.kernel(c_e.unsqueeze(-2), s_e.unsqueeze(-2)).squeeze(-1).squeeze(-1)  # [V, M]
+            contrast = (*reward_moments(c_loc, c_scale, s_loc, s_scale, cross_m, self.gamma,
+                                        torch.zeros_like(c_loc, dtype=torch.bool)), rows)
+        elif contrast_q is not None:
+            contrast = (*self._contrast_rewards(contrast_q, n_loc, n_scale, n_e, terminated), None)
         r_cov = None
         if self.kl == "full" and covariance:
             joint = torch.cat([e, n_e], dim=-2)
@@ -743,14 +804,17 @@ class QVIRLLoss(LossModule):
                 if self.reduction == "none":
                     kl_rows = kl_rows * (n_kl / r_loc.shape[0])
             if contrast is not None:  # Eq. 10 over sampled actions too (App. B.3)
-                c_loc, c_scale = contrast
+                c_loc, c_scale, rows = contrast
                 prior_loc, prior_scale = self._prior_moments(points, r_loc)
+                if rows is not None:  # simulated branches at these rows only
+                    prior_loc, prior_scale = prior_loc[rows], prior_scale[rows]
                 c_kl = gaussian_kl(c_loc, c_scale, prior_loc.unsqueeze(-1), prior_scale.unsqueeze(-1)).mean(-1)
-                row_weight = weight if weight is not None else torch.full_like(c_kl, n_kl / c_kl.shape[0])
-                c_rows = c_kl * row_weight
+                row_weight = weight if weight is not None else torch.full_like(r_loc, n_kl / r_loc.shape[0])
+                c_rows = c_kl * (row_weight if rows is None else row_weight[rows])
                 kl_total = kl_total + self.kl_contrast_weight * c_rows.sum()
                 if self.reduction == "none":
-                    kl_rows = kl_rows + self.kl_contrast_weight * c_rows
+                    kl_rows = (kl_rows + self.kl_contrast_weight * c_rows if rows is None
+                               else kl_rows.index_add(0, rows, self.kl_contrast_weight * c_rows))
         # reduction (as TorchRL's BCLoss): "mean" = -ELBO / N_E; "sum" = B_E times it (the minibatch
         # estimate of -ELBO over B_E rows); "none" = the per-row terms of "sum"
         if self.reduction == "mean":

@@ -59,6 +59,7 @@ def run_off_policy(
     stop_score: float | None = None,
     seed: int = 0,
     after_batch: Callable[[int], None] | None = None,
+    postproc: Callable | None = None,
     checkpoint: Checkpointer | None = None,
     progress: bool = True,
     logger=None,
@@ -68,7 +69,10 @@ def run_off_policy(
     ``init_random_frames``, with random actions and no updates), each batch followed by
     ``updates_per_batch`` calls of ``update_step(buffer.sample())`` (returning a TensorDict with
     ``"loss"``), then ``after_batch(frames)`` (e.g. an epsilon schedule), the collector's weights
-    update and, when due, an evaluation. One loop iteration is one update.
+    update and, when due, an evaluation. One loop iteration is one update. ``postproc`` (the collector's:
+    a callable or transform on each collected batch ``[frames_per_batch]``, before it enters the buffer)
+    rewrites a batch at once, e.g. a :class:`~torchrl_qvirl.envs.QVIRLReward` scoring 1000 transitions
+    in one call instead of one per env step.
 
     ``create_env(seed)`` builds the collector's env. ``stateful`` (the loss, optimiser, schedules, ...)
     is checkpointed with the buffer and the scores; a resumed run continues the learner exactly while
@@ -97,6 +101,7 @@ def run_off_policy(
                 lambda: create_env(seed + sel.frames), explore_policy, frames_per_batch=frames_per_batch,
                 total_frames=-1, device="cpu", init_random_frames=max(0, int(init_random_frames) - sel.frames),
                 auto_register_policy_transforms=False,  # MLP policies need no InitTracker
+                postproc=postproc,
             )
             collection["batches"] = iter(collection["collector"])
         return collection["batches"]

@@ -13,6 +13,7 @@ from torchrl.modules import AdditiveGaussianModule
 
 from torchrl_qvirl.data.demonstrations import REQUIRED_KEYS
 from torchrl_qvirl.data.replay import QVIRLReplay
+from torchrl_qvirl.envs.simulated_contrasts import CONTRAST_ACTION_KEY, CONTRAST_NEXT_OBSERVATION_KEY
 from torchrl_qvirl.trainers.checkpoint import Checkpointer
 from torchrl_qvirl.trainers.loop import run_loop
 from torchrl_qvirl.trainers.update import make_update, sum_losses
@@ -20,6 +21,7 @@ from torchrl_qvirl.trainers.update import make_update, sum_losses
 __all__ = ["OnlineConfig", "train_online", "train_steps", "exploration_policy", "sum_losses"]  # sum_losses: re-export
 
 _TRANSITION_KEYS = [k for k in REQUIRED_KEYS if k not in ("traj_id", "step")]
+SIMULATED_CONTRAST_KEYS = (CONTRAST_ACTION_KEY, CONTRAST_NEXT_OBSERVATION_KEY)
 
 
 @dataclass
@@ -138,7 +140,8 @@ def train_online(
     def collect() -> int:
         with torch.no_grad():
             data = next(batches)
-        replay.extend_online(data.reshape(-1).select(*_TRANSITION_KEYS))
+        keys = _TRANSITION_KEYS + [k for k in SIMULATED_CONTRAST_KEYS if k in data.keys()]  # H2's branches, when collected
+        replay.extend_online(data.reshape(-1).select(*keys))
         return data.numel()
 
     def resume_collect(frames: int) -> None:

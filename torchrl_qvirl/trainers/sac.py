@@ -1,4 +1,6 @@
-"""SAC on a MuJoCo task, for the experts of Table 1 (``recipes/train_expert.py``).
+"""SAC on a MuJoCo task, for the experts of Table 1 (``recipes/train_expert.py``), or on any continuous-action
+env given as a factory (``create_env=``; e.g. a Safety Gymnasium task whose reward is QVIRL's posterior,
+``recipes/safety_reward_sac.py``).
 
 TorchRL's ``SACLoss`` (two Q-networks over concat(s, a), their Polyak targets, the entropy temperature
 auto-tuned to −dim(A)), one Adam over all of it, a ``TensorDictReplayBuffer(LazyTensorStorage)``, random
@@ -16,12 +18,14 @@ import torch
 from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
-from torchrl.modules import MLP
+from torchrl.envs import EnvBase
+from torchrl.modules import MLP, ProbabilisticActor
 from torchrl.objectives import SACLoss, SoftUpdate
 
 from torchrl_qvirl.data.demonstrations import save_demonstrations, transitions_to_pool
 from torchrl_qvirl.envs.mujoco import check_mujoco_env_name, make_mujoco_env
 from torchrl_qvirl.experts.mujoco import make_sac_actor, save_sac_expert
+from torchrl_qvirl.modules.policy import make_posterior_policy
 from torchrl_qvirl.record.atomic import atomic_write_json
 from torchrl_qvirl.trainers.checkpoint import Checkpointer
 from torchrl_qvirl.trainers.off_policy import run_off_policy
@@ -76,9 +80,21 @@ def train_sac(
     logger=None,
     checkpoint: Checkpointer | None = None,
     snapshot_dir: str | Path | None = None,
+    create_env: Callable[[int], EnvBase] | None = None,
+    actor: ProbabilisticActor | None = None,
+    postproc: Callable | None = None,
+    desc: str | None = None,
 ) -> tuple[torch.nn.Module, dict]:
     """Train a SAC agent on ``env_name``; return the actor with the best-scoring weights (``score(actor)``
     every ``eval_interval_frames``) and the run's record (see :func:`run_off_policy`).
+
+    ``env_name`` is a MuJoCo task of Table 1 (:func:`~torchrl_qvirl.envs.make_mujoco_env`) unless
+    ``create_env(seed)`` builds the env (any env with an ``"observation"`` vector and a box action spec,
+    transforms included, e.g. a :class:`~torchrl_qvirl.envs.QVIRLReward` that replaces its reward); then
+    ``env_name`` only names the run, and the actor is ``actor`` or, by default,
+    :func:`~torchrl_qvirl.modules.make_posterior_policy` (the library's TanhNormal actor) of ``cfg.num_cells``.
+    ``postproc`` rewrites each collected batch before it is stored (see :func:`run_off_policy`), e.g. a
+    :class:`~torchrl_qvirl.envs.QVIRLReward` that replaces the reward of 1000 transitions in one call.
 
     With ``snapshot_dir`` and ``cfg.snapshot_score``: the first evaluation scoring at or above it writes
     ``snapshot_dir/policy.pt`` (the policy then: D4RL's "medium" policy), ``snapshot_dir/replay`` (the
@@ -88,10 +104,23 @@ def train_sac(
     snapshot_dir = Path(snapshot_dir) if snapshot_dir is not None else None
     if snapshot_dir is not None and cfg.snapshot_score is None:
         raise ValueError("snapshot_dir needs cfg.snapshot_score (the score at which to take the snapshot)")
-    info = check_mujoco_env_name(env_name)
     torch.manual_seed(seed)
-    actor = make_sac_actor(env_name, num_cells=cfg.num_cells)
-    qvalue = TensorDictModule(_QValue(info.obs_dim, info.action_dim, cfg.num_cells),
+    if create_env is None:
+        if actor is not None:
+            raise ValueError("actor= goes with create_env= (a MuJoCo task builds its own SAC actor)")
+        info = check_mujoco_env_name(env_name)
+        obs_dim, action_dim = info.obs_dim, info.action_dim
+        actor = make_sac_actor(env_name, num_cells=cfg.num_cells)
+        create_env = lambda s: make_mujoco_env(env_name, seed=s)  # noqa: E731
+    else:
+        if snapshot_dir is not None:
+            raise ValueError("snapshot_dir (D4RL's medium data) is for the MuJoCo tasks, not create_env=")
+        probe = create_env(seed)
+        obs_dim, action_dim = _box_dims(probe, env_name)
+        if actor is None:
+            actor = make_posterior_policy(obs_dim, probe.action_spec, num_cells=cfg.num_cells)
+        probe.close()
+    qvalue = TensorDictModule(_QValue(obs_dim, action_dim, cfg.num_cells),
                               in_keys=["observation", "action"], out_keys=["state_action_value"])
     loss_module = SACLoss(actor, qvalue, num_qvalue_nets=2, loss_function="l2", delay_qvalue=True,
                           action_spec=actor.spec["action"])
@@ -116,14 +145,26 @@ def train_sac(
         return value
 
     return run_off_policy(
-        create_env=lambda s: make_mujoco_env(env_name, seed=s), explore_policy=actor, actor=actor,
+        create_env=create_env, explore_policy=actor, actor=actor, postproc=postproc,
         update_step=update_step, buffer=buffer, stateful={"loss": loss_module, "optimizer": optimizer}, score=scored,
         total_frames=int(cfg.total_frames), frames_per_batch=int(cfg.frames_per_batch),
         init_random_frames=int(cfg.init_random_frames),
         updates_per_batch=max(1, round(float(cfg.utd_ratio) * int(cfg.frames_per_batch))),
         eval_interval_frames=int(cfg.eval_interval_frames), stop_score=cfg.stop_score, seed=seed,
-        checkpoint=checkpoint, progress=progress, logger=logger, desc=f"SAC {env_name}",
+        checkpoint=checkpoint, progress=progress, logger=logger, desc=desc or f"SAC {env_name}",
     )
+
+
+def _box_dims(env: EnvBase, name: str) -> tuple[int, int]:
+    """(obs_dim, action_dim) of an env with an ``"observation"`` vector and a box action; else a clear error."""
+    obs = env.observation_spec.get("observation", None)
+    if obs is None or len(obs.shape) != 1:
+        raise ValueError(f"{name}: SAC needs an 'observation' vector, got {None if obs is None else tuple(obs.shape)}")
+    spec = env.action_spec
+    if len(spec.shape) != 1 or not hasattr(spec, "space") or not hasattr(spec.space, "low"):
+        raise ValueError(f"{name}: SAC needs a box (Bounded) action spec of shape [act], got {type(spec).__name__} "
+                         f"{tuple(spec.shape)}")
+    return int(obs.shape[0]), int(spec.shape[0])
 
 
 def _snapshot(folder: Path, env_name: str, policy, buffer: TensorDictReplayBuffer, cfg: SACConfig, value: float) -> None:
