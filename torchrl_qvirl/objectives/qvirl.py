@@ -16,70 +16,24 @@ from torch import nn
 from torchrl.data.tensor_specs import Bounded
 from torchrl.objectives.common import LossModule
 
-from torchrl_qvirl.functional import (
-    gaussian_kl,
-    gaussian_kl_full,
-    meanfield_log_prob_at,
-    reward_moments,
-    tabular_reward_moments,
-    transition_reward_covariance,
-)
+from torchrl_qvirl.functional import gaussian_kl, meanfield_log_prob_at
 from torchrl_qvirl.modules.action_box import (action_box, canonical_action_space, check_boundary_prob,
-                                              scores_state_action_pairs, set_boundary_prob, uniform_box_actions)
+                                              scores_state_action_pairs, set_boundary_prob)
 from torchrl_qvirl.modules.kernels import RBFKernel
+from torchrl_qvirl.objectives.continuous_candidates import ContinuousCandidatesMixin
+from torchrl_qvirl.objectives.entries import get_entry as _get
+from torchrl_qvirl.objectives.inferred_alpha import ALPHA_DEFAULTS, ALPHA_INIT_SCALE, InferredAlphaMixin, _check_alpha
+from torchrl_qvirl.objectives.reward_terms import KERNEL_NUGGET, RewardTermsMixin
 
-__all__ = ["QVIRLLoss", "PriorValue"]
+__all__ = ["QVIRLLoss", "PriorValue", "KERNEL_NUGGET"]
 
 #: A prior moment: a number, a tensor broadcastable to the KL points, or a callable mapping the
 #: KL-point TensorDict (with observation and action entries) to a ``[*B]`` tensor.
 PriorValue = float | torch.Tensor | Callable[[TensorDictBase], torch.Tensor]
 
-def _get(td: TensorDictBase, key: NestedKey, what: str) -> torch.Tensor:
-    """``td[key]``, or a KeyError that names the missing key (tensordict returns None)."""
-    value = td.get(key, default=None)
-    if value is None:
-        raise KeyError(f"QVIRLLoss: the {what} batch has no entry {key!r} (keys: {list(td.keys(True, True))})")
-    return value
 
 
-#: Defaults of the ``alpha="learn"`` keyword arguments: prior LogNormal(0, 1²) (median α = 1, 90 %
-#: of its mass in [0.19, 5.2]) and q(α) initialised at median 1.
-ALPHA_DEFAULTS = {"alpha_prior_loc": 0.0, "alpha_prior_scale": 1.0, "alpha_init": 1.0}
-#: Initial std s of log α under q(α) (``log_alpha_log_scale = log ALPHA_INIT_SCALE``).
-ALPHA_INIT_SCALE = 0.1
-
-
-def _check_alpha(alpha, **alpha_kwargs) -> bool:
-    """Validate ``alpha`` (a positive number or ``"learn"``) and the ``alpha="learn"`` keyword arguments
-    (``alpha_prior_loc``, ``alpha_prior_scale``, ``alpha_init``; ``None`` = not given); True when α is learnt."""
-    given = {name: value for name, value in alpha_kwargs.items() if value is not None}
-    if not isinstance(alpha, str):
-        if given:
-            raise ValueError(f"{', '.join(given)} only apply with alpha='learn' (got alpha={alpha!r})")
-        try:
-            value = float(alpha)
-        except (TypeError, ValueError):
-            raise ValueError(f"alpha must be a positive number or 'learn', got {alpha!r}") from None
-        if isinstance(alpha, bool) or not math.isfinite(value) or value <= 0:
-            raise ValueError(f"alpha must be positive, got {alpha!r}")
-        return False
-    if alpha != "learn":
-        raise ValueError(f"alpha must be a positive number or 'learn', got {alpha!r}")
-    for name, value in given.items():
-        value = float(value)
-        if not math.isfinite(value):
-            raise ValueError(f"{name} must be finite, got {value}")
-        if name != "alpha_prior_loc" and value <= 0:
-            raise ValueError(f"{name} must be positive, got {value}")
-    return True
-
-
-#: Weight of the identity mixed into kernel matrices used as full covariances: keeps Σ_Q
-#: positive definite when embeddings coincide, while keeping a unit diagonal.
-KERNEL_NUGGET = 1e-4
-
-
-class QVIRLLoss(LossModule):
+class QVIRLLoss(RewardTermsMixin, ContinuousCandidatesMixin, InferredAlphaMixin, LossModule):
     r"""Negative ELBO of Q-based Variational IRL (Eq. 4, 10; Eq. 15 for sampled transitions).
 
     The ELBO over a demonstration set D (size N_E) and a KL set D_KL (size N_KL) is::
@@ -440,130 +394,11 @@ class QVIRLLoss(LossModule):
         keys = self.tensor_keys
         return tuple(_get(td, k, "encoder output") for k in (keys.q_loc, keys.q_scale, keys.q_embedding))
 
-    def _uniform_actions(self, batch_shape, num: int | None = None) -> torch.Tensor:
-        """``num`` (default ``num_contrast_actions``) actions per row from the box, uniform with
-        ``contrast_boundary_prob`` atoms on its faces: ``[*batch_shape, num, act]``."""
-        num = self.num_contrast_actions if num is None else num
-        return uniform_box_actions(self.action_low, self.action_high, batch_shape, num,
-                                   boundary_prob=self.contrast_boundary_prob)
-
-    def _candidate_posterior(self, td: TensorDictBase, actions: torch.Tensor):
-        """Continuous actions: (μ_Q, σ_Q, e) at (s, a_n) for candidates ``actions [*B, N, act]``:
-        ``[*B, N]``, ``[*B, N]``, ``[*B, N, E]``."""
-        action_key = self.tensor_keys.action
-        obs_keys = [k for k in self.encoder_network.in_keys if k != action_key]
-        n = actions.shape[-2]
-        cand = td.select(*obs_keys).unsqueeze(-1).expand(*td.batch_size, n).clone(False)
-        cand.set(action_key, actions)
-        return self._posterior(cand)
-
-    def _score_groups(self, groups):
-        """Continuous actions: (μ_Q, σ_Q, e) ``[n, N]``, ``[n, N]``, ``[n, N, E]`` for each group
-        ``(td [n], actions [n, N, act])``. A :meth:`QVIRLEncoder.mlp` encoder scores all groups in
-        one pass with its first layer factorised (``score_candidate_groups``); any other encoder
-        is called once per group on an expanded TensorDict."""
-        module = self.encoder_network.module
-        action_key = self.tensor_keys.action
-        obs_keys = [k for k in self.encoder_network.in_keys if k != action_key]
-        if getattr(module, "scores_candidate_groups", False) and len(obs_keys) == 1:
-            inputs = [(_get(td, obs_keys[0], "encoder input"), actions) for td, actions in groups]
-            with self.encoder_network_params.to_module(self.encoder_network):
-                return module.score_candidate_groups(inputs)
-        return [self._candidate_posterior(td, actions) for td, actions in groups]
-
-    def _continuous_moments(self, expert: TensorDictBase, kl_td: TensorDictBase):
-        """All encoder outputs of one continuous-action step (App. B.3).
-
-        Returns ``(expert [B_E, 1+C], (kl_taken [B_KL], kl_next [B_KL], kl_contrast [B_KL, M] or None))``,
-        each a (μ_Q, σ_Q, e) triple: Eq. 9 over the expert action and C contrast actions (uniform, the
-        first ``num_proposed_contrast`` of them drawn from the ``proposal`` policy at s); Eq. 15 at the
-        recorded (s, a) and at â' = argmax of μ_Q(s', ·) over ``num_next_candidates`` candidates
-        (Eq. 6; uniform, the first replaced by the proposal's deterministic action at s'), plus the
-        ``kl_contrast_actions``. The argmax is scored without autograd and only
-        â' is re-scored with it: the same values and gradients as scoring all C with autograd
-        (the gather passes gradient to â' alone), without C backward rows per transition.
-        """
-        keys = self.tensor_keys
-        action = _get(expert, keys.action, "expert")
-        contrast = self._uniform_actions(expert.batch_size)
-        next_td = _get(kl_td, "next", "KL")
-        next_action = self._greedy_next_action(next_td)
-        proposal = self._proposal[0]
-        if proposal is not None and self.num_proposed_contrast:  # App. B.3: the apprentice proposes contrasts
-            with torch.no_grad():
-                drawn = proposal.get_dist(expert.select(*proposal.in_keys).copy()).sample((self.num_proposed_contrast,))
-            contrast = torch.cat([drawn.movedim(0, -2), contrast[..., self.num_proposed_contrast:, :]], -2)
-        expert_actions = torch.cat([action.unsqueeze(-2).to(self.action_low.dtype), contrast.to(self.action_low.dtype)], -2)
-        kl_actions = _get(kl_td, keys.action, "KL").unsqueeze(-2).to(self.action_low.dtype)
-        if self.kl_contrast_actions and self.kl_contrast_next == "recorded":
-            kl_actions = torch.cat([kl_actions, self._uniform_actions(kl_td.batch_size, self.kl_contrast_actions)], -2)
-        groups = [(expert, expert_actions), (kl_td, kl_actions), (next_td, next_action)]
-        simulated = self._simulated_contrast_groups(kl_td) if self.kl_contrast_next == "simulated" else None
-        if simulated is not None:
-            groups += simulated[1:]
-        scored = self._score_groups(groups)
-        expert_q, (k_loc, k_scale, k_e), (n_loc, n_scale, n_e) = scored[:3]
-        taken = (k_loc[..., 0], k_scale[..., 0], k_e[..., 0, :])
-        greedy_next = (n_loc[..., 0], n_scale[..., 0], n_e[..., 0, :])
-        contrast = None
-        if simulated is not None:
-            rows, (c_loc, c_scale, c_e), (s_loc, s_scale, s_e) = simulated[0], scored[3], scored[4]
-            shape = c_loc.shape  # [V, M]
-            contrast = ("simulated", rows, (c_loc, c_scale, c_e),
-                        (s_loc.reshape(shape), s_scale.reshape(shape), s_e.reshape(*shape, -1)))
-        elif self.kl_contrast_actions and self.kl_contrast_next == "recorded":
-            contrast = (k_loc[..., 1:], k_scale[..., 1:], k_e[..., 1:, :])
-        return expert_q, (taken, greedy_next, contrast)
-
-    def _simulated_contrast_groups(self, kl_td: TensorDictBase):
-        """``kl_contrast_next="simulated"``: ``(rows [V], (td [V], a_m [V, M, act]), (s'_m td [V·M], â'_m [V·M, 1, act]))``
-        for the V rows that carry simulator branches, or None when none does."""
-        from torchrl_qvirl.envs.simulated_contrasts import CONTRAST_ACTION_KEY, CONTRAST_NEXT_OBSERVATION_KEY
-
-        actions = kl_td.get(CONTRAST_ACTION_KEY, default=None)
-        if actions is None:
-            source = kl_td.get("source", default=None)
-            if source is not None and bool((source == 0).all()):  # demonstrations only: no simulator branches
-                return None
-            raise KeyError(f"kl_contrast_next='simulated' needs {CONTRAST_ACTION_KEY!r} and {CONTRAST_NEXT_OBSERVATION_KEY!r} "
-                           "entries in the KL batch (collect with torchrl_qvirl.envs.SimulatedContrastActions)")
-        valid = kl_td.get("contrast_valid", default=None)
-        rows = (valid.reshape(-1).nonzero().squeeze(-1) if valid is not None
-                else torch.arange(kl_td.batch_size[0], device=actions.device))
-        if rows.numel() == 0:
-            return None
-        if actions.shape[-2] != self.kl_contrast_actions:
-            raise ValueError(f"the KL rows carry {actions.shape[-2]} simulated contrast actions, the loss has "
-                             f"kl_contrast_actions={self.kl_contrast_actions}")
-        obs_keys = [k for k in self.encoder_network.in_keys if k != self.tensor_keys.action]
-        if len(obs_keys) != 1:
-            raise ValueError("kl_contrast_next='simulated' needs an encoder over one observation entry and the action")
-        sub = kl_td[rows]
-        next_obs = _get(sub, CONTRAST_NEXT_OBSERVATION_KEY, "KL")
-        num_rows, num = next_obs.shape[:2]
-        branch_td = TensorDict({obs_keys[0]: next_obs.reshape(num_rows * num, *next_obs.shape[2:])},
-                               batch_size=[num_rows * num])
-        return rows, (sub, actions[rows].to(self.action_low.dtype)), (branch_td, self._greedy_next_action(branch_td))
-
     def standalone_encoder(self) -> TensorDictModule:
         """A copy of the encoder holding the trained parameters (e.g. for an apprentice or an ensemble)."""
         network = copy.deepcopy(self.encoder_network)
         self.encoder_network_params.detach().clone().to_module(network)
         return network
-
-    def _greedy_next_action(self, next_td: TensorDictBase) -> torch.Tensor:
-        """Continuous actions: â' = argmax of μ_Q(s', ·) (Eq. 6) over ``num_next_candidates`` box draws, the
-        first replaced by the ``proposal``'s deterministic action at s' when one is set (App. B.3), scored
-        without autograd: ``[B, 1, act]``."""
-        candidates = self._uniform_actions(next_td.batch_size, self.num_next_candidates)
-        proposal = self._proposal[0]
-        with torch.no_grad():
-            if proposal is not None:
-                greedy = proposal.get_dist(next_td.select(*proposal.in_keys).copy()).deterministic_sample
-                candidates = torch.cat([greedy.unsqueeze(-2), candidates[..., 1:, :]], -2)
-            next_loc = self._score_groups([(next_td, candidates)])[0][0]
-        pick = next_loc.argmax(-1)[..., None, None].expand(*next_td.batch_size, 1, candidates.shape[-1])
-        return candidates.gather(-2, pick)
 
     def reward_posterior(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
         """Posterior moments of the reward of each transition (Lemma 1, Eq. 15): ``(μ_R, σ_R)``, each ``[*B]``.
@@ -604,146 +439,6 @@ class QVIRLLoss(LossModule):
         if action.is_floating_point():
             raise ValueError(f"categorical action must be an integer tensor, got {action.dtype}")
         return action.long()
-
-    def _prior_moments(self, points: TensorDictBase, like: torch.Tensor):
-        def resolve(value):
-            if callable(value):
-                out = value(points)
-            else:
-                out = torch.as_tensor(value, dtype=like.dtype, device=like.device)
-            return out.to(like.dtype).expand_as(like)
-
-        return resolve(self.prior_loc), resolve(self.prior_scale)
-
-    # ------------------------------------------------------------------ KL terms
-    def _transition_rewards(self, td: TensorDictBase, continuous_moments=None, covariance: bool = True):
-        """Reward moments (Eq. 15) of the transitions in ``td`` ``[B]``: (points, μ_R, σ_R, cov_R or None,
-        the ``kl_contrast_actions``' ``(μ_R, σ_R, rows)``: ``[B, M]`` each and None, or ``[V, M]`` for the
-        rows ``[V]`` with simulator branches; or None). Continuous actions take the
-        Q moments from :meth:`_continuous_moments` (``continuous_moments``)."""
-        take = lambda x, i: x.gather(-1, i.unsqueeze(-1)).squeeze(-1)  # noqa: E731
-        take_emb = lambda x, i: x.gather(-2, i[..., None, None].expand(*i.shape, 1, x.shape[-1])).squeeze(-2)  # noqa: E731
-        next_td = _get(td, "next", "KL")
-        contrast_q = None
-        if self.continuous:
-            (q_loc, q_scale, e), (n_loc, n_scale, n_e), contrast_q = continuous_moments
-            idx = _get(td, self.tensor_keys.action, "KL")
-        else:
-            loc, scale, emb = self._posterior(td)
-            idx = self._action_index(_get(td, self.tensor_keys.action, "KL"), loc.shape[-1], td.batch_size)
-            q_loc, q_scale, e = take(loc, idx), take(scale, idx), take_emb(emb, idx)
-            next_loc, next_scale, next_emb = self._posterior(next_td)
-            next_idx = next_loc.detach().argmax(-1)  # â' = argmax μ_Q(s', ·) (Eq. 6)
-            n_loc, n_scale, n_e = take(next_loc, next_idx), take(next_scale, next_idx), take_emb(next_emb, next_idx)
-        terminated = _get(next_td, self.tensor_keys.terminated, "KL ('next')")
-        if terminated.shape == (*td.batch_size, 1):
-            terminated = terminated.squeeze(-1)
-        cross = self.kernel(e.unsqueeze(-2), n_e.unsqueeze(-2)).squeeze(-1).squeeze(-1)
-        r_loc, r_scale = reward_moments(q_loc, q_scale, n_loc, n_scale, cross, self.gamma, terminated)
-        contrast = None
-        if contrast_q is not None and contrast_q[0] == "simulated":
-            _, rows, (c_loc, c_scale, c_e), (s_loc, s_scale, s_e) = contrast_q
-            cross_m = self.kernel(c_e.unsqueeze(-2), s_e.unsqueeze(-2)).squeeze(-1).squeeze(-1)  # [V, M]
-            contrast = (*reward_moments(c_loc, c_scale, s_loc, s_scale, cross_m, self.gamma,
-                                        torch.zeros_like(c_loc, dtype=torch.bool)), rows)
-        elif contrast_q is not None:
-            contrast = (*self._contrast_rewards(contrast_q, n_loc, n_scale, n_e, terminated), None)
-        r_cov = None
-        if self.kl == "full" and covariance:
-            joint = torch.cat([e, n_e], dim=-2)
-            corr = self._nugget(self.kernel(joint, joint))
-            r_cov = transition_reward_covariance(q_scale, n_scale, corr, self.gamma, terminated)
-        points = TensorDict(
-            {k: td.get(k) for k in self.encoder_network.in_keys} | {self.tensor_keys.action: idx},
-            batch_size=td.batch_size,
-        )
-        return points, r_loc, r_scale, r_cov, contrast
-
-    def _contrast_rewards(self, contrast_q, n_loc, n_scale, n_e, terminated):
-        """Reward moments of M uniform actions at each KL row's state (their Q moments
-        ``contrast_q`` ``[B, M]``), with the recorded next state's greedy (μ_Q, σ_Q, e) standing in
-        for theirs: ``(r_loc, r_scale)``, each ``[B, M]``."""
-        c_loc, c_scale, c_e = contrast_q
-        cross = self.kernel(c_e, n_e.unsqueeze(-2)).squeeze(-1)  # [B, M]
-        expand = lambda x: x.unsqueeze(-1).expand_as(c_loc)  # noqa: E731
-        return reward_moments(c_loc, c_scale, expand(n_loc), expand(n_scale), cross, self.gamma, expand(terminated))
-
-    @staticmethod
-    def _nugget(corr: torch.Tensor) -> torch.Tensor:
-        eye = torch.eye(corr.shape[-1], dtype=corr.dtype, device=corr.device)
-        return (1.0 - KERNEL_NUGGET) * corr + KERNEL_NUGGET * eye
-
-    def tabular_rewards(self):
-        """Reward posterior of every (s, a) under known dynamics (Lemma 1):
-        ``(points [S·A], r_loc [S, A], r_scale [S, A], r_cov [S·A, S·A])``."""
-        if not self.known_dynamics:
-            raise RuntimeError("tabular_rewards needs known dynamics (transition=...)")
-        obs = self.state_observations
-        td = TensorDict({self.encoder_network.in_keys[0]: obs}, batch_size=obs.shape[:1])
-        loc, scale, emb = self._posterior(td)
-        num_states, num_actions = loc.shape
-        flat_emb = emb.reshape(num_states * num_actions, -1)
-        corr = self._nugget(self.kernel(flat_emb, flat_emb))
-        r_loc, r_scale, r_cov = tabular_reward_moments(
-            loc, scale, corr, self.transition, self.gamma, self.terminal, return_cov=True
-        )
-        points = TensorDict(
-            {
-                self.encoder_network.in_keys[0]: obs.repeat_interleave(num_actions, dim=0),
-                self.tensor_keys.action: torch.arange(num_actions, device=obs.device).repeat(num_states),
-            },
-            batch_size=[num_states * num_actions],
-        )
-        return points, r_loc, r_scale, r_cov
-
-    def _kl_terms(self, points, r_loc, r_scale, r_cov, weight=None):
-        """Per-point KL_i (mean-field, ``[N]``; w_i KL_i with weights) or the joint KL (full, a scalar;
-        times mean w)."""
-        prior_loc, prior_scale = self._prior_moments(points, r_loc)
-        if self.kl == "meanfield":
-            kl = gaussian_kl(r_loc, r_scale, prior_loc, prior_scale)
-            return kl * weight if weight is not None else kl
-        if self.prior_covariance is not None:
-            prior_cov = self.prior_covariance(points).to(r_cov.dtype)
-        else:
-            prior_cov = torch.diag_embed(prior_scale.pow(2))
-        kl = gaussian_kl_full(r_loc, r_cov, prior_loc, prior_cov)
-        if weight is not None:
-            kl = kl * weight.mean()
-        return kl
-
-    # ------------------------------------------------------------------ inferred rationality
-    def _check_learn_alpha(self, what: str) -> None:
-        if not self.learn_alpha:
-            raise RuntimeError(f"{what} needs alpha='learn' (this loss has the fixed alpha={self.alpha})")
-
-    def _draw_alpha(self, like: torch.Tensor) -> torch.Tensor:
-        """One reparameterised draw α = exp(m + s·ε), ε ~ N(0, 1), shared by the whole batch: ``[]``."""
-        eps = torch.randn((), dtype=like.dtype, device=like.device)
-        m, log_s = self.log_alpha_loc.to(like.dtype), self.log_alpha_log_scale.to(like.dtype)
-        return torch.exp(m + log_s.exp() * eps)
-
-    def _alpha_kl(self) -> torch.Tensor:
-        """KL(q(α) || p(α)) between the two log-normals: the KL between the normals of log α (the
-        KL is invariant under the bijection α = exp(log α)): ``[]``."""
-        return gaussian_kl(self.log_alpha_loc, self.log_alpha_log_scale.exp(), self.alpha_prior_loc, self.alpha_prior_scale)
-
-    def alpha_posterior(self) -> torch.distributions.LogNormal:
-        """The variational posterior q(α) = LogNormal(m, s²) of ``alpha="learn"`` (detached)."""
-        self._check_learn_alpha("alpha_posterior")
-        return torch.distributions.LogNormal(self.log_alpha_loc.detach().clone(),
-                                             self.log_alpha_log_scale.detach().exp())
-
-    def alpha_interval(self, level: float = 0.9) -> tuple[float, float]:
-        """Central ``level`` credible interval of q(α): ``(exp(m - z s), exp(m + z s))`` with z the
-        ``(1 + level) / 2`` standard-normal quantile."""
-        self._check_learn_alpha("alpha_interval")
-        if not 0.0 < level < 1.0:
-            raise ValueError(f"level must be in (0, 1), got {level}")
-        z = torch.distributions.Normal(0.0, 1.0).icdf(torch.tensor((1.0 + level) / 2.0, dtype=torch.float64))
-        m = float(self.log_alpha_loc.detach())
-        s = float(self.log_alpha_log_scale.detach().exp())
-        return math.exp(m - float(z) * s), math.exp(m + float(z) * s)
 
     # ------------------------------------------------------------------ forward
     @dispatch
