@@ -76,8 +76,7 @@ def _common_train_expert(c: ConfigChecker) -> None:
     c.integer("eval.final_seed")
     c.output_file("output.checkpoint")
     c.output_file("output.results")
-    c.output_dir("checkpoint.dir", optional=True)
-    c.integer("checkpoint.every", 1, optional=True)
+    c.checkpointing()
     c.raise_if_any()
 
 
@@ -97,8 +96,7 @@ def check_gridworld(cfg) -> None:
     c.output_file("results_path")
     c.output_file("plot_path", optional=True)
     c.output_dir("models_dir", optional=True)
-    c.output_dir("checkpoint.dir", optional=True)
-    c.integer("checkpoint.every", 1, optional=True)
+    c.checkpointing()
     c.raise_if_any()
 
 
@@ -165,6 +163,5 @@ def check_safety_reward_sac(cfg) -> None:
     c.boolean("progress")
     c.output_dir("results_dir")
     c.output_dir("models_dir")
-    c.output_dir("checkpoint.dir", optional=True)
-    c.integer("checkpoint.every", 1, optional=True)
+    c.checkpointing()
     c.raise_if_any()

@@ -55,8 +55,7 @@ def check_config(cfg) -> None:
     c.output_dir("models_dir")
     c.output_file("results_path")
     c.output_file("table_path")
-    c.output_dir("checkpoint.dir", optional=True)
-    c.integer("checkpoint.every", 1, optional=True)
+    c.checkpointing()
     c.raise_if_any()
 
 

@@ -96,8 +96,7 @@ def check_config(cfg) -> None:
     c.boolean("progress")
     c.output_dir("results_dir")
     c.output_dir("models_dir")
-    c.output_dir("checkpoint.dir", optional=True)
-    c.integer("checkpoint.every", 1, optional=True)
+    c.checkpointing()
     c.raise_if_any()
 
 

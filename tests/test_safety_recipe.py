@@ -5,6 +5,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -116,3 +117,26 @@ def test_safety_online_recipe_resumes_after_a_kill(tmp_path):
     b = json.loads((tmp_path / "b" / "safety_SafetyPointGoal1-v0.json").read_text())
     assert b["train"]["resumed_from"] >= 40
     assert a["table"] == b["table"] and a["history"] == b["history"]
+
+
+@pytest.mark.slow  # a tiny run with simulator branches (H2): collection steps 4 branches per state
+def test_safety_online_recipe_with_simulated_contrasts(tmp_path):
+    cmd = [sys.executable, "recipes/safety_online.py", "train.iterations=200", "train.collect_every=100",
+           "train.frames_per_collect=100", "bc.iterations=50", "eval.episodes=1", "eval.max_steps=50",
+           "demos.num_trajectories=1", "loss.num_contrast_actions=20", "actor.num_candidates=20",
+           "loss.kl_contrast_actions=4", "loss.kl_contrast_next=simulated", "loss.kl=meanfield",
+           f"demos.dir={tmp_path / 'demos'}", f"results_dir={tmp_path / 'results'}", f"models_dir={tmp_path / 'models'}",
+           f"checkpoint.dir={tmp_path / 'ckpt'}", "logger.backend=none", "progress=false"]
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = json.loads((tmp_path / "results" / "safety_SafetyPointGoal1-v0.json").read_text())
+    assert out["train"]["online_frames"] == 200
+    # the online storage holds the branches: 4 actions and their next observations per stored transition
+    state = torch.load(tmp_path / "ckpt" / "qvirl" / "checkpoint.pt", weights_only=False)
+    online = state["stateful"]["replay"]["sources"]["online"]["_storage"]["_storage"]
+    assert online["contrast_action"].shape[-2:] == (4, 2) and online["contrast_next_observation"].shape[-2:] == (4, 60)
+    from torchrl_qvirl import load_model
+    from torchrl_qvirl.envs.safety import make_safety_env
+
+    loss = load_model(tmp_path / "models" / "SafetyPointGoal1-v0" / "seed0" / "qvirl", env=make_safety_env("SafetyPointGoal1-v0"))
+    assert loss.kl_contrast_next == "simulated" and loss.kl_contrast_actions == 4

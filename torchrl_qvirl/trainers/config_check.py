@@ -167,6 +167,12 @@ class ConfigChecker:
             return
         self._writable_folder(key, value, path)
 
+    def checkpointing(self) -> None:
+        """The recipes' ``checkpoint`` section: ``checkpoint.dir`` (optional, a writable folder) and
+        ``checkpoint.every`` (optional, ≥ 1)."""
+        self.output_dir("checkpoint.dir", optional=True)
+        self.integer("checkpoint.every", 1, optional=True)
+
     def _writable_folder(self, key, value, folder: Path) -> None:
         existing = folder if str(folder) else Path(".")
         while not existing.exists():
