@@ -5,6 +5,8 @@ Takes the overrides of recipes/config/safety_online.yaml (OmegaConf dot-list):
 
     python scripts/safety_posterior_diagnostics.py train.iterations=8000 loss.kl=full eval.episodes=10
 
+``diag.model=models/safety_online/<task>/seed<k>/qvirl`` profiles a saved posterior instead of training one
+(apprentice states: ``diag.apprentice_episodes`` test episodes of its mean apprentice).
 ``diag.kappas=[0,1.2816,3,6]`` also evaluates LCB apprentices argmax μ_Q - κ σ_Q (Eq. 11) for each κ
 on the same trained posterior (a risk sweep); ``diag.out=path.json`` writes the output there.
 """
@@ -57,14 +59,32 @@ def transition_profile(loss, td, num_rows: int = 1000) -> dict:
     k ≈ γ; σ_Q ≈ 1/√(1+γ²) with k ≈ 0 meets the same σ_R = 1 without it."""
     idx = torch.randperm(td.batch_size[0])[:num_rows]
     td = td[idx].clone()
-    _, r_loc, r_scale, _, _ = loss._transition_rewards(td)
+    r_loc, r_scale = loss.reward_posterior(td)
     loc, scale, emb = loss._posterior(td)
-    n_loc, n_scale, n_emb = loss._candidate_posterior(td["next"], loss._uniform_actions(td.batch_size))
-    best = n_loc.argmax(-1)
-    n_scale, n_emb = n_scale.gather(-1, best[:, None]).squeeze(-1), n_emb[torch.arange(len(best)), best]
+    _, n_scale, n_emb = loss._candidate_posterior(td["next"], loss._greedy_next_action(td["next"]))  # â' of Eq. 6
+    n_scale, n_emb = n_scale[:, 0], n_emb[:, 0]
     k = loss.kernel(emb.unsqueeze(-2), n_emb.unsqueeze(-2)).reshape(-1)
     return {"sigma_R": r_scale.mean().item(), "mu_R": r_loc.mean().item(), "sigma_Q": scale.mean().item(),
             "sigma_Q_next": n_scale.mean().item(), "kernel_consecutive": k.mean().item()}
+
+
+def saved_posterior_profile(cfg, demos, make_env) -> dict:
+    """``diag.model=DIR`` (a posterior saved by ``recipes/safety_online.py``, ``models_dir/<task>/seed<k>/qvirl``):
+    the profiles at the demonstrations' states and at the states of ``diag.apprentice_episodes`` test
+    episodes of its mean apprentice (the recipe's candidates), without training."""
+    from torchrl_qvirl import load_model
+    from torchrl_qvirl.record.evaluate import seeded_episodes
+
+    loss = load_model(cfg.diag.model, env=make_env())
+    actor = QVIRLActor(loss.standalone_encoder(), mode="mean", spec=make_env().action_spec,
+                       num_candidates=cfg.actor.num_candidates, boundary_prob=loss.contrast_boundary_prob)
+    env = make_env()
+    episodes = list(seeded_episodes(env, actor, range(cfg.eval.seed, cfg.eval.seed + int(cfg.diag.get("apprentice_episodes", 3))),
+                                    max_steps=cfg.eval.max_steps or 1000))
+    apprentice = torch.cat([e.select("observation", "action", ("next", "observation"), ("next", "terminated")) for e in episodes])
+    return {"model": str(cfg.diag.model), "expert_states": sigma_profile(loss, demos),
+            "apprentice_states": sigma_profile(loss, apprentice), "expert_transitions": transition_profile(loss, demos),
+            "apprentice_transitions": transition_profile(loss, apprentice)}
 
 
 def main(argv: list[str]) -> dict:
@@ -74,6 +94,12 @@ def main(argv: list[str]) -> dict:
     torch.set_num_threads(cfg.threads)
     make_env = lambda: make_safety_env(cfg.env.name)  # noqa: E731
     demos, _ = safety_demonstrations(cfg)
+    if cfg.get("diag", {}).get("model"):
+        out = {"overrides": argv, **saved_posterior_profile(cfg, demos, make_env)}
+        print(json.dumps(out, indent=1))
+        if cfg.diag.get("out"):
+            atomic_write_json(cfg.diag.out, out)
+        return out
     loss, replay, actors, policy_losses = make_qvirl(cfg, make_env().action_spec, demos)
     run = OnlineConfig(iterations=cfg.train.iterations, lr=cfg.train.lr, weight_decay=cfg.train.weight_decay,
                        collect_every=cfg.train.collect_every, frames_per_collect=cfg.train.frames_per_collect,
