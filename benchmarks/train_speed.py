@@ -5,7 +5,8 @@ with weight decay) on one CartPole-v1 demonstration. Safety Gymnasium (``qvirl_s
 main job's step (``recipes/config/safety_online.yaml``: 2x128 ReLU, 100 contrast actions, full KL,
 batch 64 + KL batch 64 half online) on SafetyPointGoal1-v0 demonstrations, the online storage filled
 with perturbed demonstrations; ``qvirl_safety_policy`` adds the two apprentice-policy losses and
-the policy-proposed next action (``actor.kind=policy``). One iteration of a ``vmap<K>`` entry trains
+the policy-proposed next action (``actor.kind=policy``); ``qvirl_safety_simulated`` the KL at 8 simulated
+contrast actions per online row (H2, ``loss.kl_contrast_next=simulated``). One iteration of a ``vmap<K>`` entry trains
 all K members. Timed after warm-up (compilation excluded and reported apart), CPU time of this process.
 
     python benchmarks/train_speed.py --json results/train_speed.json          # the whole table
@@ -38,7 +39,7 @@ from torchrl_qvirl.trainers.offline import OfflineConfig, make_offline_loss, tra
 from torchrl_qvirl.trainers.update import make_update  # noqa: E402
 
 CLASSIC = ("qvirl", "avril", "bc")
-SAFETY = ("qvirl_safety", "qvirl_safety_policy")
+SAFETY = ("qvirl_safety", "qvirl_safety_policy", "qvirl_safety_simulated")
 
 
 def classic_setup(method: str, k: int, env: str = "CartPole-v1"):
@@ -75,6 +76,9 @@ def safety_setup(method: str, k: int, bf16: bool):
     cfg.model.matmul_dtype = "bfloat16" if bf16 else "float32"
     if method == "qvirl_safety_policy":
         cfg.actor.kind = "policy"
+    branches = 8 if method == "qvirl_safety_simulated" else 0  # H2: the online rows carry 8 simulator branches each
+    if branches:
+        cfg.loss.kl_contrast_actions, cfg.loss.kl_contrast_next = branches, "simulated"
     demos = load_demonstrations(ROOT / "demos" / cfg.env.name)
     spec = make_safety_env(cfg.env.name).action_spec
     members = []
@@ -83,6 +87,11 @@ def safety_setup(method: str, k: int, bf16: bool):
         loss, replay, _, policy_losses = make_qvirl(cfg, spec, demos)
         online = demos[: min(5000, demos.batch_size[0])].clone()
         online["action"] = (online["action"] + 0.3 * torch.randn_like(online["action"])).clamp(-1, 1)
+        if branches:  # stand-ins for the recorded branches (their values do not change the step's cost)
+            n = online.batch_size[0]
+            online["contrast_action"] = torch.rand(n, branches, spec.shape[-1]) * 2 - 1
+            online["contrast_next_observation"] = online["next", "observation"].unsqueeze(1) + 0.01 * torch.randn(
+                n, branches, online["observation"].shape[-1])
         replay.extend_online(online.exclude("traj_id", "step"))
         members.append((loss, replay, policy_losses))
     if k == 1:
@@ -148,7 +157,7 @@ def main():
         for loss in args.losses:
             for bf16 in ([False, True] if loss in SAFETY else [False]):
                 for k in args.ks:
-                    if loss == "qvirl_safety_policy" and k > 1:
+                    if loss in ("qvirl_safety_policy", "qvirl_safety_simulated") and k > 1:
                         continue
                     for threads in args.threads:
                         for mode in args.compiled:
