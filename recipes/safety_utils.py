@@ -187,14 +187,32 @@ def make_qvirl(cfg, action_spec, demos, proposal=None):
     if proposal is not None:
         candidates |= dict(proposal=proposal, num_proposals=cfg.actor.num_proposals,
                            proposal_noise=cfg.actor.proposal_noise)
-    actors = {
-        "QVIRL-mean": QVIRLActor(encoder, mode="mean", **candidates),
-        "QVIRL-RA": QVIRLActor(encoder, mode="quantile", quantile=cfg.actor.quantile, **candidates),
-    }
+    actors = candidate_apprentices(cfg, encoder, candidates)
     if kind == "policy":
         candidate_actors = actors if cfg.actor.compare_candidates else {}
         actors = dict(policies) | {f"{name} (candidates)": actor for name, actor in candidate_actors.items()}
     return loss, replay, actors, policy_losses
+
+
+def candidate_apprentices(cfg, encoder, candidates: dict) -> dict:
+    """QVIRL-mean (argmax μ_Q) and QVIRL-RA (the ``cfg.actor.quantile``-quantile) over the candidates
+    ``candidates`` (``QVIRLActor`` keyword arguments: spec, num_candidates, boundary_prob, ...)."""
+    return {"QVIRL-mean": QVIRLActor(encoder, mode="mean", **candidates),
+            "QVIRL-RA": QVIRLActor(encoder, mode="quantile", quantile=cfg.actor.quantile, **candidates)}
+
+
+def saved_posterior_candidates(cfg, loss, action_spec) -> dict:
+    """The recipe's candidate settings for a posterior loaded with ``load_model`` (its face share is the loss's:
+    ``auto`` gave the loss and the actor the same demonstrations' share)."""
+    return dict(spec=action_spec, num_candidates=cfg.actor.num_candidates, boundary_prob=loss.contrast_boundary_prob)
+
+
+def posterior_arguments(parser):
+    """``--models DIR`` (a ``models_dir`` of recipes/safety_online.py), ``--task``, ``--seeds`` of the study scripts."""
+    parser.add_argument("--models", type=Path, required=True)
+    parser.add_argument("--task", default="SafetyPointGoal1-v0")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    return parser
 
 
 def train_bc(cfg, action_spec, demos, logger=None):

@@ -19,10 +19,10 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def main(argv=None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--models", type=Path, required=True)
-    parser.add_argument("--task", default="SafetyPointGoal1-v0")
-    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    sys.path.insert(0, str(ROOT / "recipes"))
+    from safety_utils import posterior_arguments, saved_posterior_candidates
+
+    parser = posterior_arguments(argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter))
     parser.add_argument("--members-alone", action="store_true", help="also evaluate each member's mean apprentice")
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args(argv)
@@ -38,8 +38,7 @@ def main(argv=None) -> dict:
     env = make_safety_env(args.task)
     losses = [load_model(args.models / args.task / f"seed{k}" / "qvirl", env=env) for k in args.seeds]
     # the apprentices' candidates as in the recipe (`auto`: the demonstrations' face share, = the loss's)
-    candidates = dict(spec=env.action_spec, num_candidates=cfg.actor.num_candidates,
-                      boundary_prob=losses[0].contrast_boundary_prob)
+    candidates = saved_posterior_candidates(cfg, losses[0], env.action_spec)
     actors = {"ensemble-mean": QVIRLActor(ensemble_encoder(losses), mode="mean", **candidates),
               "ensemble-RA": QVIRLActor(ensemble_encoder(losses), mode="quantile", quantile=cfg.actor.quantile, **candidates)}
     if args.members_alone:

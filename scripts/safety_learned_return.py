@@ -24,15 +24,15 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def main(argv=None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--models", type=Path, required=True)
-    parser.add_argument("--task", default="SafetyPointGoal1-v0")
-    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    sys.path.insert(0, str(ROOT / "recipes"))
+    from safety_utils import candidate_apprentices, posterior_arguments, saved_posterior_candidates
+
+    parser = posterior_arguments(argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter))
     parser.add_argument("--kappa", type=float, default=1.2816, help="kappa of the lcb reward (and the RA apprentice's quantile)")
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
-    from torchrl_qvirl import QVIRLActor, load_model
+    from torchrl_qvirl import load_model
     from torchrl_qvirl.envs import QVIRLReward
     from torchrl_qvirl.envs.safety import check_safety_task_name, make_safety_env
     from torchrl_qvirl.record.evaluate import seeded_episodes
@@ -50,10 +50,8 @@ def main(argv=None) -> dict:
         relabel = {"learned_mean": QVIRLReward(loss, mode="mean", out_key="learned_mean"),
                    "learned_lcb": QVIRLReward(loss, mode="lcb", kappa=args.kappa, out_key="learned_lcb")}
 
-        candidates = dict(spec=make_safety_env(args.task).action_spec, num_candidates=cfg.actor.num_candidates,
-                          boundary_prob=loss.contrast_boundary_prob)
-        actors = {"QVIRL-mean": QVIRLActor(loss.standalone_encoder(), mode="mean", **candidates),
-                  "QVIRL-RA": QVIRLActor(loss.standalone_encoder(), mode="quantile", quantile=cfg.actor.quantile, **candidates)}
+        actors = candidate_apprentices(cfg, loss.standalone_encoder(),
+                                       saved_posterior_candidates(cfg, loss, make_safety_env(args.task).action_spec))
         rows = {}
         for name, actor in actors.items():
             sums = {k: [] for k in ("reward", "cost", *relabel)}

@@ -22,7 +22,7 @@ from tensordict import TensorDict
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "recipes"))
-from safety_utils import make_qvirl, safety_demonstrations  # noqa: E402
+from safety_utils import make_qvirl, safety_demonstrations, saved_posterior_candidates  # noqa: E402
 
 from torchrl_qvirl.record.atomic import atomic_write_json  # noqa: E402
 from torchrl_qvirl import QVIRLActor  # noqa: E402
@@ -76,8 +76,7 @@ def saved_posterior_profile(cfg, demos, make_env) -> dict:
     from torchrl_qvirl.record.evaluate import seeded_episodes
 
     loss = load_model(cfg.diag.model, env=make_env())
-    actor = QVIRLActor(loss.standalone_encoder(), mode="mean", spec=make_env().action_spec,
-                       num_candidates=cfg.actor.num_candidates, boundary_prob=loss.contrast_boundary_prob)
+    actor = QVIRLActor(loss.standalone_encoder(), mode="mean", **saved_posterior_candidates(cfg, loss, make_env().action_spec))
     env = make_env()
     episodes = list(seeded_episodes(env, actor, range(cfg.eval.seed, cfg.eval.seed + int(cfg.diag.get("apprentice_episodes", 3))),
                                     max_steps=cfg.eval.max_steps or 1000))
