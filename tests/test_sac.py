@@ -103,8 +103,6 @@ def test_sac_on_any_box_env_with_a_postproc_that_rewrites_every_stored_batch():
                            postproc=relabel)
     assert seen == [200, 200, 200] and run["frames"] == 600 and scores[0] == (1,)
     assert run["selected_at_frames"] == 200  # the best (first) score's weights come back
-    with pytest.raises(ValueError, match="actor= goes with create_env="):
-        train_sac("Hopper-v4", SACConfig(**TINY), score, actor=actor)
     with pytest.raises(ValueError, match="snapshot_dir"):
         train_sac("Pendulum", SACConfig(**TINY), score, create_env=make_env, snapshot_dir="x")
 
@@ -112,7 +110,7 @@ def test_sac_on_any_box_env_with_a_postproc_that_rewrites_every_stored_batch():
 def test_sac_refuses_a_discrete_env_by_name():
     from torchrl.envs import GymEnv
 
-    with pytest.raises(ValueError, match="CartPole: SAC needs a box"):
+    with pytest.raises(ValueError, match="CartPole: SAC needs a box action: continuous actions need a Bounded spec"):
         train_sac("CartPole", SACConfig(**TINY), _score, create_env=lambda s: GymEnv("CartPole-v1"))
 
 

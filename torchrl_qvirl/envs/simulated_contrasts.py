@@ -44,13 +44,12 @@ class _PhysicsState:
         self.values = {f: getattr(data, f).copy() for f in self.FIELDS}
         self.time = float(data.time)
 
-    def restore(self, model, data) -> None:
-        import mujoco
-
+    def restore(self, data) -> None:
+        """The state alone: ``mj_step`` recomputes everything derived from it (call ``mj_forward`` for the
+        sensors of the restored state)."""
         for f, v in self.values.items():
             getattr(data, f)[:] = v
         data.time = self.time
-        mujoco.mj_forward(model, data)
 
 
 class SimulatedContrastActions(Transform):
@@ -76,34 +75,38 @@ class SimulatedContrastActions(Transform):
         self.num_actions = num_actions
         self.boundary_prob = check_boundary_prob(boundary_prob)
         self.generator = torch.Generator().manual_seed(int(seed))
+        self._task = None  # the Safety Gymnasium task and the action box, found at the first branching
+        self._box = None
 
     # ------------------------------------------------------------------ the simulator
-    def _builder(self):
-        from torchrl_qvirl.envs.safety import safety_builder
+    def _simulator(self):
+        """The task (checked once: its control step must be deterministic) and the action box ``(low, high)``."""
+        if self._task is None:
+            from torchrl_qvirl.envs.safety import safety_builder
 
-        parent = self.parent
-        if parent is None:
-            raise RuntimeError("SimulatedContrastActions must sit in a TransformedEnv of a Safety Gymnasium task")
-        builder = safety_builder(parent)
-        task = builder.task
-        if task.sim_conf.frameskip_binom_p != 1.0 or getattr(task, "action_noise", 0.0):
-            raise ValueError("SimulatedContrastActions needs a deterministic control step (frameskip_binom_p = 1, "
-                             "no action noise)")
-        return builder
+            parent = self.parent
+            if parent is None:
+                raise RuntimeError("SimulatedContrastActions must sit in a TransformedEnv of a Safety Gymnasium task")
+            task = safety_builder(parent).task
+            if task.sim_conf.frameskip_binom_p != 1.0 or getattr(task, "action_noise", 0.0):
+                raise ValueError("SimulatedContrastActions needs a deterministic control step (frameskip_binom_p = 1, "
+                                 "no action noise)")
+            self._task, self._box = task, action_box(parent.action_spec)
+        return self._task, self._box
 
     def branches(self, actions: torch.Tensor) -> torch.Tensor:
         """The observation ``[M, obs]`` reached by each action ``[M, act]`` from the env's current state,
         which is restored afterwards."""
         import mujoco
 
-        task = self._builder().task
+        task = self._simulator()[0]
         model, data = task.model, task.data
         saved = _PhysicsState(data)
-        low, high = task.model.actuator_ctrlrange[:, 0], task.model.actuator_ctrlrange[:, 1]
+        low, high = model.actuator_ctrlrange[:, 0], model.actuator_ctrlrange[:, 1]
         out = []
         try:
             for a in actions.detach().cpu().double().numpy():
-                saved.restore(model, data)
+                saved.restore(data)
                 data.ctrl[:] = np.clip(a, low, high)  # the agent's apply_action without noise
                 for _ in range(task.sim_conf.frameskip_binom_n):
                     for mocap in task._mocaps.values():
@@ -112,24 +115,22 @@ class SimulatedContrastActions(Transform):
                 mujoco.mj_forward(model, data)
                 out.append(np.asarray(task.obs(), dtype=np.float64).reshape(-1))
         finally:
-            saved.restore(model, data)
+            saved.restore(data)
+            mujoco.mj_forward(model, data)  # the sensors of the restored state, as the env left them
         return torch.as_tensor(np.stack(out), dtype=torch.float32)
 
-    def _contrasts(self, like: TensorDictBase) -> dict:
-        low, high = action_box(self.parent.action_spec)
-        actions = uniform_box_actions(low.float(), high.float(), (), self.num_actions, generator=self.generator,
+    def _contrasts(self) -> dict:
+        low, high = self._simulator()[1]
+        actions = uniform_box_actions(low, high, (), self.num_actions, generator=self.generator,
                                       boundary_prob=self.boundary_prob)
         return {CONTRAST_ACTION_KEY: actions, CONTRAST_NEXT_OBSERVATION_KEY: self.branches(actions)}
 
     # ------------------------------------------------------------------ Transform hooks
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        return tensordict_reset.update(self._contrasts(tensordict_reset))
+        return tensordict_reset.update(self._contrasts())
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        return next_tensordict.update(self._contrasts(next_tensordict))
-
-    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
-        return next_tensordict
+        return next_tensordict.update(self._contrasts())
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         obs_dim = observation_spec["observation"].shape[-1]

@@ -19,12 +19,13 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import EnvBase
-from torchrl.modules import MLP, ProbabilisticActor
+from torchrl.modules import MLP
 from torchrl.objectives import SACLoss, SoftUpdate
 
 from torchrl_qvirl.data.demonstrations import save_demonstrations, transitions_to_pool
 from torchrl_qvirl.envs.mujoco import check_mujoco_env_name, make_mujoco_env
 from torchrl_qvirl.experts.mujoco import make_sac_actor, save_sac_expert
+from torchrl_qvirl.modules.action_box import action_box
 from torchrl_qvirl.modules.policy import make_posterior_policy
 from torchrl_qvirl.record.atomic import atomic_write_json
 from torchrl_qvirl.trainers.checkpoint import Checkpointer
@@ -81,7 +82,6 @@ def train_sac(
     checkpoint: Checkpointer | None = None,
     snapshot_dir: str | Path | None = None,
     create_env: Callable[[int], EnvBase] | None = None,
-    actor: ProbabilisticActor | None = None,
     postproc: Callable | None = None,
     desc: str | None = None,
 ) -> tuple[torch.nn.Module, dict]:
@@ -91,8 +91,8 @@ def train_sac(
     ``env_name`` is a MuJoCo task of Table 1 (:func:`~torchrl_qvirl.envs.make_mujoco_env`) unless
     ``create_env(seed)`` builds the env (any env with an ``"observation"`` vector and a box action spec,
     transforms included, e.g. a :class:`~torchrl_qvirl.envs.QVIRLReward` that replaces its reward); then
-    ``env_name`` only names the run, and the actor is ``actor`` or, by default,
-    :func:`~torchrl_qvirl.modules.make_posterior_policy` (the library's TanhNormal actor) of ``cfg.num_cells``.
+    ``env_name`` only names the run, and the actor is :func:`~torchrl_qvirl.modules.make_posterior_policy`
+    (the library's TanhNormal actor) of ``cfg.num_cells``.
     ``postproc`` rewrites each collected batch before it is stored (see :func:`run_off_policy`), e.g. a
     :class:`~torchrl_qvirl.envs.QVIRLReward` that replaces the reward of 1000 transitions in one call.
 
@@ -106,8 +106,6 @@ def train_sac(
         raise ValueError("snapshot_dir needs cfg.snapshot_score (the score at which to take the snapshot)")
     torch.manual_seed(seed)
     if create_env is None:
-        if actor is not None:
-            raise ValueError("actor= goes with create_env= (a MuJoCo task builds its own SAC actor)")
         info = check_mujoco_env_name(env_name)
         obs_dim, action_dim = info.obs_dim, info.action_dim
         actor = make_sac_actor(env_name, num_cells=cfg.num_cells)
@@ -116,9 +114,15 @@ def train_sac(
         if snapshot_dir is not None:
             raise ValueError("snapshot_dir (D4RL's medium data) is for the MuJoCo tasks, not create_env=")
         probe = create_env(seed)
-        obs_dim, action_dim = _box_dims(probe, env_name)
-        if actor is None:
-            actor = make_posterior_policy(obs_dim, probe.action_spec, num_cells=cfg.num_cells)
+        obs = probe.observation_spec.get("observation", None)
+        if obs is None or len(obs.shape) != 1:
+            raise ValueError(f"{env_name}: SAC needs an 'observation' vector, got {None if obs is None else tuple(obs.shape)}")
+        try:
+            action_dim = action_box(probe.action_spec)[0].numel()
+        except TypeError as err:
+            raise ValueError(f"{env_name}: SAC needs a box action: {err}") from None
+        obs_dim = int(obs.shape[0])
+        actor = make_posterior_policy(obs_dim, probe.action_spec, num_cells=cfg.num_cells)
         probe.close()
     qvalue = TensorDictModule(_QValue(obs_dim, action_dim, cfg.num_cells),
                               in_keys=["observation", "action"], out_keys=["state_action_value"])
@@ -153,18 +157,6 @@ def train_sac(
         eval_interval_frames=int(cfg.eval_interval_frames), stop_score=cfg.stop_score, seed=seed,
         checkpoint=checkpoint, progress=progress, logger=logger, desc=desc or f"SAC {env_name}",
     )
-
-
-def _box_dims(env: EnvBase, name: str) -> tuple[int, int]:
-    """(obs_dim, action_dim) of an env with an ``"observation"`` vector and a box action; else a clear error."""
-    obs = env.observation_spec.get("observation", None)
-    if obs is None or len(obs.shape) != 1:
-        raise ValueError(f"{name}: SAC needs an 'observation' vector, got {None if obs is None else tuple(obs.shape)}")
-    spec = env.action_spec
-    if len(spec.shape) != 1 or not hasattr(spec, "space") or not hasattr(spec.space, "low"):
-        raise ValueError(f"{name}: SAC needs a box (Bounded) action spec of shape [act], got {type(spec).__name__} "
-                         f"{tuple(spec.shape)}")
-    return int(obs.shape[0]), int(spec.shape[0])
 
 
 def _snapshot(folder: Path, env_name: str, policy, buffer: TensorDictReplayBuffer, cfg: SACConfig, value: float) -> None:
