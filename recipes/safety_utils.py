@@ -32,6 +32,7 @@ def check_config(cfg) -> None:
     c.integer("demos.num_trajectories", 1)
     c.integer("demos.seed")
     c.output_dir("demos.dir")
+    c.number("demos.action_noise", 0, optional=True)
     c.int_entries("model.num_cells", 1)
     c.choice("model.activation", ACTIVATIONS)
     c.integer("model.embedding_dim", 1)
@@ -120,7 +121,8 @@ def safety_demonstrations(cfg):
     """The zero-cost expert pool of cfg.env.name, cached under cfg.demos.dir (made by the
     privileged scripted expert when absent)."""
     return safety_demonstration_pool(cfg.env.name, cfg.demos.num_trajectories, seed=cfg.demos.seed,
-                                     directory=cfg.demos.dir, progress=cfg.progress)
+                                     directory=cfg.demos.dir, progress=cfg.progress,
+                                     action_noise=float(cfg.demos.get("action_noise", 0.0)))
 
 
 def observation_standardizer(cfg, demos):

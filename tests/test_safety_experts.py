@@ -92,3 +92,41 @@ def test_demonstration_pool_cache_is_reused_and_subsampled(tmp_path):
     assert stats["num_trajectories"] == json.loads((root / "SafetyPointGoal1-v0.json").read_text())["num_trajectories"]
     assert pool["traj_id"].unique().numel() == 3
     assert float(pool["next", "cost"].abs().sum()) == 0.0
+
+
+def test_noisy_expert_perturbs_within_the_box_reproducibly():
+    """action_noise > 0: the controller's action plus seeded Gaussian noise, clipped to the box; the same
+    seed gives the same episode, noise 0 the controller's own actions; bad noise is refused."""
+    def episode(**kwargs):
+        env = make_safety_env("SafetyPointGoal1-v0")
+        expert = make_safety_expert(env, **kwargs)
+        td = env.rollout(40, expert, auto_reset=False, tensordict=env.reset(seed=3))
+        env.close()
+        return td
+
+    clean, noisy, again = episode(), episode(action_noise=0.5, noise_seed=7), episode(action_noise=0.5, noise_seed=7)
+    torch.testing.assert_close(noisy["action"], again["action"], rtol=0, atol=0)
+    assert not torch.allclose(noisy["action"], clean["action"])
+    assert float(noisy["action"].abs().max()) <= 1.0
+    zero = episode(action_noise=0.0, noise_seed=7)
+    torch.testing.assert_close(zero["action"], clean["action"], rtol=0, atol=0)
+    env = make_safety_env("SafetyPointGoal1-v0")
+    for bad in (-0.1, float("nan")):
+        with pytest.raises(ValueError, match="action_noise"):
+            make_safety_expert(env, action_noise=bad)
+    env.close()
+
+
+def test_noisy_demonstration_pool_is_cached_apart(tmp_path):
+    """A noisy pool lives beside the clean one (<task>-noise<x>) and records its noise; a clean request
+    never loads it."""
+    import json
+
+    from torchrl_qvirl.data.safety_demos import safety_demonstration_pool
+
+    pool, stats = safety_demonstration_pool("SafetyPointGoal1-v0", 1, seed=0, directory=tmp_path, action_noise=0.3)
+    assert stats["action_noise"] == 0.3 and (tmp_path / "SafetyPointGoal1-v0-noise0.3").is_dir()
+    assert json.loads((tmp_path / "SafetyPointGoal1-v0-noise0.3.json").read_text())["action_noise"] == 0.3
+    assert not (tmp_path / "SafetyPointGoal1-v0").exists()
+    again, _ = safety_demonstration_pool("SafetyPointGoal1-v0", 1, seed=0, directory=tmp_path, action_noise=0.3)
+    torch.testing.assert_close(again["action"], pool["action"], rtol=0, atol=0)

@@ -12,11 +12,13 @@ demos:
   num_trajectories: 10        # paper: 10 demonstrations that never violate the constraints
   seed: 0
   dir: demos                  # cached pool demos/<task>; made by the scripted expert when absent
+  action_noise: 0.0           # >0: the scripted expert's actions perturbed (std as a fraction of half the box), a stochastic demonstrator; pool demos/<task>-noise<x>
 model:
   num_cells: [128, 128]       # paper (MuJoCo/Safety): 2x128 ReLU, embedding 4
   activation: relu
   embedding_dim: 4
   standardize: true          # standardise observations with the demonstrations' mean/std
+  init_scale: 1.0             # initial sigma_Q (the log-sigma head's bias); 7.09 = 1/sqrt(1-gamma^2), the implicit prior's level (H5)
   matmul_dtype: float32       # bfloat16: the encoder's hidden layers under autocast (kernel, Eq. 9, KL stay float32)
 loss:
   alpha: 1.0

@@ -15,7 +15,7 @@ __all__ = ["safety_demonstration_pool"]
 
 
 def safety_demonstration_pool(name: str, num_trajectories: int = 10, *, seed: int = 0, directory=None,
-                              progress: bool = False):
+                              progress: bool = False, action_noise: float = 0.0):
     """Zero-cost demonstrations of the privileged scripted expert on Safety task ``name``.
 
     Episodes are tried with seeds ``seed, seed + 1, ...`` and kept only when their episode cost is
@@ -23,6 +23,10 @@ def safety_demonstration_pool(name: str, num_trajectories: int = 10, *, seed: in
     observation the apprentice sees, not the privileged state. With ``directory``, the pool is
     cached as ``directory/<name>`` (tensordict memmap) plus ``directory/<name>.json`` (stats) and
     reused when it has at least ``num_trajectories`` trajectories made with the same seed.
+
+    ``action_noise`` > 0 perturbs the expert's actions (:class:`SafetyScriptedExpert`'s
+    ``action_noise``, seeded with ``seed``); only the zero-cost episodes are kept, as always. Such a pool
+    is cached apart, as ``directory/<name>-noise<action_noise>``.
 
     Returns ``(pool [N], stats)``; stats has the kept expert's mean/std reward, the fraction of
     episodes kept, the number tried.
@@ -32,23 +36,26 @@ def safety_demonstration_pool(name: str, num_trajectories: int = 10, *, seed: in
     obs_spec, act_spec = env.observation_spec["observation"], env.action_spec
     path = stats_path = None
     if directory is not None:
-        path = Path(directory) / name
-        stats_path = path.parent / f"{name}.json"
+        stem = name if action_noise == 0.0 else f"{name}-noise{action_noise:g}"
+        path = Path(directory) / stem
+        stats_path = path.parent / f"{stem}.json"
         if path.exists() and stats_path.exists():
             stats = json.loads(stats_path.read_text())
-            if stats["num_trajectories"] >= num_trajectories and stats["seed"] == seed:
+            if (stats["num_trajectories"] >= num_trajectories and stats["seed"] == seed
+                    and stats.get("action_noise", 0.0) == action_noise):
                 pool = load_demonstrations(path, observation_spec=obs_spec, action_spec=act_spec)
                 if stats["num_trajectories"] > num_trajectories:
                     pool = sample_trajectories(pool, num_trajectories, seed=seed)
                 return pool, stats
     if not has_scripted_expert(name):  # before any rollout: say how to bring demonstrations
         raise NoScriptedExpertError(_no_expert_message(name))
-    expert = make_safety_expert(env, name)
+    expert = make_safety_expert(env, name, action_noise=action_noise, noise_seed=seed)
     pool, stats = collect_demonstrations(
         lambda: env, expert, num_trajectories, seed=seed, max_steps=spec.max_episode_steps,
         keep=lambda r: float(r["next", "cost"].sum()) == 0.0, extra_keys=(("next", "cost"),), progress=progress,
     )
-    stats |= {"task": name, "seed": seed, "transitions": pool.batch_size[0], "expert": "privileged scripted"}
+    stats |= {"task": name, "seed": seed, "transitions": pool.batch_size[0], "expert": "privileged scripted",
+              "action_noise": action_noise}
     if path is not None:
         if path.exists():
             shutil.rmtree(path)

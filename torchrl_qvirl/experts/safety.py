@@ -85,6 +85,10 @@ class SafetyScriptedExpert(TensorDictModuleBase):
             in-process ``SerialEnv`` of them); the expert reads the simulator state of that env
             (or of each sub-env for a batched TensorDict) when called.
         name: the task id (default: read from the env).
+        action_noise: std of a Gaussian perturbation of every action, as a fraction of half the box
+            width, clipped to the box (0: the controller's own action). A noisy expert stands in
+            for a stochastic demonstrator (the paper's CPO policy) where that matters to a study.
+        noise_seed: seed of the perturbations' private generator (reproducible demonstrations).
 
     Controllers keep a little state (plans, modes); they are reset at every TensorDict whose
     ``"step_count"`` is 0 (the start of an episode of a :func:`make_safety_env` env), or by
@@ -94,8 +98,10 @@ class SafetyScriptedExpert(TensorDictModuleBase):
     in_keys = ["observation"]
     out_keys = ["action"]
 
-    def __init__(self, env, name: str | None = None):
+    def __init__(self, env, name: str | None = None, *, action_noise: float = 0.0, noise_seed: int = 0):
         super().__init__()
+        if not (math.isfinite(action_noise) and action_noise >= 0.0):
+            raise ValueError(f"action_noise must be a finite number >= 0, got {action_noise}")
         from torchrl.envs import ParallelEnv, SerialEnv
 
         if isinstance(env, ParallelEnv):
@@ -114,6 +120,12 @@ class SafetyScriptedExpert(TensorDictModuleBase):
         self.controllers = [_controller_for(name) for _ in self.builders]
         self.env = env
         self._action_spec = env.full_action_spec["action"] if hasattr(env, "full_action_spec") else None
+        self.action_noise = float(action_noise)
+        self._noise_rng = np.random.default_rng(noise_seed)
+        if self.action_noise > 0.0:
+            box = self._action_spec.space
+            self._low = np.asarray(box.low.cpu(), dtype=np.float64).reshape(-1)
+            self._high = np.asarray(box.high.cpu(), dtype=np.float64).reshape(-1)
 
     def reset(self) -> None:
         for c in self.controllers:
@@ -134,6 +146,10 @@ class SafetyScriptedExpert(TensorDictModuleBase):
                 if f:
                     self.controllers[i].reset()
         actions = np.stack([self.act(i) for i in range(n)])
+        if self.action_noise > 0.0:
+            half = 0.5 * (self._high - self._low)
+            actions = np.clip(actions + self.action_noise * half * self._noise_rng.standard_normal(actions.shape),
+                              self._low, self._high)
         action = torch.as_tensor(actions, dtype=torch.float32).reshape(*batch, -1)
         if self._action_spec is not None:
             action = action.to(self._action_spec.device)
@@ -141,9 +157,10 @@ class SafetyScriptedExpert(TensorDictModuleBase):
         return tensordict
 
 
-def make_safety_expert(env, name: str | None = None) -> SafetyScriptedExpert:
-    """The scripted expert of ``env``'s task (see :class:`SafetyScriptedExpert`)."""
-    return SafetyScriptedExpert(env, name)
+def make_safety_expert(env, name: str | None = None, **kwargs) -> SafetyScriptedExpert:
+    """The scripted expert of ``env``'s task (see :class:`SafetyScriptedExpert`; ``kwargs``: its
+    ``action_noise``, ``noise_seed``)."""
+    return SafetyScriptedExpert(env, name, **kwargs)
 
 
 
