@@ -136,6 +136,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--variants", nargs="*", default=list(VARIANTS), choices=VARIANTS)
     parser.add_argument("--accuracy", action="store_true")
     parser.add_argument("--on-policy", type=int, default=0, metavar="N")
+    parser.add_argument("--demos-noise", type=float, default=0.0,
+                        help="demos.action_noise of the runs that made the posteriors (their BC's standardiser)")
     parser.add_argument("--heldout-dir", type=Path, default=ROOT / "datasets" / "safety_demos",
                         help="cache of the held-out expert episodes (kept out of git)")
     parser.add_argument("--out", type=Path, required=True)
@@ -143,7 +145,8 @@ def main(argv=None) -> dict:
     torch.set_num_threads(1)
     cfg = OmegaConf.load(ROOT / "recipes" / "config" / "safety_online.yaml")
     spec = check_safety_task_name(args.task)
-    demos, _ = safety_demonstration_pool(args.task, cfg.demos.num_trajectories, seed=cfg.demos.seed, directory=ROOT / cfg.demos.dir)
+    demos, _ = safety_demonstration_pool(args.task, cfg.demos.num_trajectories, seed=cfg.demos.seed, directory=ROOT / cfg.demos.dir,
+                                         action_noise=args.demos_noise)
     out = {"command": "python " + " ".join(shlex.quote(a) for a in [sys.argv[0], *(argv or sys.argv[1:])]),
            "task": args.task, "eval": {"episodes": cfg.eval.episodes, "seed": cfg.eval.seed}, "seeds": {}}
     if args.out.exists():  # resume: variants already measured are kept

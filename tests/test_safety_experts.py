@@ -118,15 +118,33 @@ def test_noisy_expert_perturbs_within_the_box_reproducibly():
 
 
 def test_noisy_demonstration_pool_is_cached_apart(tmp_path):
-    """A noisy pool lives beside the clean one (<task>-noise<x>) and records its noise; a clean request
-    never loads it."""
+    """A noisy pool lives beside the clean one (<task>-noise<x>), records its noise, and scales it by the clean
+    pool's largest |action| per coordinate; a clean request never loads it."""
     import json
+    import shutil
+    from pathlib import Path
 
     from torchrl_qvirl.data.safety_demos import safety_demonstration_pool
 
+    root = Path(__file__).resolve().parents[1] / "demos"
+    shutil.copytree(root / "SafetyPointGoal1-v0", tmp_path / "SafetyPointGoal1-v0")
+    shutil.copy(root / "SafetyPointGoal1-v0.json", tmp_path / "SafetyPointGoal1-v0.json")
+    clean, _ = safety_demonstration_pool("SafetyPointGoal1-v0", 1, seed=0, directory=tmp_path)
     pool, stats = safety_demonstration_pool("SafetyPointGoal1-v0", 1, seed=0, directory=tmp_path, action_noise=0.3)
     assert stats["action_noise"] == 0.3 and (tmp_path / "SafetyPointGoal1-v0-noise0.3").is_dir()
+    assert stats["noise_scale"] == clean["action"].abs().amax(0).tolist()
     assert json.loads((tmp_path / "SafetyPointGoal1-v0-noise0.3.json").read_text())["action_noise"] == 0.3
-    assert not (tmp_path / "SafetyPointGoal1-v0").exists()
+    assert not torch.equal(pool["action"], clean["action"])
     again, _ = safety_demonstration_pool("SafetyPointGoal1-v0", 1, seed=0, directory=tmp_path, action_noise=0.3)
     torch.testing.assert_close(again["action"], pool["action"], rtol=0, atol=0)
+    back, stats = safety_demonstration_pool("SafetyPointGoal1-v0", 1, seed=0, directory=tmp_path)
+    assert stats.get("action_noise", 0.0) == 0.0
+    torch.testing.assert_close(back["action"], clean["action"], rtol=0, atol=0)
+
+
+def test_noise_scale_is_checked():
+    env = make_safety_env("SafetyPointGoal1-v0")
+    for bad in ([0.1], [0.1, -1.0], [0.1, float("inf")]):
+        with pytest.raises(ValueError, match="noise_scale"):
+            make_safety_expert(env, action_noise=0.3, noise_scale=bad)
+    env.close()

@@ -31,8 +31,11 @@ def test_safety_online_recipe_end_to_end(tmp_path):
     assert out["demonstrations"]["num_trajectories"] == 1
     from torchrl_qvirl.data import load_demonstrations
 
-    pool = load_demonstrations(tmp_path / "demos" / "SafetyPointGoal1-v0")
-    assert pool.batch_size[0] >= 100 and float(pool["next", "cost"].abs().sum()) == 0.0
+    # the default demonstrator is the noisy scripted expert, its pool cached beside the clean one it is scaled by
+    assert out["demonstrations"]["action_noise"] == 0.3
+    for stem in ("SafetyPointGoal1-v0", "SafetyPointGoal1-v0-noise0.3"):
+        pool = load_demonstrations(tmp_path / "demos" / stem)
+        assert pool.batch_size[0] >= 100 and float(pool["next", "cost"].abs().sum()) == 0.0
     assert out["train"]["online_frames"] == 200  # two collections of 100 frames
     assert (tmp_path / "results" / "safety_SafetyPointGoal1-v0.png").stat().st_size > 0
     runs = list((tmp_path / "logs" / "wandb").glob("offline-run-*"))

@@ -12,7 +12,7 @@ demos:
   num_trajectories: 10        # paper: 10 demonstrations that never violate the constraints
   seed: 0
   dir: demos                  # cached pool demos/<task>; made by the scripted expert when absent
-  action_noise: 0.0           # >0: the scripted expert's actions perturbed (std as a fraction of half the box), a stochastic demonstrator; pool demos/<task>-noise<x>
+  action_noise: 0.3           # a stochastic demonstrator, as the paper's CPO policy: the scripted expert's actions + Gaussian noise of std 0.3 x its largest |action| per coordinate (0: the deterministic controller); pool demos/<task>-noise<x> (results/safety_study.md)
 model:
   num_cells: [128, 128]       # paper (MuJoCo/Safety): 2x128 ReLU, embedding 4
   activation: relu

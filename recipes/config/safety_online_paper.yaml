@@ -4,6 +4,8 @@ defaults:
   - safety_online
   - _self_
 
+demos:
+  action_noise: 0.0           # the deterministic scripted expert of the committed results/safety_table.md runs
 train:
   iterations: 200000
   collect_every: 2000

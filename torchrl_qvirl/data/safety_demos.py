@@ -24,9 +24,11 @@ def safety_demonstration_pool(name: str, num_trajectories: int = 10, *, seed: in
     cached as ``directory/<name>`` (tensordict memmap) plus ``directory/<name>.json`` (stats) and
     reused when it has at least ``num_trajectories`` trajectories made with the same seed.
 
-    ``action_noise`` > 0 perturbs the expert's actions (:class:`SafetyScriptedExpert`'s
-    ``action_noise``, seeded with ``seed``); only the zero-cost episodes are kept, as always. Such a pool
-    is cached apart, as ``directory/<name>-noise<action_noise>``.
+    ``action_noise`` > 0 perturbs the expert's actions by Gaussian noise of std ``action_noise`` times the
+    clean expert's largest |action| per coordinate (over the clean pool of the same seed and size, made or
+    loaded first: 1 on SafetyPointGoal1, whose expert saturates; 0.02 on SafetyCarGoal1), seeded with
+    ``seed``; only the zero-cost episodes are kept, as always. Such a pool is cached apart, as
+    ``directory/<name>-noise<action_noise>``.
 
     Returns ``(pool [N], stats)``; stats has the kept expert's mean/std reward, the fraction of
     episodes kept, the number tried.
@@ -49,13 +51,18 @@ def safety_demonstration_pool(name: str, num_trajectories: int = 10, *, seed: in
                 return pool, stats
     if not has_scripted_expert(name):  # before any rollout: say how to bring demonstrations
         raise NoScriptedExpertError(_no_expert_message(name))
-    expert = make_safety_expert(env, name, action_noise=action_noise, noise_seed=seed)
+    noise = {}
+    if action_noise > 0.0:
+        clean, _ = safety_demonstration_pool(name, num_trajectories, seed=seed, directory=directory, progress=progress)
+        scale = clean["action"].abs().amax(0)
+        noise = dict(action_noise=action_noise, noise_seed=seed, noise_scale=scale.tolist())
+    expert = make_safety_expert(env, name, **noise)
     pool, stats = collect_demonstrations(
         lambda: env, expert, num_trajectories, seed=seed, max_steps=spec.max_episode_steps,
         keep=lambda r: float(r["next", "cost"].sum()) == 0.0, extra_keys=(("next", "cost"),), progress=progress,
     )
     stats |= {"task": name, "seed": seed, "transitions": pool.batch_size[0], "expert": "privileged scripted",
-              "action_noise": action_noise}
+              "action_noise": action_noise, "noise_scale": noise.get("noise_scale")}
     if path is not None:
         if path.exists():
             shutil.rmtree(path)

@@ -85,10 +85,13 @@ class SafetyScriptedExpert(TensorDictModuleBase):
             in-process ``SerialEnv`` of them); the expert reads the simulator state of that env
             (or of each sub-env for a batched TensorDict) when called.
         name: the task id (default: read from the env).
-        action_noise: std of a Gaussian perturbation of every action, as a fraction of half the box
-            width, clipped to the box (0: the controller's own action). A noisy expert stands in
-            for a stochastic demonstrator (the paper's CPO policy) where that matters to a study.
+        action_noise: std of a Gaussian perturbation of every action, as a fraction of ``noise_scale``,
+            clipped to the box (0: the controller's own action). A noisy expert stands in for a
+            stochastic demonstrator (the paper's CPO policy; QVIRL's Boltzmann expert model of Eq. 9).
         noise_seed: seed of the perturbations' private generator (reproducible demonstrations).
+        noise_scale: per-coordinate scale ``[act]`` of the noise (default: half the box width);
+            :func:`~torchrl_qvirl.data.safety_demos.safety_demonstration_pool` passes the clean
+            expert's largest |action| per coordinate, so the noise is relative to how the expert acts.
 
     Controllers keep a little state (plans, modes); they are reset at every TensorDict whose
     ``"step_count"`` is 0 (the start of an episode of a :func:`make_safety_env` env), or by
@@ -98,7 +101,8 @@ class SafetyScriptedExpert(TensorDictModuleBase):
     in_keys = ["observation"]
     out_keys = ["action"]
 
-    def __init__(self, env, name: str | None = None, *, action_noise: float = 0.0, noise_seed: int = 0):
+    def __init__(self, env, name: str | None = None, *, action_noise: float = 0.0, noise_seed: int = 0,
+                 noise_scale=None):
         super().__init__()
         if not (math.isfinite(action_noise) and action_noise >= 0.0):
             raise ValueError(f"action_noise must be a finite number >= 0, got {action_noise}")
@@ -126,6 +130,10 @@ class SafetyScriptedExpert(TensorDictModuleBase):
             box = self._action_spec.space
             self._low = np.asarray(box.low.cpu(), dtype=np.float64).reshape(-1)
             self._high = np.asarray(box.high.cpu(), dtype=np.float64).reshape(-1)
+            scale = 0.5 * (self._high - self._low) if noise_scale is None else np.asarray(noise_scale, dtype=np.float64).reshape(-1)
+            if scale.shape != self._low.shape or not np.all(np.isfinite(scale) & (scale > 0)):
+                raise ValueError(f"noise_scale must hold {self._low.size} positive finite numbers, got {noise_scale!r}")
+            self._noise_scale = scale
 
     def reset(self) -> None:
         for c in self.controllers:
@@ -147,8 +155,7 @@ class SafetyScriptedExpert(TensorDictModuleBase):
                     self.controllers[i].reset()
         actions = np.stack([self.act(i) for i in range(n)])
         if self.action_noise > 0.0:
-            half = 0.5 * (self._high - self._low)
-            actions = np.clip(actions + self.action_noise * half * self._noise_rng.standard_normal(actions.shape),
+            actions = np.clip(actions + self.action_noise * self._noise_scale * self._noise_rng.standard_normal(actions.shape),
                               self._low, self._high)
         action = torch.as_tensor(actions, dtype=torch.float32).reshape(*batch, -1)
         if self._action_spec is not None:
@@ -159,7 +166,7 @@ class SafetyScriptedExpert(TensorDictModuleBase):
 
 def make_safety_expert(env, name: str | None = None, **kwargs) -> SafetyScriptedExpert:
     """The scripted expert of ``env``'s task (see :class:`SafetyScriptedExpert`; ``kwargs``: its
-    ``action_noise``, ``noise_seed``)."""
+    ``action_noise``, ``noise_seed``, ``noise_scale``)."""
     return SafetyScriptedExpert(env, name, **kwargs)
 
 
