@@ -152,6 +152,7 @@ def main(argv=None) -> dict:
     if args.out.exists():  # resume: variants already measured are kept
         import json
         out["seeds"] = json.loads(args.out.read_text()).get("seeds", {})
+    held = safety_demonstration_pool(args.task, 5, seed=5000, directory=args.heldout_dir)[0] if args.accuracy else None
     for seed in args.seeds:
         run = args.models / args.task / f"seed{seed}"
         env = make_safety_env(args.task)
@@ -160,14 +161,12 @@ def main(argv=None) -> dict:
                                       activation=cfg.model.activation, standardizer=observation_standardizer(cfg, demos))
         bc.load_state_dict(torch.load(run / "BC.pt", weights_only=False))
         rows = out["seeds"].setdefault(str(seed), {})
+        actor = apprentices("candidates100", cfg, loss, bc, env.action_spec)["QVIRL-mean"]  # the recipe's
         if args.accuracy:
-            held, _ = safety_demonstration_pool(args.task, 5, seed=5000, directory=args.heldout_dir)
-            actor = apprentices("candidates100", cfg, loss, bc, env.action_spec)["QVIRL-mean"]
             rows["accuracy"] = {"train": accuracy(actor, bc, demos), "heldout": accuracy(actor, bc, held)}
             print(f"seed {seed} accuracy: {rows['accuracy']}", flush=True)
             atomic_write_json(args.out, out)
         if args.on_policy:
-            actor = apprentices("candidates100", cfg, loss, bc, env.action_spec)["QVIRL-mean"]
             rows["on_policy"] = {name: on_policy_error(args.task, pol, args.on_policy, cfg.eval.seed, spec.max_episode_steps)
                                  for name, pol in (("QVIRL-mean", actor), ("BC", bc))}
             print(f"seed {seed} on-policy error: {rows['on_policy']}", flush=True)

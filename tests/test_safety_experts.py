@@ -110,6 +110,10 @@ def test_noisy_expert_perturbs_within_the_box_reproducibly():
     assert float(noisy["action"].abs().max()) <= 1.0
     zero = episode(action_noise=0.0, noise_seed=7)
     torch.testing.assert_close(zero["action"], clean["action"], rtol=0, atol=0)
+    batched = make_batched_safety_env("SafetyPointGoal1-v0", 2)  # a SerialEnv's [2, act] spec: the noise is per [act]
+    td = batched.rollout(5, make_safety_expert(batched, action_noise=0.5), auto_reset=False, tensordict=batched.reset(seed=1))
+    assert td["action"].shape == (2, 5, 2) and float(td["action"].abs().max()) <= 1.0
+    batched.close()
     env = make_safety_env("SafetyPointGoal1-v0")
     for bad in (-0.1, float("nan")):
         with pytest.raises(ValueError, match="action_noise"):

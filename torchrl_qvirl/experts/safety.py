@@ -49,6 +49,7 @@ from torchrl_qvirl.envs.safety import (
     safety_builder,
 )
 from torchrl_qvirl.experts.safety_controllers import CircleController, GoalController, PushController
+from torchrl_qvirl.modules.action_box import action_box
 from torchrl_qvirl.record.atomic import atomic_write_json
 from torchrl_qvirl.record.evaluate import seeded_episodes
 
@@ -125,11 +126,13 @@ class SafetyScriptedExpert(TensorDictModuleBase):
         self.env = env
         self._action_spec = env.full_action_spec["action"] if hasattr(env, "full_action_spec") else None
         self.action_noise = float(action_noise)
-        self._noise_rng = np.random.default_rng(noise_seed)
         if self.action_noise > 0.0:
-            box = self._action_spec.space
-            self._low = np.asarray(box.low.cpu(), dtype=np.float64).reshape(-1)
-            self._high = np.asarray(box.high.cpu(), dtype=np.float64).reshape(-1)
+            # Not TorchRL's AdditiveGaussianModule: that one acts only under ExplorationType.RANDOM, draws from
+            # the global RNG and scales by the box; demonstration pools need a private seeded generator and a
+            # per-coordinate scale, in the deterministic rollouts of collect_demonstrations.
+            self._noise_rng = np.random.default_rng(noise_seed)
+            low, high = action_box(self._action_spec)  # [act], also for a SerialEnv's [n, act] spec
+            self._low, self._high = low.cpu().double().numpy(), high.cpu().double().numpy()
             scale = 0.5 * (self._high - self._low) if noise_scale is None else np.asarray(noise_scale, dtype=np.float64).reshape(-1)
             if scale.shape != self._low.shape or not np.all(np.isfinite(scale) & (scale > 0)):
                 raise ValueError(f"noise_scale must hold {self._low.size} positive finite numbers, got {noise_scale!r}")
