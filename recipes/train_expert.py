@@ -5,13 +5,18 @@ task (Sec. 4.2, Table 1; hours here, so checkpointed and resumed).
     python recipes/train_expert.py env.name=Acrobot-v1
     nohup python recipes/train_expert.py env.name=Hopper-v4 checkpoint.dir=ckpt/hopper > logs/hopper.log 2>&1 &   # re-run to resume
     nohup python recipes/train_expert.py env.name=LunarLander-v2 checkpoint.dir=ckpt/lunar > /tmp/expert_lunar.log 2>&1 &   # re-run to resume
+    python recipes/train_expert.py env.name=Hopper-v4 checkpoint.dir=ckpt/hopper sac.total_frames=450000   # end a run now
+
+A resumed run may change only its stopping criteria (``STOPPING_KEYS``: more frames to train on, or fewer
+to end at once with the best weights so far); any other change of config is refused.
 
 The library's :func:`~torchrl_qvirl.trainers.dqn.train_dqn` (TorchRL's ``Collector``, ``DQNLoss``
 with double DQN and Huber loss, ``SoftUpdate``, ``TensorDictReplayBuffer``). Every
 ``eval.interval_frames`` the greedy policy is evaluated on ``eval.episodes`` episodes of the env's
 return; the best weights so far are kept (training stops early once ``eval.stop_return`` is reached). The selected weights are then
 evaluated on ``eval.final_episodes`` fresh episodes and saved to ``output.checkpoint``
-together with ``output.results`` (JSON: mean/std return, frames, wall time, command).
+together with ``output.results`` (JSON: mean/std return, frames, wall time, command) and the training
+curve beside it (PNG).
 """
 from __future__ import annotations
 
@@ -29,6 +34,7 @@ from torchrl_qvirl.envs.mujoco import MUJOCO_ENVS, check_mujoco_env_name, make_m
 from torchrl_qvirl.experts.classic import evaluate_policy, save_expert
 from torchrl_qvirl.experts.mujoco import save_sac_expert
 from torchrl_qvirl.record.evaluate import evaluate_episodes
+from torchrl_qvirl.record.experts import count_sittings, plot_training_curve
 from torchrl_qvirl.record.atomic import atomic_write_json
 from torchrl_qvirl.trainers.checkpoint import Checkpointer
 from torchrl_qvirl.trainers.dqn import DQNConfig, train_dqn
@@ -48,6 +54,21 @@ def _resolved(cfg: DictConfig) -> dict:
             value = {k: value[k] for k in ("seed", "final_episodes", "final_seed")}
         out[key] = OmegaConf.to_container(value, resolve=True) if OmegaConf.is_config(value) else value
     return out
+
+
+# When to stop is not part of a run's identity: the steps up to any stop are the same, so a resumed run
+# may be given more frames (train on) or fewer / a stop score (end now, with the best weights so far).
+STOPPING_KEYS = {"sac": ("total_frames", "stop_score"), "collector": ("total_frames",), "eval": ("stop_return",)}
+
+
+def checkpoint_tag(cfg: DictConfig) -> dict:
+    """The resolved config a checkpoint must match on resume: all of it but the checkpoint, logger and
+    output sections and the stopping criteria (``STOPPING_KEYS``)."""
+    tag = {k: v for k, v in _resolved(cfg).items() if k not in ("checkpoint", "logger", "output")}
+    for section, keys in STOPPING_KEYS.items():
+        if isinstance(tag.get(section), dict):
+            tag[section] = {k: v for k, v in tag[section].items() if k not in keys}
+    return tag
 
 
 def _make_logger(cfg: DictConfig):
@@ -106,8 +127,7 @@ def main(cfg: DictConfig) -> dict:
 
     checkpoint = None
     if cfg.checkpoint.dir:  # the same command resumes (a checkpoint of another config is refused)
-        tag = {k: v for k, v in _resolved(cfg).items() if k not in ("checkpoint", "logger", "output")}
-        checkpoint = Checkpointer(Path(cfg.checkpoint.dir), every=int(cfg.checkpoint.every), tag=tag)
+        checkpoint = Checkpointer(Path(cfg.checkpoint.dir), every=int(cfg.checkpoint.every), tag=checkpoint_tag(cfg))
     if mujoco:
         sac = {k: v for k, v in OmegaConf.to_container(cfg.sac, resolve=True).items() if k != "eval_episodes"}
         if sac.get("snapshot_score") == "auto":
@@ -160,7 +180,8 @@ def main(cfg: DictConfig) -> dict:
         "gradient_updates": updates,
         "stopped_early": stopped_early,
         "resumed_from": run["resumed_from"],
-        "train_wall_time_s": round(train_seconds, 1),
+        "sittings": count_sittings(history),  # processes the run was trained in (resumed sittings + 1)
+        "train_wall_time_s": round(train_seconds, 1),  # this sitting's; eval_history's wall_s restarts per sitting
         "periodic_eval_wall_time_s": round(eval_seconds, 1),
         "final_eval_wall_time_s": round(final_eval_seconds, 1),
         "torch_num_threads": torch.get_num_threads(),
@@ -173,7 +194,9 @@ def main(cfg: DictConfig) -> dict:
     results_path = Path(cfg.output.results)
     results_path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_json(results_path, out)
-    print(f"wrote {ckpt} ({out['checkpoint_bytes'] / 1024:.0f} KB) and {results_path}")
+    curve = plot_training_curve(history, results_path.with_suffix(".png"), f"{metadata['algorithm'].split()[0]} {env_name}",
+                                selected_at=best["frames"], final=(final["mean"], final["std"]))
+    print(f"wrote {ckpt} ({out['checkpoint_bytes'] / 1024:.0f} KB), {results_path} and {curve}")
     return out
 
 

@@ -73,3 +73,13 @@ def test_train_expert_killed_then_resumed(tmp_path):
     assert out["resumed_from"] >= killed_at >= 600
     assert out["training_frames"] == 8192 and out["gradient_updates"] == (8192 // 256 - 4 + 1) * 128
     assert [h["frames"] for h in out["eval_history"]] == [2048, 4096, 6144, 8192]
+    # the stopping point is not part of the run: the finished run trains on to more frames
+    longer = [a if not a.startswith("collector.total_frames=") else "collector.total_frames=10240" for a in cmd]
+    done = subprocess.run(longer, cwd=ROOT, capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, done.stderr[-3000:]
+    more = json.loads((tmp_path / "r.json").read_text())
+    assert more["resumed_from"] == out["gradient_updates"] and more["training_frames"] == 10240
+    assert [h["frames"] for h in more["eval_history"]] == [2048, 4096, 6144, 8192, 10240]
+    # any other change of config is refused, by name
+    other = subprocess.run(longer + ["optim.lr=1e-2"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert other.returncode != 0 and "belongs to another run" in other.stderr

@@ -58,6 +58,23 @@ def test_tiny_run_trains_and_resumes_from_its_checkpoint(tmp_path):
         SACConfig(utd_ratio=0)
 
 
+def test_a_resumed_run_ends_at_fewer_frames_or_trains_on_to_more(tmp_path):
+    """The stopping point is not part of a run: resumed with fewer frames it ends at once with the best
+    weights so far (no update); with more frames it trains on from the checkpoint."""
+    ckpt = Checkpointer(tmp_path, every=50, tag="sac")
+    actor, run = train_sac("Hopper-v4", SACConfig(**TINY), _score, seed=0, progress=False, checkpoint=ckpt)
+    ended, short = train_sac("Hopper-v4", SACConfig(**{**TINY, "total_frames": 400}), _score, seed=0,
+                             progress=False, checkpoint=ckpt)
+    assert short["resumed_from"] == run["updates"] and short["updates"] == run["updates"]
+    assert short["selected_at_frames"] == run["selected_at_frames"]
+    for a, b in zip(actor.parameters(), ended.parameters()):
+        assert torch.equal(a, b)
+    longer, more = train_sac("Hopper-v4", SACConfig(**{**TINY, "total_frames": 1000}), _score, seed=0,
+                             progress=False, checkpoint=ckpt)
+    assert more["resumed_from"] == run["updates"] and more["updates"] == run["updates"] + 2 * 200
+    assert more["frames"] == 1000 and [h["frames"] for h in more["history"]] == [200, 400, 600, 800, 1000]
+
+
 def test_snapshot_saves_the_medium_policy_and_its_replay(tmp_path):
     from torchrl_qvirl.data import load_demonstrations
 

@@ -5,6 +5,7 @@ from torchrl_qvirl.record.classic_control import (
     summarise_classic_control,
 )
 from torchrl_qvirl.record.evaluate import evaluate_episodes
+from torchrl_qvirl.record.experts import count_sittings, plot_training_curve
 from torchrl_qvirl.record.loggers import LOGGER_BACKENDS, make_logger
 from torchrl_qvirl.record.plots import plot_gridworld_posterior
 from torchrl_qvirl.record.safety import (
@@ -20,12 +21,14 @@ from torchrl_qvirl.record.merge import merge_results
 __all__ = [
     "LOGGER_BACKENDS",
     "classic_control_markdown",
+    "count_sittings",
     "evaluate_episodes",
     "make_logger",
     "mean_and_sem",
     "nested_bootstrap_ci",
     "plot_classic_control",
     "plot_gridworld_posterior",
+    "plot_training_curve",
     "comparison_markdown",
     "plot_safety_table",
     "pool_seeds",

@@ -1,0 +1,41 @@
+"""Reports of an expert's training run (``recipes/train_expert.py``): its training curve over sittings."""
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+from matplotlib.figure import Figure
+
+from torchrl_qvirl.record.plots import save_figure
+
+__all__ = ["count_sittings", "plot_training_curve"]
+
+
+def count_sittings(history: Sequence[dict]) -> int:
+    """How many processes (sittings) a resumed run's periodic evaluations came from: each row's
+    ``wall_s`` counts from its sitting's start, so a new sitting begins wherever it falls."""
+    walls = [float(h["wall_s"]) for h in history]
+    return 1 + sum(1 for a, b in zip(walls, walls[1:]) if b < a) if walls else 0
+
+
+def plot_training_curve(history: Sequence[dict], path: str | Path, title: str,
+                        selected_at: int | None = None, final: tuple[float, float] | None = None) -> Path:
+    """The periodic evaluations' mean return against the frames collected (``history`` rows
+    ``{"frames", "mean"}``), the selected weights' frame marked and their final evaluation
+    (mean, std) drawn as a band there; written to ``path`` (PNG)."""
+    if not history:
+        raise ValueError("no periodic evaluations to plot")
+    fig = Figure(figsize=(6, 3.5))
+    ax = fig.add_subplot(1, 1, 1)
+    ax.plot([h["frames"] for h in history], [h["mean"] for h in history], lw=1.2, label="periodic evaluation")
+    if selected_at is not None:
+        ax.axvline(selected_at, color="grey", ls=":", lw=1, label=f"selected ({selected_at} frames)")
+    if final is not None and selected_at is not None:
+        ax.errorbar([selected_at], [final[0]], yerr=[final[1]], fmt="o", color="C3", capsize=3,
+                    label=f"final evaluation {final[0]:.0f} ± {final[1]:.0f}")
+    ax.set_xlabel("frames")
+    ax.set_ylabel("return")
+    ax.set_title(title)
+    ax.legend(fontsize=8, loc="lower right")
+    fig.tight_layout()
+    return save_figure(fig, path)
