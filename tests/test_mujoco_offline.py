@@ -15,6 +15,7 @@ from torchrl_qvirl.data import save_demonstrations
 from torchrl_qvirl.data.rollouts import collect_demonstrations
 from torchrl_qvirl.envs.mujoco import make_mujoco_env
 from torchrl_qvirl.experts.mujoco import make_sac_actor
+from torchrl_qvirl.record.merge import merge_results
 from torchrl_qvirl.record.mujoco import mujoco_table_markdown, normalised_score
 from torchrl_qvirl.trainers.config_check import ConfigError
 
@@ -39,8 +40,19 @@ def test_normalised_score_and_table():
     rows = [{"task": "Hopper-v4", "dataset": "medium", "QVIRL": {"normalised_d4rl": [50.0, 70.0]},
              "BC": {"normalised_d4rl": [40.0, 40.0]}}]
     table = mujoco_table_markdown({"command": "python x", "rows": rows})
-    assert "| Hopper-v4 | medium | 60.0 ± 10.0 | 40.0 ± 0.0 | 79.8 ± 2.3 | 80.9 ± 3.2 |" in table
-    assert "not D4RL's" in table and "| total (1 rows) | | 60.0 | 40.0 | – | – |" in table
+    assert "| Hopper-v4 | medium | 60.0 ± 10.0 | 40.0 ± 0.0 | – | – | 79.8 ± 2.3 | 80.9 ± 3.2 |" in table
+    assert "not D4RL's" in table and "| total (1 rows) | | 60.0 | 40.0 | | | – | – |" in table
+    # per-dataset jobs merge into one table, each job's command kept
+    other = [{"task": "Hopper-v4", "dataset": "medium-expert",
+              "QVIRL": {"normalised_d4rl": [90.0], "normalised_own_expert": [95.0]},
+              "BC": {"normalised_d4rl": [20.0], "normalised_own_expert": [21.0]}}]
+    merged = merge_results([{"command": "python x", "rows": rows}, {"command": "python y", "rows": other}])
+    table = mujoco_table_markdown(merged)
+    assert "Command: `python x`" in table and "Command: `python y`" in table
+    assert "| Hopper-v4 | medium-expert | 90.0 ± 0.0 | 20.0 ± 0.0 | 95.0 ± 0.0 | 21.0 ± 0.0 |" in table
+    assert "| total (2 rows) | | 150.0 | 60.0 |" in table
+    with pytest.raises(KeyError, match="no 'records' or 'rows'"):
+        merge_results([{"command": "python z"}])
 
 
 def test_config_checks(tmp_path, monkeypatch):

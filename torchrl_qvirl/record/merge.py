@@ -12,22 +12,24 @@ __all__ = ["merge_results"]
 def merge_results(parts: Iterable[str | Path | Mapping]) -> dict:
     """Merge result files (paths, or already-loaded dicts) of one recipe into one results dict.
 
-    ``records`` and ``runs`` are concatenated in the order given, ``references`` and
-    ``paper_targets`` are united (the parts of one recipe agree on them), and ``parts`` lists each
-    part's ``file`` (``None`` for a dict) and ``config``. The classic-control output
-    (``recipes/classic_control.py``) merges into the shape :func:`classic_control_markdown` and
-    :func:`plot_classic_control` take, as ``scripts/replot_classic_control.py`` does for its inputs.
+    ``records``, ``runs`` and ``rows`` (the MuJoCo recipe's, ``recipes/mujoco_offline.py``) are
+    concatenated in the order given, ``references`` and ``paper_targets`` are united (the parts of one
+    recipe agree on them), and ``parts`` lists each part's ``file`` (``None`` for a dict), ``command``
+    and ``config``. The classic-control output (``recipes/classic_control.py``) merges into the shape
+    :func:`classic_control_markdown` and :func:`plot_classic_control` take, as
+    ``scripts/replot_classic_control.py`` does for its inputs; the MuJoCo output into the shape
+    :func:`~torchrl_qvirl.record.mujoco.mujoco_table_markdown` takes.
     """
-    merged: dict = {"parts": [], "records": [], "runs": [], "references": {}, "paper_targets": {}}
+    merged: dict = {"parts": [], "records": [], "runs": [], "rows": [], "references": {}, "paper_targets": {}}
     for part in parts:
         file = None
         if not isinstance(part, Mapping):
             file, part = str(part), json.loads(Path(part).read_text())
-        if "records" not in part:
-            raise KeyError(f"not a results file (no 'records'): {file or sorted(part)}")
-        merged["parts"].append({"file": file, "config": part.get("config")})
-        merged["records"] += part["records"]
-        merged["runs"] += part.get("runs", [])
+        if "records" not in part and "rows" not in part:
+            raise KeyError(f"not a results file (no 'records' or 'rows'): {file or sorted(part)}")
+        merged["parts"].append({"file": file, "command": part.get("command"), "config": part.get("config")})
+        for key in ("records", "runs", "rows"):
+            merged[key] += part.get(key, [])
         merged["references"].update(part.get("references", {}))
         merged["paper_targets"].update(part.get("paper_targets", {}))
     if not merged["parts"]:

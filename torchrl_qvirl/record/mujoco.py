@@ -19,22 +19,27 @@ def normalised_score(ret: float, random_return: float, expert_return: float) -> 
 
 def mujoco_table_markdown(results: dict) -> str:
     """Per (task, dataset): QVIRL and BC normalised scores (D4RL references; mean ± std over seeds of
-    each seed's mean over its evaluation episodes), beside the paper's QVIRL and SEABO; a total row."""
-    lines = [f"Command: `{results.get('command', '')}`", "", DATASETS_NOTE, "",
-             "| task | dataset | QVIRL (ours) | BC (ours) | QVIRL (paper) | SEABO (paper) |", "|---|---|---|---|---|---|"]
+    each seed's mean over its evaluation episodes), beside the paper's QVIRL and SEABO; a total row.
+    ``results``: one run's output or several merged by :func:`~torchrl_qvirl.record.merge.merge_results`."""
+    commands = [p["command"] for p in results["parts"]] if "parts" in results else [results.get("command", "")]
+    lines = [*(f"Command: `{c}`" for c in commands), "", DATASETS_NOTE, "",
+             "| task | dataset | QVIRL (ours) | BC (ours) | QVIRL (ours, own expert = 100) | BC (ours, own expert = 100) "
+             "| QVIRL (paper) | SEABO (paper) |", "|---|---|---|---|---|---|---|---|"]
     totals = {"QVIRL": 0.0, "BC": 0.0}
     rows = 0
     for row in results["rows"]:
-        cells = []
+        cells, own = [], []
         for method in ("QVIRL", "BC"):
             scores = np.asarray(row[method]["normalised_d4rl"], dtype=float)
             cells.append(f"{scores.mean():.1f} ± {scores.std():.1f}")
             totals[method] += float(scores.mean())
+            mine = np.asarray(row[method].get("normalised_own_expert") or [], dtype=float)
+            own.append(f"{mine.mean():.1f} ± {mine.std():.1f}" if mine.size else "–")
         rows += 1
         paper = PAPER_TABLE1.get((row["task"].split("-")[0].lower(), row["dataset"]), {})
         ref = [f"{paper[m][0]:.1f} ± {paper[m][1]:.1f}" if m in paper else "–" for m in ("QVIRL", "SEABO")]
-        lines.append(f"| {row['task']} | {row['dataset']} | {cells[0]} | {cells[1]} | {ref[0]} | {ref[1]} |")
+        lines.append(f"| {row['task']} | {row['dataset']} | {cells[0]} | {cells[1]} | {own[0]} | {own[1]} | {ref[0]} | {ref[1]} |")
     full = rows == len(PAPER_TABLE1)
-    lines.append(f"| total ({rows} rows) | | {totals['QVIRL']:.1f} | {totals['BC']:.1f} | "
+    lines.append(f"| total ({rows} rows) | | {totals['QVIRL']:.1f} | {totals['BC']:.1f} | | | "
                  f"{PAPER_TABLE1_TOTALS['QVIRL'] if full else '–'} | {PAPER_TABLE1_TOTALS['SEABO'] if full else '–'} |")
     return "\n".join(lines) + "\n"
