@@ -124,6 +124,8 @@ def check_make_demos(cfg) -> None:
     c.integer("num_trajectories", 1)
     c.integer("seed")
     c.integer("mujoco.dataset_steps", 1)
+    c.choice("mujoco.expert_mode", ["random", "deterministic"])
+    c.boolean("mujoco.only_demonstrations")
     c.output_dir("out_dir")
     c.output_dir("mujoco.dataset_dir")
     c.raise_if_any()

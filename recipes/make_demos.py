@@ -4,6 +4,7 @@ scripted experts (zero-cost episodes only) for Safety Gymnasium tasks.
     python recipes/make_demos.py envs=[CartPole-v1] num_trajectories=100 seed=0
     python recipes/make_demos.py envs=[SafetyCarGoal1-v0,SafetyPointPush1-v0] num_trajectories=10
     python recipes/make_demos.py envs=[Hopper-v4] num_trajectories=10 mujoco.dataset_steps=1000000
+    python recipes/make_demos.py envs=[Hopper-v4] num_trajectories=10 mujoco.only_demonstrations=true
 
 MuJoCo tasks (Table 1): the SAC expert's demonstration pool plus the D4RL-style datasets
 ``<mujoco.dataset_dir>/<task>-{medium,medium-replay,medium-expert}`` from the expert, the medium snapshot
@@ -17,6 +18,7 @@ from pathlib import Path
 
 import hydra
 from omegaconf import DictConfig
+from torchrl.envs.utils import ExplorationType
 
 from torchrl_qvirl.record.atomic import atomic_write_json
 from torchrl_qvirl.data import load_demonstrations, save_demonstrations
@@ -31,18 +33,23 @@ from torchrl_qvirl.experts.mujoco import load_sac_expert
 
 
 def _mujoco_pools(cfg: DictConfig, name: str) -> dict:
-    """The SAC expert's demonstration pool (``num_trajectories`` greedy episodes) and the three
+    """The SAC expert's demonstration pool (``num_trajectories`` episodes in ``mujoco.expert_mode``) and the three
     D4RL-style datasets from the expert, the medium snapshot policy and its replay."""
     info = check_mujoco_env_name(name)
     env = make_mujoco_env(name)
     specs = dict(observation_spec=env.observation_spec["observation"], action_spec=env.action_spec)
     expert = load_sac_expert(Path(cfg.expert_dir) / f"{name}.pt")
+    mode = {"random": ExplorationType.RANDOM, "deterministic": ExplorationType.DETERMINISTIC}[cfg.mujoco.expert_mode]
+    demos, stats = collect_demonstrations(lambda: make_mujoco_env(name), expert, cfg.num_trajectories, seed=cfg.seed,
+                                          max_steps=info.max_episode_steps, exploration_type=mode)
+    stats["expert_mode"] = cfg.mujoco.expert_mode
+    save_demonstrations(demos, Path(cfg.out_dir) / name, **specs)
+    atomic_write_json(Path(cfg.out_dir) / f"{name}.json", {"env": name, "seed": cfg.seed, **stats})
+    if cfg.mujoco.only_demonstrations:
+        return {"env": name, "demonstrations": stats, "seed": cfg.seed}
     snapshot = Path(cfg.mujoco.snapshot_dir.format(task=name))
     medium = load_sac_expert(snapshot / "policy.pt")
     replay = load_demonstrations(snapshot / "replay", **specs)
-    demos, stats = collect_demonstrations(lambda: make_mujoco_env(name), expert, cfg.num_trajectories, seed=cfg.seed,
-                                          max_steps=info.max_episode_steps)
-    save_demonstrations(demos, Path(cfg.out_dir) / name, **specs)
     pools, data_stats = d4rl_style_datasets(lambda: make_mujoco_env(name), expert, medium, replay,
                                             int(cfg.mujoco.dataset_steps), seed=cfg.seed, max_steps=info.max_episode_steps)
     for kind, pool in pools.items():

@@ -34,7 +34,7 @@ def check_config(cfg) -> None:
         for kind in cfg.get("datasets") or []:
             data = Path(str(cfg.get("dataset_dir", "datasets"))) / f"{name}-{kind}"
             if kind in DATASETS and not data.exists():
-                return f"no {kind} dataset at {data} (python recipes/make_demos.py envs=[{name}] dataset={kind})"
+                return f"no {kind} dataset at {data} (python recipes/make_demos.py envs=[{name}])"
         return None
 
     c.entries("tasks", task_problem)

@@ -134,3 +134,27 @@ def test_make_demos_builds_the_mujoco_pools(tmp_path):
     for kind in ("medium", "medium-replay", "medium-expert"):
         assert load_demonstrations(tmp_path / "datasets" / f"Hopper-v4-{kind}").batch_size[0] > 0
     assert json.loads((tmp_path / "datasets" / "Hopper-v4.json").read_text())["dataset_steps"] == 50
+    assert json.loads((tmp_path / "demos" / "Hopper-v4.json").read_text())["expert_mode"] == "deterministic"
+    # the expert's samples instead, and the demonstrations only
+    random = [a for a in cmd if not a.startswith("out_dir=")] + [f"out_dir={tmp_path / 'random'}", "mujoco.expert_mode=random",
+                                                                "mujoco.only_demonstrations=true", f"mujoco.dataset_dir={tmp_path / 'none'}"]
+    proc = subprocess.run(random, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    sampled = load_demonstrations(tmp_path / "random" / "Hopper-v4")
+    greedy = load_demonstrations(tmp_path / "demos" / "Hopper-v4")
+    assert not torch.equal(sampled["action"][:5], greedy["action"][:5])  # same seeds, other actions
+    assert json.loads((tmp_path / "random" / "Hopper-v4.json").read_text())["expert_mode"] == "random"
+    assert not (tmp_path / "none").exists()
+
+
+def test_collect_demonstrations_acts_greedy_or_samples_the_policy():
+    from torchrl.envs.utils import ExplorationType
+
+    torch.manual_seed(0)
+    actor = make_sac_actor("Hopper-v4", num_cells=(8,))
+    run = lambda mode: collect_demonstrations(lambda: make_mujoco_env("Hopper-v4"), actor, 1, seed=3, max_steps=20,
+                                              progress=False, exploration_type=mode)[0]["action"]
+    greedy, again = run(ExplorationType.DETERMINISTIC), run(ExplorationType.DETERMINISTIC)
+    assert torch.equal(greedy, again)
+    sampled = run(ExplorationType.RANDOM)
+    assert not torch.equal(sampled[:3], greedy[:3])

@@ -11,6 +11,8 @@ expert_dir: experts
 out_dir: demos
 mujoco:                            # MuJoCo tasks: D4RL-style datasets (large: kept out of git)
   dataset_steps: 1000000           # transitions of medium and of each half of medium-expert (D4RL: 1M)
+  expert_mode: deterministic       # the demonstrations: the SAC expert greedy (deterministic) | its samples (random; results/mujoco_table.md)
+  only_demonstrations: false       # true: write the demonstration pool only (not the datasets)
   dataset_dir: datasets
   snapshot_dir: "datasets/{task}-medium-snapshot"   # the medium policy and replay saved by train_expert.py
 hydra:

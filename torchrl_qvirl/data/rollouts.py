@@ -28,8 +28,10 @@ def collect_demonstrations(
     extra_keys: tuple = (),
     max_attempts: int | None = None,
     progress: bool = True,
+    exploration_type: ExplorationType = ExplorationType.DETERMINISTIC,
 ) -> tuple[TensorDictBase, dict]:
-    """Roll ``policy`` (greedy) out for ``num_trajectories`` kept episodes.
+    """Roll ``policy`` out for ``num_trajectories`` kept episodes, acting under ``exploration_type``
+    (default greedy; ``RANDOM``: a stochastic policy's samples, as D4RL's expert datasets).
 
     Episode i is reset with seed ``seed + i``. ``keep(rollout)`` filters episodes (e.g. zero safety
     cost); at most ``max_attempts`` episodes are tried (default 4× the target). Only the keys of
@@ -43,7 +45,7 @@ def collect_demonstrations(
     keys = [k for k in REQUIRED_KEYS if k not in ("traj_id", "step")] + list(extra_keys)
     bar = tqdm(total=num_trajectories, desc="demonstrations", disable=not progress)
     # stateful (e.g. scripted) experts are reset before each episode by seeded_episodes
-    for rollout in seeded_episodes(env, policy, range(seed, seed + attempts), max_steps):
+    for rollout in seeded_episodes(env, policy, range(seed, seed + attempts), max_steps, exploration_type=exploration_type):
         ret = float(rollout["next", "reward"].sum())
         tried_returns.append(ret)
         if keep is None or keep(rollout):
