@@ -46,8 +46,11 @@ def test_normalised_score_and_table():
     other = [{"task": "Hopper-v4", "dataset": "medium-expert",
               "QVIRL": {"normalised_d4rl": [90.0], "normalised_own_expert": [95.0]},
               "BC": {"normalised_d4rl": [20.0], "normalised_own_expert": [21.0]}}]
-    merged = merge_results([{"command": "python x", "rows": rows}, {"command": "python y", "rows": other}])
+    config = {"qvirl": {"iterations": 7}, "bc": {"iterations": 5}, "seeds": 3, "eval": {"episodes": 10}}
+    merged = merge_results([{"command": "python x", "rows": rows, "config": config},
+                            {"command": "python y", "rows": other, "config": config}])
     table = mujoco_table_markdown(merged)
+    assert table.count("Protocol: QVIRL 7 iterations, BC 5 iterations, 3 seeds, 10 evaluation episodes per seed.") == 1
     assert "Command: `python x`" in table and "Command: `python y`" in table
     assert "| Hopper-v4 | medium-expert | 90.0 ± 0.0 | 20.0 ± 0.0 | 95.0 ± 0.0 | 21.0 ± 0.0 |" in table
     assert "| total (2 rows) | | 150.0 | 60.0 |" in table
