@@ -39,7 +39,7 @@ def _mujoco_pools(cfg: DictConfig, name: str) -> dict:
     env = make_mujoco_env(name)
     specs = dict(observation_spec=env.observation_spec["observation"], action_spec=env.action_spec)
     expert = load_sac_expert(Path(cfg.expert_dir) / f"{name}.pt")
-    mode = {"random": ExplorationType.RANDOM, "deterministic": ExplorationType.DETERMINISTIC}[cfg.mujoco.expert_mode]
+    mode = ExplorationType[str(cfg.mujoco.expert_mode).upper()]  # random | deterministic (checked)
     demos, stats = collect_demonstrations(lambda: make_mujoco_env(name), expert, cfg.num_trajectories, seed=cfg.seed,
                                           max_steps=info.max_episode_steps, exploration_type=mode)
     stats["expert_mode"] = cfg.mujoco.expert_mode

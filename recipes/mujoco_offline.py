@@ -23,7 +23,7 @@ from omegaconf import DictConfig, OmegaConf
 from torchrl_qvirl import QVIRLActor, save_model
 from torchrl_qvirl.data import load_demonstrations, sample_trajectories
 from torchrl_qvirl.envs.mujoco import check_mujoco_env_name, make_mujoco_env
-from torchrl_qvirl.record import evaluate_episodes
+from torchrl_qvirl.record import evaluate_episodes, merge_results
 from torchrl_qvirl.record.atomic import atomic_torch_save, atomic_write_json, atomic_write_text
 from torchrl_qvirl.record.mujoco import mujoco_table_markdown, normalised_score
 
@@ -71,7 +71,7 @@ def main(cfg: DictConfig) -> dict:
                       f"BC {row['BC']['normalised_d4rl'][-1]:.1f} (normalised; {time.perf_counter() - start:.0f} s)")
             out["rows"].append(row)
             atomic_write_json(Path(cfg.results_path), out)  # after every row: a crash keeps the finished ones
-    table = mujoco_table_markdown(out)
+    table = mujoco_table_markdown(merge_results([out]))
     atomic_write_text(Path(cfg.table_path), table)
     print(table)
     print(f"wrote {cfg.results_path} and {cfg.table_path}")

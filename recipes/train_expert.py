@@ -5,7 +5,7 @@ task (Sec. 4.2, Table 1; hours here, so checkpointed and resumed).
     python recipes/train_expert.py env.name=Acrobot-v1
     nohup python recipes/train_expert.py env.name=Hopper-v4 checkpoint.dir=ckpt/hopper > logs/hopper.log 2>&1 &   # re-run to resume
     nohup python recipes/train_expert.py env.name=LunarLander-v2 checkpoint.dir=ckpt/lunar > /tmp/expert_lunar.log 2>&1 &   # re-run to resume
-    python recipes/train_expert.py env.name=Hopper-v4 checkpoint.dir=ckpt/hopper sac.total_frames=450000   # end a run now
+    python recipes/train_expert.py env.name=Hopper-v4 checkpoint.dir=ckpt/hopper sac.total_frames=449000   # end a run now
 
 A resumed run may change only its stopping criteria (``STOPPING_KEYS``: more frames to train on, or fewer
 to end at once with the best weights so far); any other change of config is refused.

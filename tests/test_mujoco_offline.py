@@ -39,7 +39,7 @@ def test_normalised_score_and_table():
     assert normalised_score(-20.272305, -20.272305, 3234.3) == pytest.approx(0.0)
     rows = [{"task": "Hopper-v4", "dataset": "medium", "QVIRL": {"normalised_d4rl": [50.0, 70.0]},
              "BC": {"normalised_d4rl": [40.0, 40.0]}}]
-    table = mujoco_table_markdown({"command": "python x", "rows": rows})
+    table = mujoco_table_markdown(merge_results([{"command": "python x", "rows": rows}]))
     assert "| Hopper-v4 | medium | 60.0 ± 10.0 | 40.0 ± 0.0 | – | – | 79.8 ± 2.3 | 80.9 ± 3.2 |" in table
     assert "not D4RL's" in table and "| total (1 rows) | | 60.0 | 40.0 | | | – | – |" in table
     # per-dataset jobs merge into one table, each job's command kept

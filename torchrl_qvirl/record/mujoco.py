@@ -20,13 +20,13 @@ def normalised_score(ret: float, random_return: float, expert_return: float) -> 
 def mujoco_table_markdown(results: dict) -> str:
     """Per (task, dataset): QVIRL and BC normalised scores (D4RL references; mean ± std over seeds of
     each seed's mean over its evaluation episodes), beside the paper's QVIRL and SEABO; a total row.
-    ``results``: one run's output or several merged by :func:`~torchrl_qvirl.record.merge.merge_results`."""
-    commands = [p["command"] for p in results["parts"]] if "parts" in results else [results.get("command", "")]
-    configs = [p.get("config") for p in results["parts"]] if "parts" in results else [results.get("config")]
+    ``results``: the recipe's outputs (one run or several) merged by
+    :func:`~torchrl_qvirl.record.merge.merge_results`."""
+    parts = results["parts"]
     protocols = sorted({f"QVIRL {c['qvirl']['iterations']} iterations, BC {c['bc']['iterations']} iterations, "
                         f"{c['seeds']} seeds, {c['eval']['episodes']} evaluation episodes per seed"
-                        for c in configs if c})
-    lines = [*(f"Command: `{c}`" for c in commands), "", *(f"Protocol: {p}." for p in protocols), "", DATASETS_NOTE, "",
+                        for c in (p["config"] for p in parts) if c})
+    lines = [*(f"Command: `{p['command']}`" for p in parts), "", *(f"Protocol: {p}." for p in protocols), "", DATASETS_NOTE, "",
              "| task | dataset | QVIRL (ours) | BC (ours) | QVIRL (ours, own expert = 100) | BC (ours, own expert = 100) "
              "| QVIRL (paper) | SEABO (paper) |", "|---|---|---|---|---|---|---|---|"]
     totals = {"QVIRL": 0.0, "BC": 0.0}
