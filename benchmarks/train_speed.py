@@ -31,7 +31,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "recipes"))
 
 from torchrl_qvirl.record.atomic import atomic_write_json  # noqa: E402
-from torchrl_qvirl.data import QVIRLReplay, load_demonstrations, sample_trajectories  # noqa: E402
+from torchrl_qvirl.data import MemberReplay, QVIRLReplay, load_demonstrations, sample_trajectories  # noqa: E402
 from torchrl_qvirl.envs.classic_control import check_classic_env_name  # noqa: E402
 from torchrl_qvirl.objectives.avril import add_next_action  # noqa: E402
 from torchrl_qvirl.trainers.ensemble import VmappedLoss  # noqa: E402
@@ -51,18 +51,17 @@ def classic_setup(method: str, k: int, env: str = "CartPole-v1"):
         demos = [add_next_action(d.clone()) for d in demos]
     cfg = OfflineConfig()
     losses = [make_offline_loss(method, info.obs_dim, info.num_actions, cfg, d.batch_size[0]) for d in demos]
-    replays = [QVIRLReplay(d, batch_size=cfg.batch_size, seed=j) for j, d in enumerate(demos)]
+    replay = MemberReplay(demos, batch_size=cfg.batch_size, seed=0)  # as train_offline
     key = None if method == "qvirl" else "expert"
     if k == 1:
         module, params = losses[0], list(losses[0].parameters())
-        sample = (lambda: replays[0].sample()) if key is None else (lambda: replays[0].sample().get(key))
     else:
         module = VmappedLoss(losses)
         params = list(module.params.values(True, True))
 
-        def sample():
-            batch = torch.stack([r.sample() for r in replays])
-            return batch if key is None else batch.get(key)
+    def sample():
+        batch = replay.sample() if k > 1 else replay.sample()[0]
+        return batch if key is None else batch.get(key)
     return module, params, {}, sample
 
 

@@ -115,6 +115,24 @@ def test_loss_matches_independent_reference():
     torch.testing.assert_close(out["expert_accuracy"], acc)
 
 
+def test_one_encoder_call_per_forward_matches_the_reference():
+    """The expert rows, the KL rows and their next states go through the network in one grouped call
+    (the classic-control step's speed), with the values of the per-group reference above."""
+    encoder = make_encoder()
+    calls = []
+    encoder.module.register_forward_hook(lambda module, args, output: calls.append(args[0].shape[0]))
+    expert, kl = make_transitions(12, 1), make_transitions(20, 2)
+    loss = QVIRLLoss(encoder, gamma=0.9)
+    out = loss(make_input(expert, kl))
+    assert calls == [12 + 20 + 20]
+    log_p, kl_terms, _ = reference_terms(encoder, expert, kl, gamma=0.9)
+    torch.testing.assert_close(out["loss_likelihood"].detach(), -log_p.mean(), rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(out["loss_kl"].detach(), kl_terms.sum() / 12, rtol=1e-5, atol=1e-6)
+    calls.clear()
+    loss(expert)  # strictly batch: the KL rows are the expert rows, scored once
+    assert calls == [12 + 12]
+
+
 def test_action_formats_agree():
     """Categorical [B], categorical [B, 1] and one-hot [B, A] actions give the same loss."""
     encoder = make_encoder()

@@ -11,6 +11,7 @@ from torchrl_qvirl.data.demonstrations import (
     transitions_to_pool,
     validate_demonstrations,
 )
+from torchrl_qvirl.data.member_replay import MemberReplay
 from torchrl_qvirl.data.replay import SOURCES, QVIRLReplay
 from torchrl_qvirl.data.rollouts import collect_demonstrations
 
@@ -19,6 +20,7 @@ __all__ = [
     "REQUIRED_KEYS",
     "SOURCES",
     "DemonstrationError",
+    "MemberReplay",
     "QVIRLReplay",
     "collect_demonstrations",
     "concat_rollouts",

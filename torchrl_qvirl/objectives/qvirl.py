@@ -394,6 +394,23 @@ class QVIRLLoss(RewardTermsMixin, ContinuousCandidatesMixin, InferredAlphaMixin,
         keys = self.tensor_keys
         return tuple(_get(td, k, "encoder output") for k in (keys.q_loc, keys.q_scale, keys.q_embedding))
 
+    def _posterior_groups(self, tds: list[TensorDictBase]) -> list[tuple]:
+        """:meth:`_posterior` of several ``[B_i]`` TensorDicts in one encoder call (their rows
+        concatenated, then split): one pass through the network per step instead of one per group;
+        the same values, since the encoder maps each row on its own."""
+        if len(tds) == 1:
+            return [self._posterior(tds[0])]
+        keys = self.encoder_network.in_keys
+        sizes = [td.batch_size[0] for td in tds]
+        parts = []
+        for td in tds:
+            missing = [k for k in keys if k not in td.keys(True)]
+            if missing:
+                raise KeyError(f"QVIRLLoss: input is missing the encoder's in_keys {missing}")
+            parts.append(td.select(*keys))
+        outs = self._posterior(torch.cat(parts, 0))
+        return list(zip(*(o.split(sizes, 0) for o in outs)))
+
     def standalone_encoder(self) -> TensorDictModule:
         """A copy of the encoder holding the trained parameters (e.g. for an apprentice or an ensemble)."""
         network = copy.deepcopy(self.encoder_network)
@@ -459,7 +476,7 @@ class QVIRLLoss(RewardTermsMixin, ContinuousCandidatesMixin, InferredAlphaMixin,
             raise ValueError("the expert batch is empty: the likelihood needs at least one demonstration")
         n_expert = self.dataset_sizes[0] if self._has_num_expert else batch_e
 
-        kl_td, n_kl, continuous_kl = None, None, None
+        kl_td, n_kl, continuous_kl, discrete_kl = None, None, None, None
         if not self.known_dynamics:
             kl_td = tensordict.get(keys.kl, default=None) if expert is not tensordict else None
             if kl_td is None or kl_td.batch_size.numel() == 0:
@@ -471,8 +488,13 @@ class QVIRLLoss(RewardTermsMixin, ContinuousCandidatesMixin, InferredAlphaMixin,
         if self.continuous:  # Eq. 9 over the expert action and uniform contrast actions (App. B.3)
             (loc, scale, emb), continuous_kl = self._continuous_moments(expert, kl_td)
             idx = torch.zeros(expert.batch_size, dtype=torch.long, device=loc.device)
-        else:
+        elif self.known_dynamics:
             loc, scale, emb = self._posterior(expert)
+        else:  # one encoder call for the expert rows, the KL rows and their next states
+            groups = [expert] if kl_td is expert else [expert, kl_td]
+            posteriors = self._posterior_groups(groups + [_get(kl_td, "next", "KL")])
+            (loc, scale, emb), discrete_kl = posteriors[0], (posteriors[-2], posteriors[-1])
+        if not self.continuous:
             idx = self._action_index(_get(expert, keys.action, "expert"), loc.shape[-1], expert.batch_size)
         # Only the demonstrated action's row of Eq. 9 is needed: O(A) pairs, not O(A²).
         chosen_emb = emb.gather(-2, idx[..., None, None].expand(*idx.shape, 1, emb.shape[-1]))
@@ -488,7 +510,8 @@ class QVIRLLoss(RewardTermsMixin, ContinuousCandidatesMixin, InferredAlphaMixin,
             kl_total = kl_rows.sum()
         else:
             weight = kl_td.get(keys.kl_weight, default=None)
-            points, r_loc, r_scale, r_cov, contrast = self._transition_rewards(kl_td, continuous_kl)
+            points, r_loc, r_scale, r_cov, contrast = self._transition_rewards(
+                kl_td, continuous_kl, discrete_moments=discrete_kl)
             if weight is not None:
                 weight = weight.reshape(r_loc.shape).to(r_loc.dtype)
                 kl_rows = self._kl_terms(points, r_loc, r_scale, r_cov, weight)

@@ -32,11 +32,14 @@ class RewardTermsMixin:
 
         return resolve(self.prior_loc), resolve(self.prior_scale)
 
-    def _transition_rewards(self, td: TensorDictBase, continuous_moments=None, covariance: bool = True):
+    def _transition_rewards(self, td: TensorDictBase, continuous_moments=None, covariance: bool = True,
+                            discrete_moments=None):
         """Reward moments (Eq. 15) of the transitions in ``td`` ``[B]``: (points, μ_R, σ_R, cov_R or None,
         the ``kl_contrast_actions``' ``(μ_R, σ_R, rows)``: ``[B, M]`` each and None, or ``[V, M]`` for the
         rows ``[V]`` with simulator branches; or None). Continuous actions take the
-        Q moments from :meth:`_continuous_moments` (``continuous_moments``)."""
+        Q moments from :meth:`_continuous_moments` (``continuous_moments``); discrete actions take
+        ``discrete_moments`` = ((μ_Q, σ_Q, e) at s, the same at s'), each ``[B, A(, E)]``, when the
+        caller computed them (one grouped encoder call), else call the encoder here."""
         take = lambda x, i: x.gather(-1, i.unsqueeze(-1)).squeeze(-1)  # noqa: E731
         take_emb = lambda x, i: x.gather(-2, i[..., None, None].expand(*i.shape, 1, x.shape[-1])).squeeze(-2)  # noqa: E731
         next_td = _get(td, "next", "KL")
@@ -45,10 +48,11 @@ class RewardTermsMixin:
             (q_loc, q_scale, e), (n_loc, n_scale, n_e), contrast_q = continuous_moments
             idx = _get(td, self.tensor_keys.action, "KL")
         else:
-            loc, scale, emb = self._posterior(td)
+            if discrete_moments is None:
+                discrete_moments = self._posterior_groups([td, next_td])
+            (loc, scale, emb), (next_loc, next_scale, next_emb) = discrete_moments
             idx = self._action_index(_get(td, self.tensor_keys.action, "KL"), loc.shape[-1], td.batch_size)
             q_loc, q_scale, e = take(loc, idx), take(scale, idx), take_emb(emb, idx)
-            next_loc, next_scale, next_emb = self._posterior(next_td)
             next_idx = next_loc.detach().argmax(-1)  # â' = argmax μ_Q(s', ·) (Eq. 6)
             n_loc, n_scale, n_e = take(next_loc, next_idx), take(next_scale, next_idx), take_emb(next_emb, next_idx)
         terminated = _get(next_td, self.tensor_keys.terminated, "KL ('next')")

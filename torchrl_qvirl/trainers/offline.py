@@ -1,7 +1,8 @@
 """Strictly-batch training of QVIRL and the baselines (BC, AVRIL) for K seeds at once (App. B.1).
 
-Each member k has its own demonstrations (its own draw of trajectories), replay buffer, network
-initialisation and sampling RNG; the K updates run as one vmapped step (:class:`VmappedLoss`).
+Each member k has its own demonstrations (its own draw of trajectories) and network initialisation;
+the K members' batches come from one :class:`~torchrl_qvirl.data.MemberReplay` draw and the K updates
+run as one vmapped step (:class:`VmappedLoss`).
 """
 from __future__ import annotations
 
@@ -15,7 +16,7 @@ from tensordict import TensorDictBase
 from torch import nn
 from torchrl.objectives import BCLoss
 
-from torchrl_qvirl.data.replay import QVIRLReplay
+from torchrl_qvirl.data.member_replay import MemberReplay
 from torchrl_qvirl.modules.actor import QVIRLActor
 from torchrl_qvirl.modules.baselines import greedy_actor, make_avril_networks, make_bc_network
 from torchrl_qvirl.modules.encoder import QVIRLEncoder
@@ -102,17 +103,17 @@ def train_offline(
     torch.manual_seed(seed)
     demos = [add_next_action(d.clone()) if method == "avril" else d for d in demonstrations]
     losses = [make_offline_loss(method, obs_dim, num_actions, cfg, d.batch_size[0]) for d in demos]
-    replays = [QVIRLReplay(d, batch_size=cfg.batch_size, seed=seed * 1000 + k) for k, d in enumerate(demos)]
+    replay = MemberReplay(demos, batch_size=cfg.batch_size, seed=seed)
     vloss = VmappedLoss(losses)
     lr = cfg.avril_lr if (method == "avril" and cfg.avril_lr) else cfg.lr
     optimizer = torch.optim.Adam(vloss.params.values(True, True), lr=lr, weight_decay=cfg.weight_decay)
     update = make_update(vloss, optimizer, compile=cfg.compile)
 
     def sample():
-        batch = torch.stack([r.sample() for r in replays])
+        batch = replay.sample()
         return batch if method == "qvirl" else batch.get("expert")
 
-    stateful = {"loss": vloss, "optimizer": optimizer, **{f"replay/{k}": r for k, r in enumerate(replays)}}
+    stateful = {"loss": vloss, "optimizer": optimizer, "replay": replay}
     stats = run_loop(update, sample, cfg.iterations, stateful=stateful, checkpoint=checkpoint,
                      summarise=lambda it, out, extra: {k: v.detach().mean().item() for k, v in out.items()},
                      log_every=log_every, progress=progress, desc=f"{method} x{len(demos)}")

@@ -1,0 +1,86 @@
+"""The strictly-batch replay of K ensemble members (K seeds, each its own demonstrations), sampled
+in one call for a vmapped update (:class:`~torchrl_qvirl.trainers.VmappedLoss`)."""
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from tensordict import TensorDict, TensorDictBase, pad
+
+__all__ = ["MemberReplay"]
+
+#: Bookkeeping entries of recorded demonstrations that no loss reads: not stored.
+_DROPPED_KEYS = ("index", "_weight")
+
+
+class MemberReplay:
+    """K members' expert transitions, sampled for all members at once.
+
+    :meth:`sample` returns a ``[K]`` TensorDict with ``expert [K, B]`` and ``kl [K, B]``: for each
+    member k, B rows drawn uniformly with replacement from its own ``N_k`` transitions, and B more
+    for the KL with ``kl_weight = N_k / B`` and ``source = 0`` (expert): the strictly-batch batch of
+    :class:`~torchrl_qvirl.data.QVIRLReplay` (App. B.1), the same distribution, and member k's
+    rows come only from member k's data.
+
+    Why not K :class:`QVIRLReplay`\\ s and ``torch.stack``: each TorchRL ``sample()`` indexes its
+    storage leaf by leaf, and at K = 10 the ten samples and the stack cost 3.7 ms a step on this CPU,
+    more than the vmapped classic-control update itself (5.8 ms). Here one ``[K, 2B]`` index draw
+    and one gather per leaf serve all members: the members' sets are padded to the largest ``N_k``
+    and stacked; padded rows are never drawn (the index of member k stays below ``N_k``).
+
+    Args:
+        demonstrations: K non-empty ``[N_k]`` TensorDicts with the same keys.
+
+    Keyword Args:
+        batch_size: B, expert rows (and KL rows) per member and step.
+        seed: seeds the sampling generator (one stream for all members).
+    """
+
+    def __init__(self, demonstrations: Sequence[TensorDictBase], *, batch_size: int = 64, seed: int = 0):
+        if len(demonstrations) == 0:
+            raise ValueError("MemberReplay needs at least one member's demonstrations")
+        if batch_size <= 0:
+            raise ValueError(f"batch_size must be positive, got {batch_size}")
+        keys = None
+        for k, demos in enumerate(demonstrations):
+            if demos.batch_dims != 1 or demos.batch_size.numel() == 0:
+                raise ValueError(f"member {k}: demonstrations must be a non-empty [N] TensorDict, "
+                                 f"got batch_size={tuple(demos.batch_size)}")
+            member_keys = set(demos.exclude(*_DROPPED_KEYS).keys(True, True))
+            if keys is None:
+                keys = member_keys
+            elif member_keys != keys:
+                raise ValueError(f"member {k}'s demonstrations have keys {sorted(map(str, member_keys ^ keys))} "
+                                 "that member 0's do not share (or the reverse)")
+        self.batch_size = batch_size
+        self.sizes = torch.tensor([d.batch_size[0] for d in demonstrations])
+        longest = int(self.sizes.max())
+        self.storage = torch.stack([pad(d.exclude(*_DROPPED_KEYS), [0, longest - d.batch_size[0]])
+                                    for d in demonstrations])  # [K, N_max]
+        self.generator = torch.Generator().manual_seed(seed)
+        self._members = torch.arange(len(demonstrations)).unsqueeze(-1)  # [K, 1]
+        self._kl_weight = (self.sizes.float() / batch_size).unsqueeze(-1).expand(-1, batch_size)
+
+    @property
+    def num_members(self) -> int:
+        return self.sizes.numel()
+
+    def sample(self) -> TensorDict:
+        """``TensorDict(expert=[K, B], kl=[K, B], batch_size=[K])``."""
+        k, b = self.num_members, self.batch_size
+        u = torch.rand(k, 2 * b, generator=self.generator)
+        index = (u * self.sizes.unsqueeze(-1)).long().clamp_max_(self.sizes.unsqueeze(-1) - 1)  # [K, 2B], < N_k
+        rows = self.storage[self._members, index]  # [K, 2B]
+        expert, kl = rows.split([b, b], dim=1)
+        kl = kl.set("kl_weight", self._kl_weight.clone()).set("source", torch.zeros(k, b, dtype=torch.long))
+        return TensorDict(expert=expert, kl=kl, batch_size=[k])
+
+    def state_dict(self) -> dict:
+        """The sampling RNG's state (the data itself is rebuilt from the demonstrations)."""
+        return {"generator": self.generator.get_state(), "sizes": self.sizes.clone()}
+
+    def load_state_dict(self, state: dict) -> None:
+        if not torch.equal(state["sizes"], self.sizes):
+            raise ValueError(f"checkpoint member sizes {state['sizes'].tolist()} != these demonstrations' "
+                             f"{self.sizes.tolist()}")
+        self.generator.set_state(state["generator"])
