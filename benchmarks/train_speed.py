@@ -31,7 +31,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "recipes"))
 
 from torchrl_qvirl.record.atomic import atomic_write_json  # noqa: E402
-from torchrl_qvirl.data import MemberReplay, QVIRLReplay, load_demonstrations, sample_trajectories  # noqa: E402
+from torchrl_qvirl.data import MemberReplay, load_demonstrations, sample_trajectories  # noqa: E402
 from torchrl_qvirl.envs.classic_control import check_classic_env_name  # noqa: E402
 from torchrl_qvirl.objectives.avril import add_next_action  # noqa: E402
 from torchrl_qvirl.trainers.ensemble import VmappedLoss  # noqa: E402
