@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 from torchrl_qvirl.data import load_demonstrations, sample_trajectories, trajectory_ids
 from torchrl_qvirl.experts.classic import evaluate_policy
@@ -128,3 +129,20 @@ def test_classic_control_markdown_table():
     assert "102 [" in next(line for line in lines if "| BC |" in line)
     assert "| CartPole-v1 | expert / random return | 500.0 / 21.7 |" in lines
     assert "| CartPole-v1 | target: bc | 175 | 311 | 412 | 466 | 499 |" in lines
+
+
+@pytest.mark.parametrize("method", ["qvirl", "bc"])
+def test_one_member_trains_as_member_zero_of_an_ensemble(method):
+    """K = 1 runs the plain loss (no vmap); member 0 of K = 2 draws the same initialisation and the same
+    rows (MemberReplay's [K, 2B] draw starts with member 0's), so both paths train the same network."""
+    pool = load_demonstrations(ROOT / "demos" / "CartPole-v1")
+    demos = [sample_trajectories(pool, 1, seed=s) for s in range(2)]
+    cfg = OfflineConfig(iterations=60, num_cells=(16,))
+    alone, _ = train_offline(method, demos[:1], 4, 2, cfg, seed=3, progress=False)
+    together, _ = train_offline(method, demos, 4, 2, cfg, seed=3, progress=False)
+    a, b = alone[0].state_dict(), together[0].state_dict()
+    assert a.keys() == b.keys()
+    for key in a:
+        torch.testing.assert_close(a[key], b[key], rtol=1e-4, atol=1e-5, msg=key)
+    other = together[1].state_dict()
+    assert any(not torch.allclose(a[k].float(), other[k].float()) for k in a if a[k].is_floating_point())

@@ -20,11 +20,12 @@ class MemberReplay:
     member k, B rows drawn uniformly with replacement from its own ``N_k`` transitions, and B more
     for the KL with ``kl_weight = N_k / B`` and ``source = 0`` (expert): the strictly-batch batch of
     :class:`~torchrl_qvirl.data.QVIRLReplay` (App. B.1), the same distribution, and member k's
-    rows come only from member k's data.
+    rows come only from member k's data. Member k draws from its own generator (seed
+    ``1000 · seed + k``), so its rows do not depend on how many members train beside it.
 
     Why not K :class:`QVIRLReplay`\\ s and ``torch.stack``: each TorchRL ``sample()`` indexes its
     storage leaf by leaf, and at K = 10 the ten samples and the stack cost 3.7 ms a step on this CPU,
-    more than the vmapped classic-control update itself (5.8 ms). Here one ``[K, 2B]`` index draw
+    more than the vmapped classic-control update itself (5.8 ms). Here one ``[K, 2B]`` index
     and one gather per leaf serve all members: the members' sets are padded to the largest ``N_k``
     and stacked; padded rows are never drawn (the index of member k stays below ``N_k``).
 
@@ -33,7 +34,7 @@ class MemberReplay:
 
     Keyword Args:
         batch_size: B, expert rows (and KL rows) per member and step.
-        seed: seeds the sampling generator (one stream for all members).
+        seed: seeds the members' sampling generators (member k: ``1000 · seed + k``).
     """
 
     def __init__(self, demonstrations: Sequence[TensorDictBase], *, batch_size: int = 64, seed: int = 0):
@@ -57,7 +58,7 @@ class MemberReplay:
         longest = int(self.sizes.max())
         self.storage = torch.stack([pad(d.exclude(*_DROPPED_KEYS), [0, longest - d.batch_size[0]])
                                     for d in demonstrations])  # [K, N_max]
-        self.generator = torch.Generator().manual_seed(seed)
+        self.generators = [torch.Generator().manual_seed(1000 * seed + k) for k in range(len(demonstrations))]
         self._members = torch.arange(len(demonstrations)).unsqueeze(-1)  # [K, 1]
         self._kl_weight = (self.sizes.float() / batch_size).unsqueeze(-1).expand(-1, batch_size)
 
@@ -68,7 +69,7 @@ class MemberReplay:
     def sample(self) -> TensorDict:
         """``TensorDict(expert=[K, B], kl=[K, B], batch_size=[K])``."""
         k, b = self.num_members, self.batch_size
-        u = torch.rand(k, 2 * b, generator=self.generator)
+        u = torch.stack([torch.rand(2 * b, generator=g) for g in self.generators])  # [K, 2B]
         index = (u * self.sizes.unsqueeze(-1)).long().clamp_max_(self.sizes.unsqueeze(-1) - 1)  # [K, 2B], < N_k
         rows = self.storage[self._members, index]  # [K, 2B]
         expert, kl = rows.split([b, b], dim=1)
@@ -76,11 +77,12 @@ class MemberReplay:
         return TensorDict(expert=expert, kl=kl, batch_size=[k])
 
     def state_dict(self) -> dict:
-        """The sampling RNG's state (the data itself is rebuilt from the demonstrations)."""
-        return {"generator": self.generator.get_state(), "sizes": self.sizes.clone()}
+        """The members' sampling RNG states (the data itself is rebuilt from the demonstrations)."""
+        return {"generators": [g.get_state() for g in self.generators], "sizes": self.sizes.clone()}
 
     def load_state_dict(self, state: dict) -> None:
         if not torch.equal(state["sizes"], self.sizes):
             raise ValueError(f"checkpoint member sizes {state['sizes'].tolist()} != these demonstrations' "
                              f"{self.sizes.tolist()}")
-        self.generator.set_state(state["generator"])
+        for g, g_state in zip(self.generators, state["generators"]):
+            g.set_state(g_state)

@@ -50,7 +50,7 @@ class OfflineConfig:
     avril_gamma: float = 1.0
     avril_lambda: float = 1.0
     avril_lr: float | None = None  # None: lr
-    compile: bool = False          # torch.compile the whole vmapped update (make_update)
+    compile: bool = False          # torch.compile the whole update (make_update); traced whole for one member only
 
 
 def make_offline_loss(method: Method, obs_dim: int, num_actions: int, cfg: OfflineConfig, num_expert: int) -> nn.Module:
@@ -92,7 +92,7 @@ def train_offline(
     log_every: int = 1000,
     checkpoint: Checkpointer | None = None,
 ) -> tuple[list[nn.Module], dict]:
-    """Train one member per demonstration set with one vmapped update per iteration
+    """Train one member per demonstration set with one vmapped update per iteration (K = 1: the plain loss)
     (:func:`~torchrl_qvirl.trainers.loop.run_loop`; ``checkpoint`` saves and resumes the members,
     the optimiser, every replay and the RNGs).
 
@@ -104,21 +104,25 @@ def train_offline(
     demos = [add_next_action(d.clone()) if method == "avril" else d for d in demonstrations]
     losses = [make_offline_loss(method, obs_dim, num_actions, cfg, d.batch_size[0]) for d in demos]
     replay = MemberReplay(demos, batch_size=cfg.batch_size, seed=seed)
-    vloss = VmappedLoss(losses)
+    # K = 1: the plain loss (28 % faster a step than a vmap of one, and torch.compile traces it
+    # whole, where VmappedLoss breaks the graph: results/train_speed.md)
+    module = VmappedLoss(losses) if len(losses) > 1 else losses[0]
+    params = module.params.values(True, True) if len(losses) > 1 else module.parameters()
     lr = cfg.avril_lr if (method == "avril" and cfg.avril_lr) else cfg.lr
-    optimizer = torch.optim.Adam(vloss.params.values(True, True), lr=lr, weight_decay=cfg.weight_decay)
-    update = make_update(vloss, optimizer, compile=cfg.compile)
+    optimizer = torch.optim.Adam(params, lr=lr, weight_decay=cfg.weight_decay)
+    update = make_update(module, optimizer, compile=cfg.compile)
 
     def sample():
-        batch = replay.sample()
+        batch = replay.sample() if len(losses) > 1 else replay.sample()[0]
         return batch if method == "qvirl" else batch.get("expert")
 
-    stateful = {"loss": vloss, "optimizer": optimizer, "replay": replay}
+    stateful = {"loss": module, "optimizer": optimizer, "replay": replay}
     stats = run_loop(update, sample, cfg.iterations, stateful=stateful, checkpoint=checkpoint,
                      summarise=lambda it, out, extra: {k: v.detach().mean().item() for k, v in out.items()},
                      log_every=log_every, progress=progress, desc=f"{method} x{len(demos)}")
     seconds = stats["seconds"]
-    return [vloss.member(k) for k in range(len(demos))], {
+    members = [module.member(k) for k in range(len(demos))] if len(losses) > 1 else [module]
+    return members, {
         "seconds": seconds,
         "iterations_per_second": (cfg.iterations - (stats["resumed_from"] or 0)) / seconds,
         "history": stats["history"],
