@@ -87,7 +87,8 @@ def test_qvirl_imitates_cartpole_expert_from_one_trajectory():
     """QVIRL from a single 500-step expert trajectory (paper Sec. 4.1: ≈ expert level).
 
     Measured here (demo draw seed 0, train seed 0, 1500 iterations, 5 evaluation episodes from
-    seed 1e6): mean return 486 (returns 500, 500, 500, 500, 430); draws 1 and 2 gave 500."""
+    seed 1e6): mean return 500 (all five episodes 500; with the per-replay sampling before
+    MemberReplay: 486)."""
     env = make_classic_env("CartPole-v1")
     pool = load_demonstrations(ROOT / "demos" / "CartPole-v1", observation_spec=env.observation_spec["observation"],
                                action_spec=env.action_spec)
