@@ -27,20 +27,21 @@ def main(cfg: DictConfig) -> dict:
     # imported here, not at the top: a launcher that ships main() to another process (submitit)
     # unpickles it where recipes/ is not on sys.path
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from safety_utils import (check_config, checkpointer, collection_env, logger_run_id, make_qvirl, safety_demonstrations,
-                              train_avril, train_bc)
+    from safety_utils import (check_config, checkpointer, collection_env, logger_run_id, make_qvirl, recipe_action_spec,
+                              safety_demonstrations, train_avril, train_bc)
 
     check_config(cfg)  # every problem at once, before any work
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.threads)
     name, spec = cfg.env.name, check_safety_task_name(cfg.env.name)
     make_env = lambda: make_safety_env(name)  # noqa: E731
-    action_spec = make_env().action_spec
+    env_action_spec = make_env().action_spec
     logger = make_logger(cfg.logger.backend, f"safety_online-{name}-seed{cfg.seed}", log_dir=cfg.logger.log_dir,
                          project=cfg.logger.project, mode=cfg.logger.mode,
                          config=OmegaConf.to_container(cfg, resolve=True), run_id=logger_run_id(cfg))
 
     demos, demo_stats = safety_demonstrations(cfg)
+    action_spec = recipe_action_spec(cfg, env_action_spec, demos)  # env.action_box: the env's box or the demonstrations'
     print(f"{demo_stats['num_trajectories']} zero-cost demonstrations ({demos.batch_size[0]} transitions), "
           f"expert reward {demo_stats['mean_return']:.2f}, kept {demo_stats['fraction_kept']:.0%} of episodes")
 
@@ -52,7 +53,8 @@ def main(cfg: DictConfig) -> dict:
                           action_noise=cfg.train.action_noise, num_envs=cfg.train.get("collect_envs", 1), seed=cfg.seed,
                           policy_lr=cfg.actor.policy_lr)
     train_stats = train_online(loss, replay, collection_env(cfg, demos, action_spec), apprentices["QVIRL-mean"], online, logger=logger,
-                               progress=cfg.progress, policy_losses=policy_losses, checkpoint=checkpointer(cfg, "qvirl"))
+                               progress=cfg.progress, policy_losses=policy_losses, checkpoint=checkpointer(cfg, "qvirl"),
+                               action_spec=action_spec)
     if "bc" in cfg.baselines:
         apprentices["BC"] = bc
     if "avril" in cfg.baselines:
@@ -61,7 +63,8 @@ def main(cfg: DictConfig) -> dict:
         apprentices["AVRIL-online"] = train_avril(cfg, action_spec, demos, make_env, logger, online=True)
 
     models = Path(cfg.models_dir) / name / f"seed{cfg.seed}"
-    save_model(models / "qvirl", loss, action_spec=action_spec, metadata={"task": name, "seed": cfg.seed})
+    # the env's spec (what load_model(env=...) checks); the loss keeps its own box among its arguments
+    save_model(models / "qvirl", loss, action_spec=env_action_spec, metadata={"task": name, "seed": cfg.seed})
     for method, policy in apprentices.items():  # every apprentice's weights (BC, AVRIL, policy actors, ...)
         if policy.state_dict():
             atomic_torch_save(policy.state_dict(), models / f"{method}.pt")

@@ -12,7 +12,7 @@ from torchrl_qvirl.data import QVIRLReplay
 from torchrl_qvirl.data.safety_demos import safety_demonstration_pool
 from torchrl_qvirl.envs import SimulatedContrastActions
 from torchrl_qvirl.envs.safety import check_safety_task_name, make_safety_env
-from torchrl_qvirl.modules.action_box import action_box, face_share
+from torchrl_qvirl.modules.action_box import action_box, demonstration_action_box, face_share
 from torchrl_qvirl.modules.baselines import CandidateArgmaxActor, make_continuous_avril_networks, make_continuous_bc_actor
 from torchrl_qvirl.objectives.avril import AVRILLoss, add_next_action
 from torchrl_qvirl.record.atomic import atomic_write_text
@@ -29,6 +29,8 @@ def check_config(cfg) -> None:
     before demonstrations, training or evaluation start."""
     c = ConfigChecker(cfg, "safety_online")
     c.valid("env.name", check_safety_task_name)
+    c.choice("env.action_box", ("env", "demonstrations"), optional=True)
+    c.number("env.action_box_margin", 0, optional=True)
     c.integer("demos.num_trajectories", 1)
     c.integer("demos.seed")
     c.output_dir("demos.dir")
@@ -145,6 +147,15 @@ def make_apprentice_policies(cfg, action_spec, demos, encoder):
     return policies, losses
 
 
+def recipe_action_spec(cfg, env_action_spec, demos):
+    """The box every method acts and draws candidates in: ``env.action_box=env``, the env's;
+    ``demonstrations``, the box the demonstrations span widened by ``env.action_box_margin`` of its
+    width (:func:`~torchrl_qvirl.modules.action_box.demonstration_action_box`)."""
+    if cfg.env.get("action_box", "env") == "env":
+        return env_action_spec
+    return demonstration_action_box(demos["action"], env_action_spec, margin=cfg.env.get("action_box_margin", 0.0))
+
+
 def boundary_prob(value, demos, action_spec):
     """A config's ``contrast_boundary_prob`` / ``boundary_prob``: a number as given, or ``"auto"``:
     per action coordinate, the share of demonstrated actions on a face of the box (so a saturating
@@ -255,7 +266,7 @@ def train_avril(cfg, action_spec, demos, make_env, logger=None, online: bool = F
                        collect_every=cfg.train.collect_every, frames_per_collect=cfg.train.frames_per_collect,
                        action_noise=cfg.train.action_noise, num_envs=cfg.train.get("collect_envs", 1), seed=cfg.seed)
     train_online(loss, replay, make_env, actor, run, logger=logger, progress=cfg.progress, prefix="avril_online",
-                 checkpoint=checkpointer(cfg, "avril_online"))
+                 checkpoint=checkpointer(cfg, "avril_online"), action_spec=action_spec)
     return actor
 
 

@@ -104,3 +104,52 @@ def test_tensor_boundary_prob_in_the_loss_and_the_actor():
     actor = ContinuousQVIRLActor(enc, spec=spec, num_candidates=50, boundary_prob=prob)
     fixed = actor.module[0].fixed_candidates
     assert bool(_on_face(fixed)[:, 0].all()) and not bool(_on_face(fixed)[:, 1:].any())
+
+
+def test_demonstration_action_box_spans_the_demonstrations_within_the_env_box():
+    from torchrl_qvirl.modules.action_box import action_box, demonstration_action_box, face_share
+
+    spec = Bounded(-torch.ones(2), torch.ones(2), shape=(2,))
+    actions = torch.tensor([[-0.02, 0.0], [0.02, 0.01], [0.0, 0.03]])
+    box = demonstration_action_box(actions, spec)
+    low, high = action_box(box)
+    assert torch.allclose(low, torch.tensor([-0.02, 0.0])) and torch.allclose(high, torch.tensor([0.02, 0.03]))
+    assert box.shape == spec.shape and box.dtype == spec.dtype
+    # a controller saturating at its own limit has its actions on this box's faces
+    assert torch.allclose(face_share(actions, low, high), torch.tensor([2 / 3, 2 / 3]))
+    low, high = action_box(demonstration_action_box(actions, spec, margin=0.5))
+    assert torch.allclose(low, torch.tensor([-0.04, -0.015])) and torch.allclose(high, torch.tensor([0.04, 0.045]))
+    # an expert that spans the whole box gets it back; a margin never leaves it
+    full = torch.tensor([[-1.0, -1.0], [1.0, 1.0], [0.2, 0.3]])
+    low, high = action_box(demonstration_action_box(full, spec, margin=0.3))
+    assert torch.equal(low, -torch.ones(2)) and torch.equal(high, torch.ones(2))
+
+
+@pytest.mark.parametrize("actions, margin, match", [
+    (torch.zeros(0, 2), 0.0, "no demonstrated actions"),
+    (torch.tensor([[0.0, float("nan")], [0.1, 0.2]]), 0.0, "NaN"),
+    (torch.tensor([[0.0, 0.5], [0.1, 0.5]]), 0.0, r"constant in coordinates \[1\]"),
+    (torch.tensor([[0.0, 0.0], [0.1, 0.2]]), -0.1, "margin"),
+])
+def test_demonstration_action_box_bad_input(actions, margin, match):
+    from torchrl_qvirl.modules.action_box import demonstration_action_box
+
+    with pytest.raises(ValueError, match=match):
+        demonstration_action_box(actions, Bounded(-torch.ones(2), torch.ones(2), shape=(2,)), margin=margin)
+
+
+def test_exploration_noise_is_relative_to_the_box():
+    """σ × half the box's width per coordinate, projected onto the box: on a [-1, 1] box σ itself."""
+    from tensordict.nn import TensorDictModule
+
+    from torchrl_qvirl.trainers.online import exploration_policy
+
+    zero = TensorDictModule(lambda obs: torch.zeros(obs.shape[0], 2), in_keys=["observation"], out_keys=["action"])
+    td = TensorDict(observation=torch.zeros(20000, 1), batch_size=[20000])
+    for half in (1.0, 0.02):
+        box = Bounded(-half * torch.ones(2), half * torch.ones(2), shape=(2,))
+        with set_exploration_type(ExplorationType.RANDOM):
+            action = exploration_policy(zero, box, 0.3)(td.clone())["action"]
+        assert action.abs().max() <= half + 1e-7
+        # clipping at 3.3 sigma barely moves the std
+        assert torch.allclose(action.std(0), torch.full((2,), 0.3 * half), rtol=0.05)

@@ -143,3 +143,29 @@ def test_safety_online_recipe_with_simulated_contrasts(tmp_path):
 
     loss = load_model(tmp_path / "models" / "SafetyPointGoal1-v0" / "seed0" / "qvirl", env=make_safety_env("SafetyPointGoal1-v0"))
     assert loss.kl_contrast_next == "simulated" and loss.kl_contrast_actions == 4
+
+
+@pytest.mark.slow
+def test_safety_online_recipe_demonstration_action_box(tmp_path):
+    """env.action_box=demonstrations on SafetyCarGoal1 (an expert acting in |a| <= ~0.04 of a [-1, 1]
+    box): the posterior draws its candidates in the demonstrations' box, and the saved model still
+    reloads against the env (whose spec it records)."""
+    cmd = [
+        sys.executable, "recipes/safety_online.py", "env.name=SafetyCarGoal1-v0", "env.action_box=demonstrations",
+        "train.iterations=40", "train.collect_every=20", "train.frames_per_collect=40", "bc.iterations=20",
+        "eval.episodes=1", "eval.max_steps=20", "demos.num_trajectories=1", "loss.num_contrast_actions=8",
+        "actor.num_candidates=8",
+        f"demos.dir={tmp_path / 'demos'}", f"results_dir={tmp_path / 'results'}", f"models_dir={tmp_path / 'models'}",
+        "logger.backend=none", "progress=false",
+    ]
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    from torchrl_qvirl import load_model
+    from torchrl_qvirl.data import load_demonstrations
+    from torchrl_qvirl.envs.safety import make_safety_env
+
+    loss = load_model(tmp_path / "models" / "SafetyCarGoal1-v0" / "seed0" / "qvirl", env=make_safety_env("SafetyCarGoal1-v0"))
+    demos = load_demonstrations(tmp_path / "demos" / "SafetyCarGoal1-v0-noise0.3")["action"]
+    torch.testing.assert_close(loss.action_low, demos.min(0).values)
+    torch.testing.assert_close(loss.action_high, demos.max(0).values)
+    assert float(loss.action_high.max()) < 0.2

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["action_box", "canonical_action_space", "check_boundary_prob", "face_share", "scores_state_action_pairs", "set_boundary_prob",
+__all__ = ["action_box", "canonical_action_space", "check_boundary_prob", "demonstration_action_box", "face_share", "scores_state_action_pairs", "set_boundary_prob",
            "uniform_box_actions"]
 
 
@@ -19,6 +19,40 @@ def action_box(spec) -> tuple[torch.Tensor, torch.Tensor]:
     if not (bool((low == low[:1]).all()) and bool((high == high[:1]).all())):
         raise ValueError("the action spec's bounds differ between envs: candidates need one box")
     return low[0].clone().float(), high[0].clone().float()
+
+
+def demonstration_action_box(actions: torch.Tensor, spec, margin: float = 0.0):
+    """The ``Bounded`` spec of the box the demonstrations' actions span: per coordinate
+    [min, max] of ``actions`` ``[*N, act]``, widened by ``margin`` × (max − min) on each side and
+    clipped to ``spec``'s box (shape, dtype and device as ``spec``).
+
+    App. B.3 draws the contrast actions of Eq. 9 and the candidates of Eq. 6 uniformly from the
+    action space. Where the expert acts in a small part of it (the scripted SafetyCarGoal1 expert:
+    |a| ≤ 0.02 in a [−1, 1] box), 100 uniform draws put about one candidate in the expert's range,
+    and the nearest is ~0.1 away from a given action: this box makes the same draws resolve it. With
+    ``margin = 0`` a controller that saturates at its own limit has its actions on this box's faces
+    (for :func:`face_share`); an expert that spans the whole box gets the box back unchanged.
+    """
+    from torchrl.data.tensor_specs import Bounded
+
+    low, high = action_box(spec)
+    flat = actions.reshape(-1, low.shape[-1]).float()
+    if flat.shape[0] == 0:
+        raise ValueError("demonstration_action_box: no demonstrated actions")
+    if not bool(torch.isfinite(flat).all()):
+        raise ValueError("demonstration_action_box: the demonstrated actions hold NaN or inf")
+    if margin < 0:
+        raise ValueError(f"margin must be >= 0, got {margin}")
+    a_min, a_max = flat.min(0).values, flat.max(0).values
+    width = a_max - a_min
+    if bool((width <= 0).any()):
+        raise ValueError(f"the demonstrated actions are constant in coordinates {torch.nonzero(width <= 0).flatten().tolist()}: "
+                         "no box to draw candidates from")
+    new_low = torch.maximum(a_min - margin * width, low)
+    new_high = torch.minimum(a_max + margin * width, high)
+    shape = spec.shape
+    return Bounded(low=new_low.expand(shape).to(spec.dtype), high=new_high.expand(shape).to(spec.dtype),
+                   shape=shape, dtype=spec.dtype, device=spec.device)
 
 
 def scores_state_action_pairs(network, action_key="action") -> bool:

@@ -13,6 +13,7 @@ from torchrl.modules import AdditiveGaussianModule
 
 from torchrl_qvirl.data.demonstrations import REQUIRED_KEYS
 from torchrl_qvirl.data.replay import QVIRLReplay
+from torchrl_qvirl.modules.action_box import action_box
 from torchrl_qvirl.envs.simulated_contrasts import CONTRAST_ACTION_KEY, CONTRAST_NEXT_OBSERVATION_KEY
 from torchrl_qvirl.trainers.checkpoint import Checkpointer
 from torchrl_qvirl.trainers.loop import run_loop
@@ -77,13 +78,19 @@ class _ReplayedActions(TensorDictModuleBase):
 
 
 def exploration_policy(actor, action_spec, sigma: float):
-    """The apprentice followed by a fixed-σ Gaussian action perturbation (projected onto the spec);
-    σ = 0: the apprentice alone (a probabilistic actor then explores with its own random mode)."""
+    """The apprentice followed by a fixed Gaussian action perturbation of std σ × half the box's width
+    per coordinate (σ itself on a [−1, 1] box), projected onto the spec; σ = 0: the apprentice alone
+    (a probabilistic actor then explores with its own random mode). TorchRL's
+    :class:`AdditiveGaussianModule` adds σ·N(0, std²) with one std; here std is the half-widths, so
+    that σ means the same on a narrow box (e.g. :func:`~torchrl_qvirl.modules.action_box.demonstration_action_box`)."""
     if sigma < 0:
         raise ValueError(f"action noise must be >= 0, got {sigma}")
     if sigma == 0:
         return actor
     noise = AdditiveGaussianModule(action_spec, sigma_init=sigma, sigma_end=sigma, annealing_num_steps=1, safe=True)
+    if hasattr(getattr(action_spec, "space", None), "low"):  # a box (Bounded); other specs keep std 1
+        low, high = action_box(action_spec)
+        noise.std = ((high - low) / 2).to(noise.std.dtype)
     return TensorDictSequential(actor, noise)
 
 
@@ -99,6 +106,7 @@ def train_online(
     prefix: str = "train",
     policy_losses: dict | None = None,
     checkpoint: Checkpointer | None = None,
+    action_spec=None,
 ) -> dict:
     """Alternate ``cfg.collect_every`` Adam steps on ``loss(replay.sample())`` with one collection of
     ``cfg.frames_per_collect`` frames by the perturbed apprentice (a TorchRL :class:`Collector`, over
@@ -110,6 +118,9 @@ def train_online(
     one Adam with the posterior's parameters at ``cfg.lr`` and the policies' at ``cfg.policy_lr``
     (no weight decay). Their diagnostics are logged as ``<prefix>/<name>/<key>``.
 
+    ``action_spec``: the box the apprentice acts in, onto which the exploration noise is projected
+    (:func:`exploration_policy`); default the env's.
+
     ``checkpoint`` (:class:`~torchrl_qvirl.trainers.checkpoint.Checkpointer`): saves the loss, the
     optimiser, the replay (online storage included), the policy losses and the RNGs; a resumed run
     re-steps a fresh seeded env through the recorded actions (``cfg.seed`` must be set) and then
@@ -120,7 +131,8 @@ def train_online(
     if cfg.num_envs < 1 or cfg.frames_per_collect % cfg.num_envs:
         raise ValueError(f"frames_per_collect={cfg.frames_per_collect} must be a positive multiple of num_envs={cfg.num_envs}")
     env = make_env()
-    policy = _ReplayedActions(exploration_policy(actor, env.action_spec, cfg.action_noise))
+    policy = _ReplayedActions(exploration_policy(actor, env.action_spec if action_spec is None else action_spec,
+                                                 cfg.action_noise))
     env.close()
     def create_env():  # seeded before the collector's first reset, so no frame mixes two states
         env = make_env() if cfg.num_envs == 1 else SerialEnv(cfg.num_envs, make_env)
