@@ -156,6 +156,17 @@ def recipe_action_spec(cfg, env_action_spec, demos):
     return demonstration_action_box(demos["action"], env_action_spec, margin=cfg.env.get("action_box_margin", 0.0))
 
 
+def box_standardizer(cfg, action_spec):
+    """``env.action_box=demonstrations``: the encoder sees actions mapped from that box onto [−1, 1]
+    (centre and half-width per coordinate), so a box 0.04 wide does not shrink the action's input to
+    the network 25-fold (without it the Car likelihood stayed at log 101 for 8000 steps:
+    ``results/safety_study.md``); None with the env's box."""
+    if cfg.env.get("action_box", "env") == "env":
+        return None
+    low, high = action_box(action_spec)
+    return InputStandardizer((low + high) / 2, (high - low) / 2)
+
+
 def boundary_prob(value, demos, action_spec):
     """A config's ``contrast_boundary_prob`` / ``boundary_prob``: a number as given, or ``"auto"``:
     per action coordinate, the share of demonstrated actions on a face of the box (so a saturating
@@ -176,6 +187,7 @@ def make_qvirl(cfg, action_spec, demos, proposal=None):
     encoder = QVIRLEncoder.mlp(spec.obs_dim, None, action_dim=spec.action_dim, embedding_dim=cfg.model.embedding_dim,
                                num_cells=tuple(cfg.model.num_cells), activation=cfg.model.activation,
                                standardizer=observation_standardizer(cfg, demos), init_scale=cfg.model.get("init_scale", 1.0),
+                               action_standardizer=box_standardizer(cfg, action_spec),
                                matmul_dtype=cfg.model.get("matmul_dtype", None))
     kind = cfg.actor.get("kind", "candidates")
     policies, policy_losses = make_apprentice_policies(cfg, action_spec, demos, encoder) if kind == "policy" else ({}, {})

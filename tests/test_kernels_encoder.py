@@ -178,3 +178,29 @@ def test_tabular_rejects_wrong_one_hot_size():
         net(torch.eye(5)[:2])
     with pytest.raises(ValueError, match="one-hot"):
         net(torch.zeros(3, 3, dtype=torch.bool))
+
+
+def test_action_standardizer_maps_the_box_before_the_network():
+    """A continuous encoder with action_standardizer(c, h) scores a as the same network scores (a − c) / h,
+    both in its forward and in the grouped candidate scoring; from_build_config rebuilds it."""
+    from torchrl_qvirl import InputStandardizer
+
+    torch.manual_seed(0)
+    centre, half = torch.tensor([0.01, -0.02]), torch.tensor([0.02, 0.03])
+    scaled = QVIRLEncoder.mlp(3, None, action_dim=2, num_cells=(8, 8), action_standardizer=InputStandardizer(centre, half))
+    plain = QVIRLEncoder.mlp(3, None, action_dim=2, num_cells=(8, 8))
+    plain.module.module.load_state_dict(scaled.module.module.state_dict())
+    obs, act = torch.randn(5, 3), centre + half * (2 * torch.rand(5, 2) - 1)
+    out = scaled(TensorDict(observation=obs, action=act, batch_size=[5]))
+    ref = plain(TensorDict(observation=obs, action=(act - centre) / half, batch_size=[5]))
+    torch.testing.assert_close(out["q_loc"], ref["q_loc"])
+    torch.testing.assert_close(out["q_scale"], ref["q_scale"])
+    candidates = centre + half * (2 * torch.rand(5, 4, 2) - 1)
+    (loc, _, _), = scaled.module.score_candidate_groups([(obs, candidates)])
+    (ref_loc, _, _), = plain.module.score_candidate_groups([(obs, (candidates - centre) / half)])
+    torch.testing.assert_close(loc, ref_loc)
+    rebuilt = QVIRLEncoder.from_build_config(scaled.build_config)
+    rebuilt.load_state_dict(scaled.state_dict())
+    torch.testing.assert_close(rebuilt(TensorDict(observation=obs, action=act, batch_size=[5]))["q_loc"], out["q_loc"])
+    with pytest.raises(ValueError, match="action_standardizer needs a continuous encoder"):
+        QVIRLEncoder.mlp(3, 2, action_standardizer=InputStandardizer(centre, half))

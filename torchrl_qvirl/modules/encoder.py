@@ -236,28 +236,37 @@ class QVIRLEncoder(TensorDictModule):
         observation_key: NestedKey = "observation",
         action_key: NestedKey = "action",
         standardizer: InputStandardizer | None = None,
+        action_standardizer: InputStandardizer | None = None,
         matmul_dtype: torch.dtype | str | None = None,
     ) -> QVIRLEncoder:
         """MLP encoder. Discrete: ``num_actions`` heads over the observation. Continuous
         (``num_actions=None``, ``action_dim`` given): one head over ``cat(observation, action)``.
         ``standardizer`` (``[obs_dim]`` statistics, e.g. ``InputStandardizer.from_data(demos["observation"])``)
-        standardises the observation inside the module. ``matmul_dtype="bfloat16"``: hidden layers in
-        bfloat16 (see :class:`QPosteriorMLP`)."""
+        standardises the observation inside the module; ``action_standardizer`` (``[action_dim]``,
+        continuous only) the action, e.g. ``InputStandardizer(box centre, box half-width)`` to map a
+        narrow action box onto [−1, 1]. ``matmul_dtype="bfloat16"``: hidden layers in bfloat16 (see
+        :class:`QPosteriorMLP`)."""
         if standardizer is not None and standardizer.loc.shape[0] != obs_dim:
             raise ValueError(f"standardizer has {standardizer.loc.shape[0]} features, obs_dim is {obs_dim}")
+        if action_standardizer is not None and (num_actions is not None or action_standardizer.loc.shape[0] != action_dim):
+            raise ValueError("action_standardizer needs a continuous encoder (num_actions=None) with "
+                             f"action_dim={action_standardizer.loc.shape[0]} features, got num_actions={num_actions}, "
+                             f"action_dim={action_dim}")
         build_config = {
             "builder": "mlp", "obs_dim": int(obs_dim), "num_actions": num_actions, "action_dim": action_dim,
             "embedding_dim": int(embedding_dim), "num_cells": [int(c) for c in num_cells],
             "activation": _activation_name(activation), "init_scale": float(init_scale),
             "observation_key": observation_key, "action_key": action_key,
             "standardizer": standardizer is not None,
+            "action_standardizer": action_standardizer is not None,
             "matmul_dtype": None if _check_matmul_dtype(matmul_dtype) is None else "bfloat16",
         }
         if num_actions is None:
             if action_dim is None:
                 raise ValueError("continuous encoder (num_actions=None) needs action_dim")
             net = QPosteriorMLP(obs_dim + action_dim, None, embedding_dim, num_cells, activation, init_scale, matmul_dtype)
-            encoder = cls(_ConcatInputs(net, standardizer), in_keys=(observation_key, action_key), num_actions=None)
+            encoder = cls(_ConcatInputs(net, standardizer, action_standardizer), in_keys=(observation_key, action_key),
+                          num_actions=None)
         else:
             net = QPosteriorMLP(obs_dim, num_actions, embedding_dim, num_cells, activation, init_scale, matmul_dtype)
             if standardizer is not None:
@@ -301,6 +310,9 @@ class QVIRLEncoder(TensorDictModule):
         obs_dim = config["obs_dim"]
         if config.pop("standardizer"):
             config["standardizer"] = InputStandardizer(torch.zeros(obs_dim), torch.ones(obs_dim))
+        if config.pop("action_standardizer", False):  # absent in models saved before the option
+            act = config["action_dim"]
+            config["action_standardizer"] = InputStandardizer(torch.zeros(act), torch.ones(act))
         return cls.mlp(**config)
 
 
@@ -318,17 +330,21 @@ class _Standardized(nn.Module):
 
 class _ConcatInputs(nn.Module):
     """Concatenate (observation, action) along the feature dim before the wrapped module
-    (the observation standardised first when a standardizer is given)."""
+    (each standardised first when its standardizer is given)."""
 
-    def __init__(self, module: nn.Module, standardizer: InputStandardizer | None = None):
+    def __init__(self, module: nn.Module, standardizer: InputStandardizer | None = None,
+                 action_standardizer: InputStandardizer | None = None):
         super().__init__()
         self.module = module
         self.standardizer = standardizer
+        self.action_standardizer = action_standardizer
         self.num_actions = None
 
     def forward(self, observation: torch.Tensor, action: torch.Tensor):
         if self.standardizer is not None:
             observation = self.standardizer(observation)
+        if self.action_standardizer is not None:
+            action = self.action_standardizer(action.to(self.action_standardizer.loc.dtype))
         # Candidate actions [*B, N, act] score against one observation [*B, obs].
         while observation.ndim < action.ndim:
             observation = observation.unsqueeze(-2)
@@ -363,6 +379,8 @@ class _ConcatInputs(nn.Module):
             for observation, actions in groups:
                 if self.standardizer is not None:
                     observation = self.standardizer(observation)
+                if self.action_standardizer is not None:
+                    actions = self.action_standardizer(actions.to(self.action_standardizer.loc.dtype))
                 state_part = nn.functional.linear(observation, w_s, first.bias)  # [n, H1]
                 action_part = nn.functional.linear(actions.to(observation.dtype), w_a)  # [n, N, H1]
                 h = state_part.unsqueeze(-2) + action_part
