@@ -34,7 +34,7 @@ class OnlineConfig:
     weight_decay: float = 1e-3
     collect_every: int = 2000      # gradient steps between two collections
     frames_per_collect: int = 1000  # env steps per collection (one Safety Gymnasium episode)
-    action_noise: float = 0.3      # std of the Gaussian perturbation of the apprentice's action
+    action_noise: float = 0.3      # std of the Gaussian perturbation of the apprentice's action, x half the box's width
     log_every: int = 500
     num_envs: int = 1              # >1: collect from a TorchRL SerialEnv of that many envs
     seed: int | None = None        # seeds the collector's env(s); None leaves them unseeded
