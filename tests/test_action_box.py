@@ -138,18 +138,28 @@ def test_demonstration_action_box_bad_input(actions, margin, match):
         demonstration_action_box(actions, Bounded(-torch.ones(2), torch.ones(2), shape=(2,)), margin=margin)
 
 
-def test_exploration_noise_is_relative_to_the_box():
-    """σ × half the box's width per coordinate, projected onto the box: on a [-1, 1] box σ itself."""
+def test_exploration_noise_shrinks_with_the_box():
+    """train_online's noise: σ·N(0, std²) projected onto the apprentice's box, std = box_noise_scale (the
+    box's width over the env's): σ itself in the env's box (as TorchRL's AdditiveGaussianModule), σ × 0.02
+    in a box 0.02 of the env's width."""
     from tensordict.nn import TensorDictModule
 
-    from torchrl_qvirl.trainers.online import exploration_policy
+    from torchrl_qvirl.trainers.online import box_noise_scale, exploration_policy
 
     zero = TensorDictModule(lambda obs: torch.zeros(obs.shape[0], 2), in_keys=["observation"], out_keys=["action"])
     td = TensorDict(observation=torch.zeros(20000, 1), batch_size=[20000])
-    for half in (1.0, 0.02):
-        box = Bounded(-half * torch.ones(2), half * torch.ones(2), shape=(2,))
+    env_box = Bounded(torch.tensor([-20.0, -1.0]), torch.tensor([20.0, 1.0]), shape=(2,))
+    narrow = Bounded(torch.tensor([-0.4, -0.02]), torch.tensor([0.4, 0.02]), shape=(2,))
+    for box, expected in ((env_box, torch.tensor([0.3, 0.3])), (narrow, torch.tensor([0.3 * 0.02, 0.3 * 0.02]))):
+        scale = box_noise_scale(box, env_box)
         with set_exploration_type(ExplorationType.RANDOM):
-            action = exploration_policy(zero, box, 0.3)(td.clone())["action"]
-        assert action.abs().max() <= half + 1e-7
-        # clipping at 3.3 sigma barely moves the std
-        assert torch.allclose(action.std(0), torch.full((2,), 0.3 * half), rtol=0.05)
+            action = exploration_policy(zero, box, 0.3, std=scale)(td.clone())["action"]
+        low, high = box.space.low, box.space.high
+        assert ((action >= low - 1e-7) & (action <= high + 1e-7)).all()
+        assert torch.allclose(action.std(0), expected, rtol=0.05)  # clipping at 3.3 σ barely moves it
+    with set_exploration_type(ExplorationType.RANDOM):  # std 1 (the default) draws what TorchRL's module draws
+        torch.manual_seed(0)
+        a = exploration_policy(zero, env_box, 0.3)(td[:5].clone())["action"]
+        torch.manual_seed(0)
+        b = exploration_policy(zero, env_box, 0.3, std=box_noise_scale(env_box, env_box))(td[:5].clone())["action"]
+    assert torch.equal(a, b)

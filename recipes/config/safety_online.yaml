@@ -43,7 +43,7 @@ train:
   collect_every: 500          # Adam steps between two apprentice collections
   frames_per_collect: 1000
   collect_envs: 1             # >1: collect from a SerialEnv (frames_per_collect split over the envs)
-  action_noise: 0.3           # std of the Gaussian perturbation of the apprentice's actions, as a fraction of half the action box's width (the env's [-1, 1]: the std itself)
+  action_noise: 0.3           # std of the Gaussian perturbation of the apprentice's actions (env.action_box=demonstrations: times that box's width over the env's, per coordinate)
   expert_kl_proportion: 0.5   # share of expert rows in the KL batch (the rest: online rows)
   kl_segment_length: 1        # >1: KL rows in runs of consecutive transitions (results/safety_tuning.md)
   kl_size_factor: null        # lambda: the KL weighs as lambda * N_E transitions (an expectation, H1) instead of the growing KL set

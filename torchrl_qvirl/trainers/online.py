@@ -34,7 +34,7 @@ class OnlineConfig:
     weight_decay: float = 1e-3
     collect_every: int = 2000      # gradient steps between two collections
     frames_per_collect: int = 1000  # env steps per collection (one Safety Gymnasium episode)
-    action_noise: float = 0.3      # std of the Gaussian perturbation of the apprentice's action, x half the box's width
+    action_noise: float = 0.3      # std of the Gaussian perturbation of the apprentice's action (x box_noise_scale)
     log_every: int = 500
     num_envs: int = 1              # >1: collect from a TorchRL SerialEnv of that many envs
     seed: int | None = None        # seeds the collector's env(s); None leaves them unseeded
@@ -77,21 +77,27 @@ class _ReplayedActions(TensorDictModuleBase):
         return tensordict
 
 
-def exploration_policy(actor, action_spec, sigma: float):
-    """The apprentice followed by a fixed Gaussian action perturbation of std σ × half the box's width
-    per coordinate (σ itself on a [−1, 1] box), projected onto the spec; σ = 0: the apprentice alone
-    (a probabilistic actor then explores with its own random mode). TorchRL's
-    :class:`AdditiveGaussianModule` adds σ·N(0, std²) with one std; here std is the half-widths, so
-    that σ means the same on a narrow box (e.g. :func:`~torchrl_qvirl.modules.action_box.demonstration_action_box`)."""
+def exploration_policy(actor, action_spec, sigma: float, std: float | torch.Tensor = 1.0):
+    """The apprentice followed by a fixed Gaussian action perturbation σ·N(0, std²) (TorchRL's
+    :class:`AdditiveGaussianModule`; ``std`` a number or one per action coordinate), projected onto
+    the spec; σ = 0: the apprentice alone (a probabilistic actor then explores with its own random mode)."""
     if sigma < 0:
         raise ValueError(f"action noise must be >= 0, got {sigma}")
     if sigma == 0:
         return actor
     noise = AdditiveGaussianModule(action_spec, sigma_init=sigma, sigma_end=sigma, annealing_num_steps=1, safe=True)
-    if hasattr(getattr(action_spec, "space", None), "low"):  # a box (Bounded); other specs keep std 1
-        low, high = action_box(action_spec)
-        noise.std = ((high - low) / 2).to(noise.std.dtype)
+    if not isinstance(std, (int, float)) or std != 1.0:
+        noise.std = torch.as_tensor(std, dtype=noise.std.dtype)
     return TensorDictSequential(actor, noise)
+
+
+def box_noise_scale(action_spec, env_action_spec) -> torch.Tensor:
+    """``[act]``: the width of ``action_spec``'s box over the env's, per coordinate: the exploration
+    noise shrinks with a narrower box (e.g. :func:`~torchrl_qvirl.modules.action_box.demonstration_action_box`)
+    and stays the env's own where the two boxes agree."""
+    low, high = action_box(action_spec)
+    env_low, env_high = action_box(env_action_spec)
+    return (high - low) / (env_high - env_low)
 
 
 def train_online(
@@ -118,8 +124,8 @@ def train_online(
     one Adam with the posterior's parameters at ``cfg.lr`` and the policies' at ``cfg.policy_lr``
     (no weight decay). Their diagnostics are logged as ``<prefix>/<name>/<key>``.
 
-    ``action_spec``: the box the apprentice acts in, onto which the exploration noise is projected
-    (:func:`exploration_policy`); default the env's.
+    ``action_spec``: the box the apprentice acts in (default the env's): the exploration noise is
+    projected onto it, its std scaled by :func:`box_noise_scale` (1 where the box is the env's).
 
     ``checkpoint`` (:class:`~torchrl_qvirl.trainers.checkpoint.Checkpointer`): saves the loss, the
     optimiser, the replay (online storage included), the policy losses and the RNGs; a resumed run
@@ -131,8 +137,11 @@ def train_online(
     if cfg.num_envs < 1 or cfg.frames_per_collect % cfg.num_envs:
         raise ValueError(f"frames_per_collect={cfg.frames_per_collect} must be a positive multiple of num_envs={cfg.num_envs}")
     env = make_env()
-    policy = _ReplayedActions(exploration_policy(actor, env.action_spec if action_spec is None else action_spec,
-                                                 cfg.action_noise))
+    if action_spec is None:
+        policy = _ReplayedActions(exploration_policy(actor, env.action_spec, cfg.action_noise))
+    else:
+        policy = _ReplayedActions(exploration_policy(actor, action_spec, cfg.action_noise,
+                                                     std=box_noise_scale(action_spec, env.action_spec)))
     env.close()
     def create_env():  # seeded before the collector's first reset, so no frame mixes two states
         env = make_env() if cfg.num_envs == 1 else SerialEnv(cfg.num_envs, make_env)
