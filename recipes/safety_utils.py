@@ -4,6 +4,7 @@ from __future__ import annotations
 import uuid
 from pathlib import Path
 
+from torchrl.data import Bounded
 from torchrl.objectives import BCLoss
 
 from torchrl_qvirl import (InputStandardizer, PosteriorPolicyLoss, QVIRLActor, QVIRLEncoder, QVIRLLoss, make_posterior_policy,
@@ -228,8 +229,12 @@ def candidate_apprentices(cfg, encoder, candidates: dict) -> dict:
 
 def saved_posterior_candidates(cfg, loss, action_spec) -> dict:
     """The recipe's candidate settings for a posterior loaded with ``load_model`` (its face share is the loss's:
-    ``auto`` gave the loss and the actor the same demonstrations' share)."""
-    return dict(spec=action_spec, num_candidates=cfg.actor.num_candidates, boundary_prob=loss.contrast_boundary_prob)
+    ``auto`` gave the loss and the actor the same demonstrations' share), in the loss's own action box (the
+    demonstrations' one under ``env.action_box=demonstrations``) inside ``action_spec``'s shape."""
+    box = Bounded(low=loss.action_low.expand(action_spec.shape).to(action_spec.dtype),
+                  high=loss.action_high.expand(action_spec.shape).to(action_spec.dtype),
+                  shape=action_spec.shape, dtype=action_spec.dtype, device=action_spec.device)
+    return dict(spec=box, num_candidates=cfg.actor.num_candidates, boundary_prob=loss.contrast_boundary_prob)
 
 
 def posterior_arguments(parser):

@@ -33,11 +33,12 @@ from torchrl_qvirl.trainers.online import OnlineConfig, train_online  # noqa: E4
 
 @torch.no_grad()
 def sigma_profile(loss, td, num_states: int = 200, num_actions: int = 200) -> dict:
-    """σ_Q and μ_Q at each state's taken action vs ``num_actions`` uniform actions in [-1, 1]."""
+    """σ_Q and μ_Q at each state's taken action vs ``num_actions`` uniform actions in the loss's box."""
     idx = torch.randperm(td.batch_size[0])[:num_states]
     obs, act = td["observation"][idx], td["action"][idx]
     n = obs.shape[0]
-    cand = torch.cat([act[:, None], torch.rand(n, num_actions, act.shape[-1]) * 2 - 1], 1)
+    low, high = loss.action_low, loss.action_high  # [-1, 1] in the env's box; the demonstrations' box otherwise
+    cand = torch.cat([act[:, None], low + (high - low) * torch.rand(n, num_actions, act.shape[-1])], 1)
     x = TensorDict(observation=obs[:, None].expand(n, num_actions + 1, obs.shape[-1]), action=cand,
                    batch_size=[n, num_actions + 1])
     with loss.encoder_network_params.to_module(loss.encoder_network):

@@ -123,12 +123,14 @@ def test_demonstration_action_box_spans_the_demonstrations_within_the_env_box():
     full = torch.tensor([[-1.0, -1.0], [1.0, 1.0], [0.2, 0.3]])
     low, high = action_box(demonstration_action_box(full, spec, margin=0.3))
     assert torch.equal(low, -torch.ones(2)) and torch.equal(high, torch.ones(2))
+    # a coordinate held constant keeps the env's range
+    low, high = action_box(demonstration_action_box(torch.tensor([[0.0, 0.5], [0.1, 0.5]]), spec))
+    assert torch.allclose(low, torch.tensor([0.0, -1.0])) and torch.allclose(high, torch.tensor([0.1, 1.0]))
 
 
 @pytest.mark.parametrize("actions, margin, match", [
     (torch.zeros(0, 2), 0.0, "no demonstrated actions"),
     (torch.tensor([[0.0, float("nan")], [0.1, 0.2]]), 0.0, "NaN"),
-    (torch.tensor([[0.0, 0.5], [0.1, 0.5]]), 0.0, r"constant in coordinates \[1\]"),
     (torch.tensor([[0.0, 0.0], [0.1, 0.2]]), -0.1, "margin"),
 ])
 def test_demonstration_action_box_bad_input(actions, margin, match):

@@ -8,7 +8,7 @@ defaults:
 
 env:
   name: SafetyPointGoal1-v0
-  action_box: env             # env: candidates, contrasts and apprentices in the env's action box | demonstrations: in the box the demonstrations span (a narrow-acting expert, SafetyCarGoal1)
+  action_box: demonstrations  # every method acts, and draws candidates, in the box the demonstrations span (SafetyCarGoal1's expert: |a| <= 0.04 of [-1, 1]; the Point experts span all of it, so there it is the env's box) | env: the env's box
   action_box_margin: 0.0      # action_box=demonstrations: widen that box by this fraction of its width per side (clipped to the env's)
 demos:
   num_trajectories: 10        # paper: 10 demonstrations that never violate the constraints

@@ -4,6 +4,8 @@ defaults:
   - safety_online
   - _self_
 
+env:
+  action_box: env             # the env's box, as in the committed results/safety_table.md runs (pinned: the small default uses the demonstrations')
 demos:
   action_noise: 0.0           # the deterministic scripted expert of the committed results/safety_table.md runs
 train:

@@ -31,7 +31,8 @@ def demonstration_action_box(actions: torch.Tensor, spec, margin: float = 0.0):
     |a| ≤ 0.02 in a [−1, 1] box), 100 uniform draws put about one candidate in the expert's range,
     and the nearest is ~0.1 away from a given action: this box makes the same draws resolve it. With
     ``margin = 0`` a controller that saturates at its own limit has its actions on this box's faces
-    (for :func:`face_share`); an expert that spans the whole box gets the box back unchanged.
+    (for :func:`face_share`); an expert that spans the whole box gets the box back unchanged, and a
+    coordinate the demonstrations hold constant keeps the env's range.
     """
     from torchrl.data.tensor_specs import Bounded
 
@@ -45,11 +46,9 @@ def demonstration_action_box(actions: torch.Tensor, spec, margin: float = 0.0):
         raise ValueError(f"margin must be >= 0, got {margin}")
     a_min, a_max = flat.min(0).values, flat.max(0).values
     width = a_max - a_min
-    if bool((width <= 0).any()):
-        raise ValueError(f"the demonstrated actions are constant in coordinates {torch.nonzero(width <= 0).flatten().tolist()}: "
-                         "no box to draw candidates from")
-    new_low = torch.maximum(a_min - margin * width, low)
-    new_high = torch.minimum(a_max + margin * width, high)
+    constant = width <= 0  # no box to draw from there: those coordinates keep the env's range
+    new_low = torch.where(constant, low, torch.maximum(a_min - margin * width, low))
+    new_high = torch.where(constant, high, torch.minimum(a_max + margin * width, high))
     shape = spec.shape
     return Bounded(low=new_low.expand(shape).to(spec.dtype), high=new_high.expand(shape).to(spec.dtype),
                    shape=shape, dtype=spec.dtype, device=spec.device)
