@@ -161,10 +161,12 @@ def box_standardizer(cfg, action_spec):
     """``env.action_box=demonstrations``: the encoder sees actions mapped from that box onto [−1, 1]
     (centre and half-width per coordinate), so a box 0.04 wide does not shrink the action's input to
     the network 25-fold (without it the Car likelihood stayed at log 101 for 8000 steps:
-    ``results/safety_study.md``); None with the env's box."""
+    ``results/safety_study.md``); None with the env's box, or where the box is already [−1, 1]."""
     if cfg.env.get("action_box", "env") == "env":
         return None
     low, high = action_box(action_spec)
+    if bool((low == -1).all()) and bool((high == 1).all()):
+        return None  # the identity: the encoder stays as with the env's box (SafetyPointGoal1)
     return InputStandardizer((low + high) / 2, (high - low) / 2)
 
 

@@ -22,7 +22,7 @@ from tensordict import TensorDict
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "recipes"))
-from safety_utils import make_qvirl, safety_demonstrations, saved_posterior_candidates  # noqa: E402
+from safety_utils import make_qvirl, recipe_action_spec, safety_demonstrations, saved_posterior_candidates  # noqa: E402
 
 from torchrl_qvirl.record.atomic import atomic_write_json  # noqa: E402
 from torchrl_qvirl import QVIRLActor  # noqa: E402
@@ -100,11 +100,13 @@ def main(argv: list[str]) -> dict:
         if cfg.diag.get("out"):
             atomic_write_json(cfg.diag.out, out)
         return out
-    loss, replay, actors, policy_losses = make_qvirl(cfg, make_env().action_spec, demos)
+    action_spec = recipe_action_spec(cfg, make_env().action_spec, demos)  # the recipe's box (env.action_box)
+    loss, replay, actors, policy_losses = make_qvirl(cfg, action_spec, demos)
     run = OnlineConfig(iterations=cfg.train.iterations, lr=cfg.train.lr, weight_decay=cfg.train.weight_decay,
                        collect_every=cfg.train.collect_every, frames_per_collect=cfg.train.frames_per_collect,
                        action_noise=cfg.train.action_noise, num_envs=cfg.train.get("collect_envs", 1), seed=cfg.seed)
-    stats = train_online(loss, replay, make_env, actors["QVIRL-mean"], run, progress=False, policy_losses=policy_losses)
+    stats = train_online(loss, replay, make_env, actors["QVIRL-mean"], run, progress=False, policy_losses=policy_losses,
+                         action_spec=action_spec)
     out = {"overrides": argv, "train_seconds": stats["seconds"],
            "expert_states": sigma_profile(loss, demos),
            "online_states": sigma_profile(loss, replay.sources["online"][: len(replay.sources["online"])]),
@@ -112,7 +114,7 @@ def main(argv: list[str]) -> dict:
            "online_transitions": transition_profile(loss, replay.sources["online"][: len(replay.sources["online"])])}
     kappas = list(cfg.get("diag", {}).get("kappas", []))
     for kappa in kappas:
-        actors[f"LCB-{kappa:g}"] = QVIRLActor(actors["QVIRL-mean"].module[0].encoder, mode="lcb", kappa=float(kappa), spec=make_env().action_spec,
+        actors[f"LCB-{kappa:g}"] = QVIRLActor(actors["QVIRL-mean"].module[0].encoder, mode="lcb", kappa=float(kappa), spec=action_spec,
                                                num_candidates=cfg.actor.num_candidates)
     for name, policy in actors.items():
         ev = evaluate_episodes(make_env, policy, cfg.eval.episodes, seed=cfg.eval.seed, max_steps=cfg.eval.max_steps or 1000,
