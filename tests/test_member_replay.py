@@ -96,3 +96,18 @@ def test_feeds_a_vmapped_loss_like_stacked_qvirl_replays():
     reference = QVIRLReplay(data[1], batch_size=8).sample()
     assert set(reference["kl"].keys()) >= {"kl_weight", "source"}
     assert torch.allclose(reference["kl"]["kl_weight"], batch["kl"][1]["kl_weight"])
+
+
+def test_same_rows_as_qvirl_replays_seeded_per_member():
+    """Member k's rows are those of QVIRLReplay(demos_k, seed=1000 * seed + k), index for index (the
+    committed classic-control sweeps were made with one QVIRLReplay per member)."""
+    data = [member_data(n, k) for k, n in enumerate(SIZES)]
+    replay = MemberReplay(data, batch_size=16, seed=2)
+    singles = [QVIRLReplay(d, batch_size=16, seed=2000 + k) for k, d in enumerate(data)]
+    for _ in range(3):
+        batch = replay.sample()
+        for k, single in enumerate(singles):
+            ref = single.sample()
+            for part in ("expert", "kl"):
+                assert torch.equal(batch[part][k]["observation"], ref[part]["observation"])
+            assert torch.equal(batch["kl"][k]["kl_weight"], ref["kl"]["kl_weight"])

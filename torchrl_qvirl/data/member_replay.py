@@ -21,7 +21,8 @@ class MemberReplay:
     for the KL with ``kl_weight = N_k / B`` and ``source = 0`` (expert): the strictly-batch batch of
     :class:`~torchrl_qvirl.data.QVIRLReplay` (App. B.1), the same distribution, and member k's
     rows come only from member k's data. Member k draws from its own generator (seed
-    ``1000 · seed + k``), so its rows do not depend on how many members train beside it.
+    ``1000 · seed + k``), so its rows do not depend on how many members train beside it, and they are
+    the rows a :class:`QVIRLReplay` seeded the same way samples (index for index).
 
     Why not K :class:`QVIRLReplay`\\ s and ``torch.stack``: each TorchRL ``sample()`` indexes its
     storage leaf by leaf, and at K = 10 the ten samples and the stack cost 3.7 ms a step on this CPU,
@@ -69,8 +70,10 @@ class MemberReplay:
     def sample(self) -> TensorDict:
         """``TensorDict(expert=[K, B], kl=[K, B], batch_size=[K])``."""
         k, b = self.num_members, self.batch_size
-        u = torch.stack([torch.rand(2 * b, generator=g) for g in self.generators])  # [K, 2B]
-        index = (u * self.sizes.unsqueeze(-1)).long().clamp_max_(self.sizes.unsqueeze(-1) - 1)  # [K, 2B], < N_k
+        # the expert rows, then the KL rows: the draws TorchRL's RandomSampler makes for a QVIRLReplay with
+        # this member's generator, so a run gives the same rows as K QVIRLReplays seeded 1000 · seed + k
+        index = torch.stack([torch.cat([torch.randint(int(n), (b,), generator=g), torch.randint(int(n), (b,), generator=g)])
+                             for n, g in zip(self.sizes, self.generators)])  # [K, 2B], member k's < N_k
         rows = self.storage[self._members, index]  # [K, 2B]
         expert, kl = rows.split([b, b], dim=1)
         kl = kl.set("kl_weight", self._kl_weight.clone()).set("source", torch.zeros(k, b, dtype=torch.long))
