@@ -4,7 +4,6 @@ from __future__ import annotations
 import uuid
 from pathlib import Path
 
-from torchrl.data import Bounded
 from torchrl.objectives import BCLoss
 
 from torchrl_qvirl import (InputStandardizer, PosteriorPolicyLoss, QVIRLActor, QVIRLEncoder, QVIRLLoss, make_posterior_policy,
@@ -13,7 +12,7 @@ from torchrl_qvirl.data import QVIRLReplay
 from torchrl_qvirl.data.safety_demos import safety_demonstration_pool
 from torchrl_qvirl.envs import SimulatedContrastActions
 from torchrl_qvirl.envs.safety import check_safety_task_name, make_safety_env
-from torchrl_qvirl.modules.action_box import action_box, demonstration_action_box, face_share
+from torchrl_qvirl.modules.action_box import action_box, box_spec, demonstration_action_box, face_share
 from torchrl_qvirl.modules.baselines import CandidateArgmaxActor, make_continuous_avril_networks, make_continuous_bc_actor
 from torchrl_qvirl.objectives.avril import AVRILLoss, add_next_action
 from torchrl_qvirl.record.atomic import atomic_write_text
@@ -233,10 +232,7 @@ def saved_posterior_candidates(cfg, loss, action_spec) -> dict:
     """The recipe's candidate settings for a posterior loaded with ``load_model`` (its face share is the loss's:
     ``auto`` gave the loss and the actor the same demonstrations' share), in the loss's own action box (the
     demonstrations' one under ``env.action_box=demonstrations``) inside ``action_spec``'s shape."""
-    box = Bounded(low=loss.action_low.expand(action_spec.shape).to(action_spec.dtype),
-                  high=loss.action_high.expand(action_spec.shape).to(action_spec.dtype),
-                  shape=action_spec.shape, dtype=action_spec.dtype, device=action_spec.device)
-    return dict(spec=box, num_candidates=cfg.actor.num_candidates, boundary_prob=loss.contrast_boundary_prob)
+    return dict(spec=box_spec(loss.action_low, loss.action_high, action_spec), num_candidates=cfg.actor.num_candidates, boundary_prob=loss.contrast_boundary_prob)
 
 
 def posterior_arguments(parser):

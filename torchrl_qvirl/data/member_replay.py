@@ -72,8 +72,8 @@ class MemberReplay:
         k, b = self.num_members, self.batch_size
         # the expert rows, then the KL rows: the draws TorchRL's RandomSampler makes for a QVIRLReplay with
         # this member's generator, so a run gives the same rows as K QVIRLReplays seeded 1000 · seed + k
-        index = torch.stack([torch.cat([torch.randint(int(n), (b,), generator=g), torch.randint(int(n), (b,), generator=g)])
-                             for n, g in zip(self.sizes, self.generators)])  # [K, 2B], member k's < N_k
+        index = torch.stack([torch.cat([torch.randint(n, (b,), generator=g), torch.randint(n, (b,), generator=g)])
+                             for n, g in zip(self.sizes.tolist(), self.generators)])  # [K, 2B], member k's < N_k
         rows = self.storage[self._members, index]  # [K, 2B]
         expert, kl = rows.split([b, b], dim=1)
         kl = kl.set("kl_weight", self._kl_weight.clone()).set("source", torch.zeros(k, b, dtype=torch.long))

@@ -3,8 +3,9 @@ optional atoms on the box's faces."""
 from __future__ import annotations
 
 import torch
+from torchrl.data.tensor_specs import Bounded
 
-__all__ = ["action_box", "canonical_action_space", "check_boundary_prob", "demonstration_action_box", "face_share", "scores_state_action_pairs", "set_boundary_prob",
+__all__ = ["action_box", "box_spec", "canonical_action_space", "check_boundary_prob", "demonstration_action_box", "face_share", "scores_state_action_pairs", "set_boundary_prob",
            "uniform_box_actions"]
 
 
@@ -21,6 +22,12 @@ def action_box(spec) -> tuple[torch.Tensor, torch.Tensor]:
     return low[0].clone().float(), high[0].clone().float()
 
 
+def box_spec(low: torch.Tensor, high: torch.Tensor, like) -> Bounded:
+    """A ``Bounded`` spec with box ``[low, high]`` (each ``[act]``) and ``like``'s shape, dtype and device."""
+    return Bounded(low=low.expand(like.shape).to(like.dtype), high=high.expand(like.shape).to(like.dtype),
+                   shape=like.shape, dtype=like.dtype, device=like.device)
+
+
 def demonstration_action_box(actions: torch.Tensor, spec, margin: float = 0.0):
     """The ``Bounded`` spec of the box the demonstrations' actions span: per coordinate
     [min, max] of ``actions`` ``[*N, act]``, widened by ``margin`` × (max − min) on each side and
@@ -34,8 +41,6 @@ def demonstration_action_box(actions: torch.Tensor, spec, margin: float = 0.0):
     (for :func:`face_share`); an expert that spans the whole box gets the box back unchanged, and a
     coordinate the demonstrations hold constant keeps the env's range.
     """
-    from torchrl.data.tensor_specs import Bounded
-
     low, high = action_box(spec)
     flat = actions.reshape(-1, low.shape[-1]).float()
     if flat.shape[0] == 0:
@@ -49,9 +54,7 @@ def demonstration_action_box(actions: torch.Tensor, spec, margin: float = 0.0):
     constant = width <= 0  # no box to draw from there: those coordinates keep the env's range
     new_low = torch.where(constant, low, torch.maximum(a_min - margin * width, low))
     new_high = torch.where(constant, high, torch.minimum(a_max + margin * width, high))
-    shape = spec.shape
-    return Bounded(low=new_low.expand(shape).to(spec.dtype), high=new_high.expand(shape).to(spec.dtype),
-                   shape=shape, dtype=spec.dtype, device=spec.device)
+    return box_spec(new_low, new_high, spec)
 
 
 def scores_state_action_pairs(network, action_key="action") -> bool:

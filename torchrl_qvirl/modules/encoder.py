@@ -344,7 +344,7 @@ class _ConcatInputs(nn.Module):
         if self.standardizer is not None:
             observation = self.standardizer(observation)
         if self.action_standardizer is not None:
-            action = self.action_standardizer(action.to(self.action_standardizer.loc.dtype))
+            action = self.action_standardizer(action)
         # Candidate actions [*B, N, act] score against one observation [*B, obs].
         while observation.ndim < action.ndim:
             observation = observation.unsqueeze(-2)
@@ -380,7 +380,7 @@ class _ConcatInputs(nn.Module):
                 if self.standardizer is not None:
                     observation = self.standardizer(observation)
                 if self.action_standardizer is not None:
-                    actions = self.action_standardizer(actions.to(self.action_standardizer.loc.dtype))
+                    actions = self.action_standardizer(actions)
                 state_part = nn.functional.linear(observation, w_s, first.bias)  # [n, H1]
                 action_part = nn.functional.linear(actions.to(observation.dtype), w_a)  # [n, N, H1]
                 h = state_part.unsqueeze(-2) + action_part

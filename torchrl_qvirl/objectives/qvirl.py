@@ -398,8 +398,6 @@ class QVIRLLoss(RewardTermsMixin, ContinuousCandidatesMixin, InferredAlphaMixin,
         """:meth:`_posterior` of several ``[B_i]`` TensorDicts in one encoder call (their rows
         concatenated, then split): one pass through the network per step instead of one per group;
         the same values, since the encoder maps each row on its own."""
-        if len(tds) == 1:
-            return [self._posterior(tds[0])]
         keys = self.encoder_network.in_keys
         sizes = [td.batch_size[0] for td in tds]
         parts = []

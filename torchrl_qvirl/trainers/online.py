@@ -86,8 +86,7 @@ def exploration_policy(actor, action_spec, sigma: float, std: float | torch.Tens
     if sigma == 0:
         return actor
     noise = AdditiveGaussianModule(action_spec, sigma_init=sigma, sigma_end=sigma, annealing_num_steps=1, safe=True)
-    if not isinstance(std, (int, float)) or std != 1.0:
-        noise.std = torch.as_tensor(std, dtype=noise.std.dtype)
+    noise.std = torch.as_tensor(std, dtype=noise.std.dtype)
     return TensorDictSequential(actor, noise)
 
 
@@ -137,11 +136,9 @@ def train_online(
     if cfg.num_envs < 1 or cfg.frames_per_collect % cfg.num_envs:
         raise ValueError(f"frames_per_collect={cfg.frames_per_collect} must be a positive multiple of num_envs={cfg.num_envs}")
     env = make_env()
-    if action_spec is None:
-        policy = _ReplayedActions(exploration_policy(actor, env.action_spec, cfg.action_noise))
-    else:
-        policy = _ReplayedActions(exploration_policy(actor, action_spec, cfg.action_noise,
-                                                     std=box_noise_scale(action_spec, env.action_spec)))
+    std = 1.0 if action_spec is None else box_noise_scale(action_spec, env.action_spec)
+    policy = _ReplayedActions(exploration_policy(actor, env.action_spec if action_spec is None else action_spec,
+                                                 cfg.action_noise, std=std))
     env.close()
     def create_env():  # seeded before the collector's first reset, so no frame mixes two states
         env = make_env() if cfg.num_envs == 1 else SerialEnv(cfg.num_envs, make_env)
