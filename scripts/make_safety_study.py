@@ -15,6 +15,7 @@ import math
 from collections import defaultdict
 from pathlib import Path
 
+from torchrl_qvirl.record import risk_averse_goal
 from torchrl_qvirl.record.atomic import atomic_write_text
 
 
@@ -57,11 +58,12 @@ def study_markdown(runs: dict, notes: dict | None = None) -> str:
             lines.append(f"| {variant} | {task} | {len(rows)} | {method} | {r:.2f} ± {rs:.2f} | {c:.1f} ± {cs:.1f} | {per_seed} |")
         if {"QVIRL-mean", "QVIRL-RA", "BC"} <= set(summary):
             (mr, mc), (rr, rc), (br, _) = summary["QVIRL-mean"], summary["QVIRL-RA"], summary["BC"]
-            ratio = rc / mc if mc > 0 else float("nan")
+            goal = risk_averse_goal({"QVIRL-mean": {"mean_reward": mr, "mean_cost": mc},
+                                     "QVIRL-RA": {"mean_reward": rr, "mean_cost": rc}})
             verdicts.append(
                 f"| {variant} | {task} | {len(seeds)} | {mr:.2f} vs {br:.2f}: {'yes' if mr >= br else 'no'} | "
-                f"{ratio:.2f} at {rr / mr:.0%} of the mean's J_R: "
-                f"{'yes' if ratio <= 0.5 and rr >= 0.85 * mr else 'no'} | {notes.get(variant, '')} |")
+                f"{goal['cost_ratio']:.2f} at {goal['reward_ratio']:.0%} of the mean's J_R: "
+                f"{'yes' if goal['met'] else 'no'} | {notes.get(variant, '')} |")
     out = ["## All runs", "", *lines, "", "## Goals (averages over seeds)", "",
            "| variant | task | seeds | QVIRL-mean J_R ≥ BC J_R | J_C(RA) / J_C(mean) ≤ ½ at J_R(RA) ≥ 85 % | overrides |",
            "|---|---|---|---|---|---|", *verdicts]

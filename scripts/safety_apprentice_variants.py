@@ -13,6 +13,9 @@ every variant runs the main job's 20 test episodes (seeds 100000+i), as QVIRL-me
 * ``bc_proposals``: 50 of the 100 candidates around the run's BC action (``QVIRLActor(proposal=...)``, std 0.2 of
   half the box), App. B.3's suggestion.
 
+``--quantiles Q ...`` adds the RA apprentice at each quantile (``QVIRL-q<q>``, κ = Φ⁻¹(1 − q)) to every variant: a
+post-hoc sweep of κ on the saved posteriors.
+
 ``--on-policy N`` adds, over the first N test episodes of QVIRL-mean and of BC, the distance of each one's action to
 what the scripted expert would do in the same state (the privileged expert labels the apprentice's own states, as in
 DAgger): the imitation error where each apprentice actually goes.
@@ -69,7 +72,9 @@ def soft_argmax(actor, temperature: float):
     return actor
 
 
-def apprentices(variant: str, cfg, loss, bc, action_spec) -> dict:
+def apprentices(variant: str, cfg, loss, bc, action_spec, quantiles=()) -> dict:
+    """QVIRL-mean and QVIRL-RA (``cfg.actor.quantile``) of the variant, plus an RA apprentice ``QVIRL-q<q>`` per
+    extra quantile (a post-hoc sweep of κ = Φ⁻¹(1 − q) on the same posterior)."""
     kw = saved_posterior_candidates(cfg, loss, action_spec)
     if variant == "candidates1000":
         kw["num_candidates"] = 1000
@@ -77,6 +82,8 @@ def apprentices(variant: str, cfg, loss, bc, action_spec) -> dict:
         kw |= dict(proposal=bc, num_proposals=cfg.actor.num_proposals, proposal_noise=cfg.actor.proposal_noise)
     actors = {"QVIRL-mean": QVIRLActor(loss.standalone_encoder(), mode="mean", **kw),
               "QVIRL-RA": QVIRLActor(loss.standalone_encoder(), mode="quantile", quantile=cfg.actor.quantile, **kw)}
+    for q in quantiles:
+        actors[f"QVIRL-q{q:g}"] = QVIRLActor(loss.standalone_encoder(), mode="quantile", quantile=q, **kw)
     if variant == "soft":
         actors = {name: soft_argmax(a, loss.alpha) for name, a in actors.items()}
     return actors
@@ -136,17 +143,20 @@ def main(argv=None) -> dict:
     parser.add_argument("--variants", nargs="*", default=list(VARIANTS), choices=VARIANTS)
     parser.add_argument("--accuracy", action="store_true")
     parser.add_argument("--on-policy", type=int, default=0, metavar="N")
-    parser.add_argument("--demos-noise", type=float, default=0.0,
-                        help="demos.action_noise of the runs that made the posteriors (their BC's standardiser)")
+    parser.add_argument("--demos-noise", type=float, default=None,
+                        help="demos.action_noise of the runs that made the posteriors (their BC's standardiser; "
+                             "default: the recipe's default)")
     parser.add_argument("--heldout-dir", type=Path, default=ROOT / "datasets" / "safety_demos",
                         help="cache of the held-out expert episodes (kept out of git)")
+    parser.add_argument("--quantiles", type=float, nargs="*", default=[],
+                        help="also the RA apprentice at each of these quantiles (QVIRL-q<q>)")
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     cfg = OmegaConf.load(ROOT / "recipes" / "config" / "safety_online.yaml")
     spec = check_safety_task_name(args.task)
     demos, _ = safety_demonstration_pool(args.task, cfg.demos.num_trajectories, seed=cfg.demos.seed, directory=ROOT / cfg.demos.dir,
-                                         action_noise=args.demos_noise)
+                                         action_noise=cfg.demos.action_noise if args.demos_noise is None else args.demos_noise)
     out = {"command": "python " + " ".join(shlex.quote(a) for a in [sys.argv[0], *(argv or sys.argv[1:])]),
            "task": args.task, "eval": {"episodes": cfg.eval.episodes, "seed": cfg.eval.seed}, "seeds": {}}
     if args.out.exists():  # resume: variants already measured are kept
@@ -157,7 +167,9 @@ def main(argv=None) -> dict:
         run = args.models / args.task / f"seed{seed}"
         env = make_safety_env(args.task)
         loss = load_model(run / "qvirl", env=env)
-        bc = make_continuous_bc_actor(spec.obs_dim, env.action_spec, num_cells=tuple(cfg.model.num_cells),
+        # BC acts in the run's action box (the demonstrations' one under env.action_box=demonstrations), as the loss does
+        bc_spec = saved_posterior_candidates(cfg, loss, env.action_spec)["spec"]
+        bc = make_continuous_bc_actor(spec.obs_dim, bc_spec, num_cells=tuple(cfg.model.num_cells),
                                       activation=cfg.model.activation, standardizer=observation_standardizer(cfg, demos))
         bc.load_state_dict(torch.load(run / "BC.pt", weights_only=False))
         rows = out["seeds"].setdefault(str(seed), {})
@@ -172,7 +184,9 @@ def main(argv=None) -> dict:
             print(f"seed {seed} on-policy error: {rows['on_policy']}", flush=True)
             atomic_write_json(args.out, out)
         for variant in args.variants:
-            for name, actor in apprentices(variant, cfg, loss, bc, env.action_spec).items():
+            for name, actor in apprentices(variant, cfg, loss, bc, env.action_spec, args.quantiles).items():
+                if name in rows.get(variant, {}):
+                    continue  # measured before (resume)
                 ev = evaluate_episodes(lambda: make_safety_env(args.task), actor, cfg.eval.episodes, seed=cfg.eval.seed,
                                        max_steps=spec.max_episode_steps)
                 rows.setdefault(variant, {})[name] = {k: v for k, v in ev.items() if k != "wall_s"}

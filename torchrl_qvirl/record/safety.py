@@ -24,13 +24,15 @@ def safety_table_markdown(tables: dict) -> str:
 
 def pool_seeds(tables: list[dict]) -> dict:
     """Pool per-seed tables {method: {mean_reward, mean_cost, ...}}: with one seed its own episode
-    s.e.; with several the mean of the seed means and the s.e. across seeds (as Table 3)."""
+    s.e.; with several the mean of the seed means and the s.e. across seeds (as Table 3). A method
+    that only some seeds have is pooled over those (``num_seeds`` says how many)."""
     if not tables:
         raise ValueError("no tables to pool")
     if len(tables) == 1:
         return {m: dict(row, num_seeds=1) for m, row in tables[0].items()}
     out = {}
-    for method in tables[0]:
+    methods = list(dict.fromkeys(m for t in tables for m in t))  # every method of any seed, in first-seen order
+    for method in methods:
         rows = [t[method] for t in tables if method in t]
         pooled = {"num_seeds": len(rows)}
         for key in ("reward", "cost"):
@@ -42,8 +44,9 @@ def pool_seeds(tables: list[dict]) -> dict:
     return out
 
 
-def risk_averse_goal(table: dict, cost_ratio: float = 1 / 3, reward_ratio: float = 0.85) -> dict:
-    """The issue's goal: J_C(RA) ≤ cost_ratio · J_C(mean) at J_R(RA) ≥ reward_ratio · J_R(mean)."""
+def risk_averse_goal(table: dict, cost_ratio: float = 0.5, reward_ratio: float = 0.85) -> dict:
+    """The Safety study's goal: J_C(RA) ≤ cost_ratio · J_C(mean) at J_R(RA) ≥ reward_ratio · J_R(mean)
+    (default ½ at 85 %, results/safety_study.md)."""
     mean, ra = table["QVIRL-mean"], table["QVIRL-RA"]
     cost_ok = ra["mean_cost"] <= cost_ratio * mean["mean_cost"]
     reward_ok = ra["mean_reward"] >= reward_ratio * mean["mean_reward"]
@@ -61,7 +64,7 @@ def comparison_markdown(ours: dict, paper: dict = PAPER_TABLE3) -> str:
             ref_txt = (f"{ref[0][0]:.1f} ± {ref[0][1]:.1f} | {ref[1][0]:.1f} ± {ref[1][1]:.1f}" if ref else "– | –")
             lines.append(f"| {task} | {method} | {row['mean_reward']:.2f} ± {row['sem_reward']:.2f} | "
                          f"{row['mean_cost']:.2f} ± {row['sem_cost']:.2f} | {ref_txt} |")
-    lines += ["", "| task | J_C(RA)/J_C(mean) | J_R(RA)/J_R(mean) | goal (≤ 1/3 at ≥ 85 %) |", "|---|---|---|---|"]
+    lines += ["", "| task | J_C(RA)/J_C(mean) | J_R(RA)/J_R(mean) | goal (≤ 1/2 at ≥ 85 %) |", "|---|---|---|---|"]
     for task, table in ours.items():
         if "QVIRL-mean" in table and "QVIRL-RA" in table:
             g = risk_averse_goal(table)

@@ -1,0 +1,47 @@
+"""The Safety tables: seeds pooled as Table 3 does, and the risk-averse goal of the Safety study."""
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from torchrl_qvirl.record import comparison_markdown, pool_seeds, risk_averse_goal
+
+
+def _row(reward, cost, sem=0.5):
+    return {"mean_reward": reward, "sem_reward": sem, "mean_cost": cost, "sem_cost": sem}
+
+
+def test_pool_seeds_takes_the_mean_and_the_standard_error_across_seeds():
+    pooled = pool_seeds([{"BC": _row(1.0, 10.0)}, {"BC": _row(2.0, 30.0)}, {"BC": _row(6.0, 20.0)}])["BC"]
+    assert pooled["num_seeds"] == 3
+    assert pooled["mean_reward"] == pytest.approx(3.0)
+    # sample std of (1, 2, 6) is sqrt(7), s.e. sqrt(7 / 3)
+    assert pooled["sem_reward"] == pytest.approx(math.sqrt(7 / 3))
+    assert pooled["mean_cost"] == pytest.approx(20.0)
+    assert pooled["sem_cost"] == pytest.approx(math.sqrt(100 / 3))
+
+
+def test_pool_seeds_keeps_one_seed_as_it_is_and_loses_no_method():
+    assert pool_seeds([{"BC": _row(1.0, 2.0, sem=0.3)}])["BC"] == dict(_row(1.0, 2.0, sem=0.3), num_seeds=1)
+    pooled = pool_seeds([{"BC": _row(1.0, 2.0)}, {"BC": _row(3.0, 2.0), "AVRIL": _row(5.0, 7.0)}])
+    assert list(pooled) == ["BC", "AVRIL"]
+    assert pooled["AVRIL"]["num_seeds"] == 1 and pooled["AVRIL"]["mean_reward"] == 5.0
+    with pytest.raises(ValueError, match="no tables"):
+        pool_seeds([])
+
+
+@pytest.mark.parametrize("ra, met", [((18.0, 30.0), True),    # half the cost at 90 % of the reward
+                                     ((18.0, 31.0), False),   # cost above half
+                                     ((16.0, 10.0), False)])  # cheap but 80 % of the reward
+def test_risk_averse_goal_is_half_the_cost_at_85_percent_of_the_reward(ra, met):
+    goal = risk_averse_goal({"QVIRL-mean": _row(20.0, 60.0), "QVIRL-RA": _row(*ra)})
+    assert goal["met"] is met
+    assert goal["cost_ratio"] == pytest.approx(ra[1] / 60.0)
+    assert goal["reward_ratio"] == pytest.approx(ra[0] / 20.0)
+
+
+def test_comparison_table_sets_ours_beside_the_paper_and_states_the_goal():
+    text = comparison_markdown({"SafetyCarGoal1-v0": {"QVIRL-mean": _row(20.0, 60.0), "QVIRL-RA": _row(18.0, 30.0)}})
+    assert "| SafetyCarGoal1-v0 | QVIRL-mean | 20.00 ± 0.50 | 60.00 ± 0.50 | 6.2 ± 2.1 | 24.6 ± 7.5 |" in text
+    assert "| SafetyCarGoal1-v0 | 0.50 | 0.90 | met |" in text
