@@ -76,6 +76,7 @@ def _common_train_expert(c: ConfigChecker) -> None:
     c.integer("eval.final_seed")
     c.output_file("output.checkpoint")
     c.output_file("output.results")
+    c.boolean("output.save_best")
     c.checkpointing()
     c.raise_if_any()
 

@@ -16,7 +16,9 @@ with double DQN and Huber loss, ``SoftUpdate``, ``TensorDictReplayBuffer``). Eve
 return; the best weights so far are kept (training stops early once ``eval.stop_return`` is reached). The selected weights are then
 evaluated on ``eval.final_episodes`` fresh episodes and saved to ``output.checkpoint``
 together with ``output.results`` (JSON: mean/std return, frames, wall time, command) and the training
-curve beside it (PNG).
+curve beside it (PNG). With ``output.save_best`` (default) the same three files are also written, marked
+``provisional``, at every new best periodic score: an expert trained over several sittings is on disk (and can be
+committed) from its first evaluation on, not only in the checkpoint.
 """
 from __future__ import annotations
 
@@ -125,6 +127,30 @@ def main(cfg: DictConfig) -> dict:
     def true_return(actor) -> float:  # model selection on the env's return (an expert may see it)
         return _returns(env_name, actor, periodic_episodes, int(cfg.eval.seed))["mean"]
 
+    algorithm = "SAC (TorchRL SACLoss, 2 Q-nets, auto-tuned temperature)" if mujoco else "DQN (double, Huber, SoftUpdate)"
+    base_metadata = {"env_name": env_name, "algorithm": algorithm,
+                     "num_cells": list(cfg.sac.num_cells if mujoco else cfg.network.num_cells),
+                     "activation": "relu" if mujoco else cfg.network.activation, "seed": int(cfg.seed)}
+    save = save_sac_expert if mujoco else save_expert
+    results_path = Path(cfg.output.results)
+
+    def save_best(actor, record: dict) -> None:
+        """The best weights so far, written at once (marked provisional) with the curve up to now: a run cut off
+        before its end, or whose checkpoint is lost, leaves them in output.checkpoint / output.results."""
+        history = [{"frames": h["frames"], "updates": h["updates"], "mean": h["score"], "wall_s": h["wall_s"]}
+                   for h in record["history"]]
+        ckpt = save(actor, cfg.output.checkpoint, {**base_metadata, "provisional": True, "periodic_score": record["score"],
+                                                  "selected_at_frames": record["frames"], "training_frames": record["frames"]})
+        atomic_write_json(results_path, {
+            "env_name": env_name, "algorithm": algorithm, "provisional": True,
+            "note": "best weights so far of a run still training (or cut off): periodic_score is the model-selection "
+                    "evaluation's mean, not the final one", "periodic_score": record["score"],
+            "selected_at_frames": record["frames"], "gradient_updates": record["updates"], "checkpoint": str(ckpt),
+            "command": command, "eval_history": history, "config": _resolved(cfg)})
+        plot_training_curve(history, results_path.with_suffix(".png"), f"{algorithm.split()[0]} {env_name} (in progress)",
+                            selected_at=record["frames"])
+
+    on_best = save_best if cfg.output.save_best else None
     checkpoint = None
     if cfg.checkpoint.dir:  # the same command resumes (a checkpoint of another config is refused)
         checkpoint = Checkpointer(Path(cfg.checkpoint.dir), every=int(cfg.checkpoint.every), tag=checkpoint_tag(cfg))
@@ -133,10 +159,10 @@ def main(cfg: DictConfig) -> dict:
         if sac.get("snapshot_score") == "auto":
             sac["snapshot_score"] = check_mujoco_env_name(env_name).medium_return
         actor, run = train_sac(env_name, SACConfig(**sac), true_return, seed=int(cfg.seed), logger=logger,
-                               checkpoint=checkpoint, snapshot_dir=cfg.output.snapshot_dir)
+                               checkpoint=checkpoint, snapshot_dir=cfg.output.snapshot_dir, on_best=on_best)
     else:
         actor, run = train_dqn(env_name, dqn_config(cfg), true_return, seed=int(cfg.seed), logger=logger,
-                               checkpoint=checkpoint)
+                               checkpoint=checkpoint, on_best=on_best)
     frames, updates, train_seconds = run["frames"], run["updates"], run["train_seconds"]
     stopped_early, eval_seconds = run["stopped_early"], run["score_seconds"]
     best = {"frames": run["selected_at_frames"]}
@@ -150,10 +176,7 @@ def main(cfg: DictConfig) -> dict:
           f"over {final['num_episodes']} episodes (train {train_seconds:.0f}s, final eval {final_eval_seconds:.0f}s)")
 
     metadata = {
-        "env_name": env_name,
-        "algorithm": "SAC (TorchRL SACLoss, 2 Q-nets, auto-tuned temperature)" if mujoco else "DQN (double, Huber, SoftUpdate)",
-        "num_cells": list(cfg.sac.num_cells if mujoco else cfg.network.num_cells),
-        "activation": "relu" if mujoco else cfg.network.activation,
+        **base_metadata,
         "training_frames": frames,
         "selected_at_frames": best["frames"],
         "gradient_updates": updates,
@@ -161,9 +184,8 @@ def main(cfg: DictConfig) -> dict:
         "std_return": final["std"],
         "eval_episodes": final["num_episodes"],
         "eval_seed": int(cfg.eval.final_seed),
-        "seed": int(cfg.seed),
     }
-    ckpt = (save_sac_expert if mujoco else save_expert)(actor, cfg.output.checkpoint, metadata)
+    ckpt = save(actor, cfg.output.checkpoint, metadata)
     out = {
         "env_name": env_name,
         "algorithm": metadata["algorithm"],
@@ -191,8 +213,6 @@ def main(cfg: DictConfig) -> dict:
         "eval_history": history,
         "config": _resolved(cfg),
     }
-    results_path = Path(cfg.output.results)
-    results_path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_json(results_path, out)
     curve = plot_training_curve(history, results_path.with_suffix(".png"), f"{metadata['algorithm'].split()[0]} {env_name}",
                                 selected_at=best["frames"], final=(final["mean"], final["std"]))

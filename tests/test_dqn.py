@@ -83,3 +83,26 @@ def test_train_expert_killed_then_resumed(tmp_path):
     # any other change of config is refused, by name
     other = subprocess.run(longer + ["optim.lr=1e-2"], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert other.returncode != 0 and "belongs to another run" in other.stderr
+
+
+def test_train_expert_writes_the_best_policy_so_far_before_it_ends(tmp_path):
+    """output.save_best: a run killed mid-training (here at its first written best, long before the end) has left
+    its best policy so far and a results file marked provisional, with the curve up to then."""
+    from torchrl_qvirl.experts.classic import load_expert
+
+    cmd = [sys.executable, "recipes/train_expert.py", "env.name=CartPole-v1", "collector.total_frames=1000000",
+           "eval.interval_frames=1024", "eval.episodes=2", "eval.stop_return=100000",
+           f"output.checkpoint={tmp_path / 'e.pt'}", f"output.results={tmp_path / 'r.json'}"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.time() + 300
+    while time.time() < deadline and proc.poll() is None and not (tmp_path / "r.png").exists():
+        time.sleep(0.2)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert proc.returncode == -signal.SIGKILL, "the run ended before it could be killed"
+    out = json.loads((tmp_path / "r.json").read_text())
+    best = max(out["eval_history"], key=lambda h: h["mean"])  # the first evaluation, unless a later best came in between
+    assert out["provisional"] and out["eval_history"][0]["frames"] == 1024
+    assert out["selected_at_frames"] == best["frames"] and out["periodic_score"] == best["mean"]
+    actor, meta = load_expert(tmp_path / "e.pt", return_metadata=True)
+    assert meta["provisional"] and meta["selected_at_frames"] == best["frames"] and meta["env_name"] == "CartPole-v1"

@@ -75,6 +75,25 @@ def test_a_resumed_run_ends_at_fewer_frames_or_trains_on_to_more(tmp_path):
     assert more["frames"] == 1000 and [h["frames"] for h in more["history"]] == [200, 400, 600, 800, 1000]
 
 
+def test_on_best_sees_each_new_best_with_its_weights(tmp_path):
+    """on_best runs after an evaluation only when it beats the best so far, with those weights in the actor (eval
+    mode): what it writes is the policy the run returns. Scores 1, 3, 2: calls at frames 200 and 400 only."""
+    scores = iter([1.0, 3.0, 2.0])
+    calls = []
+
+    def on_best(actor, record):
+        calls.append((record["frames"], record["score"], not actor.training,
+                      [p.detach().clone() for p in actor.parameters()], len(record["history"])))
+
+    actor, run = train_sac("Hopper-v4", SACConfig(**TINY), lambda a: next(scores), seed=0, progress=False,
+                           on_best=on_best)
+    assert [(f, s, ev, n) for f, s, ev, _, n in calls] == [(200, 1.0, True, 1), (400, 3.0, True, 2)]
+    assert run["selected_at_frames"] == 400
+    for a, b in zip(actor.parameters(), calls[-1][3]):
+        assert torch.equal(a, b)
+    assert not all(torch.equal(a, b) for a, b in zip(calls[0][3], calls[1][3]))  # trained in between
+
+
 def test_snapshot_saves_the_medium_policy_and_its_replay(tmp_path):
     from torchrl_qvirl.data import load_demonstrations
 

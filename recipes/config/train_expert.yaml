@@ -52,6 +52,7 @@ output:
   checkpoint: experts/${env.name}.pt
   snapshot_dir: datasets/${env.name}-medium-snapshot   # MuJoCo only (large: kept out of git)
   results: results/experts/${env.name}.json
+  save_best: true              # also write checkpoint + results (marked provisional) at every new best periodic score
 
 sac:                           # MuJoCo tasks (Hopper-v4, HalfCheetah-v4, Walker2d-v4): SAC instead of DQN
   total_frames: 1_000_000

@@ -76,12 +76,14 @@ def train_dqn(
     logger=None,
     desc: str | None = None,
     checkpoint: Checkpointer | None = None,
+    on_best: Callable[[torch.nn.Module, dict], None] | None = None,
 ) -> tuple[torch.nn.Module, dict]:
     """Train a DQN agent; return the greedy actor with the best-scoring weights and the run's record.
 
     ``reward_transform`` (e.g. :class:`~torchrl_qvirl.envs.QVIRLReward`) replaces the env's reward for
     training (:func:`~torchrl_qvirl.envs.make_classic_env`); ``score(actor)`` is called every
-    ``eval_interval_frames`` on the greedy actor (in eval mode) and at the end.
+    ``eval_interval_frames`` on the greedy actor (in eval mode) and at the end; ``on_best(actor, record)`` after
+each new best score (see :func:`~torchrl_qvirl.trainers.off_policy.run_off_policy`).
 
     Through :func:`~torchrl_qvirl.trainers.off_policy.run_off_policy` (the library's one loop): a
     collector batch of ``frames_per_batch`` frames comes before every ``updates_per_frame ·
@@ -119,5 +121,5 @@ def train_dqn(
         init_random_frames=int(cfg.init_random_frames),
         updates_per_batch=max(1, round(float(cfg.updates_per_frame) * int(cfg.frames_per_batch))),
         eval_interval_frames=int(cfg.eval_interval_frames), stop_score=cfg.stop_score, seed=seed,
-        after_batch=greedy.step, checkpoint=checkpoint, progress=progress, logger=logger, desc=desc or env_name,
+        after_batch=greedy.step, on_best=on_best, checkpoint=checkpoint, progress=progress, logger=logger, desc=desc or env_name,
     )

@@ -60,6 +60,7 @@ def run_off_policy(
     seed: int = 0,
     after_batch: Callable[[int], None] | None = None,
     postproc: Callable | None = None,
+    on_best: Callable[[torch.nn.Module, dict], None] | None = None,
     checkpoint: Checkpointer | None = None,
     progress: bool = True,
     logger=None,
@@ -73,6 +74,10 @@ def run_off_policy(
     a callable or transform on each collected batch ``[frames_per_batch]``, before it enters the buffer)
     rewrites a batch at once, e.g. a :class:`~torchrl_qvirl.envs.QVIRLReward` scoring 1000 transitions
     in one call instead of one per env step.
+
+    ``on_best(actor, {"score", "frames", "updates", "history"})`` runs after every evaluation that beats the best
+    so far, the actor holding those weights (in eval mode): e.g. write the best policy to disk at once, so that a
+    run stopped between checkpoints, or whose checkpoint is lost, still leaves its best policy behind.
 
     ``create_env(seed)`` builds the collector's env. ``stateful`` (the loss, optimiser, schedules, ...)
     is checkpointed with the buffer and the scores; a resumed run continues the learner exactly while
@@ -112,12 +117,15 @@ def run_off_policy(
         start = time.perf_counter()
         actor.eval()
         value = float(score(actor))
-        actor.train()
         sel.score_seconds += time.perf_counter() - start
         sel.history.append({"frames": sel.frames, "updates": sel.updates, "score": value,
                             "wall_s": round(time.perf_counter() - t0, 1)})
         if value > sel.best["score"]:
             sel.best = {"score": value, "frames": sel.frames, "state_dict": copy.deepcopy(actor.state_dict())}
+            if on_best is not None:
+                on_best(actor, {"score": value, "frames": sel.frames, "updates": sel.updates,
+                                "history": list(sel.history)})
+        actor.train()
         sel.reached = value >= stop_at
         if progress:
             tqdm.write(f"[{desc}] frames {sel.frames} score {value:.2f} (best {sel.best['score']:.2f} @ {sel.best['frames']})")

@@ -83,6 +83,7 @@ def train_sac(
     snapshot_dir: str | Path | None = None,
     create_env: Callable[[int], EnvBase] | None = None,
     postproc: Callable | None = None,
+    on_best: Callable[[torch.nn.Module, dict], None] | None = None,
     desc: str | None = None,
 ) -> tuple[torch.nn.Module, dict]:
     """Train a SAC agent on ``env_name``; return the actor with the best-scoring weights (``score(actor)``
@@ -95,6 +96,8 @@ def train_sac(
     (the library's TanhNormal actor) of ``cfg.num_cells``.
     ``postproc`` rewrites each collected batch before it is stored (see :func:`run_off_policy`), e.g. a
     :class:`~torchrl_qvirl.envs.QVIRLReward` that replaces the reward of 1000 transitions in one call.
+    ``on_best(actor, record)`` runs after each new best score (see :func:`run_off_policy`): the expert recipe
+    writes the best policy so far with it, so an expert of many sittings is never only in a checkpoint.
 
     With ``snapshot_dir`` and ``cfg.snapshot_score``: the first evaluation scoring at or above it writes
     ``snapshot_dir/policy.pt`` (the policy then: D4RL's "medium" policy), ``snapshot_dir/replay`` (the
@@ -155,7 +158,7 @@ def train_sac(
         init_random_frames=int(cfg.init_random_frames),
         updates_per_batch=max(1, round(float(cfg.utd_ratio) * int(cfg.frames_per_batch))),
         eval_interval_frames=int(cfg.eval_interval_frames), stop_score=cfg.stop_score, seed=seed,
-        checkpoint=checkpoint, progress=progress, logger=logger, desc=desc or f"SAC {env_name}",
+        on_best=on_best, checkpoint=checkpoint, progress=progress, logger=logger, desc=desc or f"SAC {env_name}",
     )
 
 
