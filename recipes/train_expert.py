@@ -94,6 +94,11 @@ def _returns(env_name: str, actor, num_episodes: int, seed: int) -> dict:
             "lengths": ev["episode_lengths"], "num_episodes": num_episodes, "seed": seed}
 
 
+def _curve(history: list[dict]) -> list[dict]:
+    """The run's periodic scores as the results file's ``eval_history`` rows (``mean`` is the score)."""
+    return [{"frames": h["frames"], "updates": h["updates"], "mean": h["score"], "wall_s": h["wall_s"]} for h in history]
+
+
 def dqn_config(cfg: DictConfig) -> DQNConfig:
     """The recipe's config as the library's :class:`DQNConfig`."""
     return DQNConfig(
@@ -137,10 +142,9 @@ def main(cfg: DictConfig) -> dict:
     def save_best(actor, record: dict) -> None:
         """The best weights so far, written at once (marked provisional) with the curve up to now: a run cut off
         before its end, or whose checkpoint is lost, leaves them in output.checkpoint / output.results."""
-        history = [{"frames": h["frames"], "updates": h["updates"], "mean": h["score"], "wall_s": h["wall_s"]}
-                   for h in record["history"]]
+        history = _curve(record["history"])
         ckpt = save(actor, cfg.output.checkpoint, {**base_metadata, "provisional": True, "periodic_score": record["score"],
-                                                  "selected_at_frames": record["frames"], "training_frames": record["frames"]})
+                                                  "selected_at_frames": record["frames"]})
         atomic_write_json(results_path, {
             "env_name": env_name, "algorithm": algorithm, "provisional": True,
             "note": "best weights so far of a run still training (or cut off): periodic_score is the model-selection "
@@ -166,7 +170,7 @@ def main(cfg: DictConfig) -> dict:
     frames, updates, train_seconds = run["frames"], run["updates"], run["train_seconds"]
     stopped_early, eval_seconds = run["stopped_early"], run["score_seconds"]
     best = {"frames": run["selected_at_frames"]}
-    history = [{"frames": h["frames"], "updates": h["updates"], "mean": h["score"], "wall_s": h["wall_s"]} for h in run["history"]]
+    history = _curve(run["history"])
 
     # --- final evaluation of the selected weights on fresh seeds, then save
     te = time.perf_counter()

@@ -83,7 +83,7 @@ def train_dqn(
     ``reward_transform`` (e.g. :class:`~torchrl_qvirl.envs.QVIRLReward`) replaces the env's reward for
     training (:func:`~torchrl_qvirl.envs.make_classic_env`); ``score(actor)`` is called every
     ``eval_interval_frames`` on the greedy actor (in eval mode) and at the end; ``on_best(actor, record)`` after
-each new best score (see :func:`~torchrl_qvirl.trainers.off_policy.run_off_policy`).
+    each new best score (see :func:`~torchrl_qvirl.trainers.off_policy.run_off_policy`).
 
     Through :func:`~torchrl_qvirl.trainers.off_policy.run_off_policy` (the library's one loop): a
     collector batch of ``frames_per_batch`` frames comes before every ``updates_per_frame ·
