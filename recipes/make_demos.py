@@ -49,7 +49,12 @@ def _mujoco_pools(cfg: DictConfig, name: str) -> dict:
         return {"env": name, "demonstrations": stats, "seed": cfg.seed}
     snapshot = Path(cfg.mujoco.snapshot_dir.format(task=name))
     medium = load_sac_expert(snapshot / "policy.pt")
-    replay = load_demonstrations(snapshot / "replay", **specs)
+    replay = None
+    if (snapshot / "replay").exists():
+        replay = load_demonstrations(snapshot / "replay", **specs)
+    else:  # medium-replay is that SAC run's own buffer: nothing here can remake it
+        print(f"warning: no replay at {snapshot / 'replay'}: {name}-medium-replay is not made (medium and medium-expert are)",
+              file=sys.stderr)
     pools, data_stats = d4rl_style_datasets(lambda: make_mujoco_env(name), expert, medium, replay,
                                             int(cfg.mujoco.dataset_steps), seed=cfg.seed, max_steps=info.max_episode_steps)
     for kind, pool in pools.items():

@@ -4,7 +4,8 @@
 
 For each task, dataset and seed: one expert trajectory (``expert_dir/<task>``) is the demonstration and
 the dataset (``dataset_dir/<task>-<dataset>``) the unlabelled transitions of the KL term; QVIRL (the
-paper's settings) and BC are trained, their greedy apprentices evaluated on ``eval.episodes`` episodes,
+paper's settings) and BC are trained, QVIRL's mean apprentice made (``actor.kind``: candidates, the
+paper's argmax over uniform actions, or a TanhNormal policy trained on the posterior), the greedy apprentices evaluated on ``eval.episodes`` episodes,
 and the normalised scores 100·(return − random)/(expert − random) written with D4RL's reference returns
 (and against our own expert when ``results/experts/<task>.json`` exists).
 """
@@ -20,7 +21,7 @@ import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from torchrl_qvirl import QVIRLActor, save_model
+from torchrl_qvirl import save_model
 from torchrl_qvirl.data import load_demonstrations, sample_trajectories
 from torchrl_qvirl.envs.mujoco import check_mujoco_env_name, make_mujoco_env
 from torchrl_qvirl.record import evaluate_episodes, merge_results
@@ -31,7 +32,7 @@ from torchrl_qvirl.record.mujoco import mujoco_table_markdown, normalised_score
 @hydra.main(config_path="config", config_name="mujoco_offline", version_base="1.3")
 def main(cfg: DictConfig) -> dict:
     sys.path.insert(0, str(Path(__file__).resolve().parent))  # see classic_control.py
-    from mujoco_offline_utils import check_config, train_bc, train_qvirl
+    from mujoco_offline_utils import check_config, make_apprentice, train_bc, train_qvirl
 
     check_config(cfg)  # every problem at once, before any work
     command = "python " + " ".join(shlex.quote(a) for a in sys.argv)
@@ -51,12 +52,15 @@ def main(cfg: DictConfig) -> dict:
                 demos = sample_trajectories(experts, cfg.num_expert_trajectories, seed=seed)
                 start = time.perf_counter()
                 loss, _ = train_qvirl(cfg, task, env.action_spec, demos, unlabelled, seed, f"{task}-{kind}/qvirl-seed{seed}")
+                apprentice, _ = make_apprentice(cfg, task, env.action_spec, demos, unlabelled, loss, seed,
+                                                f"{task}-{kind}/policy-seed{seed}")
                 bc, _ = train_bc(cfg, task, env.action_spec, demos, unlabelled, seed, f"{task}-{kind}/bc-seed{seed}")
                 models = Path(cfg.models_dir) / f"{task}-{kind}" / f"seed{seed}"
                 save_model(models / "qvirl", loss, env=env, metadata={"task": task, "dataset": kind, "seed": seed})
                 atomic_torch_save(bc.state_dict(), models / "bc.pt")
-                apprentices = {"QVIRL": QVIRLActor(loss.encoder_network, mode="mean", spec=env.action_spec,
-                                                   num_candidates=cfg.actor.num_candidates), "BC": bc}
+                if cfg.actor.kind == "policy":
+                    atomic_torch_save(apprentice.state_dict(), models / "qvirl_policy.pt")
+                apprentices = {"QVIRL": apprentice, "BC": bc}
                 for method, policy in apprentices.items():
                     ev = evaluate_episodes(lambda: make_mujoco_env(task), policy, cfg.eval.episodes, seed=cfg.eval.seed,
                                            max_steps=info.max_episode_steps, sum_keys=("reward",))

@@ -6,7 +6,7 @@ from pathlib import Path
 import torch
 from torchrl.objectives import BCLoss
 
-from torchrl_qvirl import InputStandardizer, QVIRLEncoder, QVIRLLoss
+from torchrl_qvirl import InputStandardizer, PosteriorPolicyLoss, QVIRLActor, QVIRLEncoder, QVIRLLoss, make_posterior_policy
 from torchrl_qvirl.data import QVIRLReplay
 from torchrl_qvirl.envs.mujoco import MUJOCO_ENVS, check_mujoco_env_name
 from torchrl_qvirl.modules.baselines import make_continuous_bc_actor
@@ -17,9 +17,13 @@ from torchrl_qvirl.trainers.online import train_steps
 DATASETS = ("medium", "medium-replay", "medium-expert")
 
 
-def checkpointer(cfg, part: str):
-    """Each (task, dataset, seed, method) under ``checkpoint.dir`` (None without it)."""
-    return config_checkpointer(cfg, part, keys=("seeds", "num_expert_trajectories", "qvirl", "bc", "actor"))
+ACTOR_KINDS = ("candidates", "policy")
+
+
+def checkpointer(cfg, part: str, keys=("seeds", "num_expert_trajectories", "qvirl", "bc")):
+    """Each (task, dataset, seed, method) under ``checkpoint.dir`` (None without it), tagged with the
+    config entries that method depends on (the posterior does not depend on ``actor``)."""
+    return config_checkpointer(cfg, part, keys=keys)
 
 def check_config(cfg) -> None:
     """Every problem of a ``recipes/config/mujoco_offline.yaml`` config at once, before any work."""
@@ -39,18 +43,20 @@ def check_config(cfg) -> None:
 
     c.entries("tasks", task_problem)
     c.entries("datasets", lambda k: None if k in DATASETS else f"must be one of {list(DATASETS)}")
+    c.choice("actor.kind", list(ACTOR_KINDS))
     for key in ("seeds", "num_expert_trajectories", "qvirl.iterations", "qvirl.batch_size", "qvirl.kl_batch_size",
-                "qvirl.embedding_dim", "qvirl.num_contrast_actions", "actor.num_candidates", "bc.iterations",
+                "qvirl.embedding_dim", "qvirl.num_contrast_actions", "actor.num_candidates", "actor.iterations", "bc.iterations",
                 "eval.episodes", "threads"):
         c.integer(key, 1)
     c.integer("eval.seed")
     c.number("qvirl.expert_kl_proportion", 0, 1)
-    for key in ("qvirl.lr", "qvirl.prior_scale", "qvirl.alpha", "bc.lr"):
+    for key in ("qvirl.lr", "qvirl.prior_scale", "qvirl.alpha", "bc.lr", "actor.lr", "actor.alpha_init"):
         c.number(key, 0, open_min=True)
     c.number("qvirl.weight_decay", 0)
     c.number("qvirl.gamma", 0, 1, open_max=True)
     c.int_entries("qvirl.num_cells", 1)
     c.choice("qvirl.activation", ["relu", "elu", "tanh", "silu"])
+    c.boolean("actor.fixed_alpha")
     c.boolean("progress")
     c.output_dir("models_dir")
     c.output_file("results_path")
@@ -94,3 +100,28 @@ def train_bc(cfg, task: str, action_spec, demos, unlabelled, seed: int, part: st
                         cfg.bc.iterations, lr=cfg.bc.lr, weight_decay=cfg.qvirl.weight_decay, prefix="bc",
                         progress=cfg.progress, checkpoint=checkpointer(cfg, part), stateful={"replay": replay})
     return actor, stats
+
+
+def make_apprentice(cfg, task: str, action_spec, demos, unlabelled, loss, seed: int, part: str):
+    """The QVIRL mean apprentice. ``actor.kind=candidates``: the argmax of μ_Q over
+    ``actor.num_candidates`` uniform actions at every step (the paper, Sec. 4.2 and App. B.3);
+    ``policy``: a TanhNormal :class:`~torchrl.modules.ProbabilisticActor` trained for
+    ``actor.iterations`` steps on the frozen posterior, maximising E_π[μ_Q(s, a)] + entropy
+    (:class:`~torchrl_qvirl.objectives.PosteriorPolicyLoss`, κ = 0) at the demonstration's and the
+    unlabelled states, in the QVIRL loss's proportions; deterministic at evaluation (tanh of the mean).
+    Returns ``(actor, stats)`` (stats None for candidates)."""
+    if cfg.actor.kind == "candidates":
+        return QVIRLActor(loss.encoder_network, mode="mean", spec=action_spec, num_candidates=cfg.actor.num_candidates), None
+    info = check_mujoco_env_name(task)
+    torch.manual_seed(seed)
+    policy = make_posterior_policy(info.obs_dim, action_spec, num_cells=tuple(cfg.qvirl.num_cells),
+                                   activation=cfg.qvirl.activation, standardizer=standardizer(demos, unlabelled))
+    actor_loss = PosteriorPolicyLoss(policy, loss.encoder_network, kappa=0.0, alpha_init=cfg.actor.alpha_init,
+                                     fixed_alpha=cfg.actor.fixed_alpha)
+    p = float(cfg.qvirl.expert_kl_proportion)
+    replay = QVIRLReplay(demos, unlabelled=unlabelled, batch_size=cfg.qvirl.batch_size, kl_batch_size=cfg.qvirl.kl_batch_size,
+                         proportions={"expert": p, "unlabelled": 1.0 - p}, seed=seed + 2)
+    stats = train_steps(actor_loss, replay.sample, cfg.actor.iterations, lr=cfg.actor.lr, prefix="policy",
+                        progress=cfg.progress, stateful={"replay": replay},
+                        checkpoint=checkpointer(cfg, part, keys=("seeds", "num_expert_trajectories", "qvirl", "actor")))
+    return policy, stats

@@ -47,10 +47,14 @@ def test_normalised_score_and_table():
               "QVIRL": {"normalised_d4rl": [90.0], "normalised_own_expert": [95.0]},
               "BC": {"normalised_d4rl": [20.0], "normalised_own_expert": [21.0]}}]
     config = {"qvirl": {"iterations": 7}, "bc": {"iterations": 5}, "seeds": 3, "eval": {"episodes": 10}}
+    policy = {**config, "actor": {"kind": "policy", "iterations": 4}}
     merged = merge_results([{"command": "python x", "rows": rows, "config": config},
-                            {"command": "python y", "rows": other, "config": config}])
+                            {"command": "python y", "rows": other, "config": config},
+                            {"command": "python w", "rows": [], "config": policy}])
     table = mujoco_table_markdown(merged)
-    assert table.count("Protocol: QVIRL 7 iterations, BC 5 iterations, 3 seeds, 10 evaluation episodes per seed.") == 1
+    assert table.count("Protocol: QVIRL 7 iterations (apprentice: argmax over 100 uniform candidates), BC 5 iterations, "
+                       "3 seeds, 10 evaluation episodes per seed.") == 1
+    assert "Protocol: QVIRL 7 iterations (TanhNormal policy apprentice, 4 steps on the posterior), BC 5" in table
     assert "Command: `python x`" in table and "Command: `python y`" in table
     assert "| Hopper-v4 | medium-expert | 90.0 ± 0.0 | 20.0 ± 0.0 | 95.0 ± 0.0 | 21.0 ± 0.0 |" in table
     assert "| total (2 rows) | | 150.0 | 60.0 |" in table
@@ -64,21 +68,24 @@ def test_config_checks(tmp_path, monkeypatch):
     cfg.pop("defaults")
     cfg.pop("hydra")
     bad = OmegaConf.merge(cfg, OmegaConf.from_dotlist([f"expert_dir={tmp_path}", "datasets=[medium,expert]",
-                                                       "qvirl.expert_kl_proportion=2", "seeds=0"]))
+                                                       "qvirl.expert_kl_proportion=2", "seeds=0",
+                                                       "actor.kind=argmax", "actor.iterations=0"]))
     bad.tasks = ["Hopper-v4", "Ant-v4"]
     with pytest.raises(ConfigError) as err:
         mujoco_offline_utils.check_config(bad)
-    for fragment in ("no expert pool at", "Ant-v4", "datasets[1]='expert'", "qvirl.expert_kl_proportion=2", "seeds=0"):
+    for fragment in ("no expert pool at", "Ant-v4", "datasets[1]='expert'", "qvirl.expert_kl_proportion=2", "seeds=0",
+                     "actor.kind='argmax'", "actor.iterations=0"):
         assert fragment in str(err.value), str(err.value)
 
 
 @pytest.mark.slow
-def test_recipe_end_to_end_on_a_small_generated_dataset(tmp_path):
+@pytest.mark.parametrize("actor_kind", ["candidates", "policy"])
+def test_recipe_end_to_end_on_a_small_generated_dataset(tmp_path, actor_kind):
     _pool(tmp_path / "demos" / "Hopper-v4", seed=0, num=2)
     _pool(tmp_path / "datasets" / "Hopper-v4-medium", seed=10, num=6)
     cmd = [sys.executable, "recipes/mujoco_offline.py", "tasks=[Hopper-v4]", "datasets=[medium]", "seeds=2",
            "qvirl.iterations=30", "qvirl.num_contrast_actions=8", "qvirl.batch_size=16", "qvirl.kl_batch_size=16",
-           "actor.num_candidates=8", "bc.iterations=30", "eval.episodes=2", "progress=false",
+           "actor.num_candidates=8", f"actor.kind={actor_kind}", "actor.iterations=20", "bc.iterations=30", "eval.episodes=2", "progress=false",
            f"expert_dir={tmp_path / 'demos'}", f"dataset_dir={tmp_path / 'datasets'}", f"models_dir={tmp_path / 'models'}",
            f"results_path={tmp_path / 'r.json'}", f"table_path={tmp_path / 't.md'}"]
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=900)
@@ -89,7 +96,13 @@ def test_recipe_end_to_end_on_a_small_generated_dataset(tmp_path):
     for method in ("QVIRL", "BC"):
         assert len(row[method]["returns"]) == 2 and all(len(r) == 2 for r in row[method]["returns"])
         assert len(row[method]["normalised_d4rl"]) == 2
-    assert "| Hopper-v4 | medium |" in (tmp_path / "t.md").read_text()
+    table = (tmp_path / "t.md").read_text()
+    assert "| Hopper-v4 | medium |" in table
+    assert ("TanhNormal policy apprentice, 20 steps" in table) == (actor_kind == "policy")
+    policy = tmp_path / "models" / "Hopper-v4-medium" / "seed1" / "qvirl_policy.pt"
+    assert policy.exists() == (actor_kind == "policy")
+    if actor_kind == "policy":
+        assert any(k.endswith("weight") for k in torch.load(policy))
     from torchrl_qvirl import load_model
 
     assert load_model(tmp_path / "models" / "Hopper-v4-medium" / "seed1" / "qvirl", env=make_mujoco_env("Hopper-v4")).continuous
@@ -115,6 +128,9 @@ def test_d4rl_style_datasets_follow_the_definitions():
     for pool in pools.values():  # every dataset is a valid pool
         validate_demonstrations(pool, observation_spec=env.observation_spec["observation"], action_spec=env.action_spec)
     assert concat_pools(replay)["traj_id"].min() == 0
+    # a lost replay: medium and medium-expert are still made, medium-replay is named missing
+    pools, stats = d4rl_style_datasets(lambda: make_mujoco_env("Hopper-v4"), expert, medium, None, 60, progress=False)
+    assert set(pools) == {"medium", "medium-expert"} and stats["medium-replay"] == {"missing": True}
 
 
 @pytest.mark.slow

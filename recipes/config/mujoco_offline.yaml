@@ -27,8 +27,13 @@ qvirl:                         # App. C: MLP 2x128 ReLU, embedding 4, Adam 1e-3,
   gamma: 0.99
   prior_scale: 1.0             # reward prior N(0, 1)
   num_contrast_actions: 100
-actor:
-  num_candidates: 100          # the mean apprentice: argmax of mu_Q over candidate actions
+actor:                         # QVIRL's mean apprentice
+  kind: candidates             # candidates: argmax of mu_Q over num_candidates uniform actions (the paper) | policy: a TanhNormal policy trained on the frozen posterior (max E[mu_Q] + entropy)
+  num_candidates: 100
+  iterations: 20000            # kind=policy: Adam steps of the policy
+  lr: 3.0e-4
+  alpha_init: 0.1              # kind=policy: entropy coefficient (SAC-tuned to -act_dim entropy unless fixed_alpha)
+  fixed_alpha: false
 bc:
   iterations: 20000
   lr: 1.0e-3

@@ -33,7 +33,7 @@ def d4rl_style_datasets(
     make_env: Callable[[], EnvBase],
     expert,
     medium,
-    medium_replay: TensorDictBase,
+    medium_replay: TensorDictBase | None,
     num_steps: int,
     *,
     seed: int = 0,
@@ -42,11 +42,15 @@ def d4rl_style_datasets(
 ) -> tuple[dict[str, TensorDictBase], dict]:
     """The three datasets: ``medium`` (``medium`` policy, random mode, whole episodes up to ``num_steps``
     transitions), ``medium-replay`` (the given pool), ``medium-expert`` (the medium rollouts plus as many
-    of the ``expert``'s). Returns ``(pools, stats)``."""
+    of the ``expert``'s). ``medium_replay=None`` (the SAC replay up to the snapshot is gone: it cannot be
+    regenerated) leaves medium-replay out of ``pools``. Returns ``(pools, stats)``."""
     med, med_stats = collect_transitions(make_env, medium, num_steps, seed=seed, max_steps=max_steps, progress=progress)
     exp, exp_stats = collect_transitions(make_env, expert, num_steps, seed=seed + 10_000_000, max_steps=max_steps,
                                          progress=progress)
-    pools = {"medium": med, "medium-replay": medium_replay, "medium-expert": concat_pools(med, exp)}
-    stats = {"medium": med_stats, "expert_half": exp_stats, "medium-replay": {"transitions": medium_replay.batch_size[0]},
+    pools = {"medium": med, "medium-expert": concat_pools(med, exp)}
+    if medium_replay is not None:
+        pools["medium-replay"] = medium_replay
+    replay_stats = {"transitions": medium_replay.batch_size[0]} if medium_replay is not None else {"missing": True}
+    stats = {"medium": med_stats, "expert_half": exp_stats, "medium-replay": replay_stats,
              **{f"{k}_transitions": v.batch_size[0] for k, v in pools.items()}}
     return pools, stats

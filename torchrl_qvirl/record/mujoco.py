@@ -17,14 +17,22 @@ def normalised_score(ret: float, random_return: float, expert_return: float) -> 
     return 100.0 * (ret - random_return) / (expert_return - random_return)
 
 
+def _apprentice(config: dict) -> str:
+    """The QVIRL apprentice of a run's config (runs before ``actor.kind`` existed used candidates)."""
+    actor = config.get("actor") or {}
+    if actor.get("kind", "candidates") == "policy":
+        return f"TanhNormal policy apprentice, {actor['iterations']} steps on the posterior"
+    return f"apprentice: argmax over {actor.get('num_candidates', 100)} uniform candidates"
+
+
 def mujoco_table_markdown(results: dict) -> str:
     """Per (task, dataset): QVIRL and BC normalised scores (D4RL references; mean ± std over seeds of
     each seed's mean over its evaluation episodes), beside the paper's QVIRL and SEABO; a total row.
     ``results``: the recipe's outputs (one run or several) merged by
     :func:`~torchrl_qvirl.record.merge.merge_results`."""
     parts = results["parts"]
-    protocols = sorted({f"QVIRL {c['qvirl']['iterations']} iterations, BC {c['bc']['iterations']} iterations, "
-                        f"{c['seeds']} seeds, {c['eval']['episodes']} evaluation episodes per seed"
+    protocols = sorted({f"QVIRL {c['qvirl']['iterations']} iterations ({_apprentice(c)}), BC {c['bc']['iterations']} "
+                        f"iterations, {c['seeds']} seeds, {c['eval']['episodes']} evaluation episodes per seed"
                         for c in (p["config"] for p in parts) if c})
     lines = [*(f"Command: `{p['command']}`" for p in parts), "", *(f"Protocol: {p}." for p in protocols), "", DATASETS_NOTE, "",
              "| task | dataset | QVIRL (ours) | BC (ours) | QVIRL (ours, own expert = 100) | BC (ours, own expert = 100) "
