@@ -53,6 +53,7 @@ def check_config(cfg) -> None:
     for key in ("qvirl.lr", "qvirl.prior_scale", "qvirl.alpha", "bc.lr", "actor.lr", "actor.alpha_init"):
         c.number(key, 0, open_min=True)
     c.number("qvirl.weight_decay", 0)
+    c.number("qvirl.kl_size_factor", 0, open_min=True, allow_none=True)
     c.number("qvirl.gamma", 0, 1, open_max=True)
     c.int_entries("qvirl.num_cells", 1)
     c.choice("qvirl.activation", ["relu", "elu", "tanh", "silu"])
@@ -72,7 +73,9 @@ def standardizer(demos, unlabelled) -> InputStandardizer:
 
 def train_qvirl(cfg, task: str, action_spec, demos, unlabelled, seed: int, part: str):
     """QVIRL over (s, a) (App. B.3: contrast actions from the box) with the unlabelled transitions in
-    the KL set (App. B.2): returns the loss (its encoder is the posterior)."""
+    the KL set (App. B.2): returns the loss (its encoder is the posterior). ``qvirl.kl_size_factor=λ``:
+    the KL weighs as λ·N_E transitions (an expectation over the KL set) instead of its sum over all of
+    them (~300 N_E with one expert trajectory and 300k unlabelled transitions)."""
     info = check_mujoco_env_name(task)
     q = cfg.qvirl
     torch.manual_seed(seed)
@@ -82,8 +85,10 @@ def train_qvirl(cfg, task: str, action_spec, demos, unlabelled, seed: int, part:
     loss = QVIRLLoss(encoder, alpha=q.alpha, gamma=q.gamma, prior_loc=0.0, prior_scale=q.prior_scale,
                      num_expert=demos.batch_size[0], action_spec=action_spec, num_contrast_actions=q.num_contrast_actions)
     p = float(q.expert_kl_proportion)
+    size = q.get("kl_size_factor")
     replay = QVIRLReplay(demos, unlabelled=unlabelled, batch_size=q.batch_size, kl_batch_size=q.kl_batch_size,
-                         proportions={"expert": p, "unlabelled": 1.0 - p}, seed=seed)
+                         proportions={"expert": p, "unlabelled": 1.0 - p}, seed=seed,
+                         kl_effective_size=None if size is None else size * demos.batch_size[0])
     stats = train_steps(loss, replay.sample, q.iterations, lr=q.lr, weight_decay=q.weight_decay, prefix="qvirl",
                         progress=cfg.progress, checkpoint=checkpointer(cfg, part), stateful={"replay": replay})
     return loss, stats

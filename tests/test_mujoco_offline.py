@@ -103,6 +103,17 @@ def test_recipe_end_to_end_on_a_small_generated_dataset(tmp_path, actor_kind):
     assert policy.exists() == (actor_kind == "policy")
     if actor_kind == "policy":
         assert any(k.endswith("weight") for k in torch.load(policy))
+        # the diagnostics read the saved posterior and apprentices back
+        diag = [sys.executable, "scripts/mujoco_posterior_diagnostics.py", "--task", "Hopper-v4", "--models",
+                str(tmp_path / "models" / "Hopper-v4-medium"), "--seeds", "0", "1", "--expert-dir", str(tmp_path / "demos"),
+                "--candidates", "8", "--num-cells", "128", "128", "--out", str(tmp_path / "diag.json")]
+        proc = subprocess.run(diag, cwd=ROOT, capture_output=True, text=True, timeout=600)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        rows = json.loads((tmp_path / "diag.json").read_text())["seeds"]
+        for part in ("demonstration", "held_out_expert"):
+            row = rows["1"][part]
+            assert 0.0 <= row["expert_beats_uniform"] <= 1.0 and row["mu_spread"] >= 0.0
+            assert {"candidates_action_error", "uniform_action_error", "bc_action_error", "policy_action_error"} <= set(row)
     from torchrl_qvirl import load_model
 
     assert load_model(tmp_path / "models" / "Hopper-v4-medium" / "seed1" / "qvirl", env=make_mujoco_env("Hopper-v4")).continuous

@@ -114,6 +114,12 @@ def test_a_checkpoint_of_another_run_is_refused(tmp_path):
     assert restored["iteration"] == 5 and fresh.value == 7
     with pytest.raises(RuntimeError, match="belongs to another run"):
         Checkpointer(tmp_path, every=1, tag={"lr": 1e-2}).load({"box": Box()})
+    # an option added later with a null (off) default resumes the older run; set, it is another run
+    later = Box()
+    assert Checkpointer(tmp_path, every=1, tag={"lr": 1e-3, "new": None}).load({"box": later})["iteration"] == 5
+    assert later.value == 7
+    with pytest.raises(RuntimeError, match="belongs to another run"):
+        Checkpointer(tmp_path, every=1, tag={"lr": 1e-3, "new": 1.0}).load({"box": Box()})
     (tmp_path / "checkpoint.pt").write_bytes(b"PK\x03\x04 torn")
     with pytest.raises(RuntimeError, match="unreadable checkpoint"):
         Checkpointer(tmp_path, every=1, tag={"lr": 1e-3}).load({"box": Box()})

@@ -27,6 +27,7 @@ qvirl:                         # App. C: MLP 2x128 ReLU, embedding 4, Adam 1e-3,
   gamma: 0.99
   prior_scale: 1.0             # reward prior N(0, 1)
   num_contrast_actions: 100
+  kl_size_factor: null         # lambda: the KL weighs as lambda * N_E transitions (an expectation over the KL set) | null: its sum over every KL transition (ELBO, App. B.2)
 actor:                         # QVIRL's mean apprentice
   kind: candidates             # candidates: argmax of mu_Q over num_candidates uniform actions (the paper) | policy: a TanhNormal policy trained on the frozen posterior (max E[mu_Q] + entropy)
   num_candidates: 100

@@ -33,10 +33,21 @@ def set_rng_state(state: dict) -> None:
     random.setstate(state["python"])
 
 
+def _without_nulls(tag: Any) -> Any:
+    """``tag`` with the None-valued entries of its (nested) dicts dropped."""
+    if isinstance(tag, dict):
+        return {k: _without_nulls(v) for k, v in tag.items() if v is not None}
+    if isinstance(tag, (list, tuple)):
+        return type(tag)(_without_nulls(v) for v in tag)
+    return tag
+
+
 class Checkpointer:
     """``directory/checkpoint.pt``, saved every ``every`` iterations (and on SIGINT/SIGTERM by the
     loop). ``tag`` (e.g. the recipe's config) is stored and must match on resume, so a checkpoint
-    of another run is refused rather than silently continued."""
+    of another run is refused rather than silently continued. Entries whose value is None are left
+    out of the comparison: a config option added later with a ``null`` (off) default leaves the
+    checkpoints of the runs before it resumable."""
 
     def __init__(self, directory: str | Path, every: int, tag: Any = None):
         if int(every) < 1:
@@ -67,7 +78,7 @@ class Checkpointer:
             raise RuntimeError(f"{self.path}: unreadable checkpoint ({type(err).__name__}: {err})") from err
         if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
             raise RuntimeError(f"{self.path}: not a torchrl_qvirl training checkpoint")
-        if state["tag"] != self.tag:
+        if _without_nulls(state["tag"]) != _without_nulls(self.tag):
             raise RuntimeError(f"{self.path} belongs to another run (its tag {state['tag']!r} != {self.tag!r}); "
                                "use a new checkpoint dir or the same command")
         missing = set(stateful) - set(state["stateful"])

@@ -1,0 +1,101 @@
+"""Where the saved MuJoCo posteriors of recipes/mujoco_offline.py rank the expert's action, and how far
+each apprentice acts from it, at the demonstration's own states and at held-out expert states:
+
+    python scripts/mujoco_posterior_diagnostics.py --task HalfCheetah-v4 \
+        --models models/mujoco_offline/HalfCheetah-v4-medium --seeds 0 1 2 --out results/.../diag.json
+
+Per seed (the demonstration is ``sample_trajectories(pool, 1, seed)``, as in the recipe):
+``expert_beats_uniform``, the share of states where μ_Q(s, a_E) exceeds μ_Q at every one of
+``--candidates`` uniform actions (0 where μ_Q ignores the action, 1 where it peaks at the expert's);
+``mu_spread``, the std of μ_Q over those actions, averaged over states; and the mean ‖a − a_E‖ of the
+candidate apprentice (argmax μ_Q over the candidates), of the policy apprentice (``qvirl_policy.pt``,
+when the run made one) and of BC (``bc.pt``), beside uniform random actions.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from torchrl_qvirl import InputStandardizer, load_model, make_posterior_policy  # noqa: E402
+from torchrl_qvirl.data import load_demonstrations, sample_trajectories  # noqa: E402
+from torchrl_qvirl.envs.mujoco import check_mujoco_env_name, make_mujoco_env  # noqa: E402
+from torchrl_qvirl.modules.baselines import make_continuous_bc_actor  # noqa: E402
+from torchrl_qvirl.record.atomic import atomic_write_json  # noqa: E402
+
+
+def _load_actor(make, state_path: Path, obs_dim: int, action_spec, num_cells):
+    """Rebuild a saved apprentice (its standardiser's buffers come with the state_dict)."""
+    actor = make(obs_dim, action_spec, num_cells=tuple(num_cells),
+                 standardizer=InputStandardizer(torch.zeros(obs_dim), torch.ones(obs_dim)))
+    actor.load_state_dict(torch.load(state_path, weights_only=True))
+    return actor
+
+
+@torch.no_grad()
+def profile(loss, states, actions, num_candidates: int, generator: torch.Generator) -> dict:
+    """μ_Q at the expert's action vs ``num_candidates`` uniform ones; the candidate apprentice's error."""
+    n, act_dim = actions.shape
+    low, high = loss.action_low, loss.action_high
+    cand = low + (high - low) * torch.rand(n, num_candidates, act_dim, generator=generator)
+    x = TensorDict(observation=states[:, None].expand(n, num_candidates + 1, states.shape[-1]),
+                   action=torch.cat([actions[:, None], cand], 1), batch_size=[n, num_candidates + 1])
+    with loss.encoder_network_params.to_module(loss.encoder_network):
+        mu = loss.encoder_network(x)["q_loc"]
+    best = cand[torch.arange(n), mu[:, 1:].argmax(-1)]
+    return {"expert_beats_uniform": (mu[:, 0] > mu[:, 1:].max(-1).values).float().mean().item(),
+            "mu_spread": mu[:, 1:].std(-1).mean().item(),
+            "candidates_action_error": (best - actions).norm(dim=-1).mean().item(),
+            "uniform_action_error": (cand[:, 0] - actions).norm(dim=-1).mean().item()}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--task", required=True)
+    parser.add_argument("--models", required=True, help="models_dir/<task>-<dataset> of a mujoco_offline run")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--expert-dir", default="demos")
+    parser.add_argument("--candidates", type=int, default=100)
+    parser.add_argument("--states", type=int, default=2000, help="held-out expert states per seed (at most)")
+    parser.add_argument("--num-cells", type=int, nargs="+", default=[128, 128])
+    parser.add_argument("--out", default=None)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    info = check_mujoco_env_name(args.task)
+    env = make_mujoco_env(args.task)
+    pool = load_demonstrations(Path(args.expert_dir) / args.task, observation_spec=env.observation_spec["observation"],
+                               action_spec=env.action_spec)
+    out = {"command": "python " + " ".join(sys.argv), "task": args.task, "models": args.models, "seeds": {}}
+    for seed in args.seeds:
+        root = Path(args.models) / f"seed{seed}"
+        loss = load_model(root / "qvirl", env=env)
+        demo = sample_trajectories(pool, 1, seed=seed)
+        held = pool[~torch.isin(pool["traj_id"].reshape(-1), demo["traj_id"].reshape(-1).unique())]
+        held = held[torch.randperm(held.batch_size[0], generator=torch.Generator().manual_seed(seed))[:args.states]]
+        actors = {"bc": (make_continuous_bc_actor, root / "bc.pt"), "policy": (make_posterior_policy, root / "qvirl_policy.pt")}
+        actors = {k: _load_actor(make, path, info.obs_dim, env.action_spec, args.num_cells)
+                  for k, (make, path) in actors.items() if path.exists()}
+        row = {}
+        for name, part in (("demonstration", demo), ("held_out_expert", held)):
+            states, actions = part["observation"], part["action"]
+            row[name] = profile(loss, states, actions, args.candidates, torch.Generator().manual_seed(seed))
+            for actor_name, actor in actors.items():
+                with torch.no_grad():
+                    acted = actor(TensorDict(observation=states, batch_size=[states.shape[0]]))["action"]
+                row[name][f"{actor_name}_action_error"] = (acted - actions).norm(dim=-1).mean().item()
+        out["seeds"][str(seed)] = row
+        print(seed, json.dumps(row))
+    if args.out:
+        atomic_write_json(Path(args.out), out)
+        print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
