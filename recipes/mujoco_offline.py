@@ -47,7 +47,8 @@ def main(cfg: DictConfig) -> dict:
         own_expert = json.loads(own.read_text())["mean_return"] if own.exists() else None
         for kind in cfg.datasets:
             unlabelled = load_demonstrations(Path(cfg.dataset_dir) / f"{task}-{kind}", **specs)
-            row = {"task": task, "dataset": kind, "unlabelled_transitions": unlabelled.batch_size[0]}
+            row = {"task": task, "dataset": kind, "apprentice": cfg.actor.kind,
+                   "unlabelled_transitions": unlabelled.batch_size[0]}
             for seed in range(cfg.seeds):
                 demos = sample_trajectories(experts, cfg.num_expert_trajectories, seed=seed)
                 start = time.perf_counter()

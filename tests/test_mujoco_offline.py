@@ -50,14 +50,15 @@ def test_normalised_score_and_table():
     policy = {**config, "actor": {"kind": "policy", "iterations": 4}}
     merged = merge_results([{"command": "python x", "rows": rows, "config": config},
                             {"command": "python y", "rows": other, "config": config},
-                            {"command": "python w", "rows": [], "config": policy}])
+                            {"command": "python w", "rows": [{**rows[0], "apprentice": "policy"}], "config": policy}])
     table = mujoco_table_markdown(merged)
     assert table.count("Protocol: QVIRL 7 iterations (apprentice: argmax over 100 uniform candidates), BC 5 iterations, "
                        "3 seeds, 10 evaluation episodes per seed.") == 1
     assert "Protocol: QVIRL 7 iterations (TanhNormal policy apprentice, 4 steps on the posterior), BC 5" in table
     assert "Command: `python x`" in table and "Command: `python y`" in table
     assert "| Hopper-v4 | medium-expert | 90.0 ± 0.0 | 20.0 ± 0.0 | 95.0 ± 0.0 | 21.0 ± 0.0 |" in table
-    assert "| total (2 rows) | | 150.0 | 60.0 |" in table
+    assert "| Hopper-v4 | medium, policy apprentice | 60.0 ± 10.0 | 40.0 ± 0.0 |" in table
+    assert "| total (3 rows) | | 210.0 | 100.0 |" in table
     with pytest.raises(KeyError, match="no 'records' or 'rows'"):
         merge_results([{"command": "python z"}])
 
@@ -97,7 +98,7 @@ def test_recipe_end_to_end_on_a_small_generated_dataset(tmp_path, actor_kind):
         assert len(row[method]["returns"]) == 2 and all(len(r) == 2 for r in row[method]["returns"])
         assert len(row[method]["normalised_d4rl"]) == 2
     table = (tmp_path / "t.md").read_text()
-    assert "| Hopper-v4 | medium |" in table
+    assert ("| Hopper-v4 | medium, policy apprentice |" if actor_kind == "policy" else "| Hopper-v4 | medium |") in table
     assert ("TanhNormal policy apprentice, 20 steps" in table) == (actor_kind == "policy")
     policy = tmp_path / "models" / "Hopper-v4-medium" / "seed1" / "qvirl_policy.pt"
     assert policy.exists() == (actor_kind == "policy")

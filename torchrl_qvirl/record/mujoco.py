@@ -28,6 +28,8 @@ def _apprentice(config: dict) -> str:
 def mujoco_table_markdown(results: dict) -> str:
     """Per (task, dataset): QVIRL and BC normalised scores (D4RL references; mean ± std over seeds of
     each seed's mean over its evaluation episodes), beside the paper's QVIRL and SEABO; a total row.
+    A row whose QVIRL apprentice was the policy (``row["apprentice"] == "policy"``) says so beside its
+    dataset; the others are the paper's candidate apprentice.
     ``results``: the recipe's outputs (one run or several) merged by
     :func:`~torchrl_qvirl.record.merge.merge_results`."""
     parts = results["parts"]
@@ -50,7 +52,8 @@ def mujoco_table_markdown(results: dict) -> str:
         rows += 1
         paper = PAPER_TABLE1.get((row["task"].split("-")[0].lower(), row["dataset"]), {})
         ref = [f"{paper[m][0]:.1f} ± {paper[m][1]:.1f}" if m in paper else "–" for m in ("QVIRL", "SEABO")]
-        lines.append(f"| {row['task']} | {row['dataset']} | {cells[0]} | {cells[1]} | {own[0]} | {own[1]} | {ref[0]} | {ref[1]} |")
+        dataset = row["dataset"] + (", policy apprentice" if row.get("apprentice") == "policy" else "")
+        lines.append(f"| {row['task']} | {dataset} | {cells[0]} | {cells[1]} | {own[0]} | {own[1]} | {ref[0]} | {ref[1]} |")
     full = rows == len(PAPER_TABLE1)
     lines.append(f"| total ({rows} rows) | | {totals['QVIRL']:.1f} | {totals['BC']:.1f} | | | "
                  f"{PAPER_TABLE1_TOTALS['QVIRL'] if full else '–'} | {PAPER_TABLE1_TOTALS['SEABO'] if full else '–'} |")
