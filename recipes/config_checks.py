@@ -110,7 +110,9 @@ def check_make_demos(cfg) -> None:
         if name in MUJOCO_ENVS:
             expert = Path(str(cfg.get("expert_dir", "experts"))) / f"{name}.pt"
             snapshot = Path(str(cfg.mujoco.snapshot_dir).format(task=name))
-            missing = [str(p) for p in (expert, snapshot / "policy.pt", snapshot / "replay") if not p.exists()]
+            # the snapshot's replay is optional: without it medium-replay is not made (make_demos warns)
+            needed = (expert,) if cfg.mujoco.get("only_demonstrations") else (expert, snapshot / "policy.pt")
+            missing = [str(p) for p in needed if not p.exists()]
             return (f"missing {missing} (train the expert: python recipes/train_expert.py env.name={name})"
                     if missing else None)
         problem = _classic(name)

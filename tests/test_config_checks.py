@@ -179,3 +179,14 @@ def test_small_recipe_configs_pass_and_list_every_problem(monkeypatch, tmp_path)
                                               "num_trajectories=0"))
     for fragment in ("no expert checkpoint at nowhere/CartPole-v1.pt", "Pong-v5", "num_trajectories=0"):
         assert fragment in str(err.value), str(err.value)
+    # MuJoCo: the expert and the medium snapshot's policy are needed, its replay is not (medium-replay is then skipped)
+    snap = tmp_path / "snap"
+    (tmp_path / "experts").mkdir()
+    (tmp_path / "experts" / "Hopper-v4.pt").write_text("x")
+    mujoco = ("envs=[Hopper-v4]", f"expert_dir={tmp_path / 'experts'}", f"mujoco.snapshot_dir={snap}")
+    with pytest.raises(ConfigError, match=r"envs\[0\]='Hopper-v4': missing \['.*snap/policy.pt'\]"):
+        config_checks.check_make_demos(_small("make_demos", *mujoco))
+    config_checks.check_make_demos(_small("make_demos", *mujoco, "mujoco.only_demonstrations=true"))
+    snap.mkdir()
+    (snap / "policy.pt").write_text("x")
+    config_checks.check_make_demos(_small("make_demos", *mujoco))  # no replay/: accepted
