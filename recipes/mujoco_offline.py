@@ -52,8 +52,8 @@ def main(cfg: DictConfig) -> dict:
             for seed in range(cfg.seeds):
                 demos = sample_trajectories(experts, cfg.num_expert_trajectories, seed=seed)
                 start = time.perf_counter()
-                loss, _ = train_qvirl(cfg, task, env.action_spec, demos, unlabelled, seed, f"{task}-{kind}/qvirl-seed{seed}")
-                apprentice, _ = make_apprentice(cfg, task, env.action_spec, demos, unlabelled, loss, seed,
+                loss, policy, _ = train_qvirl(cfg, task, env.action_spec, demos, unlabelled, seed, f"{task}-{kind}/qvirl-seed{seed}")
+                apprentice, _ = make_apprentice(cfg, task, env.action_spec, demos, unlabelled, loss, policy, seed,
                                                 f"{task}-{kind}/policy-seed{seed}")
                 bc, _ = train_bc(cfg, task, env.action_spec, demos, unlabelled, seed, f"{task}-{kind}/bc-seed{seed}")
                 models = Path(cfg.models_dir) / f"{task}-{kind}" / f"seed{seed}"

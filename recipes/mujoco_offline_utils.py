@@ -58,6 +58,10 @@ def check_config(cfg) -> None:
     c.int_entries("qvirl.num_cells", 1)
     c.choice("qvirl.activation", ["relu", "elu", "tanh", "silu"])
     c.boolean("actor.fixed_alpha")
+    c.boolean("actor.propose")
+    c.integer("qvirl.num_proposed_contrast", 0, allow_none=True)
+    if cfg.get("actor", {}).get("propose") and cfg.get("actor", {}).get("kind") != "policy":
+        c.problem("actor.propose=true needs actor.kind=policy (the policy is what proposes)")
     c.boolean("progress")
     c.output_dir("models_dir")
     c.output_file("results_path")
@@ -73,16 +77,26 @@ def standardizer(demos, unlabelled) -> InputStandardizer:
 
 def train_qvirl(cfg, task: str, action_spec, demos, unlabelled, seed: int, part: str):
     """QVIRL over (s, a) (App. B.3: contrast actions from the box) with the unlabelled transitions in
-    the KL set (App. B.2): returns the loss (its encoder is the posterior). ``qvirl.kl_size_factor=λ``:
-    the KL weighs as λ·N_E transitions (an expectation over the KL set) instead of its sum over all of
-    them (~300 N_E with one expert trajectory and 300k unlabelled transitions)."""
+    the KL set (App. B.2). ``qvirl.kl_size_factor=λ``: the KL weighs as λ·N_E transitions (an
+    expectation over the KL set) instead of its sum over all of them (~300 N_E with one expert
+    trajectory and 300k unlabelled transitions). ``actor.kind=policy actor.propose=true``: the mean
+    policy trains alongside (same batch, one Adam) and proposes Eq. 6's next-state action and
+    ``qvirl.num_proposed_contrast`` of Eq. 9's contrast actions (App. B.3's suggestion): μ_Q is pushed
+    down where the apprentice would act, not only at uniform actions. Returns ``(loss, policy, stats)``
+    (``policy`` None unless proposed; the loss's encoder is the posterior)."""
     info = check_mujoco_env_name(task)
     q = cfg.qvirl
     torch.manual_seed(seed)
     encoder = QVIRLEncoder.mlp(info.obs_dim, None, action_dim=info.action_dim, embedding_dim=q.embedding_dim,
                                num_cells=tuple(q.num_cells), activation=q.activation,
                                standardizer=standardizer(demos, unlabelled))
-    loss = QVIRLLoss(encoder, alpha=q.alpha, gamma=q.gamma, prior_loc=0.0, prior_scale=q.prior_scale,
+    joint = cfg.actor.kind == "policy" and cfg.actor.get("propose", False)
+    policy, policy_losses, proposals, keys = None, {}, {}, ("seeds", "num_expert_trajectories", "qvirl", "bc")
+    if joint:
+        policy, policy_losses["mean"] = _policy_loss(cfg, task, action_spec, demos, unlabelled, encoder)
+        proposals = dict(proposal=policy, num_proposed_contrast=int(q.get("num_proposed_contrast") or 0))
+        part, keys = part.replace("qvirl-", "qvirl-proposed-"), keys + ("actor",)
+    loss = QVIRLLoss(encoder, alpha=q.alpha, gamma=q.gamma, prior_loc=0.0, prior_scale=q.prior_scale, **proposals,
                      num_expert=demos.batch_size[0], action_spec=action_spec, num_contrast_actions=q.num_contrast_actions)
     p = float(q.expert_kl_proportion)
     size = q.get("kl_size_factor")
@@ -90,8 +104,18 @@ def train_qvirl(cfg, task: str, action_spec, demos, unlabelled, seed: int, part:
                          proportions={"expert": p, "unlabelled": 1.0 - p}, seed=seed,
                          kl_effective_size=None if size is None else size * demos.batch_size[0])
     stats = train_steps(loss, replay.sample, q.iterations, lr=q.lr, weight_decay=q.weight_decay, prefix="qvirl",
-                        progress=cfg.progress, checkpoint=checkpointer(cfg, part), stateful={"replay": replay})
-    return loss, stats
+                        progress=cfg.progress, checkpoint=checkpointer(cfg, part, keys), stateful={"replay": replay},
+                        policy_losses=policy_losses, policy_lr=cfg.actor.lr)
+    return loss, policy, stats
+
+
+def _policy_loss(cfg, task: str, action_spec, demos, unlabelled, encoder):
+    """The mean apprentice (a TanhNormal policy) and its :class:`PosteriorPolicyLoss` (κ = 0) on ``encoder``."""
+    info = check_mujoco_env_name(task)
+    policy = make_posterior_policy(info.obs_dim, action_spec, num_cells=tuple(cfg.qvirl.num_cells),
+                                   activation=cfg.qvirl.activation, standardizer=standardizer(demos, unlabelled))
+    return policy, PosteriorPolicyLoss(policy, encoder, kappa=0.0, alpha_init=cfg.actor.alpha_init,
+                                       fixed_alpha=cfg.actor.fixed_alpha)
 
 
 def train_bc(cfg, task: str, action_spec, demos, unlabelled, seed: int, part: str):
@@ -107,22 +131,20 @@ def train_bc(cfg, task: str, action_spec, demos, unlabelled, seed: int, part: st
     return actor, stats
 
 
-def make_apprentice(cfg, task: str, action_spec, demos, unlabelled, loss, seed: int, part: str):
+def make_apprentice(cfg, task: str, action_spec, demos, unlabelled, loss, policy, seed: int, part: str):
     """The QVIRL mean apprentice. ``actor.kind=candidates``: the argmax of μ_Q over
     ``actor.num_candidates`` uniform actions at every step (the paper, Sec. 4.2 and App. B.3);
-    ``policy``: a TanhNormal :class:`~torchrl.modules.ProbabilisticActor` trained for
-    ``actor.iterations`` steps on the frozen posterior, maximising E_π[μ_Q(s, a)] + entropy
-    (:class:`~torchrl_qvirl.objectives.PosteriorPolicyLoss`, κ = 0) at the demonstration's and the
-    unlabelled states, in the QVIRL loss's proportions; deterministic at evaluation (tanh of the mean).
-    Returns ``(actor, stats)`` (stats None for candidates)."""
+    ``policy``: a TanhNormal :class:`~torchrl.modules.ProbabilisticActor` maximising E_π[μ_Q(s, a)] +
+    entropy (:class:`~torchrl_qvirl.objectives.PosteriorPolicyLoss`, κ = 0) at the demonstration's and
+    the unlabelled states, in the QVIRL loss's proportions: the ``policy`` trained with the posterior
+    (``actor.propose``), else one trained now for ``actor.iterations`` steps on the frozen posterior.
+    Deterministic at evaluation (tanh of the mean). Returns ``(actor, stats)`` (stats None unless trained here)."""
     if cfg.actor.kind == "candidates":
         return QVIRLActor(loss.encoder_network, mode="mean", spec=action_spec, num_candidates=cfg.actor.num_candidates), None
-    info = check_mujoco_env_name(task)
+    if policy is not None:
+        return policy, None
     torch.manual_seed(seed)
-    policy = make_posterior_policy(info.obs_dim, action_spec, num_cells=tuple(cfg.qvirl.num_cells),
-                                   activation=cfg.qvirl.activation, standardizer=standardizer(demos, unlabelled))
-    actor_loss = PosteriorPolicyLoss(policy, loss.encoder_network, kappa=0.0, alpha_init=cfg.actor.alpha_init,
-                                     fixed_alpha=cfg.actor.fixed_alpha)
+    policy, actor_loss = _policy_loss(cfg, task, action_spec, demos, unlabelled, loss.encoder_network)
     p = float(cfg.qvirl.expert_kl_proportion)
     replay = QVIRLReplay(demos, unlabelled=unlabelled, batch_size=cfg.qvirl.batch_size, kl_batch_size=cfg.qvirl.kl_batch_size,
                          proportions={"expert": p, "unlabelled": 1.0 - p}, seed=seed + 2)

@@ -70,23 +70,25 @@ def test_config_checks(tmp_path, monkeypatch):
     cfg.pop("hydra")
     bad = OmegaConf.merge(cfg, OmegaConf.from_dotlist([f"expert_dir={tmp_path}", "datasets=[medium,expert]",
                                                        "qvirl.expert_kl_proportion=2", "seeds=0",
-                                                       "actor.kind=argmax", "actor.iterations=0"]))
+                                                       "actor.kind=argmax", "actor.iterations=0", "actor.propose=true"]))
     bad.tasks = ["Hopper-v4", "Ant-v4"]
     with pytest.raises(ConfigError) as err:
         mujoco_offline_utils.check_config(bad)
     for fragment in ("no expert pool at", "Ant-v4", "datasets[1]='expert'", "qvirl.expert_kl_proportion=2", "seeds=0",
-                     "actor.kind='argmax'", "actor.iterations=0"):
+                     "actor.kind='argmax'", "actor.iterations=0", "actor.propose=true needs actor.kind=policy"):
         assert fragment in str(err.value), str(err.value)
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("actor_kind", ["candidates", "policy"])
+@pytest.mark.parametrize("actor_kind", ["candidates", "policy", "proposed"])
 def test_recipe_end_to_end_on_a_small_generated_dataset(tmp_path, actor_kind):
     _pool(tmp_path / "demos" / "Hopper-v4", seed=0, num=2)
     _pool(tmp_path / "datasets" / "Hopper-v4-medium", seed=10, num=6)
     cmd = [sys.executable, "recipes/mujoco_offline.py", "tasks=[Hopper-v4]", "datasets=[medium]", "seeds=2",
            "qvirl.iterations=30", "qvirl.num_contrast_actions=8", "qvirl.batch_size=16", "qvirl.kl_batch_size=16",
-           "actor.num_candidates=8", f"actor.kind={actor_kind}", "actor.iterations=20", "bc.iterations=30", "eval.episodes=2", "progress=false",
+           "actor.num_candidates=8", f"actor.kind={'policy' if actor_kind == 'proposed' else actor_kind}",
+           f"actor.propose={actor_kind == 'proposed'}", "qvirl.num_proposed_contrast=4", "actor.iterations=20",
+           "checkpoint.dir=" + str(tmp_path / "ckpt"), "bc.iterations=30", "eval.episodes=2", "progress=false",
            f"expert_dir={tmp_path / 'demos'}", f"dataset_dir={tmp_path / 'datasets'}", f"models_dir={tmp_path / 'models'}",
            f"results_path={tmp_path / 'r.json'}", f"table_path={tmp_path / 't.md'}"]
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=900)
@@ -98,11 +100,16 @@ def test_recipe_end_to_end_on_a_small_generated_dataset(tmp_path, actor_kind):
         assert len(row[method]["returns"]) == 2 and all(len(r) == 2 for r in row[method]["returns"])
         assert len(row[method]["normalised_d4rl"]) == 2
     table = (tmp_path / "t.md").read_text()
-    assert ("| Hopper-v4 | medium, policy apprentice |" if actor_kind == "policy" else "| Hopper-v4 | medium |") in table
+    is_policy = actor_kind != "candidates"
+    assert ("| Hopper-v4 | medium, policy apprentice |" if is_policy else "| Hopper-v4 | medium |") in table
     assert ("TanhNormal policy apprentice, 20 steps" in table) == (actor_kind == "policy")
+    assert ("TanhNormal policy apprentice trained with the posterior, proposing 4 contrasts" in table) == (actor_kind == "proposed")
+    # the jointly trained posterior checkpoints apart from the plain one (its tag includes the actor)
+    assert (tmp_path / "ckpt" / "Hopper-v4-medium" / "qvirl-proposed-seed1").exists() == (actor_kind == "proposed")
+    assert (tmp_path / "ckpt" / "Hopper-v4-medium" / "policy-seed1").exists() == (actor_kind == "policy")
     policy = tmp_path / "models" / "Hopper-v4-medium" / "seed1" / "qvirl_policy.pt"
-    assert policy.exists() == (actor_kind == "policy")
-    if actor_kind == "policy":
+    assert policy.exists() == is_policy
+    if is_policy:
         assert any(k.endswith("weight") for k in torch.load(policy))
         # the diagnostics read the saved posterior and apprentices back
         diag = [sys.executable, "scripts/mujoco_posterior_diagnostics.py", "--task", "Hopper-v4", "--models",

@@ -27,6 +27,7 @@ qvirl:                         # App. C: MLP 2x128 ReLU, embedding 4, Adam 1e-3,
   gamma: 0.99
   prior_scale: 1.0             # reward prior N(0, 1)
   num_contrast_actions: 100
+  num_proposed_contrast: null  # actor.propose: this many of the Eq. 9 contrast actions sampled from the mean policy (null: none)
   kl_size_factor: null         # lambda: the KL weighs as lambda * N_E transitions (an expectation over the KL set) | null: its sum over every KL transition (ELBO, App. B.2)
 actor:                         # QVIRL's mean apprentice
   kind: candidates             # candidates: argmax of mu_Q over num_candidates uniform actions (the paper) | policy: a TanhNormal policy trained on the frozen posterior (max E[mu_Q] + entropy)
@@ -35,6 +36,7 @@ actor:                         # QVIRL's mean apprentice
   lr: 3.0e-4
   alpha_init: 0.1              # kind=policy: entropy coefficient (SAC-tuned to -act_dim entropy unless fixed_alpha)
   fixed_alpha: false
+  propose: false               # kind=policy: train the policy with the posterior; it proposes Eq. 6's next-state action and qvirl.num_proposed_contrast contrasts (App. B.3) | false: trained after, on the frozen posterior
 bc:
   iterations: 20000
   lr: 1.0e-3

@@ -20,6 +20,9 @@ def normalised_score(ret: float, random_return: float, expert_return: float) -> 
 def _apprentice(config: dict) -> str:
     """The QVIRL apprentice of a run's config (runs before ``actor.kind`` existed used candidates)."""
     actor = config.get("actor") or {}
+    if actor.get("kind", "candidates") == "policy" and actor.get("propose"):
+        proposed = (config.get("qvirl") or {}).get("num_proposed_contrast") or 0
+        return f"TanhNormal policy apprentice trained with the posterior, proposing {proposed} contrasts and the next action"
     if actor.get("kind", "candidates") == "policy":
         return f"TanhNormal policy apprentice, {actor['iterations']} steps on the posterior"
     return f"apprentice: argmax over {actor.get('num_candidates', 100)} uniform candidates"

@@ -44,17 +44,24 @@ class OnlineConfig:
 
 def train_steps(loss: torch.nn.Module, sample, iterations: int, *, lr: float = 1e-3, weight_decay: float = 0.0,
                 logger=None, prefix: str = "train", log_every: int = 500, progress: bool = True,
-                compile: bool = False, checkpoint: Checkpointer | None = None, stateful: dict | None = None) -> dict:
+                compile: bool = False, checkpoint: Checkpointer | None = None, stateful: dict | None = None,
+                policy_losses: dict | None = None, policy_lr: float = 3e-4) -> dict:
     """``iterations`` Adam steps on ``sum_losses(loss(sample()))`` (offline: BC, AVRIL, strictly-batch
     QVIRL without vmap; ``compile``: see :func:`make_update`), through :func:`run_loop`.
+    ``policy_losses`` (name → loss) train alongside on the same batch, as in :func:`train_online`: one
+    backward, one Adam with their parameters at ``policy_lr`` (no weight decay).
     ``checkpoint`` saves and resumes the loss, the optimiser and ``stateful`` (e.g. the replay that
     ``sample`` draws from). Returns ``{"seconds", "history", ...}``; logs ``<prefix>/<key>`` every
     ``log_every``."""
     if iterations < 1:
         raise ValueError(f"iterations must be >= 1, got {iterations}")
-    optimizer = torch.optim.Adam(loss.parameters(), lr=lr, weight_decay=weight_decay)
-    update = make_update(loss, optimizer, compile=compile)
-    return run_loop(update, sample, iterations, stateful={"loss": loss, "optimizer": optimizer, **(stateful or {})},
+    policy_losses = dict(policy_losses or {})
+    groups = [{"params": list(loss.parameters()), "lr": lr, "weight_decay": weight_decay}]
+    groups += [{"params": list(p.parameters()), "lr": policy_lr, "weight_decay": 0.0} for p in policy_losses.values()]
+    optimizer = torch.optim.Adam(groups)
+    update = make_update(loss, optimizer, extra_losses=policy_losses, compile=compile)
+    stateful = {"loss": loss, "optimizer": optimizer, **{f"policy/{k}": p for k, p in policy_losses.items()}, **(stateful or {})}
+    return run_loop(update, sample, iterations, stateful=stateful,
                     checkpoint=checkpoint, logger=logger, prefix=prefix, log_every=log_every, progress=progress)
 
 
