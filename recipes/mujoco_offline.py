@@ -5,8 +5,8 @@
 For each task, dataset and seed: one expert trajectory (``expert_dir/<task>``) is the demonstration and
 the dataset (``dataset_dir/<task>-<dataset>``) the unlabelled transitions of the KL term; QVIRL (the
 paper's settings) and BC are trained, QVIRL's mean apprentice made (``actor.kind``: candidates, the
-paper's argmax over uniform actions, or a TanhNormal policy trained on the posterior), the greedy apprentices evaluated on ``eval.episodes`` episodes,
-and the normalised scores 100·(return − random)/(expert − random) written with D4RL's reference returns
+paper's argmax over uniform actions, or a TanhNormal policy trained on the posterior), the greedy
+apprentices evaluated on ``eval.episodes`` episodes, and the normalised scores 100·(return − random)/(expert − random) written with D4RL's reference returns
 (and against our own expert when ``results/experts/<task>.json`` exists).
 """
 from __future__ import annotations
@@ -62,8 +62,8 @@ def main(cfg: DictConfig) -> dict:
                 if cfg.actor.kind == "policy":
                     atomic_torch_save(apprentice.state_dict(), models / "qvirl_policy.pt")
                 apprentices = {"QVIRL": apprentice, "BC": bc}
-                for method, policy in apprentices.items():
-                    ev = evaluate_episodes(lambda: make_mujoco_env(task), policy, cfg.eval.episodes, seed=cfg.eval.seed,
+                for method, actor in apprentices.items():
+                    ev = evaluate_episodes(lambda: make_mujoco_env(task), actor, cfg.eval.episodes, seed=cfg.eval.seed,
                                            max_steps=info.max_episode_steps, sum_keys=("reward",))
                     returns = ev["episode_reward"]
                     mean = sum(returns) / len(returns)
