@@ -75,6 +75,13 @@ def standardizer(demos, unlabelled) -> InputStandardizer:
     return InputStandardizer.from_data(torch.cat([demos["observation"], unlabelled["observation"]]))
 
 
+def mixed_replay(cfg, demos, unlabelled, seed: int, kl_effective_size: float | None = None) -> QVIRLReplay:
+    """Expert rows, and KL rows from the demonstration and the unlabelled data in ``qvirl.expert_kl_proportion``."""
+    q, p = cfg.qvirl, float(cfg.qvirl.expert_kl_proportion)
+    return QVIRLReplay(demos, unlabelled=unlabelled, batch_size=q.batch_size, kl_batch_size=q.kl_batch_size,
+                       proportions={"expert": p, "unlabelled": 1.0 - p}, seed=seed, kl_effective_size=kl_effective_size)
+
+
 def train_qvirl(cfg, task: str, action_spec, demos, unlabelled, seed: int, part: str):
     """QVIRL over (s, a) (App. B.3: contrast actions from the box) with the unlabelled transitions in
     the KL set (App. B.2). ``qvirl.kl_size_factor=λ``: the KL weighs as λ·N_E transitions (an
@@ -98,11 +105,8 @@ def train_qvirl(cfg, task: str, action_spec, demos, unlabelled, seed: int, part:
         part, keys = part.replace("qvirl-", "qvirl-proposed-"), keys + ("actor",)
     loss = QVIRLLoss(encoder, alpha=q.alpha, gamma=q.gamma, prior_loc=0.0, prior_scale=q.prior_scale, **proposals,
                      num_expert=demos.batch_size[0], action_spec=action_spec, num_contrast_actions=q.num_contrast_actions)
-    p = float(q.expert_kl_proportion)
     size = q.get("kl_size_factor")
-    replay = QVIRLReplay(demos, unlabelled=unlabelled, batch_size=q.batch_size, kl_batch_size=q.kl_batch_size,
-                         proportions={"expert": p, "unlabelled": 1.0 - p}, seed=seed,
-                         kl_effective_size=None if size is None else size * demos.batch_size[0])
+    replay = mixed_replay(cfg, demos, unlabelled, seed, kl_effective_size=None if size is None else size * demos.batch_size[0])
     stats = train_steps(loss, replay.sample, q.iterations, lr=q.lr, weight_decay=q.weight_decay, prefix="qvirl",
                         progress=cfg.progress, checkpoint=checkpointer(cfg, part, keys), stateful={"replay": replay},
                         policy_losses=policy_losses, policy_lr=cfg.actor.lr)
@@ -145,9 +149,7 @@ def make_apprentice(cfg, task: str, action_spec, demos, unlabelled, loss, policy
         return policy, None
     torch.manual_seed(seed)
     policy, actor_loss = _policy_loss(cfg, task, action_spec, demos, unlabelled, loss.encoder_network)
-    p = float(cfg.qvirl.expert_kl_proportion)
-    replay = QVIRLReplay(demos, unlabelled=unlabelled, batch_size=cfg.qvirl.batch_size, kl_batch_size=cfg.qvirl.kl_batch_size,
-                         proportions={"expert": p, "unlabelled": 1.0 - p}, seed=seed + 2)
+    replay = mixed_replay(cfg, demos, unlabelled, seed + 2)
     stats = train_steps(actor_loss, replay.sample, cfg.actor.iterations, lr=cfg.actor.lr, prefix="policy",
                         progress=cfg.progress, stateful={"replay": replay},
                         checkpoint=checkpointer(cfg, part, keys=("seeds", "num_expert_trajectories", "qvirl", "actor")))

@@ -42,6 +42,13 @@ class OnlineConfig:
     compile: bool = False          # torch.compile the whole update (make_update); measured: no gain on CPU
 
 
+def _adam(loss, policy_losses: dict, lr: float, weight_decay: float, policy_lr: float) -> torch.optim.Adam:
+    """One Adam: the loss's parameters at ``lr`` with ``weight_decay``, each policy loss's at ``policy_lr`` without."""
+    groups = [{"params": list(loss.parameters()), "lr": lr, "weight_decay": weight_decay}]
+    groups += [{"params": list(p.parameters()), "lr": policy_lr, "weight_decay": 0.0} for p in policy_losses.values()]
+    return torch.optim.Adam(groups)
+
+
 def train_steps(loss: torch.nn.Module, sample, iterations: int, *, lr: float = 1e-3, weight_decay: float = 0.0,
                 logger=None, prefix: str = "train", log_every: int = 500, progress: bool = True,
                 compile: bool = False, checkpoint: Checkpointer | None = None, stateful: dict | None = None,
@@ -56,9 +63,7 @@ def train_steps(loss: torch.nn.Module, sample, iterations: int, *, lr: float = 1
     if iterations < 1:
         raise ValueError(f"iterations must be >= 1, got {iterations}")
     policy_losses = dict(policy_losses or {})
-    groups = [{"params": list(loss.parameters()), "lr": lr, "weight_decay": weight_decay}]
-    groups += [{"params": list(p.parameters()), "lr": policy_lr, "weight_decay": 0.0} for p in policy_losses.values()]
-    optimizer = torch.optim.Adam(groups)
+    optimizer = _adam(loss, policy_losses, lr, weight_decay, policy_lr)
     update = make_update(loss, optimizer, extra_losses=policy_losses, compile=compile)
     stateful = {"loss": loss, "optimizer": optimizer, **{f"policy/{k}": p for k, p in policy_losses.items()}, **(stateful or {})}
     return run_loop(update, sample, iterations, stateful=stateful,
@@ -157,9 +162,7 @@ def train_online(
                           exploration_type=ExplorationType.RANDOM)
     batches = iter(collector)
     policy_losses = dict(policy_losses or {})
-    groups = [{"params": list(loss.parameters()), "lr": cfg.lr, "weight_decay": cfg.weight_decay}]
-    groups += [{"params": list(p.parameters()), "lr": cfg.policy_lr, "weight_decay": 0.0} for p in policy_losses.values()]
-    optimizer = torch.optim.Adam(groups)
+    optimizer = _adam(loss, policy_losses, cfg.lr, cfg.weight_decay, cfg.policy_lr)
     update = make_update(loss, optimizer, extra_losses=policy_losses, compile=cfg.compile)
 
     def collect() -> int:
