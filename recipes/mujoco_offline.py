@@ -4,8 +4,9 @@
 
 For each task, dataset and seed: one expert trajectory (``expert_dir/<task>``) is the demonstration and
 the dataset (``dataset_dir/<task>-<dataset>``) the unlabelled transitions of the KL term; QVIRL (the
-paper's settings) and BC are trained, QVIRL's mean apprentice made (``actor.kind``: candidates, the
-paper's argmax over uniform actions, or a TanhNormal policy trained on the posterior), the greedy
+paper's settings) and BC are trained, QVIRL's apprentice made (``actor.kind``: candidates, the
+paper's argmax over uniform actions, or a TanhNormal policy trained on the posterior; ``actor.mode``:
+the mean or the LCB / quantile score of Eq. 11), the greedy
 apprentices evaluated on ``eval.episodes`` episodes, and the normalised scores 100·(return − random)/(expert − random) written with D4RL's reference returns
 (and against our own expert when ``results/experts/<task>.json`` exists).
 """
@@ -47,7 +48,7 @@ def main(cfg: DictConfig) -> dict:
         own_expert = json.loads(own.read_text())["mean_return"] if own.exists() else None
         for kind in cfg.datasets:
             unlabelled = load_demonstrations(Path(cfg.dataset_dir) / f"{task}-{kind}", **specs)
-            row = {"task": task, "dataset": kind, "apprentice": cfg.actor.kind,
+            row = {"task": task, "dataset": kind, "apprentice": cfg.actor.kind, "apprentice_mode": cfg.actor.mode,
                    "unlabelled_transitions": unlabelled.batch_size[0]}
             for seed in range(cfg.seeds):
                 demos = sample_trajectories(experts, cfg.num_expert_trajectories, seed=seed)

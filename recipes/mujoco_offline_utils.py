@@ -6,7 +6,8 @@ from pathlib import Path
 import torch
 from torchrl.objectives import BCLoss
 
-from torchrl_qvirl import InputStandardizer, PosteriorPolicyLoss, QVIRLActor, QVIRLEncoder, QVIRLLoss, make_posterior_policy
+from torchrl_qvirl import (InputStandardizer, PosteriorPolicyLoss, QVIRLActor, QVIRLEncoder, QVIRLLoss, make_posterior_policy,
+                           risk_coefficient)
 from torchrl_qvirl.data import QVIRLReplay
 from torchrl_qvirl.envs.mujoco import MUJOCO_ENVS, check_mujoco_env_name
 from torchrl_qvirl.modules.baselines import make_continuous_bc_actor
@@ -18,11 +19,16 @@ DATASETS = ("medium", "medium-replay", "medium-expert")
 
 
 ACTOR_KINDS = ("candidates", "policy")
+RISK_MODES = ("mean", "lcb", "quantile", "cvar")
 
 
-def checkpointer(cfg, part: str, keys=("seeds", "num_expert_trajectories", "qvirl", "bc")):
+POSTERIOR_KEYS = ("num_expert_trajectories", "qvirl")
+
+
+def checkpointer(cfg, part: str, keys=POSTERIOR_KEYS):
     """Each (task, dataset, seed, method) under ``checkpoint.dir`` (None without it), tagged with the
-    config entries that method depends on (the posterior does not depend on ``actor``)."""
+    config entries that method depends on: the posterior not on ``actor`` nor ``bc``, no part on
+    ``seeds`` (a seed's run is the same whether 1 or 3 seeds run, so ``seeds=3`` resumes ``seeds=1``'s)."""
     return config_checkpointer(cfg, part, keys=keys)
 
 def check_config(cfg) -> None:
@@ -44,6 +50,11 @@ def check_config(cfg) -> None:
     c.entries("tasks", task_problem)
     c.entries("datasets", lambda k: None if k in DATASETS else f"must be one of {list(DATASETS)}")
     c.choice("actor.kind", list(ACTOR_KINDS))
+    c.choice("actor.mode", list(RISK_MODES))
+    c.number("actor.kappa", 0, allow_none=True)
+    c.number("actor.quantile", 0, 1, open_min=True, open_max=True)
+    if cfg.get("actor", {}).get("mode") == "lcb" and cfg.get("actor", {}).get("kappa") is None:
+        c.problem("actor.mode=lcb needs actor.kappa (Eq. 11's kappa >= 0)")
     for key in ("seeds", "num_expert_trajectories", "qvirl.iterations", "qvirl.batch_size", "qvirl.kl_batch_size",
                 "qvirl.embedding_dim", "qvirl.num_contrast_actions", "actor.num_candidates", "actor.iterations", "bc.iterations",
                 "eval.episodes", "threads"):
@@ -98,9 +109,9 @@ def train_qvirl(cfg, task: str, action_spec, demos, unlabelled, seed: int, part:
                                num_cells=tuple(q.num_cells), activation=q.activation,
                                standardizer=standardizer(demos, unlabelled))
     joint = cfg.actor.kind == "policy" and cfg.actor.get("propose", False)
-    policy, policy_losses, proposals, keys = None, {}, {}, ("seeds", "num_expert_trajectories", "qvirl", "bc")
+    policy, policy_losses, proposals, keys = None, {}, {}, POSTERIOR_KEYS
     if joint:
-        policy, policy_losses["mean"] = _policy_loss(cfg, task, action_spec, demos, unlabelled, encoder)
+        policy, policy_losses["mean"] = _policy_loss(cfg, task, action_spec, demos, unlabelled, encoder, apprentice_kappa(cfg))
         proposals = dict(proposal=policy, num_proposed_contrast=int(q.get("num_proposed_contrast") or 0))
         part, keys = part.replace("qvirl-", "qvirl-proposed-"), keys + ("actor",)
     loss = QVIRLLoss(encoder, alpha=q.alpha, gamma=q.gamma, prior_loc=0.0, prior_scale=q.prior_scale, **proposals,
@@ -113,12 +124,18 @@ def train_qvirl(cfg, task: str, action_spec, demos, unlabelled, seed: int, part:
     return loss, policy, stats
 
 
-def _policy_loss(cfg, task: str, action_spec, demos, unlabelled, encoder):
-    """The mean apprentice (a TanhNormal policy) and its :class:`PosteriorPolicyLoss` (κ = 0) on ``encoder``."""
+def apprentice_kappa(cfg) -> float:
+    """κ of Eq. 11 for ``actor.mode`` (mean: 0; lcb: ``actor.kappa``; quantile/cvar of ``actor.quantile``)."""
+    a = cfg.actor
+    return risk_coefficient(a.mode, a.get("kappa"), a.get("quantile", 0.1))
+
+
+def _policy_loss(cfg, task: str, action_spec, demos, unlabelled, encoder, kappa: float = 0.0):
+    """A TanhNormal policy and its :class:`PosteriorPolicyLoss` (score μ_Q − κσ_Q) on ``encoder``."""
     info = check_mujoco_env_name(task)
     policy = make_posterior_policy(info.obs_dim, action_spec, num_cells=tuple(cfg.qvirl.num_cells),
                                    activation=cfg.qvirl.activation, standardizer=standardizer(demos, unlabelled))
-    return policy, PosteriorPolicyLoss(policy, encoder, kappa=0.0, alpha_init=cfg.actor.alpha_init,
+    return policy, PosteriorPolicyLoss(policy, encoder, kappa=kappa, alpha_init=cfg.actor.alpha_init,
                                        fixed_alpha=cfg.actor.fixed_alpha)
 
 
@@ -131,26 +148,28 @@ def train_bc(cfg, task: str, action_spec, demos, unlabelled, seed: int, part: st
     replay = QVIRLReplay(demos, batch_size=cfg.qvirl.batch_size, seed=seed + 1)
     stats = train_steps(BCLoss(actor, loss_function="l2"), lambda: replay.expert.sample(cfg.qvirl.batch_size),
                         cfg.bc.iterations, lr=cfg.bc.lr, weight_decay=cfg.qvirl.weight_decay, prefix="bc",
-                        progress=cfg.progress, checkpoint=checkpointer(cfg, part), stateful={"replay": replay})
+                        progress=cfg.progress, checkpoint=checkpointer(cfg, part, POSTERIOR_KEYS + ("bc",)), stateful={"replay": replay})
     return actor, stats
 
 
 def make_apprentice(cfg, task: str, action_spec, demos, unlabelled, loss, policy, seed: int, part: str):
-    """The QVIRL mean apprentice. ``actor.kind=candidates``: the argmax of μ_Q over
-    ``actor.num_candidates`` uniform actions at every step (the paper, Sec. 4.2 and App. B.3);
-    ``policy``: a TanhNormal :class:`~torchrl.modules.ProbabilisticActor` maximising E_π[μ_Q(s, a)] +
-    entropy (:class:`~torchrl_qvirl.objectives.PosteriorPolicyLoss`, κ = 0) at the demonstration's and
+    """The QVIRL apprentice, scoring actions by μ_Q − κσ_Q (Eq. 11; κ from ``actor.mode``: 0 for the
+    mean apprentice, the LCB / quantile ones the paper uses on MuJoCo). ``actor.kind=candidates``: the
+    argmax of the score over ``actor.num_candidates`` uniform actions at every step (Sec. 4.2, App. B.3);
+    ``policy``: a TanhNormal :class:`~torchrl.modules.ProbabilisticActor` maximising E_π[score] +
+    entropy (:class:`~torchrl_qvirl.objectives.PosteriorPolicyLoss`) at the demonstration's and
     the unlabelled states, in the QVIRL loss's proportions: the ``policy`` trained with the posterior
     (``actor.propose``), else one trained now for ``actor.iterations`` steps on the frozen posterior.
     Deterministic at evaluation (tanh of the mean). Returns ``(actor, stats)`` (stats None unless trained here)."""
     if cfg.actor.kind == "candidates":
-        return QVIRLActor(loss.encoder_network, mode="mean", spec=action_spec, num_candidates=cfg.actor.num_candidates), None
+        return QVIRLActor(loss.encoder_network, mode="lcb", kappa=apprentice_kappa(cfg), spec=action_spec,
+                          num_candidates=cfg.actor.num_candidates), None
     if policy is not None:
         return policy, None
     torch.manual_seed(seed)
-    policy, actor_loss = _policy_loss(cfg, task, action_spec, demos, unlabelled, loss.encoder_network)
+    policy, actor_loss = _policy_loss(cfg, task, action_spec, demos, unlabelled, loss.encoder_network, apprentice_kappa(cfg))
     replay = mixed_replay(cfg, demos, unlabelled, seed + 2)
     stats = train_steps(actor_loss, replay.sample, cfg.actor.iterations, lr=cfg.actor.lr, prefix="policy",
                         progress=cfg.progress, stateful={"replay": replay},
-                        checkpoint=checkpointer(cfg, part, keys=("seeds", "num_expert_trajectories", "qvirl", "actor")))
+                        checkpoint=checkpointer(cfg, part, POSTERIOR_KEYS + ("actor",)))
     return policy, stats

@@ -7,9 +7,13 @@ each apprentice acts from it, at the demonstration's own states and at held-out 
 Per seed (the demonstration is ``sample_trajectories(pool, 1, seed)``, as in the recipe):
 ``expert_beats_uniform``, the share of states where μ_Q(s, a_E) exceeds μ_Q at every one of
 ``--candidates`` uniform actions (0 where μ_Q ignores the action, 1 where it peaks at the expert's);
-``mu_spread``, the std of μ_Q over those actions, averaged over states; and the mean ‖a − a_E‖ of the
-candidate apprentice (argmax μ_Q over the candidates), of the policy apprentice (``qvirl_policy.pt``,
-when the run made one) and of BC (``bc.pt``), beside uniform random actions.
+``mu_spread``, the std of μ_Q over those actions, averaged over states; ``sigma_expert`` and
+``sigma_uniform``, the mean σ_Q at the expert's and at the uniform actions (the LCB apprentice of Eq. 11
+needs them to differ); and the mean ‖a − a_E‖ of the candidate apprentice (argmax μ_Q over the
+candidates; ``candidates_kappa<k>_action_error``: argmax μ_Q − kσ_Q for each ``--kappas`` k), of the
+policy apprentice (``qvirl_policy.pt``, when the run made one) and of BC (``bc.pt``), beside uniform
+random actions and ``oracle_candidate_action_error``, the closest of the candidates (the candidate
+apprentice's bound, whatever μ_Q).
 """
 from __future__ import annotations
 
@@ -40,19 +44,23 @@ def _load_actor(make, state_path: Path, obs_dim: int, action_spec, num_cells):
 
 
 @torch.no_grad()
-def profile(loss, states, actions, num_candidates: int, generator: torch.Generator) -> dict:
-    """μ_Q at the expert's action vs ``num_candidates`` uniform ones; the candidate apprentice's error."""
+def profile(loss, states, actions, num_candidates: int, generator: torch.Generator, kappas=()) -> dict:
+    """μ_Q and σ_Q at the expert's action vs ``num_candidates`` uniform ones; the candidate apprentices' errors."""
     n, act_dim = actions.shape
     low, high = loss.action_low, loss.action_high
     cand = low + (high - low) * torch.rand(n, num_candidates, act_dim, generator=generator)
     x = TensorDict(observation=states[:, None].expand(n, num_candidates + 1, states.shape[-1]),
                    action=torch.cat([actions[:, None], cand], 1), batch_size=[n, num_candidates + 1])
     with loss.encoder_network_params.to_module(loss.encoder_network):
-        mu = loss.encoder_network(x)["q_loc"]
-    best = cand[torch.arange(n), mu[:, 1:].argmax(-1)]
+        scored = loss.encoder_network(x)
+    mu, sigma = scored["q_loc"], scored["q_scale"]
+    error = lambda score: (cand[torch.arange(n), score.argmax(-1)] - actions).norm(dim=-1).mean().item()
     return {"expert_beats_uniform": (mu[:, 0] > mu[:, 1:].max(-1).values).float().mean().item(),
             "mu_spread": mu[:, 1:].std(-1).mean().item(),
-            "candidates_action_error": (best - actions).norm(dim=-1).mean().item(),
+            "sigma_expert": sigma[:, 0].mean().item(), "sigma_uniform": sigma[:, 1:].mean().item(),
+            "candidates_action_error": error(mu[:, 1:]),
+            **{f"candidates_kappa{k:g}_action_error": error(mu[:, 1:] - k * sigma[:, 1:]) for k in kappas},
+            "oracle_candidate_action_error": (cand - actions[:, None]).norm(dim=-1).min(-1).values.mean().item(),
             "uniform_action_error": (cand[:, 0] - actions).norm(dim=-1).mean().item()}
 
 
@@ -63,6 +71,8 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--expert-dir", default="demos")
     parser.add_argument("--candidates", type=int, default=100)
+    parser.add_argument("--kappas", type=float, nargs="*", default=[1.2816, 5.0, 30.0],
+                        help="kappa of the LCB candidate apprentices (Eq. 11) whose error is also measured")
     parser.add_argument("--states", type=int, default=2000, help="held-out expert states per seed (at most)")
     parser.add_argument("--num-cells", type=int, nargs="+", default=[128, 128])
     parser.add_argument("--out", default=None)
@@ -85,7 +95,7 @@ def main() -> None:
         row = {}
         for name, part in (("demonstration", demo), ("held_out_expert", held)):
             states, actions = part["observation"], part["action"]
-            row[name] = profile(loss, states, actions, args.candidates, torch.Generator().manual_seed(seed))
+            row[name] = profile(loss, states, actions, args.candidates, torch.Generator().manual_seed(seed), args.kappas)
             for actor_name, actor in actors.items():
                 with torch.no_grad():
                     acted = actor(TensorDict(observation=states, batch_size=[states.shape[0]]))["action"]

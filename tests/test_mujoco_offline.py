@@ -11,6 +11,7 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 
+from torchrl_qvirl import QVIRLEncoder, QVIRLLoss
 from torchrl_qvirl.data import save_demonstrations
 from torchrl_qvirl.data.rollouts import collect_demonstrations
 from torchrl_qvirl.envs.mujoco import make_mujoco_env
@@ -59,6 +60,12 @@ def test_normalised_score_and_table():
     assert "| Hopper-v4 | medium-expert | 90.0 ± 0.0 | 20.0 ± 0.0 | 95.0 ± 0.0 | 21.0 ± 0.0 |" in table
     assert "| Hopper-v4 | medium, policy apprentice | 60.0 ± 10.0 | 40.0 ± 0.0 |" in table
     assert "| total (3 rows) | | 210.0 | 100.0 |" in table
+    # a risk-averse apprentice (Eq. 11) is named in the protocol and beside its dataset
+    lcb = {**config, "actor": {"kind": "candidates", "mode": "quantile", "quantile": 0.1}}
+    table = mujoco_table_markdown(merge_results([{"command": "python q", "config": lcb,
+                                                  "rows": [{**rows[0], "apprentice_mode": "quantile"}]}]))
+    assert "(apprentice: argmax over 100 uniform candidates, quantile score mu_Q - 1.28 sigma_Q)" in table
+    assert "| Hopper-v4 | medium, quantile | 60.0 ± 10.0 |" in table
     with pytest.raises(KeyError, match="no 'records' or 'rows'"):
         merge_results([{"command": "python z"}])
 
@@ -70,13 +77,38 @@ def test_config_checks(tmp_path, monkeypatch):
     cfg.pop("hydra")
     bad = OmegaConf.merge(cfg, OmegaConf.from_dotlist([f"expert_dir={tmp_path}", "datasets=[medium,expert]",
                                                        "qvirl.expert_kl_proportion=2", "seeds=0",
-                                                       "actor.kind=argmax", "actor.iterations=0", "actor.propose=true"]))
+                                                       "actor.kind=argmax", "actor.iterations=0", "actor.propose=true",
+                                                       "actor.mode=lcb", "actor.quantile=1"]))
     bad.tasks = ["Hopper-v4", "Ant-v4"]
     with pytest.raises(ConfigError) as err:
         mujoco_offline_utils.check_config(bad)
     for fragment in ("no expert pool at", "Ant-v4", "datasets[1]='expert'", "qvirl.expert_kl_proportion=2", "seeds=0",
-                     "actor.kind='argmax'", "actor.iterations=0", "actor.propose=true needs actor.kind=policy"):
+                     "actor.kind='argmax'", "actor.iterations=0", "actor.propose=true needs actor.kind=policy",
+                     "actor.mode=lcb needs actor.kappa", "actor.quantile=1"):
         assert fragment in str(err.value), str(err.value)
+
+
+def test_apprentice_scores_eq11_with_the_configured_kappa():
+    cfg = OmegaConf.load(ROOT / "recipes" / "config" / "mujoco_offline.yaml")
+    assert mujoco_offline_utils.apprentice_kappa(cfg) == 0.0  # the default: the mean apprentice
+    spec = make_mujoco_env("Hopper-v4").action_spec
+    for mode, extra, kappa in (("lcb", ["actor.kappa=2.5"], 2.5), ("quantile", [], 1.2816)):
+        c = OmegaConf.merge(cfg, OmegaConf.from_dotlist([f"actor.mode={mode}", *extra]))
+        assert mujoco_offline_utils.apprentice_kappa(c) == pytest.approx(kappa, abs=1e-4)
+        encoder = QVIRLEncoder.mlp(11, None, action_dim=3, num_cells=(8,))
+        loss = QVIRLLoss(encoder, num_expert=10, action_spec=spec, num_contrast_actions=4)
+        actor, _ = mujoco_offline_utils.make_apprentice(c, "Hopper-v4", spec, None, None, loss, None, 0, "p")
+        assert actor.kappa == pytest.approx(kappa, abs=1e-4)
+
+
+def test_a_seeds_checkpoint_tag_is_independent_of_the_number_of_seeds(tmp_path):
+    cfg = OmegaConf.load(ROOT / "recipes" / "config" / "mujoco_offline.yaml")
+    cfg.checkpoint.dir = str(tmp_path)
+    more = OmegaConf.merge(cfg, OmegaConf.from_dotlist(["seeds=1", "bc.iterations=7", "actor.kind=policy"]))
+    tag = lambda c, *extra: mujoco_offline_utils.checkpointer(c, "p", mujoco_offline_utils.POSTERIOR_KEYS + extra).tag
+    assert tag(cfg) == tag(more)  # the posterior: not on seeds, bc or actor
+    assert tag(cfg, "bc") != tag(more, "bc") and tag(cfg, "actor") != tag(more, "actor")
+    assert tag(cfg) != tag(OmegaConf.merge(cfg, OmegaConf.from_dotlist(["qvirl.lr=0.01"])))
 
 
 @pytest.mark.slow
@@ -88,6 +120,7 @@ def test_recipe_end_to_end_on_a_small_generated_dataset(tmp_path, actor_kind):
            "qvirl.iterations=30", "qvirl.num_contrast_actions=8", "qvirl.batch_size=16", "qvirl.kl_batch_size=16",
            "actor.num_candidates=8", f"actor.kind={'policy' if actor_kind == 'proposed' else actor_kind}",
            f"actor.propose={actor_kind == 'proposed'}", "qvirl.num_proposed_contrast=4", "actor.iterations=20",
+           f"actor.mode={'quantile' if actor_kind == 'policy' else 'mean'}",  # the policy on Eq. 11's 0.1-quantile score
            "checkpoint.dir=" + str(tmp_path / "ckpt"), "bc.iterations=30", "eval.episodes=2", "progress=false",
            f"expert_dir={tmp_path / 'demos'}", f"dataset_dir={tmp_path / 'datasets'}", f"models_dir={tmp_path / 'models'}",
            f"results_path={tmp_path / 'r.json'}", f"table_path={tmp_path / 't.md'}"]
@@ -101,7 +134,8 @@ def test_recipe_end_to_end_on_a_small_generated_dataset(tmp_path, actor_kind):
         assert len(row[method]["normalised_d4rl"]) == 2
     table = (tmp_path / "t.md").read_text()
     is_policy = actor_kind != "candidates"
-    assert ("| Hopper-v4 | medium, policy apprentice |" if is_policy else "| Hopper-v4 | medium |") in table
+    label = {"candidates": "medium", "policy": "medium, policy apprentice, quantile", "proposed": "medium, policy apprentice"}
+    assert f"| Hopper-v4 | {label[actor_kind]} |" in table
     assert ("TanhNormal policy apprentice, 20 steps" in table) == (actor_kind == "policy")
     assert ("TanhNormal policy apprentice trained with the posterior, proposing 4 contrasts" in table) == (actor_kind == "proposed")
     # the jointly trained posterior checkpoints apart from the plain one (its tag includes the actor)
@@ -121,7 +155,9 @@ def test_recipe_end_to_end_on_a_small_generated_dataset(tmp_path, actor_kind):
         for part in ("demonstration", "held_out_expert"):
             row = rows["1"][part]
             assert 0.0 <= row["expert_beats_uniform"] <= 1.0 and row["mu_spread"] >= 0.0
-            assert {"candidates_action_error", "uniform_action_error", "bc_action_error", "policy_action_error"} <= set(row)
+            assert {"candidates_action_error", "uniform_action_error", "bc_action_error", "policy_action_error",
+                    "candidates_kappa1.2816_action_error", "oracle_candidate_action_error"} <= set(row)
+            assert row["sigma_expert"] > 0 and row["sigma_uniform"] > 0
     from torchrl_qvirl import load_model
 
     assert load_model(tmp_path / "models" / "Hopper-v4-medium" / "seed1" / "qvirl", env=make_mujoco_env("Hopper-v4")).continuous

@@ -29,7 +29,10 @@ qvirl:                         # App. C: MLP 2x128 ReLU, embedding 4, Adam 1e-3,
   num_contrast_actions: 100
   num_proposed_contrast: null  # actor.propose: this many of the Eq. 9 contrast actions sampled from the mean policy (null: none)
   kl_size_factor: null         # lambda: the KL weighs as lambda * N_E transitions (an expectation over the KL set) | null: its sum over every KL transition (ELBO, App. B.2)
-actor:                         # QVIRL's mean apprentice
+actor:                         # QVIRL's apprentice
+  mode: mean                   # Eq. 11's score mu_Q - kappa sigma_Q: mean (kappa 0) | lcb (actor.kappa) | quantile / cvar (of actor.quantile)
+  kappa: null
+  quantile: 0.1
   kind: candidates             # candidates: argmax of mu_Q over num_candidates uniform actions (the paper) | policy: a TanhNormal policy trained on the frozen posterior (max E[mu_Q] + entropy)
   num_candidates: 100
   iterations: 20000            # kind=policy: Adam steps of the policy

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from torchrl_qvirl.modules.actor import risk_coefficient
 from torchrl_qvirl.reference.paper import PAPER_TABLE1, PAPER_TABLE1_TOTALS
 
 __all__ = ["normalised_score", "mujoco_table_markdown"]
@@ -18,14 +19,18 @@ def normalised_score(ret: float, random_return: float, expert_return: float) -> 
 
 
 def _apprentice(config: dict) -> str:
-    """The QVIRL apprentice of a run's config (runs before ``actor.kind`` existed used candidates)."""
+    """The QVIRL apprentice of a run's config (runs before ``actor.kind`` / ``actor.mode`` existed used
+    the mean apprentice over candidates)."""
     actor = config.get("actor") or {}
+    mode = actor.get("mode", "mean")
+    risk = "" if mode == "mean" else (
+        f", {mode} score mu_Q - {risk_coefficient(mode, actor.get('kappa'), actor.get('quantile', 0.1)):.2f} sigma_Q")
     if actor.get("kind", "candidates") == "policy" and actor.get("propose"):
         proposed = (config.get("qvirl") or {}).get("num_proposed_contrast") or 0
-        return f"TanhNormal policy apprentice trained with the posterior, proposing {proposed} contrasts and the next action"
+        return f"TanhNormal policy apprentice trained with the posterior, proposing {proposed} contrasts and the next action{risk}"
     if actor.get("kind", "candidates") == "policy":
-        return f"TanhNormal policy apprentice, {actor['iterations']} steps on the posterior"
-    return f"apprentice: argmax over {actor.get('num_candidates', 100)} uniform candidates"
+        return f"TanhNormal policy apprentice, {actor['iterations']} steps on the posterior{risk}"
+    return f"apprentice: argmax over {actor.get('num_candidates', 100)} uniform candidates{risk}"
 
 
 def mujoco_table_markdown(results: dict) -> str:
@@ -55,7 +60,8 @@ def mujoco_table_markdown(results: dict) -> str:
         rows += 1
         paper = PAPER_TABLE1.get((row["task"].split("-")[0].lower(), row["dataset"]), {})
         ref = [f"{paper[m][0]:.1f} ± {paper[m][1]:.1f}" if m in paper else "–" for m in ("QVIRL", "SEABO")]
-        dataset = row["dataset"] + (", policy apprentice" if row.get("apprentice") == "policy" else "")
+        dataset = row["dataset"] + (", policy apprentice" if row.get("apprentice") == "policy" else "") + (
+            f", {row['apprentice_mode']}" if row.get("apprentice_mode", "mean") != "mean" else "")
         lines.append(f"| {row['task']} | {dataset} | {cells[0]} | {cells[1]} | {own[0]} | {own[1]} | {ref[0]} | {ref[1]} |")
     full = rows == len(PAPER_TABLE1)
     lines.append(f"| total ({rows} rows) | | {totals['QVIRL']:.1f} | {totals['BC']:.1f} | | | "
