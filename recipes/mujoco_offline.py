@@ -54,14 +54,14 @@ def main(cfg: DictConfig) -> dict:
                 demos = sample_trajectories(experts, cfg.num_expert_trajectories, seed=seed)
                 start = time.perf_counter()
                 loss, policy, _ = train_qvirl(cfg, task, env.action_spec, demos, unlabelled, seed, f"{task}-{kind}/qvirl-seed{seed}")
-                apprentice, _ = make_apprentice(cfg, task, env.action_spec, demos, unlabelled, loss, policy, seed,
-                                                f"{task}-{kind}/policy-seed{seed}")
+                apprentice, policy, _ = make_apprentice(cfg, task, env.action_spec, demos, unlabelled, loss, policy, seed,
+                                                        f"{task}-{kind}/policy-seed{seed}")
                 bc, _ = train_bc(cfg, task, env.action_spec, demos, unlabelled, seed, f"{task}-{kind}/bc-seed{seed}")
                 models = Path(cfg.models_dir) / f"{task}-{kind}" / f"seed{seed}"
                 save_model(models / "qvirl", loss, env=env, metadata={"task": task, "dataset": kind, "seed": seed})
                 atomic_torch_save(bc.state_dict(), models / "bc.pt")
-                if cfg.actor.kind == "policy":
-                    atomic_torch_save(apprentice.state_dict(), models / "qvirl_policy.pt")
+                if policy is not None:
+                    atomic_torch_save(policy.state_dict(), models / "qvirl_policy.pt")
                 apprentices = {"QVIRL": apprentice, "BC": bc}
                 for method, actor in apprentices.items():
                     ev = evaluate_episodes(lambda: make_mujoco_env(task), actor, cfg.eval.episodes, seed=cfg.eval.seed,

@@ -23,13 +23,15 @@ RISK_MODES = ("mean", "lcb", "quantile", "cvar")
 
 
 POSTERIOR_KEYS = ("num_expert_trajectories", "qvirl")
+ACTING_ONLY = ("actor.num_candidates", "actor.num_proposals", "actor.proposal_noise")  # used after training
 
 
 def checkpointer(cfg, part: str, keys=POSTERIOR_KEYS):
     """Each (task, dataset, seed, method) under ``checkpoint.dir`` (None without it), tagged with the
     config entries that method depends on: the posterior not on ``actor`` nor ``bc``, no part on
-    ``seeds`` (a seed's run is the same whether 1 or 3 seeds run, so ``seeds=3`` resumes ``seeds=1``'s)."""
-    return config_checkpointer(cfg, part, keys=keys)
+    ``seeds`` (a seed's run is the same whether 1 or 3 seeds run, so ``seeds=3`` resumes ``seeds=1``'s)
+    nor on how the trained apprentice picks its actions (``ACTING_ONLY``)."""
+    return config_checkpointer(cfg, part, keys=keys, drop=ACTING_ONLY)
 
 def check_config(cfg) -> None:
     """Every problem of a ``recipes/config/mujoco_offline.yaml`` config at once, before any work."""
@@ -71,6 +73,13 @@ def check_config(cfg) -> None:
     c.boolean("actor.fixed_alpha")
     c.boolean("actor.propose")
     c.integer("qvirl.num_proposed_contrast", 0, allow_none=True)
+    c.integer("actor.num_proposals", 0)
+    c.number("actor.proposal_noise", 0)
+    actor = cfg.get("actor", {})
+    if (actor.get("num_proposals") or 0) > 0 and actor.get("kind") != "policy":
+        c.problem("actor.num_proposals > 0 needs actor.kind=policy (the policy is what proposes the candidates)")
+    if (actor.get("num_proposals") or 0) > (actor.get("num_candidates") or 0):
+        c.problem(f"actor.num_proposals={actor.get('num_proposals')} exceeds actor.num_candidates={actor.get('num_candidates')}")
     if cfg.get("actor", {}).get("propose") and cfg.get("actor", {}).get("kind") != "policy":
         c.problem("actor.propose=true needs actor.kind=policy (the policy is what proposes)")
     c.boolean("progress")
@@ -160,12 +169,26 @@ def make_apprentice(cfg, task: str, action_spec, demos, unlabelled, loss, policy
     entropy (:class:`~torchrl_qvirl.objectives.PosteriorPolicyLoss`) at the demonstration's and
     the unlabelled states, in the QVIRL loss's proportions: the ``policy`` trained with the posterior
     (``actor.propose``), else one trained now for ``actor.iterations`` steps on the frozen posterior.
-    Deterministic at evaluation (tanh of the mean). Returns ``(actor, stats)`` (stats None unless trained here)."""
+    Deterministic at evaluation (tanh of the mean). ``actor.num_proposals=P > 0`` (with ``policy``):
+    candidates instead, P of the ``actor.num_candidates`` around the policy's action (its own and
+    Gaussian perturbations of ``actor.proposal_noise`` half-widths; App. B.3), the rest uniform, and
+    the argmax of the score. Returns ``(actor, policy, stats)`` (policy None for candidates; stats None
+    unless trained here)."""
+    candidates = dict(mode="lcb", kappa=apprentice_kappa(cfg), spec=action_spec, num_candidates=cfg.actor.num_candidates)
     if cfg.actor.kind == "candidates":
-        return QVIRLActor(loss.encoder_network, mode="lcb", kappa=apprentice_kappa(cfg), spec=action_spec,
-                          num_candidates=cfg.actor.num_candidates), None
-    if policy is not None:
-        return policy, None
+        return QVIRLActor(loss.encoder_network, **candidates), None, None
+    stats = None
+    if policy is None:
+        policy, stats = _fit_policy(cfg, task, action_spec, demos, unlabelled, loss, seed, part)
+    proposals = int(cfg.actor.get("num_proposals") or 0)
+    if proposals:
+        return QVIRLActor(loss.encoder_network, proposal=policy, num_proposals=proposals,
+                          proposal_noise=cfg.actor.proposal_noise, **candidates), policy, stats
+    return policy, policy, stats
+
+
+def _fit_policy(cfg, task: str, action_spec, demos, unlabelled, loss, seed: int, part: str):
+    """A policy trained for ``actor.iterations`` steps on the frozen posterior ``loss``."""
     torch.manual_seed(seed)
     policy, actor_loss = _policy_loss(cfg, task, action_spec, demos, unlabelled, loss.encoder_network, apprentice_kappa(cfg))
     replay = mixed_replay(cfg, demos, unlabelled, seed + 2)

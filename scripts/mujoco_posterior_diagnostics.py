@@ -4,7 +4,10 @@ each apprentice acts from it, at the demonstration's own states and at held-out 
     python scripts/mujoco_posterior_diagnostics.py --task HalfCheetah-v4 \
         --models models/mujoco_offline/HalfCheetah-v4-medium --seeds 0 1 2 --out results/.../diag.json
 
-Per seed (the demonstration is ``sample_trajectories(pool, 1, seed)``, as in the recipe):
+Per seed (the demonstration is ``sample_trajectories(pool, 1, seed)``, as in the recipe), at the
+demonstration's states, at ``--states`` held-out expert states and at every held-out expert state of
+the first ``--start-steps`` steps of an episode (``held_out_expert_start``: where an apprentice must
+get the gait going):
 ``expert_beats_uniform``, the share of states where μ_Q(s, a_E) exceeds μ_Q at every one of
 ``--candidates`` uniform actions (0 where μ_Q ignores the action, 1 where it peaks at the expert's);
 ``mu_spread``, the std of μ_Q over those actions, averaged over states; ``sigma_expert`` and
@@ -13,7 +16,9 @@ needs them to differ); and the mean ‖a − a_E‖ of the candidate apprentice 
 candidates; ``candidates_kappa<k>_action_error``: argmax μ_Q − kσ_Q for each ``--kappas`` k), of the
 policy apprentice (``qvirl_policy.pt``, when the run made one) and of BC (``bc.pt``), beside uniform
 random actions and ``oracle_candidate_action_error``, the closest of the candidates (the candidate
-apprentice's bound, whatever μ_Q).
+apprentice's bound, whatever μ_Q); with a policy and ``--proposals P``, ``refined_action_error``: the
+argmax of μ_Q over ``--candidates`` candidates of which P are around the policy's action (the recipe's
+``actor.num_proposals=P``).
 """
 from __future__ import annotations
 
@@ -28,7 +33,7 @@ from tensordict import TensorDict
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from torchrl_qvirl import InputStandardizer, load_model, make_posterior_policy  # noqa: E402
+from torchrl_qvirl import InputStandardizer, QVIRLActor, load_model, make_posterior_policy  # noqa: E402
 from torchrl_qvirl.data import load_demonstrations, sample_trajectories  # noqa: E402
 from torchrl_qvirl.envs.mujoco import check_mujoco_env_name, make_mujoco_env  # noqa: E402
 from torchrl_qvirl.modules.baselines import make_continuous_bc_actor  # noqa: E402
@@ -73,6 +78,10 @@ def main() -> None:
     parser.add_argument("--candidates", type=int, default=100)
     parser.add_argument("--kappas", type=float, nargs="*", default=[1.2816, 5.0, 30.0],
                         help="kappa of the LCB candidate apprentices (Eq. 11) whose error is also measured")
+    parser.add_argument("--proposals", type=int, default=50, help="candidates around the policy's action (0: none)")
+    parser.add_argument("--proposal-noise", type=float, default=0.1)
+    parser.add_argument("--start-steps", type=int, default=30,
+                        help="held_out_expert_start: every held-out expert state of the first this many steps of its episode")
     parser.add_argument("--states", type=int, default=2000, help="held-out expert states per seed (at most)")
     parser.add_argument("--num-cells", type=int, nargs="+", default=[128, 128])
     parser.add_argument("--out", default=None)
@@ -88,12 +97,18 @@ def main() -> None:
         loss = load_model(root / "qvirl", env=env)
         demo = sample_trajectories(pool, 1, seed=seed)
         held = pool[~torch.isin(pool["traj_id"].reshape(-1), demo["traj_id"].reshape(-1).unique())]
+        held_all = held
         held = held[torch.randperm(held.batch_size[0], generator=torch.Generator().manual_seed(seed))[:args.states]]
         actors = {"bc": (make_continuous_bc_actor, root / "bc.pt"), "policy": (make_posterior_policy, root / "qvirl_policy.pt")}
         actors = {k: _load_actor(make, path, info.obs_dim, env.action_spec, args.num_cells)
                   for k, (make, path) in actors.items() if path.exists()}
+        if "policy" in actors and args.proposals:
+            actors["refined"] = QVIRLActor(loss.encoder_network, spec=env.action_spec, num_candidates=args.candidates,
+                                           proposal=actors["policy"], num_proposals=args.proposals,
+                                           proposal_noise=args.proposal_noise)
         row = {}
-        for name, part in (("demonstration", demo), ("held_out_expert", held)):
+        start = held_all[held_all["step"].reshape(-1) < args.start_steps]
+        for name, part in (("demonstration", demo), ("held_out_expert", held), ("held_out_expert_start", start)):
             states, actions = part["observation"], part["action"]
             row[name] = profile(loss, states, actions, args.candidates, torch.Generator().manual_seed(seed), args.kappas)
             for actor_name, actor in actors.items():

@@ -66,6 +66,9 @@ def test_normalised_score_and_table():
                                                   "rows": [{**rows[0], "apprentice_mode": "quantile"}]}]))
     assert "(apprentice: argmax over 100 uniform candidates, quantile score mu_Q - 1.28 sigma_Q)" in table
     assert "| Hopper-v4 | medium, quantile | 60.0 ± 10.0 |" in table
+    refined = {**config, "actor": {"kind": "policy", "iterations": 4, "num_candidates": 20, "num_proposals": 5}}
+    table = mujoco_table_markdown(merge_results([{"command": "python r", "config": refined, "rows": rows}]))
+    assert "4 steps on the posterior, acting by the argmax over 20 candidates, 5 of them around the policy's action" in table
     with pytest.raises(KeyError, match="no 'records' or 'rows'"):
         merge_results([{"command": "python z"}])
 
@@ -78,13 +81,14 @@ def test_config_checks(tmp_path, monkeypatch):
     bad = OmegaConf.merge(cfg, OmegaConf.from_dotlist([f"expert_dir={tmp_path}", "datasets=[medium,expert]",
                                                        "qvirl.expert_kl_proportion=2", "seeds=0",
                                                        "actor.kind=argmax", "actor.iterations=0", "actor.propose=true",
-                                                       "actor.mode=lcb", "actor.quantile=1"]))
+                                                       "actor.mode=lcb", "actor.quantile=1", "actor.num_proposals=200"]))
     bad.tasks = ["Hopper-v4", "Ant-v4"]
     with pytest.raises(ConfigError) as err:
         mujoco_offline_utils.check_config(bad)
     for fragment in ("no expert pool at", "Ant-v4", "datasets[1]='expert'", "qvirl.expert_kl_proportion=2", "seeds=0",
                      "actor.kind='argmax'", "actor.iterations=0", "actor.propose=true needs actor.kind=policy",
-                     "actor.mode=lcb needs actor.kappa", "actor.quantile=1"):
+                     "actor.mode=lcb needs actor.kappa", "actor.quantile=1", "actor.num_proposals > 0 needs actor.kind=policy",
+                     "actor.num_proposals=200 exceeds actor.num_candidates=100"):
         assert fragment in str(err.value), str(err.value)
 
 
@@ -97,7 +101,8 @@ def test_apprentice_scores_eq11_with_the_configured_kappa():
         assert mujoco_offline_utils.apprentice_kappa(c) == pytest.approx(kappa, abs=1e-4)
         encoder = QVIRLEncoder.mlp(11, None, action_dim=3, num_cells=(8,))
         loss = QVIRLLoss(encoder, num_expert=10, action_spec=spec, num_contrast_actions=4)
-        actor, _ = mujoco_offline_utils.make_apprentice(c, "Hopper-v4", spec, None, None, loss, None, 0, "p")
+        actor, policy, _ = mujoco_offline_utils.make_apprentice(c, "Hopper-v4", spec, None, None, loss, None, 0, "p")
+        assert policy is None
         assert actor.kappa == pytest.approx(kappa, abs=1e-4)
 
 
@@ -109,6 +114,10 @@ def test_a_seeds_checkpoint_tag_is_independent_of_the_number_of_seeds(tmp_path):
     assert tag(cfg) == tag(more)  # the posterior: not on seeds, bc or actor
     assert tag(cfg, "bc") != tag(more, "bc") and tag(cfg, "actor") != tag(more, "actor")
     assert tag(cfg) != tag(OmegaConf.merge(cfg, OmegaConf.from_dotlist(["qvirl.lr=0.01"])))
+    # how the trained apprentice acts is not part of any tag; how its policy trains is
+    acting = OmegaConf.merge(cfg, OmegaConf.from_dotlist(["actor.num_candidates=7", "actor.num_proposals=3"]))
+    assert tag(cfg, "actor") == tag(acting, "actor") and "num_candidates" not in tag(cfg, "actor")["actor"]
+    assert tag(cfg, "actor") != tag(OmegaConf.merge(cfg, OmegaConf.from_dotlist(["actor.lr=0.1"])), "actor")
 
 
 @pytest.mark.slow
@@ -121,6 +130,7 @@ def test_recipe_end_to_end_on_a_small_generated_dataset(tmp_path, actor_kind):
            "actor.num_candidates=8", f"actor.kind={'policy' if actor_kind == 'proposed' else actor_kind}",
            f"actor.propose={actor_kind == 'proposed'}", "qvirl.num_proposed_contrast=4", "actor.iterations=20",
            f"actor.mode={'quantile' if actor_kind == 'policy' else 'mean'}",  # the policy on Eq. 11's 0.1-quantile score
+           f"actor.num_proposals={4 if actor_kind == 'proposed' else 0}",  # the proposed policy acts through candidates
            "checkpoint.dir=" + str(tmp_path / "ckpt"), "bc.iterations=30", "eval.episodes=2", "progress=false",
            f"expert_dir={tmp_path / 'demos'}", f"dataset_dir={tmp_path / 'datasets'}", f"models_dir={tmp_path / 'models'}",
            f"results_path={tmp_path / 'r.json'}", f"table_path={tmp_path / 't.md'}"]
@@ -138,6 +148,7 @@ def test_recipe_end_to_end_on_a_small_generated_dataset(tmp_path, actor_kind):
     assert f"| Hopper-v4 | {label[actor_kind]} |" in table
     assert ("TanhNormal policy apprentice, 20 steps" in table) == (actor_kind == "policy")
     assert ("TanhNormal policy apprentice trained with the posterior, proposing 4 contrasts" in table) == (actor_kind == "proposed")
+    assert ("4 of them around the policy's action" in table) == (actor_kind == "proposed")
     # the jointly trained posterior checkpoints apart from the plain one (its tag includes the actor)
     assert (tmp_path / "ckpt" / "Hopper-v4-medium" / "qvirl-proposed-seed1").exists() == (actor_kind == "proposed")
     assert (tmp_path / "ckpt" / "Hopper-v4-medium" / "policy-seed1").exists() == (actor_kind == "policy")
@@ -148,16 +159,28 @@ def test_recipe_end_to_end_on_a_small_generated_dataset(tmp_path, actor_kind):
         # the diagnostics read the saved posterior and apprentices back
         diag = [sys.executable, "scripts/mujoco_posterior_diagnostics.py", "--task", "Hopper-v4", "--models",
                 str(tmp_path / "models" / "Hopper-v4-medium"), "--seeds", "0", "1", "--expert-dir", str(tmp_path / "demos"),
-                "--candidates", "8", "--num-cells", "128", "128", "--out", str(tmp_path / "diag.json")]
+                "--candidates", "8", "--proposals", "4", "--num-cells", "128", "128", "--out", str(tmp_path / "diag.json")]
         proc = subprocess.run(diag, cwd=ROOT, capture_output=True, text=True, timeout=600)
         assert proc.returncode == 0, proc.stderr[-3000:]
         rows = json.loads((tmp_path / "diag.json").read_text())["seeds"]
-        for part in ("demonstration", "held_out_expert"):
+        for part in ("demonstration", "held_out_expert", "held_out_expert_start"):
             row = rows["1"][part]
             assert 0.0 <= row["expert_beats_uniform"] <= 1.0 and row["mu_spread"] >= 0.0
             assert {"candidates_action_error", "uniform_action_error", "bc_action_error", "policy_action_error",
-                    "candidates_kappa1.2816_action_error", "oracle_candidate_action_error"} <= set(row)
+                    "candidates_kappa1.2816_action_error", "oracle_candidate_action_error", "refined_action_error"} <= set(row)
             assert row["sigma_expert"] > 0 and row["sigma_uniform"] > 0
+    # the probe reads a saved apprentice back; with std 0 it is the recipe's own greedy evaluation
+    probe = [sys.executable, "scripts/mujoco_apprentice_probe.py", "--task", "Hopper-v4", "--models",
+             str(tmp_path / "models" / "Hopper-v4-medium"), "--seeds", "1", "--stds", "0", "0.5", "--episodes", "2",
+             "--apprentice", "policy" if is_policy else "bc", "--velocity-index", "5", "--out", str(tmp_path / "probe.json")]
+    proc = subprocess.run(probe, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    probed = json.loads((tmp_path / "probe.json").read_text())
+    if actor_kind != "proposed":  # the proposed run acts through candidates, not the bare policy
+        assert probed["returns"]["seed1/std0"] == pytest.approx(out["rows"][0]["QVIRL" if is_policy else "BC"]["returns"][1])
+    assert probed["returns"]["seed1/std0.5"] != probed["returns"]["seed1/std0"]
+    first = probed["first_episode"]["seed1/std0"]
+    assert sum(first["reward_per_tenth"]) == pytest.approx(probed["returns"]["seed1/std0"][0], abs=0.05)
     from torchrl_qvirl import load_model
 
     assert load_model(tmp_path / "models" / "Hopper-v4-medium" / "seed1" / "qvirl", env=make_mujoco_env("Hopper-v4")).continuous

@@ -35,6 +35,8 @@ actor:                         # QVIRL's apprentice
   quantile: 0.1
   kind: candidates             # candidates: argmax of mu_Q over num_candidates uniform actions (the paper) | policy: a TanhNormal policy trained on the frozen posterior (max E[mu_Q] + entropy)
   num_candidates: 100
+  num_proposals: 0             # kind=policy: act by the score over candidates, this many around the policy's action (App. B.3) | 0: the policy's action
+  proposal_noise: 0.1          # std of those candidates' perturbations, in half-widths of the action box
   iterations: 20000            # kind=policy: Adam steps of the policy
   lr: 3.0e-4
   alpha_init: 0.1              # kind=policy: entropy coefficient (SAC-tuned to -act_dim entropy unless fixed_alpha)

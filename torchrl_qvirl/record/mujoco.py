@@ -25,6 +25,9 @@ def _apprentice(config: dict) -> str:
     mode = actor.get("mode", "mean")
     risk = "" if mode == "mean" else (
         f", {mode} score mu_Q - {risk_coefficient(mode, actor.get('kappa'), actor.get('quantile', 0.1)):.2f} sigma_Q")
+    if actor.get("num_proposals"):
+        risk += (f", acting by the argmax over {actor.get('num_candidates', 100)} candidates, {actor['num_proposals']} "
+                 "of them around the policy's action")
     if actor.get("kind", "candidates") == "policy" and actor.get("propose"):
         proposed = (config.get("qvirl") or {}).get("num_proposed_contrast") or 0
         return f"TanhNormal policy apprentice trained with the posterior, proposing {proposed} contrasts and the next action{risk}"

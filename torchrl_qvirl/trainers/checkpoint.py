@@ -89,14 +89,22 @@ class Checkpointer:
         return {"iteration": state["iteration"], "extra": state["extra"], "rng": state["rng"]}
 
 
-def config_checkpointer(cfg, part: str, *, keys=None, exclude=()) -> Checkpointer | None:
+def config_checkpointer(cfg, part: str, *, keys=None, exclude=(), drop=()) -> Checkpointer | None:
     """The recipes' ``checkpoint.dir=DIR``: ``Checkpointer(DIR/<part>, every=checkpoint.every)`` when
     ``cfg.checkpoint.dir`` is set (else None), tagged with the resolved config entries ``keys`` (or all
-    but ``exclude``), so only the same command resumes."""
+    but ``exclude``), less the dotted entries ``drop`` (e.g. ``"actor.num_candidates"``: options
+    used only after training), so only the same command resumes."""
     from omegaconf import OmegaConf
 
     if not (cfg.get("checkpoint") or {}).get("dir"):
         return None
     full = OmegaConf.to_container(cfg, resolve=True)
     tag = {k: full[k] for k in keys} if keys is not None else {k: v for k, v in full.items() if k not in exclude}
+    for path in drop:
+        *parents, leaf = path.split(".")
+        node = tag
+        for name in parents:
+            node = node.get(name) if isinstance(node, dict) else None
+        if isinstance(node, dict):
+            node.pop(leaf, None)
     return Checkpointer(Path(cfg.checkpoint.dir) / part, every=cfg.checkpoint.every, tag=tag)

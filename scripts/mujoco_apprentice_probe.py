@@ -1,0 +1,99 @@
+"""Rollouts of a saved apprentice of a recipes/mujoco_offline.py run (``bc.pt`` or ``qvirl_policy.pt``),
+its greedy actions optionally perturbed by N(0, std²) per coordinate (clipped to the box), on the
+recipe's test episodes: how much random action error an imitator survives, and where it goes.
+
+    python scripts/mujoco_apprentice_probe.py --task HalfCheetah-v4 --models models/mujoco_offline/HalfCheetah-v4-medium \
+        --seeds 1 --stds 0 0.135 0.2 --episodes 3
+
+A std of s moves the action by about s·sqrt(act_dim) (0.135 → 0.33 in HalfCheetah's 6 dimensions: the
+proposed QVIRL policy's mean distance to the expert's action). Per (seed, std): the returns, the first
+episode's reward per tenth of the episode, and its mean |forward velocity| (observation ``--velocity-index``,
+HalfCheetah's 8) over its last 80 %: about 0 for an apprentice that stands still.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import torch
+from tensordict.nn import TensorDictModule, TensorDictSequential
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "scripts"))
+
+from mujoco_posterior_diagnostics import _load_actor  # noqa: E402
+from torchrl_qvirl.envs.mujoco import check_mujoco_env_name, make_mujoco_env  # noqa: E402
+from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E402
+
+from torchrl_qvirl import make_posterior_policy  # noqa: E402
+from torchrl_qvirl.modules.baselines import make_continuous_bc_actor  # noqa: E402
+from torchrl_qvirl.record import evaluate_episodes  # noqa: E402
+from torchrl_qvirl.record.atomic import atomic_write_json  # noqa: E402
+
+
+class GaussianActionNoise(torch.nn.Module):
+    """a + std·ε, clipped to [low, high] (TorchRL's AdditiveGaussianModule anneals its sigma and
+    needs a spec'd exploration context; this is a fixed-std probe of a greedy apprentice)."""
+
+    def __init__(self, std: float, low: torch.Tensor, high: torch.Tensor):
+        super().__init__()
+        self.std, self.low, self.high = float(std), low, high
+
+    def forward(self, action: torch.Tensor) -> torch.Tensor:
+        return torch.minimum(torch.maximum(action + self.std * torch.randn_like(action), self.low), self.high)
+
+
+@torch.no_grad()
+def _first_episode(args, info, actor, std: float) -> dict:
+    """The first test episode again (evaluate_episodes' seeding: ``eval_seed``), step by step."""
+    env = make_mujoco_env(args.task)
+    env.set_seed(args.eval_seed)
+    torch.manual_seed(0)
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        rollout = env.rollout(info.max_episode_steps, actor)
+    reward = rollout["next", "reward"].reshape(-1)
+    velocity = rollout["observation"][reward.numel() // 5:, args.velocity_index]
+    return {"steps": reward.numel(),
+            "reward_per_tenth": [round(c.sum().item(), 2) for c in torch.tensor_split(reward, min(10, reward.numel()))],
+            "late_abs_velocity": velocity.abs().mean().item() if velocity.numel() else float("nan")}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--task", required=True)
+    parser.add_argument("--models", required=True, help="models_dir/<task>-<dataset> of a mujoco_offline run")
+    parser.add_argument("--apprentice", choices=["bc", "policy"], default="bc")
+    parser.add_argument("--velocity-index", type=int, default=8, help="observation index of the forward velocity")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0])
+    parser.add_argument("--stds", type=float, nargs="+", default=[0.0, 0.135, 0.2])
+    parser.add_argument("--episodes", type=int, default=3)
+    parser.add_argument("--eval-seed", type=int, default=200000, help="the recipe's eval.seed")
+    parser.add_argument("--num-cells", type=int, nargs="+", default=[128, 128])
+    parser.add_argument("--out", default=None)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    info = check_mujoco_env_name(args.task)
+    env = make_mujoco_env(args.task)
+    out = {"command": "python " + " ".join(sys.argv), "returns": {}, "first_episode": {}}
+    make, name = {"bc": (make_continuous_bc_actor, "bc.pt"), "policy": (make_posterior_policy, "qvirl_policy.pt")}[args.apprentice]
+    for seed in args.seeds:
+        greedy = _load_actor(make, Path(args.models) / f"seed{seed}" / name, info.obs_dim, env.action_spec, args.num_cells)
+        for std in args.stds:
+            torch.manual_seed(0)
+            noise = GaussianActionNoise(std, env.action_spec.space.low, env.action_spec.space.high)
+            actor = TensorDictSequential(greedy, TensorDictModule(noise, ["action"], ["action"]))
+            ev = evaluate_episodes(lambda: make_mujoco_env(args.task), actor, args.episodes, seed=args.eval_seed,
+                                   max_steps=info.max_episode_steps, sum_keys=("reward",))
+            key = f"seed{seed}/std{std:g}"
+            out["returns"][key] = ev["episode_reward"]
+            out["first_episode"][key] = first = _first_episode(args, info, actor, std)
+            print(f"seed {seed} std {std:g}: returns {[round(r) for r in ev['episode_reward']]}; first episode {first}")
+    if args.out:
+        atomic_write_json(Path(args.out), out)
+        print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
