@@ -78,7 +78,8 @@ def check_config(cfg) -> None:
     actor = cfg.get("actor", {})
     if (actor.get("num_proposals") or 0) > 0 and actor.get("kind") != "policy":
         c.problem("actor.num_proposals > 0 needs actor.kind=policy (the policy is what proposes the candidates)")
-    if (actor.get("num_proposals") or 0) > (actor.get("num_candidates") or 0):
+    proposals, candidates = actor.get("num_proposals"), actor.get("num_candidates")
+    if isinstance(proposals, int) and isinstance(candidates, int) and proposals > candidates:
         c.problem(f"actor.num_proposals={actor.get('num_proposals')} exceeds actor.num_candidates={actor.get('num_candidates')}")
     if cfg.get("actor", {}).get("propose") and cfg.get("actor", {}).get("kind") != "policy":
         c.problem("actor.propose=true needs actor.kind=policy (the policy is what proposes)")
@@ -174,7 +175,9 @@ def make_apprentice(cfg, task: str, action_spec, demos, unlabelled, loss, policy
     Gaussian perturbations of ``actor.proposal_noise`` half-widths; App. B.3), the rest uniform, and
     the argmax of the score. Returns ``(actor, policy, stats)`` (policy None for candidates; stats None
     unless trained here)."""
-    candidates = dict(mode="lcb", kappa=apprentice_kappa(cfg), spec=action_spec, num_candidates=cfg.actor.num_candidates)
+    a = cfg.actor
+    candidates = dict(mode=a.mode, kappa=a.get("kappa"), quantile=a.get("quantile", 0.1), spec=action_spec,
+                      num_candidates=a.num_candidates)
     if cfg.actor.kind == "candidates":
         return QVIRLActor(loss.encoder_network, **candidates), None, None
     stats = None
