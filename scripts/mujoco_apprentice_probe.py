@@ -12,7 +12,6 @@ HalfCheetah's 8) over its last 80 %: about 0 for an apprentice that stands still
 """
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
@@ -23,12 +22,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "scripts"))
 
-from mujoco_posterior_diagnostics import _load_actor  # noqa: E402
+from mujoco_posterior_diagnostics import SAVED_APPRENTICES, load_apprentices, saved_run_parser  # noqa: E402
 from torchrl_qvirl.envs.mujoco import check_mujoco_env_name, make_mujoco_env  # noqa: E402
 from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E402
 
-from torchrl_qvirl import make_posterior_policy  # noqa: E402
-from torchrl_qvirl.modules.baselines import make_continuous_bc_actor  # noqa: E402
 from torchrl_qvirl.record import evaluate_episodes  # noqa: E402
 from torchrl_qvirl.record.atomic import atomic_write_json  # noqa: E402
 
@@ -61,25 +58,23 @@ def _first_episode(args, info, actor, std: float) -> dict:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--task", required=True)
-    parser.add_argument("--models", required=True, help="models_dir/<task>-<dataset> of a mujoco_offline run")
-    parser.add_argument("--apprentice", choices=["bc", "policy"], default="bc")
+    parser = saved_run_parser(__doc__.split("\n\n")[0], seeds=(0,))
+    parser.add_argument("--apprentice", choices=sorted(SAVED_APPRENTICES), default="bc")
     parser.add_argument("--velocity-index", type=int, default=8, help="observation index of the forward velocity")
-    parser.add_argument("--seeds", type=int, nargs="+", default=[0])
     parser.add_argument("--stds", type=float, nargs="+", default=[0.0, 0.135, 0.2])
     parser.add_argument("--episodes", type=int, default=3)
     parser.add_argument("--eval-seed", type=int, default=200000, help="the recipe's eval.seed")
-    parser.add_argument("--num-cells", type=int, nargs="+", default=[128, 128])
-    parser.add_argument("--out", default=None)
     args = parser.parse_args()
     torch.set_num_threads(1)
     info = check_mujoco_env_name(args.task)
     env = make_mujoco_env(args.task)
     out = {"command": "python " + " ".join(sys.argv), "returns": {}, "first_episode": {}}
-    make, name = {"bc": (make_continuous_bc_actor, "bc.pt"), "policy": (make_posterior_policy, "qvirl_policy.pt")}[args.apprentice]
     for seed in args.seeds:
-        greedy = _load_actor(make, Path(args.models) / f"seed{seed}" / name, info.obs_dim, env.action_spec, args.num_cells)
+        saved = load_apprentices(Path(args.models) / f"seed{seed}", info.obs_dim, env.action_spec, args.num_cells)
+        if args.apprentice not in saved:
+            raise FileNotFoundError(f"{args.models}/seed{seed}: no {SAVED_APPRENTICES[args.apprentice][1]} "
+                                    f"(the run's apprentices: {sorted(saved)})")
+        greedy = saved[args.apprentice]
         for std in args.stds:
             torch.manual_seed(0)
             noise = GaussianActionNoise(std, env.action_spec.space.low, env.action_spec.space.high)

@@ -40,6 +40,26 @@ from torchrl_qvirl.modules.baselines import make_continuous_bc_actor  # noqa: E4
 from torchrl_qvirl.record.atomic import atomic_write_json  # noqa: E402
 
 
+SAVED_APPRENTICES = {"bc": (make_continuous_bc_actor, "bc.pt"), "policy": (make_posterior_policy, "qvirl_policy.pt")}
+
+
+def saved_run_parser(description: str, seeds=(0, 1, 2)) -> argparse.ArgumentParser:
+    """The arguments every script over a saved mujoco_offline run takes."""
+    parser = argparse.ArgumentParser(description=description)
+    parser.add_argument("--task", required=True)
+    parser.add_argument("--models", required=True, help="models_dir/<task>-<dataset> of a mujoco_offline run")
+    parser.add_argument("--seeds", type=int, nargs="+", default=list(seeds))
+    parser.add_argument("--num-cells", type=int, nargs="+", default=[128, 128])
+    parser.add_argument("--out", default=None)
+    return parser
+
+
+def load_apprentices(seed_dir: Path, obs_dim: int, action_spec, num_cells) -> dict:
+    """The saved apprentices of one seed (``SAVED_APPRENTICES`` present under ``seed_dir``), by name."""
+    return {name: _load_actor(make, seed_dir / file, obs_dim, action_spec, num_cells)
+            for name, (make, file) in SAVED_APPRENTICES.items() if (seed_dir / file).exists()}
+
+
 def _load_actor(make, state_path: Path, obs_dim: int, action_spec, num_cells):
     """Rebuild a saved apprentice (its standardiser's buffers come with the state_dict)."""
     actor = make(obs_dim, action_spec, num_cells=tuple(num_cells),
@@ -70,10 +90,7 @@ def profile(loss, states, actions, num_candidates: int, generator: torch.Generat
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--task", required=True)
-    parser.add_argument("--models", required=True, help="models_dir/<task>-<dataset> of a mujoco_offline run")
-    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser = saved_run_parser(__doc__.split("\n\n")[0])
     parser.add_argument("--expert-dir", default="demos")
     parser.add_argument("--candidates", type=int, default=100)
     parser.add_argument("--kappas", type=float, nargs="*", default=[1.2816, 5.0, 30.0],
@@ -83,8 +100,6 @@ def main() -> None:
     parser.add_argument("--start-steps", type=int, default=30,
                         help="held_out_expert_start: every held-out expert state of the first this many steps of its episode")
     parser.add_argument("--states", type=int, default=2000, help="held-out expert states per seed (at most)")
-    parser.add_argument("--num-cells", type=int, nargs="+", default=[128, 128])
-    parser.add_argument("--out", default=None)
     args = parser.parse_args()
     torch.set_num_threads(1)
     info = check_mujoco_env_name(args.task)
@@ -99,9 +114,7 @@ def main() -> None:
         held = pool[~torch.isin(pool["traj_id"].reshape(-1), demo["traj_id"].reshape(-1).unique())]
         held_all = held
         held = held[torch.randperm(held.batch_size[0], generator=torch.Generator().manual_seed(seed))[:args.states]]
-        actors = {"bc": (make_continuous_bc_actor, root / "bc.pt"), "policy": (make_posterior_policy, root / "qvirl_policy.pt")}
-        actors = {k: _load_actor(make, path, info.obs_dim, env.action_spec, args.num_cells)
-                  for k, (make, path) in actors.items() if path.exists()}
+        actors = load_apprentices(root, info.obs_dim, env.action_spec, args.num_cells)
         if "policy" in actors and args.proposals:
             actors["refined"] = QVIRLActor(loss.encoder_network, spec=env.action_spec, num_candidates=args.candidates,
                                            proposal=actors["policy"], num_proposals=args.proposals,
