@@ -24,14 +24,19 @@ RISK_MODES = ("mean", "lcb", "quantile", "cvar")
 
 POSTERIOR_KEYS = ("num_expert_trajectories", "qvirl")
 ACTING_ONLY = ("actor.num_candidates", "actor.num_proposals", "actor.proposal_noise")  # used after training
+# BC reads only qvirl's network and batch settings (num_cells, activation, batch_size, weight_decay)
+QVIRL_ONLY = tuple(f"qvirl.{k}" for k in ("iterations", "kl_batch_size", "expert_kl_proportion", "lr", "embedding_dim",
+                                          "alpha", "gamma", "prior_scale", "num_contrast_actions",
+                                          "num_proposed_contrast", "kl_size_factor"))
 
 
-def checkpointer(cfg, part: str, keys=POSTERIOR_KEYS):
+def checkpointer(cfg, part: str, keys=POSTERIOR_KEYS, drop=()):
     """Each (task, dataset, seed, method) under ``checkpoint.dir`` (None without it), tagged with the
     config entries that method depends on: the posterior not on ``actor`` nor ``bc``, no part on
     ``seeds`` (a seed's run is the same whether 1 or 3 seeds run, so ``seeds=3`` resumes ``seeds=1``'s)
-    nor on how the trained apprentice picks its actions (``ACTING_ONLY``)."""
-    return config_checkpointer(cfg, part, keys=keys, drop=ACTING_ONLY)
+    nor on how the trained apprentice picks its actions (``ACTING_ONLY``); BC not on QVIRL's own
+    options (``QVIRL_ONLY``, passed as ``drop``)."""
+    return config_checkpointer(cfg, part, keys=keys, drop=ACTING_ONLY + tuple(drop))
 
 def check_config(cfg) -> None:
     """Every problem of a ``recipes/config/mujoco_offline.yaml`` config at once, before any work."""
@@ -158,7 +163,7 @@ def train_bc(cfg, task: str, action_spec, demos, unlabelled, seed: int, part: st
     replay = QVIRLReplay(demos, batch_size=cfg.qvirl.batch_size, seed=seed + 1)
     stats = train_steps(BCLoss(actor, loss_function="l2"), lambda: replay.expert.sample(cfg.qvirl.batch_size),
                         cfg.bc.iterations, lr=cfg.bc.lr, weight_decay=cfg.qvirl.weight_decay, prefix="bc",
-                        progress=cfg.progress, checkpoint=checkpointer(cfg, part, POSTERIOR_KEYS + ("bc",)), stateful={"replay": replay})
+                        progress=cfg.progress, checkpoint=checkpointer(cfg, part, POSTERIOR_KEYS + ("bc",), drop=QVIRL_ONLY), stateful={"replay": replay})
     return actor, stats
 
 

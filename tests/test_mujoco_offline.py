@@ -114,6 +114,11 @@ def test_a_seeds_checkpoint_tag_is_independent_of_the_number_of_seeds(tmp_path):
     assert tag(cfg) == tag(more)  # the posterior: not on seeds, bc or actor
     assert tag(cfg, "bc") != tag(more, "bc") and tag(cfg, "actor") != tag(more, "actor")
     assert tag(cfg) != tag(OmegaConf.merge(cfg, OmegaConf.from_dotlist(["qvirl.lr=0.01"])))
+    # BC's tag: its own options and the network it shares with QVIRL, not QVIRL's loss options
+    bc_tag = lambda c: mujoco_offline_utils.checkpointer(c, "p", mujoco_offline_utils.POSTERIOR_KEYS + ("bc",),
+                                                         drop=mujoco_offline_utils.QVIRL_ONLY).tag
+    assert bc_tag(cfg) == bc_tag(OmegaConf.merge(cfg, OmegaConf.from_dotlist(["qvirl.num_proposed_contrast=50", "qvirl.lr=0.1"])))
+    assert bc_tag(cfg) != bc_tag(OmegaConf.merge(cfg, OmegaConf.from_dotlist(["qvirl.num_cells=[64,64]"])))
     # how the trained apprentice acts is not part of any tag; how its policy trains is
     acting = OmegaConf.merge(cfg, OmegaConf.from_dotlist(["actor.num_candidates=7", "actor.num_proposals=3"]))
     assert tag(cfg, "actor") == tag(acting, "actor") and "num_candidates" not in tag(cfg, "actor")["actor"]
