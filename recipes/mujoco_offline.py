@@ -6,9 +6,9 @@ For each task, dataset and seed: one expert trajectory (``expert_dir/<task>``) i
 the dataset (``dataset_dir/<task>-<dataset>``) the unlabelled transitions of the KL term; QVIRL (the
 paper's settings) and BC are trained, QVIRL's apprentice made (``actor.kind``: candidates, the
 paper's argmax over uniform actions, or a TanhNormal policy trained on the posterior; ``actor.mode``:
-the mean or the LCB / quantile score of Eq. 11), the greedy
-apprentices evaluated on ``eval.episodes`` episodes, and the normalised scores 100·(return − random)/(expert − random) written with D4RL's reference returns
-(and against our own expert when ``results/experts/<task>.json`` exists).
+the mean or the LCB / quantile score of Eq. 11), the greedy apprentices evaluated on
+``eval.episodes`` episodes, and the normalised scores 100·(return − random)/(expert − random) written
+with D4RL's reference returns (and against our own expert when ``results/experts/<task>.json`` exists).
 """
 from __future__ import annotations
 

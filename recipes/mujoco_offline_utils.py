@@ -60,7 +60,8 @@ def check_config(cfg) -> None:
     c.choice("actor.mode", list(RISK_MODES))
     c.number("actor.kappa", 0, allow_none=True)
     c.number("actor.quantile", 0, 1, open_min=True, open_max=True)
-    if cfg.get("actor", {}).get("mode") == "lcb" and cfg.get("actor", {}).get("kappa") is None:
+    actor = cfg.get("actor", {})
+    if actor.get("mode") == "lcb" and actor.get("kappa") is None:
         c.problem("actor.mode=lcb needs actor.kappa (Eq. 11's kappa >= 0)")
     for key in ("seeds", "num_expert_trajectories", "qvirl.iterations", "qvirl.batch_size", "qvirl.kl_batch_size",
                 "qvirl.embedding_dim", "qvirl.num_contrast_actions", "actor.num_candidates", "actor.iterations", "bc.iterations",
@@ -80,13 +81,12 @@ def check_config(cfg) -> None:
     c.integer("qvirl.num_proposed_contrast", 0, allow_none=True)
     c.integer("actor.num_proposals", 0)
     c.number("actor.proposal_noise", 0)
-    actor = cfg.get("actor", {})
-    if (actor.get("num_proposals") or 0) > 0 and actor.get("kind") != "policy":
-        c.problem("actor.num_proposals > 0 needs actor.kind=policy (the policy is what proposes the candidates)")
     proposals, candidates = actor.get("num_proposals"), actor.get("num_candidates")
+    if isinstance(proposals, int) and proposals > 0 and actor.get("kind") != "policy":
+        c.problem("actor.num_proposals > 0 needs actor.kind=policy (the policy is what proposes the candidates)")
     if isinstance(proposals, int) and isinstance(candidates, int) and proposals > candidates:
-        c.problem(f"actor.num_proposals={actor.get('num_proposals')} exceeds actor.num_candidates={actor.get('num_candidates')}")
-    if cfg.get("actor", {}).get("propose") and cfg.get("actor", {}).get("kind") != "policy":
+        c.problem(f"actor.num_proposals={proposals} exceeds actor.num_candidates={candidates}")
+    if actor.get("propose") and actor.get("kind") != "policy":
         c.problem("actor.propose=true needs actor.kind=policy (the policy is what proposes)")
     c.boolean("progress")
     c.output_dir("models_dir")
@@ -183,15 +183,14 @@ def make_apprentice(cfg, task: str, action_spec, demos, unlabelled, loss, policy
     a = cfg.actor
     candidates = dict(mode=a.mode, kappa=a.get("kappa"), quantile=a.get("quantile", 0.1), spec=action_spec,
                       num_candidates=a.num_candidates)
-    if cfg.actor.kind == "candidates":
+    if a.kind == "candidates":
         return QVIRLActor(loss.encoder_network, **candidates), None, None
     stats = None
     if policy is None:
         policy, stats = _fit_policy(cfg, task, action_spec, demos, unlabelled, loss, seed, part)
-    proposals = int(cfg.actor.get("num_proposals") or 0)
-    if proposals:
-        return QVIRLActor(loss.encoder_network, proposal=policy, num_proposals=proposals,
-                          proposal_noise=cfg.actor.proposal_noise, **candidates), policy, stats
+    if a.get("num_proposals"):
+        return QVIRLActor(loss.encoder_network, proposal=policy, num_proposals=a.num_proposals,
+                          proposal_noise=a.proposal_noise, **candidates), policy, stats
     return policy, policy, stats
 
 

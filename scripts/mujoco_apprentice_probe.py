@@ -24,9 +24,7 @@ sys.path.insert(0, str(ROOT / "scripts"))
 
 from mujoco_posterior_diagnostics import SAVED_APPRENTICES, load_apprentices, saved_run_parser  # noqa: E402
 from torchrl_qvirl.envs.mujoco import check_mujoco_env_name, make_mujoco_env  # noqa: E402
-from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E402
-
-from torchrl_qvirl.record import evaluate_episodes  # noqa: E402
+from torchrl_qvirl.record.evaluate import seeded_episodes  # noqa: E402
 from torchrl_qvirl.record.atomic import atomic_write_json  # noqa: E402
 
 
@@ -42,16 +40,10 @@ class GaussianActionNoise(torch.nn.Module):
         return torch.minimum(torch.maximum(action + self.std * torch.randn_like(action), self.low), self.high)
 
 
-@torch.no_grad()
-def _first_episode(args, info, actor, std: float) -> dict:
-    """The first test episode again (evaluate_episodes' seeding: ``eval_seed``), step by step."""
-    env = make_mujoco_env(args.task)
-    env.set_seed(args.eval_seed)
-    torch.manual_seed(0)
-    with set_exploration_type(ExplorationType.DETERMINISTIC):
-        rollout = env.rollout(info.max_episode_steps, actor)
+def _episode_profile(rollout, velocity_index: int) -> dict:
+    """One rollout step by step: its length, reward per tenth, mean |forward velocity| over its last 80 %."""
     reward = rollout["next", "reward"].reshape(-1)
-    velocity = rollout["observation"][reward.numel() // 5:, args.velocity_index]
+    velocity = rollout["observation"][reward.numel() // 5:, velocity_index]
     return {"steps": reward.numel(),
             "reward_per_tenth": [round(c.sum().item(), 2) for c in torch.tensor_split(reward, min(10, reward.numel()))],
             "late_abs_velocity": velocity.abs().mean().item() if velocity.numel() else float("nan")}
@@ -79,12 +71,13 @@ def main() -> None:
             torch.manual_seed(0)
             noise = GaussianActionNoise(std, env.action_spec.space.low, env.action_spec.space.high)
             actor = TensorDictSequential(greedy, TensorDictModule(noise, ["action"], ["action"]))
-            ev = evaluate_episodes(lambda: make_mujoco_env(args.task), actor, args.episodes, seed=args.eval_seed,
-                                   max_steps=info.max_episode_steps, sum_keys=("reward",))
+            # the recipe's evaluation episodes (evaluate_episodes' loop and seeds), kept whole for the profile
+            rollouts = list(seeded_episodes(env, actor, range(args.eval_seed, args.eval_seed + args.episodes),
+                                            info.max_episode_steps))
             key = f"seed{seed}/std{std:g}"
-            out["returns"][key] = ev["episode_reward"]
-            out["first_episode"][key] = first = _first_episode(args, info, actor, std)
-            print(f"seed {seed} std {std:g}: returns {[round(r) for r in ev['episode_reward']]}; first episode {first}")
+            out["returns"][key] = returns = [float(r["next", "reward"].sum()) for r in rollouts]
+            out["first_episode"][key] = first = _episode_profile(rollouts[0], args.velocity_index)
+            print(f"seed {seed} std {std:g}: returns {[round(r) for r in returns]}; first episode {first}")
     if args.out:
         atomic_write_json(Path(args.out), out)
         print(f"wrote {args.out}")

@@ -111,16 +111,15 @@ def main() -> None:
         root = Path(args.models) / f"seed{seed}"
         loss = load_model(root / "qvirl", env=env)
         demo = sample_trajectories(pool, 1, seed=seed)
-        held = pool[~torch.isin(pool["traj_id"].reshape(-1), demo["traj_id"].reshape(-1).unique())]
-        held_all = held
-        held = held[torch.randperm(held.batch_size[0], generator=torch.Generator().manual_seed(seed))[:args.states]]
+        held_out = pool[~torch.isin(pool["traj_id"].reshape(-1), demo["traj_id"].reshape(-1).unique())]
+        held = held_out[torch.randperm(held_out.batch_size[0], generator=torch.Generator().manual_seed(seed))[:args.states]]
+        start = held_out[held_out["step"].reshape(-1) < args.start_steps]
         actors = load_apprentices(root, info.obs_dim, env.action_spec, args.num_cells)
         if "policy" in actors and args.proposals:
             actors["refined"] = QVIRLActor(loss.encoder_network, spec=env.action_spec, num_candidates=args.candidates,
                                            proposal=actors["policy"], num_proposals=args.proposals,
                                            proposal_noise=args.proposal_noise)
         row = {}
-        start = held_all[held_all["step"].reshape(-1) < args.start_steps]
         for name, part in (("demonstration", demo), ("held_out_expert", held), ("held_out_expert_start", start)):
             states, actions = part["observation"], part["action"]
             row[name] = profile(loss, states, actions, args.candidates, torch.Generator().manual_seed(seed), args.kappas)
