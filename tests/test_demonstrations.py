@@ -541,3 +541,31 @@ def test_transitions_to_pool_keeps_complete_trajectories_in_order():
         transitions_to_pool(td[5:])
     with _pytest.raises(DemonstrationError, match="no \\('collector', 'traj_ids'\\) entry"):
         transitions_to_pool(td.exclude(("collector", "traj_ids")))
+
+
+def test_transitions_to_pool_splits_a_resumed_collectors_reused_ids():
+    """A collector restarted from a checkpoint numbers its trajectories from 0 again: the same id names a
+    trajectory of each sitting. Both complete ones are kept; the piece cut by the end of the first sitting
+    is dropped (its observations do not chain into the second sitting's)."""
+    from tensordict import TensorDict as _TD
+
+    from torchrl_qvirl.data import transitions_to_pool
+
+    # sitting 1: traj 0 = rows 0-2 (done), traj 1 = rows 3-4 (cut); sitting 2: traj 0 = rows 5-6 (done), traj 1 = 7-9
+    ids = torch.tensor([0, 0, 0, 1, 1, 0, 0, 1, 1, 1])
+    done = torch.tensor([0, 0, 1, 0, 0, 0, 1, 0, 0, 1], dtype=torch.bool)[:, None]
+    obs = torch.tensor([0., 1, 2, 10, 11, 20, 21, 30, 31, 32])[:, None]
+    nxt = obs + 1
+    n = ids.numel()
+    td = _TD(observation=obs, action=torch.arange(n, dtype=torch.float32)[:, None], collector=_TD(traj_ids=ids, batch_size=[n]),
+             next=_TD(observation=nxt, reward=torch.ones(n, 1), terminated=done.clone(),
+                      truncated=torch.zeros(n, 1, dtype=torch.bool), done=done, batch_size=[n]), batch_size=[n])
+    pool = transitions_to_pool(td)
+    assert pool["action"].squeeze(-1).tolist() == [0, 1, 2, 5, 6, 7, 8, 9]  # rows 3-4 (cut) dropped, nothing else
+    assert pool["traj_id"].tolist() == [0, 0, 0, 1, 1, 2, 2, 2]
+    assert pool["step"].tolist() == [0, 1, 2, 0, 1, 0, 1, 2]
+    # interleaved envs (a batch flattened env-major) keep each id's rows in storage order
+    inter = td[torch.tensor([0, 3, 1, 4, 2])]
+    inter["next", "done"][3] = True  # traj 1 now ends at its second row
+    pool = transitions_to_pool(inter)
+    assert pool["action"].squeeze(-1).tolist() == [0, 1, 2, 3, 4] and pool["traj_id"].tolist() == [0, 0, 0, 1, 1]
