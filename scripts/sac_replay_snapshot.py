@@ -42,24 +42,24 @@ def main() -> None:
                          f"not {args.task} at {args.frames}")
     path = Path(args.checkpoint_dir) / CHECKPOINT_FILE
     state = torch.load(path, weights_only=False, map_location="cpu")
-    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT or "replay" not in state["stateful"]:
-        raise SystemExit(f"{path}: not a torchrl_qvirl training checkpoint with a replay buffer")
-    replay = state["stateful"]["replay"]
-    size = int(replay["_storage"]["_storage"]["collector.traj_ids"].shape[0])
+    sac = state.get("tag", {}).get("sac") if isinstance(state, dict) and state.get("format") == CHECKPOINT_FORMAT else None
+    if not isinstance(sac, dict) or "replay" not in state["stateful"]:
+        raise SystemExit(f"{path}: not a checkpoint of recipes/train_expert.py's SAC (with its replay buffer)")
+    size = int(sac["buffer_size"])  # the run's own buffer (torchrl_qvirl.trainers.sac)
     buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(size), batch_size=1)
-    buffer.load_state_dict(replay)
-    del state, replay
+    buffer.load_state_dict(state["stateful"]["replay"])
+    del state
     if len(buffer) < args.frames:
         raise SystemExit(f"{path} holds {len(buffer)} transitions, fewer than the snapshot's {args.frames}")
-    if len(buffer) >= size and size > args.frames:
-        raise SystemExit(f"{path}'s buffer is full ({size} rows): its first rows are no longer the snapshot's")
+    if len(buffer) >= size:
+        raise SystemExit(f"{path}'s buffer is full ({size} rows): its first rows may no longer be the snapshot's")
     pool = transitions_to_pool(buffer[: args.frames])
     env = make_mujoco_env(args.task)
     save_demonstrations(pool, snapshot / "replay", observation_spec=env.observation_spec["observation"],
                         action_spec=env.action_spec)
-    previous = note.get("replay_transitions")
+    note.setdefault("replay_transitions_before", note.get("replay_transitions"))  # the snapshot's own count, kept on a re-run
     note.update(replay_transitions=int(pool.batch_size[0]), replay_trajectories=int(pool["traj_id"].max()) + 1,
-                replay_rebuilt_by=shlex.join(["python", *sys.argv]), replay_transitions_before=previous)
+                replay_rebuilt_by=shlex.join(["python", *sys.argv]))
     atomic_write_json(snapshot / "snapshot.json", note)
     print(json.dumps(note))
 

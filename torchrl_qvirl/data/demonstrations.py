@@ -378,7 +378,8 @@ def transitions_to_pool(td: TensorDictBase, traj_key: NestedKey = ("collector", 
     order, split where a trajectory ends (done) or where the observations stop chaining
     (``next.observation`` of a row is not the next row's ``observation``): a collector restarted from a
     checkpoint numbers its trajectories from 0 again, so one id can name a trajectory of each sitting.
-    A piece that does not end with done (cut by the end of a sitting or of the collection) is dropped."""
+    A piece that does not end with done (cut by the end of a sitting or of the collection) is dropped.
+    (TorchRL's ``split_trajectories`` groups by the id's value alone, so it would merge such trajectories.)"""
     if td.batch_dims != 1 or td.batch_size[0] == 0:
         raise DemonstrationError(f"transitions must be a non-empty [N] TensorDict, got batch_size={tuple(td.batch_size)}")
     ids = td.get(traj_key, default=None)
@@ -386,16 +387,15 @@ def transitions_to_pool(td: TensorDictBase, traj_key: NestedKey = ("collector", 
         raise DemonstrationError(f"transitions have no {traj_key!r} entry to group trajectories by")
     ids = ids.reshape(-1)
     order = torch.sort(ids, stable=True).indices  # rows of one id together, each id's rows in storage order
-    done = td.get(("next", "done")).reshape(-1)[order]
+    sorted_ids, done = ids[order], td.get(("next", "done")).reshape(-1)[order]
     obs, next_obs = td.get("observation")[order], td.get(("next", "observation"))[order]
     chained = (next_obs[:-1] == obs[1:]).reshape(order.numel() - 1, -1).all(-1)
     starts = torch.ones_like(done)
-    starts[1:] = (ids[order][1:] != ids[order][:-1]) | done[:-1] | ~chained
-    pieces = torch.split(order, torch.bincount(torch.cumsum(starts.long(), 0) - 1).tolist())  # contiguous in `order`
-    ends = torch.cumsum(torch.tensor([len(p) for p in pieces]), 0) - 1                   # each piece's last position
+    starts[1:] = (sorted_ids[1:] != sorted_ids[:-1]) | done[:-1] | ~chained
+    counts = torch.bincount(torch.cumsum(starts.long(), 0) - 1)
+    pieces, complete = torch.split(order, counts.tolist()), done[torch.cumsum(counts, 0) - 1]
     keys = [k for k in REQUIRED_KEYS if k not in ("traj_id", "step")]
-    began = torch.argsort(torch.stack([p[0] for p in pieces]))                        # by the storage row each begins at
-    rollouts = [td[pieces[i]].select(*keys) for i in began.tolist() if bool(done[ends[i]])]
+    rollouts = [td[pieces[i]].select(*keys) for i in torch.argsort(order[starts]).tolist() if complete[i]]
     if not rollouts:
         raise DemonstrationError("no complete trajectory (ending with done) among the transitions")
     return concat_rollouts(rollouts)
