@@ -18,7 +18,6 @@ from torchrl_qvirl import save_model
 from torchrl_qvirl.record.atomic import atomic_torch_save, atomic_write_json
 from torchrl_qvirl.envs.safety import check_safety_task_name, make_safety_env
 from torchrl_qvirl.record import evaluate_episodes, make_logger, plot_safety_table, safety_table_markdown
-from torchrl_qvirl.trainers.online import OnlineConfig, train_online
 
 
 @hydra.main(config_path="config", config_name="safety_online", version_base="1.3")
@@ -27,8 +26,8 @@ def main(cfg: DictConfig) -> dict:
     # imported here, not at the top: a launcher that ships main() to another process (submitit)
     # unpickles it where recipes/ is not on sys.path
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from safety_utils import (check_config, checkpointer, collection_env, logger_run_id, make_qvirl, recipe_action_spec,
-                              safety_demonstrations, train_avril, train_bc)
+    from safety_utils import (check_config, ensemble_apprentices, logger_run_id, member_seeds, recipe_action_spec,
+                              run_statistics, safety_demonstrations, train_avril, train_member)
 
     check_config(cfg)  # every problem at once, before any work
     torch.manual_seed(cfg.seed)
@@ -45,29 +44,28 @@ def main(cfg: DictConfig) -> dict:
     print(f"{demo_stats['num_trajectories']} zero-cost demonstrations ({demos.batch_size[0]} transitions), "
           f"expert reward {demo_stats['mean_return']:.2f}, kept {demo_stats['fraction_kept']:.0%} of episodes")
 
-    bc = train_bc(cfg, action_spec, demos, logger) if ("bc" in cfg.baselines or cfg.actor.proposal == "bc") else None
-    loss, replay, apprentices, policy_losses = make_qvirl(cfg, action_spec, demos,
-                                                          proposal=bc if cfg.actor.proposal == "bc" else None)
-    online = OnlineConfig(iterations=cfg.train.iterations, lr=cfg.train.lr, weight_decay=cfg.train.weight_decay,
-                          collect_every=cfg.train.collect_every, frames_per_collect=cfg.train.frames_per_collect,
-                          action_noise=cfg.train.action_noise, num_envs=cfg.train.get("collect_envs", 1), seed=cfg.seed,
-                          policy_lr=cfg.actor.policy_lr)
-    train_stats = train_online(loss, replay, collection_env(cfg, demos, action_spec), apprentices["QVIRL-mean"], online, logger=logger,
-                               progress=cfg.progress, policy_losses=policy_losses, checkpoint=checkpointer(cfg, "qvirl"),
-                               action_spec=action_spec)
-    if "bc" in cfg.baselines:
-        apprentices["BC"] = bc
+    # ensemble.members=K: K posteriors, member k trained as the single run of seed K*seed + k (H3)
+    members = [train_member(cfg, seed, demos, action_spec, logger) for seed in member_seeds(cfg)]
+    models = Path(cfg.models_dir) / name
+    for member in members:  # the env's spec (what load_model(env=...) checks); the loss keeps its own box
+        save_model(models / f"seed{member['seed']}" / "qvirl", member["loss"], action_spec=env_action_spec,
+                   metadata={"task": name, "seed": member["seed"]})
+    if len(members) == 1:
+        apprentices = members[0]["apprentices"] | ({"BC": members[0]["bc"]} if "bc" in cfg.baselines else {})
+    else:
+        apprentices = ensemble_apprentices(cfg, members, demos, action_spec)
+        for member in members:
+            if member["bc"] is not None:
+                atomic_torch_save(member["bc"].state_dict(), models / f"seed{member['seed']}" / "BC.pt")
+        models = models / f"ensemble{len(members)}"
     if "avril" in cfg.baselines:
         apprentices["AVRIL"] = train_avril(cfg, action_spec, demos, make_env, logger)
     if "avril_online" in cfg.baselines:
         apprentices["AVRIL-online"] = train_avril(cfg, action_spec, demos, make_env, logger, online=True)
 
-    models = Path(cfg.models_dir) / name / f"seed{cfg.seed}"
-    # the env's spec (what load_model(env=...) checks); the loss keeps its own box among its arguments
-    save_model(models / "qvirl", loss, action_spec=env_action_spec, metadata={"task": name, "seed": cfg.seed})
     for method, policy in apprentices.items():  # every apprentice's weights (BC, AVRIL, policy actors, ...)
         if policy.state_dict():
-            atomic_torch_save(policy.state_dict(), models / f"{method}.pt")
+            atomic_torch_save(policy.state_dict(), models / f"seed{cfg.seed}" / f"{method}.pt")
     table = {}
     for method, policy in apprentices.items():
         ev = evaluate_episodes(make_env, policy, cfg.eval.episodes, seed=cfg.eval.seed,
@@ -81,12 +79,13 @@ def main(cfg: DictConfig) -> dict:
     print(safety_table_markdown({name: table}))
     out = {
         "task": name, "seed": cfg.seed, "table": table, "demonstrations": demo_stats,
-        "train": {k: train_stats[k] for k in ("seconds", "online_frames", "resumed_from")}, "history": train_stats["history"],
+        **run_statistics(members),
         "wall_seconds": time.perf_counter() - start, "config": OmegaConf.to_container(cfg, resolve=True),
     }
     results = Path(cfg.results_dir)
     results.mkdir(parents=True, exist_ok=True)
-    stem = f"safety_{name}" if cfg.seed == 0 else f"safety_{name}_seed{cfg.seed}"  # one file per seed
+    stem = f"safety_{name}" + (f"_ensemble{len(members)}" if len(members) > 1 else "")
+    stem += f"_seed{cfg.seed}" if cfg.seed else ""  # one file per seed
     path = results / f"{stem}.json"
     atomic_write_json(path, out)
     plot_safety_table(table, results / f"{stem}.png", title=f"{name} (seed {cfg.seed})")

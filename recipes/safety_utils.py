@@ -4,6 +4,8 @@ from __future__ import annotations
 import uuid
 from pathlib import Path
 
+import torch
+from omegaconf import OmegaConf
 from torchrl.objectives import BCLoss
 
 from torchrl_qvirl import (InputStandardizer, PosteriorPolicyLoss, QVIRLActor, QVIRLEncoder, QVIRLLoss, make_posterior_policy,
@@ -13,7 +15,9 @@ from torchrl_qvirl.data.safety_demos import safety_demonstration_pool
 from torchrl_qvirl.envs import SimulatedContrastActions
 from torchrl_qvirl.envs.safety import check_safety_task_name, make_safety_env
 from torchrl_qvirl.modules.action_box import action_box, box_spec, demonstration_action_box, face_share
-from torchrl_qvirl.modules.baselines import CandidateArgmaxActor, make_continuous_avril_networks, make_continuous_bc_actor
+from torchrl_qvirl.modules.baselines import (CandidateArgmaxActor, MeanActionEnsemble, make_continuous_avril_networks,
+                                             make_continuous_bc_actor)
+from torchrl_qvirl.modules.posterior_ensemble import ensemble_encoder
 from torchrl_qvirl.objectives.avril import AVRILLoss, add_next_action
 from torchrl_qvirl.record.atomic import atomic_write_text
 from torchrl_qvirl.trainers.checkpoint import config_checkpointer
@@ -75,6 +79,11 @@ def check_config(cfg) -> None:
     if cfg.actor.get("boundary_prob") != "auto":
         c.number("actor.boundary_prob", 0, 1)
     c.choice("actor.proposal", (None, "bc"))
+    c.integer("ensemble.members", 1, optional=True)
+    if isinstance(cfg.get("ensemble", {}).get("members"), int) and cfg.ensemble.members > 1:
+        if cfg.actor.get("kind", "candidates") != "candidates" or cfg.actor.get("proposal") is not None:
+            c.problem("ensemble.members > 1 scores the members' mixture with candidate apprentices: it needs "
+                      "actor.kind=candidates and actor.proposal=null")
     uses_proposals = cfg.actor.get("proposal") == "bc"  # else num_proposals is unused
     c.integer("actor.num_proposals", 0, cfg.actor.get("num_candidates") if uses_proposals and isinstance(
         cfg.actor.get("num_candidates"), int) else None)
@@ -209,8 +218,7 @@ def make_qvirl(cfg, action_spec, demos, proposal=None):
                          kl_batch_size=cfg.train.kl_batch_size, proportions={"expert": p, "online": 1.0 - p},
                          seed=cfg.seed, kl_segment_length=cfg.train.get("kl_segment_length", 1),
                          kl_effective_size=(cfg.train.kl_size_factor * demos.batch_size[0]) if cfg.train.get("kl_size_factor") else None)
-    candidates = dict(spec=action_spec, num_candidates=cfg.actor.num_candidates,
-                      boundary_prob=boundary_prob(cfg.actor.get("boundary_prob", 0.0), demos, action_spec))
+    candidates = apprentice_candidates(cfg, demos, action_spec)
     if proposal is not None:
         candidates |= dict(proposal=proposal, num_proposals=cfg.actor.num_proposals,
                            proposal_noise=cfg.actor.proposal_noise)
@@ -219,6 +227,12 @@ def make_qvirl(cfg, action_spec, demos, proposal=None):
         candidate_actors = actors if cfg.actor.compare_candidates else {}
         actors = dict(policies) | {f"{name} (candidates)": actor for name, actor in candidate_actors.items()}
     return loss, replay, actors, policy_losses
+
+
+def apprentice_candidates(cfg, demos, action_spec) -> dict:
+    """The candidate apprentices' ``QVIRLActor`` keywords: the box, ``actor.num_candidates`` and its face share."""
+    return dict(spec=action_spec, num_candidates=cfg.actor.num_candidates,
+                boundary_prob=boundary_prob(cfg.actor.get("boundary_prob", 0.0), demos, action_spec))
 
 
 def candidate_apprentices(cfg, encoder, candidates: dict) -> dict:
@@ -243,16 +257,22 @@ def posterior_arguments(parser):
     return parser
 
 
-def train_bc(cfg, action_spec, demos, logger=None):
-    """Behavioural cloning with TorchRL's BCLoss (deterministic actor, L2), on the demonstrations only."""
+def bc_actor(cfg, action_spec, demos):
+    """The recipe's (untrained) BC actor: an MLP onto ``action_spec``'s box over standardised observations."""
     spec = check_safety_task_name(cfg.env.name)
-    actor = make_continuous_bc_actor(spec.obs_dim, action_spec, num_cells=tuple(cfg.model.num_cells),
-                                     activation=cfg.model.activation, standardizer=observation_standardizer(cfg, demos))
+    return make_continuous_bc_actor(spec.obs_dim, action_spec, num_cells=tuple(cfg.model.num_cells),
+                                    activation=cfg.model.activation, standardizer=observation_standardizer(cfg, demos))
+
+
+def train_bc(cfg, action_spec, demos, logger=None, part: str = "bc"):
+    """Behavioural cloning with TorchRL's BCLoss (deterministic actor, L2), on the demonstrations only
+    (logged and checkpointed as ``part``)."""
+    actor = bc_actor(cfg, action_spec, demos)
     loss = BCLoss(actor, loss_function="l2")
     replay = QVIRLReplay(demos, batch_size=cfg.train.batch_size, seed=cfg.seed + 1)
     train_steps(loss, lambda: replay.expert.sample(cfg.train.batch_size), cfg.bc.iterations, lr=cfg.bc.lr,
-                weight_decay=cfg.train.weight_decay, logger=logger, prefix="bc", progress=cfg.progress,
-                checkpoint=checkpointer(cfg, "bc"), stateful={"replay": replay})
+                weight_decay=cfg.train.weight_decay, logger=logger, prefix=part, progress=cfg.progress,
+                checkpoint=checkpointer(cfg, part), stateful={"replay": replay})
     return actor
 
 
@@ -283,6 +303,71 @@ def train_avril(cfg, action_spec, demos, make_env, logger=None, online: bool = F
     train_online(loss, replay, make_env, actor, run, logger=logger, progress=cfg.progress, prefix="avril_online",
                  checkpoint=checkpointer(cfg, "avril_online"), action_spec=action_spec)
     return actor
+
+
+def member_seeds(cfg) -> list[int]:
+    """``ensemble.members=K`` (H3): the run of seed s trains K posteriors, member k exactly as the single run
+    of seed K·s + k would (its own BC, replay and collection), so ``seed=0, 1, 2`` with K = 3 ensemble the
+    single runs of seeds 0–2, 3–5 and 6–8. K = 1: ``[seed]``, the single run."""
+    k = int(cfg.get("ensemble", {}).get("members", 1))
+    return [k * cfg.seed + i for i in range(k)]
+
+
+def train_member(cfg, seed: int, demos, action_spec, logger=None) -> dict:
+    """One posterior of the run (:func:`member_seeds`): reseeded with ``seed``, BC (when a baseline or the
+    proposal needs it), then online QVIRL. ``{"loss", "apprentices", "bc", "train"}``; with K > 1 members it
+    logs and checkpoints as ``seed<k>/<bc|qvirl>``."""
+    single = len(member_seeds(cfg)) == 1
+    cfg = cfg if single else member_config(cfg, seed)
+    part = (lambda name: name) if single else (lambda name: f"seed{seed}/{name}")  # noqa: E731
+    torch.manual_seed(seed)
+    bc = None
+    if "bc" in cfg.baselines or cfg.actor.proposal == "bc":
+        bc = train_bc(cfg, action_spec, demos, logger, part=part("bc"))
+    loss, replay, apprentices, policy_losses = make_qvirl(cfg, action_spec, demos,
+                                                          proposal=bc if cfg.actor.proposal == "bc" else None)
+    online = OnlineConfig(iterations=cfg.train.iterations, lr=cfg.train.lr, weight_decay=cfg.train.weight_decay,
+                          collect_every=cfg.train.collect_every, frames_per_collect=cfg.train.frames_per_collect,
+                          action_noise=cfg.train.action_noise, num_envs=cfg.train.get("collect_envs", 1), seed=seed,
+                          policy_lr=cfg.actor.policy_lr)
+    stats = train_online(loss, replay, collection_env(cfg, demos, action_spec), apprentices["QVIRL-mean"], online,
+                         logger=logger, progress=cfg.progress, policy_losses=policy_losses,
+                         checkpoint=checkpointer(cfg, part("qvirl")), action_spec=action_spec,
+                         **({} if single else {"prefix": part("train")}))
+    return {"seed": seed, "loss": loss, "apprentices": apprentices, "bc": bc, "train": stats}
+
+
+def run_statistics(members: list) -> dict:
+    """The results file's ``train`` (seconds, online frames, where it resumed from) and ``history``; with
+    K > 1 members, ``train`` sums theirs and ``members`` holds each one's, ``history`` member 0's."""
+    def train(m):
+        return {k: m["train"][k] for k in ("seconds", "online_frames", "resumed_from")}
+
+    if len(members) == 1:
+        return {"train": train(members[0]), "history": members[0]["train"]["history"]}
+    return {"train": {"seconds": sum(m["train"]["seconds"] for m in members),
+                      "online_frames": sum(m["train"]["online_frames"] for m in members),
+                      "resumed_from": [m["train"]["resumed_from"] for m in members]},
+            "history": members[0]["train"]["history"],
+            "members": [{"seed": m["seed"], "train": train(m), "history": m["train"]["history"]} for m in members]}
+
+
+def member_config(cfg, seed: int):
+    """A copy of ``cfg`` with ``seed``: what the member's own single run would read."""
+    member = cfg.copy()
+    OmegaConf.update(member, "seed", seed)
+    return member
+
+
+def ensemble_apprentices(cfg, members: list, demos, action_spec) -> dict:
+    """K > 1 members: QVIRL-mean and QVIRL-RA over the members' mixture (``posterior_ensemble``: μ̄ = mean μ_k,
+    σ̄² = mean σ_k² + var_k μ_k) with the recipe's candidates; BC is member 0's, BC-ensemble the mean of the
+    members' BC actions (the control: does averaging clones gain what averaging posteriors does?)."""
+    actors = candidate_apprentices(cfg, ensemble_encoder([m["loss"] for m in members]),
+                                   apprentice_candidates(cfg, demos, action_spec))
+    if "bc" in cfg.baselines:
+        actors |= {"BC": members[0]["bc"], "BC-ensemble": MeanActionEnsemble([m["bc"] for m in members])}
+    return actors
 
 
 def collection_env(cfg, demos, action_spec):

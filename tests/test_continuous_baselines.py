@@ -183,3 +183,20 @@ def test_train_steps_reduces_the_loss_and_sum_losses_checks_keys():
         sum_losses(TensorDict(accuracy=torch.tensor(1.0)))
     with pytest.raises(ValueError, match="iterations"):
         train_steps(loss, lambda: data, 0)
+
+
+def test_mean_action_ensemble_averages_its_actors_and_rejects_bad_ones():
+    from torchrl_qvirl.modules.baselines import MeanActionEnsemble
+
+    torch.manual_seed(0)
+    actors = [make_continuous_bc_actor(OBS, SPEC, num_cells=(8,)) for _ in range(3)]
+    obs = torch.randn(5, OBS)
+    out = MeanActionEnsemble(actors)(TensorDict(observation=obs, batch_size=[5]))
+    by_hand = torch.stack([a(TensorDict(observation=obs, batch_size=[5]))["action"] for a in actors]).mean(0)
+    torch.testing.assert_close(out["action"], by_hand)
+    assert not torch.allclose(out["action"], actors[0](TensorDict(observation=obs, batch_size=[5]))["action"])
+    assert bool((out["action"].abs() <= 1).all())
+    with pytest.raises(ValueError, match="at least 2"):
+        MeanActionEnsemble(actors[:1])
+    with pytest.raises(ValueError, match="different keys"):
+        MeanActionEnsemble([actors[0], make_continuous_bc_actor(OBS, SPEC, num_cells=(8,), observation_key="obs")])

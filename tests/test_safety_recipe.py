@@ -56,6 +56,7 @@ def test_safety_online_recipe_end_to_end(tmp_path):
     ("actor.proposal=sac", "actor.proposal='sac': must be one of [None, 'bc']"),
     ("actor.kind=grid", "actor.kind='grid': must be one of ['candidates', 'policy']"),
     ("env.name=SafetyPointButton1-v0", "demos.dir=DIR"),  # no scripted controller: how to bring demonstrations
+    ("ensemble.members=0", "ensemble.members=0: must be in [1"),
 ])
 def test_safety_online_recipe_rejects_broken_config(tmp_path, override, message):
     cmd = [sys.executable, "recipes/safety_online.py", override, f"results_dir={tmp_path}",
@@ -169,3 +170,42 @@ def test_safety_online_recipe_demonstration_action_box(tmp_path):
     torch.testing.assert_close(loss.action_low, demos.min(0).values)
     torch.testing.assert_close(loss.action_high, demos.max(0).values)
     assert float(loss.action_high.max()) < 0.2
+
+
+@pytest.mark.slow
+def test_safety_online_recipe_ensemble_members_are_the_single_runs(tmp_path):
+    """ensemble.members=2 (H3): run seed 0 trains members 0 and 1, member 1 exactly as the single run of seed 1
+    (its posterior and its BC equal); the apprentices score the mixture, BC-ensemble averages the members' BCs."""
+    def run(*overrides, out):
+        cmd = [sys.executable, "recipes/safety_online.py", "train.iterations=40", "train.collect_every=20",
+               "train.frames_per_collect=40", "bc.iterations=20", "eval.episodes=1", "eval.max_steps=20",
+               "demos.num_trajectories=1", "loss.num_contrast_actions=8", "actor.num_candidates=8",
+               f"demos.dir={tmp_path / 'demos'}", f"results_dir={tmp_path / out / 'results'}",
+               f"models_dir={tmp_path / out / 'models'}", "logger.backend=none", "progress=false", *overrides]
+        proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=900)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        return tmp_path / out
+
+    ensemble = run("ensemble.members=2", "seed=0", out="ensemble")
+    single = run("seed=1", out="single")
+    out = json.loads((ensemble / "results" / "safety_SafetyPointGoal1-v0_ensemble2.json").read_text())
+    assert set(out["table"]) == {"QVIRL-mean", "QVIRL-RA", "BC", "BC-ensemble"}
+    assert [m["seed"] for m in out["members"]] == [0, 1]
+    assert out["train"]["online_frames"] == sum(m["train"]["online_frames"] for m in out["members"]) == 160
+    from torchrl_qvirl import load_model
+    from torchrl_qvirl.envs.safety import make_safety_env
+
+    env = make_safety_env("SafetyPointGoal1-v0")
+    task = "SafetyPointGoal1-v0"
+    member = load_model(ensemble / "models" / task / "seed1" / "qvirl", env=env).state_dict()
+    alone = load_model(single / "models" / task / "seed1" / "qvirl", env=env).state_dict()
+    assert member.keys() == alone.keys()
+    for key in alone:
+        torch.testing.assert_close(member[key], alone[key], rtol=0, atol=0, msg=key)
+    bc_member = torch.load(ensemble / "models" / task / "seed1" / "BC.pt", weights_only=True)
+    bc_alone = torch.load(single / "models" / task / "seed1" / "BC.pt", weights_only=True)
+    assert all(torch.equal(bc_member[k], bc_alone[k]) for k in bc_alone)
+    # member 0's posterior differs from member 1's: the members are not copies
+    member0 = load_model(ensemble / "models" / task / "seed0" / "qvirl", env=env).state_dict()
+    assert any(not torch.equal(member0[k], member[k]) for k in member if member[k].is_floating_point())
+    assert {p.name for p in (ensemble / "models" / task / "ensemble2" / "seed0").glob("*.pt")} >= {"QVIRL-mean.pt", "BC-ensemble.pt"}

@@ -61,6 +61,8 @@ actor:
   proposal: null              # null: uniform candidates (paper); bc: num_proposals of them around BC's action (App. B.3's suggestion)
   num_proposals: 50
   proposal_noise: 0.2         # std of the perturbations, as a fraction of half the action range
+ensemble:
+  members: 1                  # K > 1: K posteriors (member k trained as the single run of seed K*seed + k), the apprentices score their mixture (H3; BC-ensemble: the members' BCs averaged); K times the training
 baselines: [bc]               # any of bc, avril, avril_online
 bc:
   iterations: 4000

@@ -5,6 +5,7 @@ from collections.abc import Sequence
 
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictModuleBase
+import torch
 from torch import nn
 from torchrl.modules import MLP, QValueActor
 
@@ -12,7 +13,7 @@ from torchrl_qvirl.modules.action_box import action_box, uniform_box_actions
 from torchrl_qvirl.modules.encoder import _ACTIVATIONS, _ConcatInputs
 from torchrl_qvirl.modules.normalization import InputStandardizer
 
-__all__ = ["make_avril_networks", "make_bc_network", "make_continuous_bc_actor", "greedy_actor"]
+__all__ = ["MeanActionEnsemble", "make_avril_networks", "make_bc_network", "make_continuous_bc_actor", "greedy_actor"]
 
 
 def _mlp(in_features: int, out_features: int, num_cells: Sequence[int], activation: str) -> MLP:
@@ -160,4 +161,30 @@ class CandidateArgmaxActor(TensorDictModuleBase):
             q = q.squeeze(-1)
         index = q.argmax(-1)[..., None, None].expand(*batch, 1, candidates.shape[-1])
         tensordict.set(self.action_key, candidates.gather(-2, index).squeeze(-2))
+        return tensordict
+
+
+class MeanActionEnsemble(TensorDictModuleBase):
+    """K deterministic continuous actors (e.g. :func:`make_continuous_bc_actor` of K seeds) as one: the
+    mean of their actions ``[*B, act_dim]`` (inside the box when every member's is, the box being convex).
+    The control for the QVIRL posterior ensemble (Safety H3): it asks whether averaging K behavioural
+    clones gains what averaging K posteriors does. Not :class:`tensordict.nn.EnsembleModule`: that vmaps
+    one module over stacked parameters and returns every member's output; this takes trained members
+    as they are and returns their mean."""
+
+    def __init__(self, actors, action_key="action"):
+        super().__init__()
+        if len(actors) < 2:
+            raise ValueError(f"an ensemble needs at least 2 actors, got {len(actors)}")
+        keys = list(actors[0].in_keys)
+        if any(list(a.in_keys) != keys for a in actors):
+            raise ValueError("the actors read different keys")
+        self.actors = nn.ModuleList(actors)
+        self.action_key = action_key
+        self.in_keys, self.out_keys = keys, [action_key]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        inputs = tensordict.select(*self.in_keys)
+        actions = torch.stack([actor(inputs.clone(False)).get(self.action_key) for actor in self.actors])
+        tensordict.set(self.action_key, actions.mean(0))
         return tensordict
