@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import pytest
 
@@ -45,3 +46,38 @@ def test_comparison_table_sets_ours_beside_the_paper_and_states_the_goal():
     text = comparison_markdown({"SafetyCarGoal1-v0": {"QVIRL-mean": _row(20.0, 60.0), "QVIRL-RA": _row(18.0, 30.0)}})
     assert "| SafetyCarGoal1-v0 | QVIRL-mean | 20.00 ± 0.50 | 60.00 ± 0.50 | 6.2 ± 2.1 | 24.6 ± 7.5 |" in text
     assert "| SafetyCarGoal1-v0 | 0.50 | 0.90 | met |" in text
+
+
+def test_ensemble_decision_table_averages_independent_ensembles(tmp_path):
+    """scripts/make_safety_ensemble_table.py: each ensemble against its members' single runs, mean over ensembles."""
+    import importlib.util
+    import json
+
+    spec = importlib.util.spec_from_file_location("decision", Path(__file__).resolve().parents[1] / "scripts" / "make_safety_ensemble_table.py")
+    decision = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(decision)
+
+    def row(r, c):
+        return {"mean_reward": r, "mean_cost": c}
+
+    task = "SafetyPointGoal1-v0"
+    for seed in range(4):
+        table = {"QVIRL-mean": row(10.0 + seed, 50.0), "QVIRL-RA": row(9.0, 40.0), "BC": row(20.0 + seed, 30.0)}
+        name = f"safety_{task}" + (f"_seed{seed}" if seed else "")
+        (tmp_path / f"{name}.json").write_text(json.dumps({"task": task, "seed": seed, "table": table}))
+    (tmp_path / "a.json").write_text(json.dumps({"task": task, "seeds": [0, 1], "table": {
+        "ensemble-mean": row(24.0, 60.0), "ensemble-RA": row(22.0, 20.0)}}))
+    (tmp_path / "a_bc.json").write_text(json.dumps({"task": task, "seeds": [0, 1], "table": {"BC-ensemble": row(25.0, 10.0)}}))
+    (tmp_path / "b.json").write_text(json.dumps({"task": task, "seeds": [2, 3], "table": {
+        "ensemble-mean": row(20.0, 40.0), "ensemble-RA": row(21.0, 20.0)}}))
+    text = decision.main(["--task", task, "--ensembles", *(str(tmp_path / f) for f in ("a.json", "a_bc.json", "b.json")),
+                          "--runs", str(tmp_path)])
+    lines = {line.split(" | ")[0].lstrip("| "): line for line in text.splitlines() if line.startswith("|")}
+    assert "24.00 / 60.0 | 20.00 / 40.0 | 22.00 ± 2.00 | 50.0 ± 10.0" in lines["ensemble mean (κ = 0)"]
+    assert "20.50 / 30.0 | 22.50 / 30.0 | 21.50 ± 1.00" in lines["single BC (group mean)"]
+    assert "25.00 / 10.0 | – |" in lines["BC-ensemble (mean action)"]
+    assert "22.00 vs 21.50, met (over 2 ensembles)" in text
+    assert "cost ratio 0.40, reward ratio 0.98, met" in text
+    with pytest.raises(ValueError, match=r"no single run of seeds \[4, 5\]"):
+        (tmp_path / "c.json").write_text(json.dumps({"task": task, "seeds": [4, 5], "table": {}}))
+        decision.main(["--task", task, "--ensembles", str(tmp_path / "c.json"), "--runs", str(tmp_path)])
