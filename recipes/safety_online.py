@@ -88,7 +88,7 @@ def main(cfg: DictConfig) -> dict:
     stem += f"_seed{cfg.seed}" if cfg.seed else ""  # one file per seed
     path = results / f"{stem}.json"
     atomic_write_json(path, out)
-    plot_safety_table(table, results / f"{stem}.png", title=f"{name} (seed {cfg.seed})")
+    plot_safety_table(table, results / f"{stem}.png", title=f"{name} (seed {cfg.seed}" + (f", {len(members)} members)" if len(members) > 1 else ")"))
     print(f"wrote {path} ({out['wall_seconds'] / 60:.1f} min)")
     if logger is not None and cfg.logger.backend == "wandb":
         import wandb
