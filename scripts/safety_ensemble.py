@@ -2,7 +2,8 @@
 default main job (saved by ``recipes/safety_online.py`` under ``models_dir``) scored as one mixture
 (``torchrl_qvirl.modules.posterior_ensemble``), its mean and 0.1-quantile apprentices evaluated on the
 main job's 20 test episodes; each member alone too (which reproduces its run's QVIRL-mean figures). ``--bc``
-adds the control: the members' BC actors (their runs' ``BC.pt``) averaged (``MeanActionEnsemble``), and each alone.
+adds the control: the members' BC actors (their runs' ``BC.pt``) averaged (``MeanActionEnsemble``); with
+``--members-alone`` each BC alone too (which reproduces its run's BC figures).
 
     python scripts/safety_ensemble.py --models models/safety_rerun --seeds 0 1 2 --out results/safety_study/ensemble3.json
 """
@@ -24,8 +25,8 @@ def main(argv=None) -> dict:
     from safety_utils import bc_actor, posterior_arguments, recipe_action_spec, safety_demonstrations, saved_posterior_candidates
 
     parser = posterior_arguments(argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter))
-    parser.add_argument("--members-alone", action="store_true", help="also evaluate each member's mean apprentice")
-    parser.add_argument("--bc", action="store_true", help="also the BC ensemble of the same seeds (and each BC alone)")
+    parser.add_argument("--members-alone", action="store_true", help="also evaluate each member's mean apprentice (and BC, with --bc)")
+    parser.add_argument("--bc", action="store_true", help="also the BC ensemble of the same seeds")
     parser.add_argument("--bc-only", action="store_true", help="with --bc: only the BC rows (the posteriors' already measured)")
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args(argv)
@@ -58,7 +59,8 @@ def main(argv=None) -> dict:
             clones.append(bc_actor(cfg, action_spec, demos))
             clones[-1].load_state_dict(torch.load(args.models / args.task / f"seed{k}" / "BC.pt", weights_only=True))
         actors["BC-ensemble"] = MeanActionEnsemble(clones)
-        actors |= {f"seed{k}-BC": clone for k, clone in zip(args.seeds, clones)}
+        if args.members_alone:
+            actors |= {f"seed{k}-BC": clone for k, clone in zip(args.seeds, clones)}
     table = {}
     for name, actor in actors.items():
         ev = evaluate_episodes(lambda: make_safety_env(args.task), actor, cfg.eval.episodes, seed=cfg.eval.seed,
