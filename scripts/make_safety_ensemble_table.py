@@ -14,23 +14,15 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 from pathlib import Path
 
-from torchrl_qvirl.record import risk_averse_goal
+from torchrl_qvirl.record import pool_seeds, risk_averse_goal
 from torchrl_qvirl.record.atomic import atomic_write_text
 
 ENSEMBLE_ROWS = {"ensemble-mean": "ensemble mean (κ = 0)", "ensemble-RA": "ensemble RA (0.1-quantile)",
                  "BC-ensemble": "BC-ensemble (mean action)"}
 SINGLE_ROWS = {"QVIRL-mean": "single QVIRL-mean (group mean)", "QVIRL-RA": "single QVIRL-RA (group mean)",
                "BC": "single BC (group mean)"}
-
-
-def _mean_sem(values):
-    mean = sum(values) / len(values)
-    if len(values) < 2:
-        return mean, float("nan")
-    return mean, math.sqrt(sum((v - mean) ** 2 for v in values) / (len(values) - 1) / len(values))
 
 
 def groups(paths, task) -> dict:
@@ -64,28 +56,28 @@ def main(argv=None) -> str:
     parser.add_argument("--out", type=Path)
     args = parser.parse_args(argv)
     ens, runs = groups(args.ensembles, args.task), single_runs(args.runs, args.task)
-    rows = {}  # label -> per-group (J_R, J_C)
+    tables = {}  # seeds -> {label: {mean_reward, mean_cost}}, one table per ensemble as pool_seeds reads them
     for seeds, table in sorted(ens.items()):
         missing = [s for s in seeds if s not in runs]
         if missing:
             raise ValueError(f"no single run of seeds {missing} under {args.runs}")
-        for key, label in ENSEMBLE_ROWS.items():
-            if key in table:
-                rows.setdefault(label, {})[seeds] = (table[key]["mean_reward"], table[key]["mean_cost"])
-        for key, label in SINGLE_ROWS.items():
-            rows.setdefault(label, {})[seeds] = tuple(
-                sum(runs[s][key][m] for s in seeds) / len(seeds) for m in ("mean_reward", "mean_cost"))
-    order = sorted(ens)
+        rows = {label: {m: table[key][m] for m in ("mean_reward", "mean_cost")}
+                for key, label in ENSEMBLE_ROWS.items() if key in table}
+        rows |= {label: {m: sum(runs[s][key][m] for s in seeds) / len(seeds) for m in ("mean_reward", "mean_cost")}
+                 for key, label in SINGLE_ROWS.items()}
+        tables[seeds] = rows
+    order = list(tables)
+    pooled = pool_seeds(list(tables.values()))  # mean and s.e. over the ensembles
     head = "| apprentice | " + " | ".join(f"seeds {','.join(map(str, s))} J_R / J_C" for s in order)
     lines = [f"# H3 decision on {args.task}: {len(order)} ensembles of {len(order[0])} posteriors", "",
              head + " | mean ± s.e. over ensembles J_R | J_C |", "|---" * (len(order) + 3) + "|"]
     summary = {}
-    for label, per in rows.items():
-        cells = [f"{per[s][0]:.2f} / {per[s][1]:.1f}" if s in per else "–" for s in order]
-        present = [per[s] for s in order if s in per]
-        (r, rs), (c, cs) = _mean_sem([v[0] for v in present]), _mean_sem([v[1] for v in present])
-        summary[label] = (r, c, len(present))
-        lines.append(f"| {label} | " + " | ".join(cells) + f" | {r:.2f} ± {rs:.2f} | {c:.1f} ± {cs:.1f} |")
+    for label, p in pooled.items():
+        cells = [f"{tables[s][label]['mean_reward']:.2f} / {tables[s][label]['mean_cost']:.1f}" if label in tables[s]
+                 else "–" for s in order]
+        rs, cs = p.get("sem_reward", float("nan")), p.get("sem_cost", float("nan"))
+        summary[label] = (p["mean_reward"], p["mean_cost"], p["num_seeds"])
+        lines.append(f"| {label} | " + " | ".join(cells) + f" | {p['mean_reward']:.2f} ± {rs:.2f} | {p['mean_cost']:.1f} ± {cs:.1f} |")
     mean, ra = summary[ENSEMBLE_ROWS["ensemble-mean"]], summary[ENSEMBLE_ROWS["ensemble-RA"]]
     bc = summary[SINGLE_ROWS["BC"]]
     lines += ["", f"- goal 1 with the ensemble (its mean apprentice's J_R ≥ single BC's): {mean[0]:.2f} vs {bc[0]:.2f}, "
