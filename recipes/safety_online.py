@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import sys
 import time
+from functools import partial
 from pathlib import Path
 
 import hydra
@@ -17,7 +18,7 @@ from omegaconf import DictConfig, OmegaConf
 from torchrl_qvirl import save_model
 from torchrl_qvirl.record.atomic import atomic_torch_save, atomic_write_json
 from torchrl_qvirl.envs.safety import check_safety_task_name, make_safety_env
-from torchrl_qvirl.record import evaluate_episodes, make_logger, plot_safety_table, safety_table_markdown
+from torchrl_qvirl.record import evaluate_methods, make_logger, plot_safety_table, safety_table_markdown
 
 
 @hydra.main(config_path="config", config_name="safety_online", version_base="1.3")
@@ -26,14 +27,14 @@ def main(cfg: DictConfig) -> dict:
     # imported here, not at the top: a launcher that ships main() to another process (submitit)
     # unpickles it where recipes/ is not on sys.path
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from safety_utils import (check_config, ensemble_apprentices, logger_run_id, member_seeds, recipe_action_spec,
-                              run_statistics, safety_demonstrations, train_avril, train_member)
+    from safety_utils import (check_config, ensemble_apprentices, logger_run_id, recipe_action_spec,
+                              run_statistics, safety_demonstrations, train_avril, train_members)
 
     check_config(cfg)  # every problem at once, before any work
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.threads)
     name, spec = cfg.env.name, check_safety_task_name(cfg.env.name)
-    make_env = lambda: make_safety_env(name)  # noqa: E731
+    make_env = partial(make_safety_env, name)  # a partial, not a lambda: evaluation workers unpickle it
     env_action_spec = make_env().action_spec
     logger = make_logger(cfg.logger.backend, f"safety_online-{name}-seed{cfg.seed}", log_dir=cfg.logger.log_dir,
                          project=cfg.logger.project, mode=cfg.logger.mode,
@@ -44,8 +45,9 @@ def main(cfg: DictConfig) -> dict:
     print(f"{demo_stats['num_trajectories']} zero-cost demonstrations ({demos.batch_size[0]} transitions), "
           f"expert reward {demo_stats['mean_return']:.2f}, kept {demo_stats['fraction_kept']:.0%} of episodes")
 
-    # ensemble.members=K: K posteriors, member k trained as the single run of seed K*seed + k (H3)
-    members = [train_member(cfg, seed, demos, action_spec, logger) for seed in member_seeds(cfg)]
+    # ensemble.members=K: K posteriors, member k trained as the single run of seed K*seed + k (H3);
+    # workers=W: the members train side by side in W processes, and the test episodes are split among W
+    members = train_members(cfg, demos, action_spec, logger)
     models = Path(cfg.models_dir) / name
     for member in members:  # the env's spec (what load_model(env=...) checks); the loss keeps its own box
         save_model(models / f"seed{member['seed']}" / "qvirl", member["loss"], action_spec=env_action_spec,
@@ -67,10 +69,10 @@ def main(cfg: DictConfig) -> dict:
         if policy.state_dict():
             atomic_torch_save(policy.state_dict(), models / f"seed{cfg.seed}" / f"{method}.pt")
     table = {}
-    for method, policy in apprentices.items():
-        ev = evaluate_episodes(make_env, policy, cfg.eval.episodes, seed=cfg.eval.seed,
-                               max_steps=cfg.eval.max_steps or spec.max_episode_steps, progress=cfg.progress,
-                               desc=method, num_envs=cfg.eval.get("num_envs", 1))
+    evaluations = evaluate_methods(make_env, apprentices, cfg.eval.episodes, seed=cfg.eval.seed,
+                                   max_steps=cfg.eval.max_steps or spec.max_episode_steps, progress=cfg.progress,
+                                   num_envs=cfg.eval.get("num_envs", 1), workers=cfg.get("workers", 1), threads=cfg.threads)
+    for method, ev in evaluations.items():
         table[method] = {k: ev[k] for k in ("mean_reward", "sem_reward", "mean_cost", "sem_cost",
                                               "episode_reward", "episode_cost")}
         if logger is not None:

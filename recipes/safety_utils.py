@@ -20,9 +20,11 @@ from torchrl_qvirl.modules.baselines import (CandidateArgmaxActor, MeanActionEns
 from torchrl_qvirl.modules.posterior_ensemble import ensemble_encoder
 from torchrl_qvirl.objectives.avril import AVRILLoss, add_next_action
 from torchrl_qvirl.record.atomic import atomic_write_text
+from torchrl_qvirl.record.loggers import ScalarRecorder
 from torchrl_qvirl.trainers.checkpoint import config_checkpointer
 from torchrl_qvirl.trainers.config_check import ConfigChecker
 from torchrl_qvirl.trainers.online import OnlineConfig, train_online, train_steps
+from torchrl_qvirl.trainers.workers import map_in_processes
 
 ACTIVATIONS = ("elu", "relu", "tanh", "silu")
 LOGGER_BACKENDS = ("wandb", "csv", "tensorboard", "none")
@@ -105,6 +107,7 @@ def check_config(cfg) -> None:
     c.output_dir("logger.log_dir")
     c.integer("seed")
     c.integer("threads", 1)
+    c.integer("workers", 1, optional=True)
     c.boolean("progress")
     c.output_dir("results_dir")
     c.output_dir("models_dir")
@@ -335,6 +338,28 @@ def train_member(cfg, seed: int, demos, action_spec, logger=None) -> dict:
                          checkpoint=checkpointer(cfg, part("qvirl")), action_spec=action_spec,
                          **({} if single else {"prefix": part("train")}))
     return {"seed": seed, "loss": loss, "apprentices": apprentices, "bc": bc, "train": stats}
+
+
+def train_members(cfg, demos, action_spec, logger=None) -> list[dict]:
+    """:func:`train_member` of every seed of :func:`member_seeds`; with ``workers=W > 1`` and K > 1 members,
+    in W worker processes of ``threads`` threads each (:func:`~torchrl_qvirl.trainers.workers.map_in_processes`):
+    each member is reseeded and trains from its own data, so it is the same as in this process; what it
+    logs is recorded there and replayed into ``logger`` here, member by member."""
+    seeds = member_seeds(cfg)
+    workers = int(cfg.get("workers", 1))
+    if workers == 1 or len(seeds) == 1:
+        return [train_member(cfg, seed, demos, action_spec, logger) for seed in seeds]
+    jobs = [(cfg, seed, demos, action_spec, logger is not None) for seed in seeds]
+    members = map_in_processes(train_member_recorded, jobs, workers=workers, threads=cfg.threads)
+    for member in members:
+        member.pop("logged").replay(logger)
+    return members
+
+
+def train_member_recorded(cfg, seed: int, demos, action_spec, log: bool) -> dict:
+    """:func:`train_member` in a worker process: its scalars (``log``) kept in a ``ScalarRecorder`` under ``"logged"``."""
+    recorder = ScalarRecorder()
+    return train_member(cfg, seed, demos, action_spec, recorder if log else None) | {"logged": recorder}
 
 
 def run_statistics(members: list) -> dict:

@@ -237,3 +237,38 @@ def test_any_level1_task_reads_its_dims_and_says_how_to_bring_demonstrations(tmp
                                                        "fraction_kept": 1.0}))
     pool, stats = safety_demonstration_pool(name, 1, directory=tmp_path)
     assert pool.batch_size[0] == 30 and stats["num_trajectories"] == 1
+
+
+def _random_steps(env, episodes: int, steps: int) -> torch.Tensor:
+    """[episodes * steps, obs + 2]: observation, reward and cost of seeded random-action episodes."""
+    generator = torch.Generator().manual_seed(0)
+    env.set_seed(3)
+    rows = []
+    for _ in range(episodes):
+        td = env.reset()
+        for _ in range(steps):
+            td["action"] = torch.rand(env.action_spec.shape, generator=generator) * 2 - 1
+            td = env.step(td)
+            rows.append(torch.cat([td["next", "observation"], td["next", "reward"], td["next", "cost"]]))
+            td = td["next"]
+    return torch.stack(rows)
+
+
+@pytest.mark.parametrize("task", ["SafetyPointGoal1-v0", "SafetyCarGoal1-v0"])
+def test_worlds_without_the_skybox_simulate_the_same(task, monkeypatch):
+    """make_safety_env compiles its worlds without the skybox texture (envs/safety_skybox.py): over two
+    seeded episodes (two layouts) every observation, reward and cost equals the env built with it."""
+    import torchrl_qvirl.envs.safety as safety
+    from torchrl_qvirl.envs.safety_skybox import without_skybox
+
+    fast = make_safety_env(task)
+    fast_steps = _random_steps(fast, 2, 60)
+    model = safety_builder(fast).task.model
+    assert mujoco.mjtTexture.mjTEXTURE_SKYBOX not in list(model.tex_type)
+    monkeypatch.setattr(safety, "drop_skybox", lambda env: None)
+    slow = make_safety_env(task)
+    slow_steps = _random_steps(slow, 2, 60)
+    assert mujoco.mjtTexture.mjTEXTURE_SKYBOX in list(safety_builder(slow).task.model.tex_type)
+    assert torch.equal(fast_steps, slow_steps)
+    assert without_skybox('<a><texture type="skybox" fileup="x.png"></texture><texture name="m" type="2d"/></a>') == \
+        '<a><texture name="m" type="2d"/></a>'

@@ -57,6 +57,7 @@ def test_safety_online_recipe_end_to_end(tmp_path):
     ("actor.kind=grid", "actor.kind='grid': must be one of ['candidates', 'policy']"),
     ("env.name=SafetyPointButton1-v0", "demos.dir=DIR"),  # no scripted controller: how to bring demonstrations
     ("ensemble.members=0", "ensemble.members=0: must be in [1"),
+    ("workers=0", "workers=0: must be in [1"),
 ])
 def test_safety_online_recipe_rejects_broken_config(tmp_path, override, message):
     cmd = [sys.executable, "recipes/safety_online.py", override, f"results_dir={tmp_path}",
@@ -175,7 +176,9 @@ def test_safety_online_recipe_demonstration_action_box(tmp_path):
 @pytest.mark.slow
 def test_safety_online_recipe_ensemble_members_are_the_single_runs(tmp_path):
     """ensemble.members=2 (H3): run seed 0 trains members 0 and 1, member 1 exactly as the single run of seed 1
-    (its posterior and its BC equal); the apprentices score the mixture, BC-ensemble averages the members' BCs."""
+    (its posterior and its BC equal); the apprentices score the mixture, BC-ensemble averages the members' BCs.
+    The ensemble runs with workers=2 (members in two processes, the test episodes split between them), the
+    single run in this process: the same member; the workers' training curves reach the run's CSV logger."""
     def run(*overrides, out):
         cmd = [sys.executable, "recipes/safety_online.py", "train.iterations=40", "train.collect_every=20",
                "train.frames_per_collect=40", "bc.iterations=20", "eval.episodes=1", "eval.max_steps=20",
@@ -186,7 +189,8 @@ def test_safety_online_recipe_ensemble_members_are_the_single_runs(tmp_path):
         assert proc.returncode == 0, proc.stderr[-3000:]
         return tmp_path / out
 
-    ensemble = run("ensemble.members=2", "seed=0", out="ensemble")
+    ensemble = run("ensemble.members=2", "seed=0", "workers=2", "eval.episodes=3", "logger.backend=csv",
+                   f"logger.log_dir={tmp_path / 'logs'}", out="ensemble")
     single = run("seed=1", out="single")
     out = json.loads((ensemble / "results" / "safety_SafetyPointGoal1-v0_ensemble2.json").read_text())
     assert set(out["table"]) == {"QVIRL-mean", "QVIRL-RA", "BC", "BC-ensemble"}
@@ -209,3 +213,10 @@ def test_safety_online_recipe_ensemble_members_are_the_single_runs(tmp_path):
     member0 = load_model(ensemble / "models" / task / "seed0" / "qvirl", env=env).state_dict()
     assert any(not torch.equal(member0[k], member[k]) for k in member if member[k].is_floating_point())
     assert {p.name for p in (ensemble / "models" / task / "ensemble2" / "seed0").glob("*.pt")} >= {"QVIRL-mean.pt", "BC-ensemble.pt"}
+    # each of the 3 test episodes reported once (2 + 1 between the workers)
+    assert all(len(out["table"][m]["episode_reward"]) == 3 for m in out["table"])
+    scalars = tmp_path / "logs" / "safety_online-SafetyPointGoal1-v0-seed0" / "scalars"
+    for member_seed in (0, 1):
+        rows = (scalars / f"seed{member_seed}" / "train" / "loss_likelihood.csv").read_text().split()
+        assert [int(r.split(",")[0]) for r in rows] == [0, 39]  # logged at iteration 0 and the last
+        assert float(rows[-1].split(",")[1]) == pytest.approx(out["members"][member_seed]["history"][-1]["loss_likelihood"])

@@ -62,7 +62,7 @@ actor:
   num_proposals: 50
   proposal_noise: 0.2         # std of the perturbations, as a fraction of half the action range
 ensemble:
-  members: 1                  # K > 1: K posteriors (member k trained as the single run of seed K*seed + k), the apprentices score their mixture (H3; BC-ensemble: the members' BCs averaged); K times the training
+  members: 3                  # K posteriors (member k trained as the single run of seed K*seed + k), the apprentices score their mixture (H3, results/safety_study.md; BC-ensemble: the members' BCs averaged); 1: one posterior
 baselines: [bc]               # any of bc, avril, avril_online
 bc:
   iterations: 4000
@@ -86,7 +86,8 @@ checkpoint:
   dir: null                   # DIR: every training loop checkpoints under DIR/<qvirl|bc|avril|avril_online>; the same command resumes
   every: 1000                 # iterations between checkpoints (and at SIGINT/SIGTERM)
 seed: 0
-threads: 1
+threads: 1                    # intra-op threads of each process
+workers: 2                    # processes (this machine's 2 cores): the ensemble's members train side by side and the test episodes are split among them; the same results as 1
 progress: true
 results_dir: results
 models_dir: models/safety_online   # final models: <task>/seed<k>/qvirl (save_model) and <method>.pt state_dicts

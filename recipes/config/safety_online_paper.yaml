@@ -12,6 +12,8 @@ defaults:
 train:
   iterations: 200000
   collect_every: 2000
+ensemble:
+  members: 1                  # one posterior per run, as in results/safety_table.md (3 members: 3x the 200k iterations)
 baselines: [bc, avril, avril_online]
 bc:
   iterations: 200000

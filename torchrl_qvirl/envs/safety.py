@@ -16,10 +16,11 @@ imported through :mod:`torchrl_qvirl.envs.safety_shim`) wrapped in a ``Transform
   :class:`EpisodeCostSum` is ``RewardSum`` reading its spec from the observation spec.
 
 Every reset re-samples the layout and rebuilds the MuJoCo model (``Builder.reset`` ->
-``from_xml_string``): 1.7-3.4 s here, as long as ~500-1000 steps, so reset once per episode
-(``env.reset(seed=s)`` seeds it; ``set_seed`` followed by an auto-resetting rollout resets twice).
-Steps with random actions through this env, resets included (shared 2-core CPU): PointGoal1
-~190/s, CarGoal1 ~135/s, PointPush1 ~180/s, RacecarCircle1 ~100/s.
+``from_xml_string``). Nearly all of that compile (1.7-3.4 s here, as long as ~500-1000 steps) is
+MuJoCo decoding the skybox's six HD PNG files, so without ``from_pixels`` the worlds are compiled
+without the skybox (:mod:`torchrl_qvirl.envs.safety_skybox`: the same simulation, ~0.05 s a reset).
+Steps with random actions through this env, resets included (shared 2-core CPU, with the skybox):
+PointGoal1 ~190/s, CarGoal1 ~135/s, PointPush1 ~180/s, RacecarCircle1 ~100/s.
 
 The simulator (for privileged scripted experts) is :func:`safety_builder`: for a single env,
 ``env.base_env._env.unwrapped`` (a ``safety_gymnasium.builder.Builder``), whose ``.task`` holds
@@ -58,6 +59,7 @@ from torchrl.envs import (
 from torchrl.envs.transforms.utils import _get_reset
 
 from torchrl_qvirl.envs.safety_shim import import_safety_gymnasium
+from torchrl_qvirl.envs.safety_skybox import drop_skybox
 
 __all__ = [
     "SAFETY_TASKS",
@@ -219,6 +221,8 @@ def make_safety_env(
         if camera_name is not None:
             kwargs["camera_name"] = camera_name
     base = SafetyGymnasiumEnv(env_name=name, device=device, **kwargs)
+    if not from_pixels:  # the same simulation, resets ~50x cheaper (envs/safety_skybox.py)
+        drop_skybox(base._env)
     transforms = [
         UnsqueezeTransform(-1, in_keys=["cost"]),
         DoubleToFloat(in_keys=["observation", "cost"], in_keys_inv=["action"]),

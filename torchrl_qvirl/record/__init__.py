@@ -4,9 +4,9 @@ from torchrl_qvirl.record.classic_control import (
     plot_classic_control,
     summarise_classic_control,
 )
-from torchrl_qvirl.record.evaluate import evaluate_episodes
+from torchrl_qvirl.record.evaluate import evaluate_episodes, evaluate_methods
 from torchrl_qvirl.record.experts import count_sittings, plot_training_curve
-from torchrl_qvirl.record.loggers import LOGGER_BACKENDS, make_logger
+from torchrl_qvirl.record.loggers import LOGGER_BACKENDS, ScalarRecorder, make_logger
 from torchrl_qvirl.record.plots import plot_gridworld_posterior
 from torchrl_qvirl.record.safety import (
     comparison_markdown,
@@ -20,9 +20,11 @@ from torchrl_qvirl.record.merge import merge_results
 
 __all__ = [
     "LOGGER_BACKENDS",
+    "ScalarRecorder",
     "classic_control_markdown",
     "count_sittings",
     "evaluate_episodes",
+    "evaluate_methods",
     "make_logger",
     "mean_and_sem",
     "nested_bootstrap_ci",

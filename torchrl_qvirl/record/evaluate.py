@@ -4,7 +4,8 @@ Two loops serve every caller: :func:`seeded_episodes` (one env, one ``env.rollou
 ``evaluate_episodes(num_envs=1)``, the scripted Safety experts, demonstration collection) and
 :func:`first_episodes` (the first episode of each sub-env of a batched env, stepped together:
 ``evaluate_episodes(num_envs>1)`` over a ``SerialEnv``, the classic-control ``evaluate_policy`` over
-gymnasium's vector env). :func:`evaluate_episodes` reports per-episode sums of reward (J_R) and cost (J_C).
+gymnasium's vector env). :func:`evaluate_episodes` reports per-episode sums of reward (J_R) and cost (J_C);
+:func:`evaluate_methods` runs it for several policies, split into chunks of episodes over worker processes.
 """
 from __future__ import annotations
 
@@ -18,7 +19,7 @@ from tqdm.auto import tqdm
 
 from torchrl_qvirl.record.stats import mean_and_sem
 
-__all__ = ["evaluate_episodes", "first_episodes", "seeded_episodes"]
+__all__ = ["evaluate_episodes", "evaluate_methods", "first_episodes", "seeded_episodes"]
 
 
 def seeded_episodes(env: EnvBase, policy, seeds, max_steps: int, *, reset_with_seed: bool = False,
@@ -100,6 +101,66 @@ def evaluate_episodes(
         mean, sem = mean_and_sem(values)
         out |= {f"episode_{k}": values, f"mean_{k}": mean, f"sem_{k}": sem}
     return out
+
+
+def _episode_chunks(num_episodes: int, parts: int) -> list[tuple[int, int]]:
+    """``(first, count)`` of ``parts`` near-equal consecutive chunks of ``range(num_episodes)`` (none empty)."""
+    parts = max(1, min(parts, num_episodes))
+    bounds = [round(i * num_episodes / parts) for i in range(parts + 1)]
+    return [(bounds[i], bounds[i + 1] - bounds[i]) for i in range(parts)]
+
+
+def evaluate_methods(
+    make_env: Callable[[], EnvBase],
+    policies: dict,
+    num_episodes: int,
+    *,
+    seed: int = 0,
+    max_steps: int = 1000,
+    sum_keys: Sequence[str] = ("reward", "cost"),
+    progress: bool = False,
+    num_envs: int = 1,
+    workers: int = 1,
+    threads: int = 1,
+) -> dict:
+    """:func:`evaluate_episodes` of every policy of ``policies`` (name → policy) on the same episodes
+    (episode i seeded ``seed + i``). ``workers > 1``: each policy's episodes are split into ``workers``
+    consecutive chunks, and all chunks run in that many worker processes
+    (:func:`~torchrl_qvirl.trainers.workers.map_in_processes`; ``make_env`` and the policies must then
+    pickle: a ``functools.partial``, not a lambda); every episode is the one the sequential loop plays,
+    so the results are the same. Returns name → the :func:`evaluate_episodes` dict (``wall_s``: the
+    chunks' summed wall time)."""
+    if workers == 1:
+        return {name: evaluate_episodes(make_env, policy, num_episodes, seed=seed, max_steps=max_steps, sum_keys=sum_keys,
+                                        progress=progress, desc=name, num_envs=num_envs)
+                for name, policy in policies.items()}
+    if num_episodes < 1:
+        raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
+    from torchrl_qvirl.trainers.workers import map_in_processes  # here: trainers imports record
+
+    chunks = [(name, first, count) for name in policies for first, count in _episode_chunks(num_episodes, workers)]
+    jobs = [(make_env, policies[name], count, seed + first, max_steps, tuple(sum_keys), num_envs)
+            for name, first, count in chunks]
+    bar = tqdm(total=len(policies) * num_episodes, desc="evaluation", disable=not progress)
+    parts = map_in_processes(_evaluate_chunk, jobs, workers=workers, threads=threads,
+                             on_result=lambda i, out: bar.update(out["num_episodes"]))
+    bar.close()
+    out = {}
+    for name in policies:
+        mine = [part for (owner, _, _), part in zip(chunks, parts) if owner == name]
+        merged = {"num_episodes": num_episodes, "seed": seed, "episode_lengths": sum((p["episode_lengths"] for p in mine), []),
+                  "wall_s": sum(p["wall_s"] for p in mine)}
+        for k in sum_keys:
+            values = sum((p[f"episode_{k}"] for p in mine), [])
+            mean, sem = mean_and_sem(values)
+            merged |= {f"episode_{k}": values, f"mean_{k}": mean, f"sem_{k}": sem}
+        out[name] = merged
+    return out
+
+
+def _evaluate_chunk(make_env, policy, count: int, seed: int, max_steps: int, sum_keys: tuple, num_envs: int) -> dict:
+    """One chunk of :func:`evaluate_methods` (module level: a worker process imports it by name)."""
+    return evaluate_episodes(make_env, policy, count, seed=seed, max_steps=max_steps, sum_keys=sum_keys, num_envs=num_envs)
 
 
 @torch.no_grad()

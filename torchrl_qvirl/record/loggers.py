@@ -5,7 +5,7 @@ from pathlib import Path
 
 from torchrl.record.loggers import Logger, get_logger
 
-__all__ = ["make_logger", "LOGGER_BACKENDS"]
+__all__ = ["make_logger", "LOGGER_BACKENDS", "ScalarRecorder"]
 
 LOGGER_BACKENDS = ("wandb", "csv", "tensorboard", "none")
 
@@ -39,3 +39,22 @@ def make_logger(
                           wandb_kwargs={"mode": mode, "project": project, "config": config or {}, "dir": str(log_dir),
                                         **({"id": run_id, "resume": "allow"} if run_id else {})})
     return get_logger(backend, logger_name=str(log_dir), experiment_name=experiment_name)
+
+
+class ScalarRecorder:
+    """Keeps ``log_scalar(name, value, step)`` calls in memory, so that what a worker process logs
+    (:func:`~torchrl_qvirl.trainers.workers.map_in_processes`: an ensemble member's training curves)
+    reaches the run's logger in the parent, ``replay(logger)``, with the same names and steps.
+    Not a TorchRL ``Logger``: it writes nothing itself and a wandb run cannot be shared across processes."""
+
+    def __init__(self):
+        self.scalars: list[tuple[str, float, int | None]] = []
+
+    def log_scalar(self, name: str, value, step: int | None = None) -> None:
+        self.scalars.append((name, float(value), step))
+
+    def replay(self, logger) -> None:
+        """``logger.log_scalar`` of every recorded scalar, in order (nothing when ``logger`` is None)."""
+        if logger is not None:
+            for name, value, step in self.scalars:
+                logger.log_scalar(name, value, step=step)
