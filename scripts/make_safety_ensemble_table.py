@@ -1,6 +1,7 @@
 """The H3 decision table: independent ensembles of K posteriors (``scripts/safety_ensemble.py`` outputs, one
 group of seeds each) against the single runs they are made of and against BC, per ensemble and as mean ± s.e.
-over the ensembles (each ensemble's value is its mean over the same 20 test episodes).
+over the ensembles (each ensemble's value is its mean over the same 20 test episodes). An ensemble is a
+``scripts/safety_ensemble.py`` output or a ``recipes/safety_online.py ensemble.members=K`` results file.
 
     python scripts/make_safety_ensemble_table.py --task SafetyPointGoal1-v0 \\
         --ensembles results/safety_study/point_h3_ensemble/*.json \\
@@ -25,13 +26,23 @@ SINGLE_ROWS = {"QVIRL-mean": "single QVIRL-mean (group mean)", "QVIRL-RA": "sing
                "BC": "single BC (group mean)"}
 
 
+RECIPE_ROWS = {"QVIRL-mean": "ensemble-mean", "QVIRL-RA": "ensemble-RA", "BC-ensemble": "BC-ensemble"}
+
+
 def groups(paths, task) -> dict:
-    """``{seeds: {apprentice: row}}``, the tables of every ``safety_ensemble.py`` output of ``task`` merged per seed group."""
+    """``{seeds: {apprentice: row}}``, the tables of every ``safety_ensemble.py`` output of ``task`` merged per seed
+    group; a ``recipes/safety_online.py ensemble.members=K`` results file counts as the ensemble of its members' seeds
+    (its QVIRL-mean / QVIRL-RA rows are the mixture's)."""
     out = {}
     for path in paths:
         data = json.loads(Path(path).read_text())
-        if data["task"] == task:
-            out.setdefault(tuple(data["seeds"]), {}).update(data["table"])
+        if data["task"] != task:
+            continue
+        if "members" in data:  # the recipe's own ensemble run
+            seeds, table = [m["seed"] for m in data["members"]], {RECIPE_ROWS[k]: v for k, v in data["table"].items() if k in RECIPE_ROWS}
+        else:
+            seeds, table = data["seeds"], data["table"]
+        out.setdefault(tuple(seeds), {}).update(table)
     if not out:
         raise ValueError(f"no ensemble of {task} among {list(map(str, paths))}")
     return out

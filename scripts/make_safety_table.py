@@ -27,7 +27,9 @@ def main() -> None:
         run = json.loads(path.read_text())
         runs[run["task"]].append(run["table"])
         cfg = run["config"]
-        notes.append(f"- `{path}`: seed {run['seed']}, {cfg['train']['iterations']} iterations, "
+        members = cfg.get("ensemble", {}).get("members", 1)
+        notes.append(f"- `{path}`: seed {run['seed']}, " + (f"{members} posteriors, " if members > 1 else "") +
+                     f"{cfg['train']['iterations']} iterations, "
                      f"{cfg['eval']['episodes']} test episodes, {run['wall_seconds'] / 60:.1f} min")
     if not runs:
         raise SystemExit(f"no {args.pattern} under {args.results}")

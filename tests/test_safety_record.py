@@ -78,6 +78,15 @@ def test_ensemble_decision_table_averages_independent_ensembles(tmp_path):
     assert "25.00 / 10.0 | – |" in lines["BC-ensemble (mean action)"]
     assert "22.00 vs 21.50, met (over 2 ensembles)" in text
     assert "cost ratio 0.40, reward ratio 0.98, met" in text
+    # a recipes/safety_online.py ensemble.members=2 results file is the ensemble of its members' seeds
+    (tmp_path / "recipe.json").write_text(json.dumps({"task": task, "seed": 1, "members": [{"seed": 2}, {"seed": 3}], "table": {
+        "QVIRL-mean": row(30.0, 10.0), "QVIRL-RA": row(29.0, 5.0), "BC": row(0.0, 0.0), "BC-ensemble": row(26.0, 12.0)}}))
+    text = decision.main(["--task", task, "--ensembles", str(tmp_path / "a.json"), str(tmp_path / "recipe.json"),
+                          "--runs", str(tmp_path)])
+    lines = {line.split(" | ")[0].lstrip("| "): line for line in text.splitlines() if line.startswith("|")}
+    assert "24.00 / 60.0 | 30.00 / 10.0 | 27.00 ± 3.00" in lines["ensemble mean (κ = 0)"]
+    assert "– | 26.00 / 12.0 |" in lines["BC-ensemble (mean action)"]
+    assert "22.50 / 30.0 |" in lines["single BC (group mean)"]  # the members' own BC, not the file's BC row
     with pytest.raises(ValueError, match=r"no single run of seeds \[4, 5\]"):
         (tmp_path / "c.json").write_text(json.dumps({"task": task, "seeds": [4, 5], "table": {}}))
         decision.main(["--task", task, "--ensembles", str(tmp_path / "c.json"), "--runs", str(tmp_path)])
