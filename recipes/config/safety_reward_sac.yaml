@@ -4,7 +4,7 @@
 # torchrl_qvirl.envs.QVIRLReward); TorchRL's SAC trains on it online, its weights are selected by the
 # LEARNED return only, and J_R / J_C (the task's true reward and cost) are measured on the main job's
 # 20 test episodes.
-#   python recipes/safety_reward_sac.py                                          # seeds 0-2 of the main job
+#   python recipes/safety_reward_sac.py                                          # posteriors 0-2 (the members of the main job's seeds 0, 1)
 #   python recipes/safety_reward_sac.py seeds=[0] sac.total_frames=20000 posteriors_dir=models/safety_rerun
 defaults:
   - _self_
