@@ -347,7 +347,7 @@ def train_members(cfg, demos, action_spec, logger=None) -> list[dict]:
     logs is recorded there and replayed into ``logger`` here, member by member."""
     seeds = member_seeds(cfg)
     workers = int(cfg.get("workers", 1))
-    if workers == 1 or len(seeds) == 1:
+    if workers == 1 or len(seeds) == 1:  # in this process: logged live, not replayed at the end
         return [train_member(cfg, seed, demos, action_spec, logger) for seed in seeds]
     jobs = [(cfg, seed, demos, action_spec, logger is not None) for seed in seeds]
     members = map_in_processes(train_member_recorded, jobs, workers=workers, threads=cfg.threads)

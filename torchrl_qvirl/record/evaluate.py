@@ -95,8 +95,12 @@ def evaluate_episodes(
             lengths += chunk_lengths
             bar.update(n)
         bar.close()
-    out = {"num_episodes": num_episodes, "seed": seed, "episode_lengths": lengths,
-           "wall_s": time.perf_counter() - start}
+    return _episode_summary(num_episodes, seed, sums, lengths, time.perf_counter() - start)
+
+
+def _episode_summary(num_episodes: int, seed: int, sums: dict, lengths: list, wall_s: float) -> dict:
+    """The dict of :func:`evaluate_episodes`: ``sums`` (key → per-episode values) with their mean and s.e."""
+    out = {"num_episodes": num_episodes, "seed": seed, "episode_lengths": lengths, "wall_s": wall_s}
     for k, values in sums.items():
         mean, sem = mean_and_sem(values)
         out |= {f"episode_{k}": values, f"mean_{k}": mean, f"sem_{k}": sem}
@@ -146,15 +150,11 @@ def evaluate_methods(
                              on_result=lambda i, out: bar.update(out["num_episodes"]))
     bar.close()
     out = {}
-    for name in policies:
+    for name in policies:  # the chunks in episode order, merged
         mine = [part for (owner, _, _), part in zip(chunks, parts) if owner == name]
-        merged = {"num_episodes": num_episodes, "seed": seed, "episode_lengths": sum((p["episode_lengths"] for p in mine), []),
-                  "wall_s": sum(p["wall_s"] for p in mine)}
-        for k in sum_keys:
-            values = sum((p[f"episode_{k}"] for p in mine), [])
-            mean, sem = mean_and_sem(values)
-            merged |= {f"episode_{k}": values, f"mean_{k}": mean, f"sem_{k}": sem}
-        out[name] = merged
+        sums = {k: sum((p[f"episode_{k}"] for p in mine), []) for k in sum_keys}
+        out[name] = _episode_summary(num_episodes, seed, sums, sum((p["episode_lengths"] for p in mine), []),
+                                     sum(p["wall_s"] for p in mine))
     return out
 
 
