@@ -52,10 +52,11 @@ def main(cfg: DictConfig) -> dict:
     for member in members:  # the env's spec (what load_model(env=...) checks); the loss keeps its own box
         save_model(models / f"seed{member['seed']}" / "qvirl", member["loss"], action_spec=env_action_spec,
                    metadata={"task": name, "seed": member["seed"]})
+    fits = {}  # actor.kind=policy with K > 1: the histories of the policies fitted to the mixture
     if len(members) == 1:
         apprentices = members[0]["apprentices"] | ({"BC": members[0]["bc"]} if "bc" in cfg.baselines else {})
     else:
-        apprentices = ensemble_apprentices(cfg, members, demos, action_spec)
+        apprentices, fits = ensemble_apprentices(cfg, members, demos, action_spec, logger)
         for member in members:
             if member["bc"] is not None:
                 atomic_torch_save(member["bc"].state_dict(), models / f"seed{member['seed']}" / "BC.pt")
@@ -81,7 +82,7 @@ def main(cfg: DictConfig) -> dict:
     print(safety_table_markdown({name: table}))
     out = {
         "task": name, "seed": cfg.seed, "table": table, "demonstrations": demo_stats,
-        **run_statistics(members),
+        **run_statistics(members), **({"ensemble_policies": fits} if fits else {}),
         "wall_seconds": time.perf_counter() - start, "config": OmegaConf.to_container(cfg, resolve=True),
     }
     results = Path(cfg.results_dir)

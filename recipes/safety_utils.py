@@ -83,9 +83,9 @@ def check_config(cfg) -> None:
     c.choice("actor.proposal", (None, "bc"))
     c.integer("ensemble.members", 1, optional=True)
     if isinstance(cfg.get("ensemble", {}).get("members"), int) and cfg.ensemble.members > 1:
-        if cfg.actor.get("kind", "candidates") != "candidates" or cfg.actor.get("proposal") is not None:
-            c.problem("ensemble.members > 1 scores the members' mixture with candidate apprentices: it needs "
-                      "actor.kind=candidates and actor.proposal=null")
+        if cfg.actor.get("proposal") is not None:
+            c.problem("ensemble.members > 1 scores the members' mixture with uniform candidates or policies fitted to "
+                      "it: it needs actor.proposal=null (the BC proposals are one member's)")
     uses_proposals = cfg.actor.get("proposal") == "bc"  # else num_proposals is unused
     c.integer("actor.num_proposals", 0, cfg.actor.get("num_candidates") if uses_proposals and isinstance(
         cfg.actor.get("num_candidates"), int) else None)
@@ -337,7 +337,11 @@ def train_member(cfg, seed: int, demos, action_spec, logger=None) -> dict:
                          logger=logger, progress=cfg.progress, policy_losses=policy_losses,
                          checkpoint=checkpointer(cfg, part("qvirl")), action_spec=action_spec,
                          **({} if single else {"prefix": part("train")}))
-    return {"seed": seed, "loss": loss, "apprentices": apprentices, "bc": bc, "train": stats}
+    out = {"seed": seed, "loss": loss, "apprentices": apprentices, "bc": bc, "train": stats}
+    if policy_losses and not single:  # the states the ensemble's policies are fitted on (ensemble_policies)
+        online = replay.sources["online"]
+        out["online"] = online[:len(online)].exclude("index", "_weight")
+    return out
 
 
 def train_members(cfg, demos, action_spec, logger=None) -> list[dict]:
@@ -384,15 +388,43 @@ def member_config(cfg, seed: int):
     return member
 
 
-def ensemble_apprentices(cfg, members: list, demos, action_spec) -> dict:
-    """K > 1 members: QVIRL-mean and QVIRL-RA over the members' mixture (``posterior_ensemble``: μ̄ = mean μ_k,
-    σ̄² = mean σ_k² + var_k μ_k) with the recipe's candidates; BC is member 0's, BC-ensemble the mean of the
-    members' BC actions (the control: does averaging clones gain what averaging posteriors does?)."""
-    actors = candidate_apprentices(cfg, ensemble_encoder([m["loss"] for m in members]),
-                                   apprentice_candidates(cfg, demos, action_spec))
+def ensemble_apprentices(cfg, members: list, demos, action_spec, logger=None) -> tuple[dict, dict]:
+    """K > 1 members: ``(apprentices, fits)``. QVIRL-mean and QVIRL-RA over the members' mixture
+    (``posterior_ensemble``: μ̄ = mean μ_k, σ̄² = mean σ_k² + var_k μ_k), with the recipe's candidates or
+    (``actor.kind=policy``) as policies fitted to it (:func:`ensemble_policies`, their training histories in
+    ``fits``; the candidate ones too with ``actor.compare_candidates``). BC is member 0's, BC-ensemble the
+    mean of the members' BC actions (the control: does averaging clones gain what averaging posteriors does?)."""
+    encoder = ensemble_encoder([m["loss"] for m in members])
+    actors, fits = candidate_apprentices(cfg, encoder, apprentice_candidates(cfg, demos, action_spec)), {}
+    if cfg.actor.get("kind", "candidates") == "policy":
+        candidates = actors if cfg.actor.compare_candidates else {}
+        actors, fits = ensemble_policies(cfg, members, demos, action_spec, encoder, logger)
+        actors |= {f"{name} (candidates)": actor for name, actor in candidates.items()}
     if "bc" in cfg.baselines:
         actors |= {"BC": members[0]["bc"], "BC-ensemble": MeanActionEnsemble([m["bc"] for m in members])}
-    return actors
+    return actors, fits
+
+
+def ensemble_policies(cfg, members: list, demos, action_spec, encoder, logger=None) -> tuple[dict, dict]:
+    """``actor.kind=policy`` with K > 1 members: ``(policies, histories)``. Fresh mean and RA TanhNormal
+    apprentices trained on the mixture's score μ̄ − κσ̄ (:class:`~torchrl_qvirl.PosteriorPolicyLoss` on the
+    frozen ensemble ``encoder``), ``train.iterations`` steps each, on batches like those the members trained
+    their own policies on: expert rows, and KL rows from the demonstrations and every member's online
+    transitions (``train.expert_kl_proportion``). A member's own policies follow its posterior alone; these
+    follow the mixture, whose σ̄ also counts the members' disagreement."""
+    torch.manual_seed(cfg.seed)
+    p = cfg.train.expert_kl_proportion
+    online = torch.cat([m["online"] for m in members])
+    replay = QVIRLReplay(demos, online_capacity=online.shape[0], batch_size=cfg.train.batch_size,
+                         kl_batch_size=cfg.train.kl_batch_size, proportions={"expert": p, "online": 1.0 - p}, seed=cfg.seed)
+    replay.extend_online(online)
+    policies, losses = make_apprentice_policies(cfg, action_spec, demos, encoder)
+    histories = {}
+    for name, loss in losses.items():
+        histories[name] = train_steps(loss, replay.sample, cfg.train.iterations, lr=cfg.actor.policy_lr,
+                                      logger=logger, prefix=f"ensemble/{name}", progress=cfg.progress,
+                                      checkpoint=checkpointer(cfg, f"ensemble/{name}"), stateful={"replay": replay})["history"]
+    return policies, histories
 
 
 def collection_env(cfg, demos, action_spec):

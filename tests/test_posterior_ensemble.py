@@ -48,3 +48,36 @@ def test_ensemble_actor_acts_in_the_box_and_rejects_bad_members():
         QPosteriorEnsemble([losses[0].encoder_network.module])
     with pytest.raises(ValueError, match="continuous-action"):
         QPosteriorEnsemble([QVIRLEncoder.mlp(4, 2).module, QVIRLEncoder.mlp(4, 2).module])
+
+
+def test_policy_loss_on_the_ensemble_scores_the_mixture_and_trains_the_policy_only():
+    """PosteriorPolicyLoss over ensemble_encoder (actor.kind=policy with K > 1 members): its score is the
+    mixture's μ̄ − κσ̄ at the policy's own draws, and no gradient reaches the members."""
+    from torchrl.modules.distributions.utils import rsample_and_log_prob
+
+    from torchrl_qvirl import PosteriorPolicyLoss, make_posterior_policy
+
+    losses, spec = _losses()
+    enc = ensemble_encoder(losses)
+    torch.manual_seed(0)
+    policy = make_posterior_policy(5, spec, num_cells=(16,))
+    kappa = 1.28
+    loss = PosteriorPolicyLoss(policy, enc, kappa=kappa, alpha_init=0.2, fixed_alpha=True)
+    states = TensorDict(observation=torch.randn(32, 5), batch_size=[32])
+    torch.manual_seed(3)
+    out = loss(states)
+    torch.manual_seed(3)
+    action, _ = rsample_and_log_prob(policy.get_dist(states.clone()))
+    locs, scales = [], []
+    for member in losses:  # each member alone, moments mixed by hand
+        with member.encoder_network_params.to_module(member.encoder_network):
+            scored = member.encoder_network(TensorDict(observation=states["observation"], action=action, batch_size=[32]))
+        locs.append(scored["q_loc"])
+        scales.append(scored["q_scale"])
+    locs, scales = torch.stack(locs), torch.stack(scales)
+    mixture_scale = (scales.pow(2).mean(0) + locs.var(0, unbiased=False)).sqrt()
+    torch.testing.assert_close(out["score_mean"], (locs.mean(0) - kappa * mixture_scale).mean().detach(), rtol=1e-5, atol=1e-5)
+    out["loss_actor"].backward()
+    assert all(p.grad is None for p in enc.parameters())
+    assert all(p.grad is None for member in losses for p in member.parameters())
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in policy.parameters())

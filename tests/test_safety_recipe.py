@@ -62,6 +62,7 @@ def test_safety_online_recipe_end_to_end(tmp_path):
     ("env.name=SafetyPointButton1-v0", "demos.dir=DIR"),  # no scripted controller: how to bring demonstrations
     ("ensemble.members=0", "ensemble.members=0: must be in [1"),
     ("workers=0", "workers=0: must be in [1"),
+    ("actor.proposal=bc", "ensemble.members > 1 scores the members' mixture"),  # the default 2 members
 ])
 def test_safety_online_recipe_rejects_broken_config(tmp_path, override, message):
     cmd = [sys.executable, "recipes/safety_online.py", override, f"results_dir={tmp_path}",
@@ -224,3 +225,32 @@ def test_safety_online_recipe_ensemble_members_are_the_single_runs(tmp_path):
         rows = (scalars / f"seed{member_seed}" / "train" / "loss_likelihood.csv").read_text().split()
         assert [int(r.split(",")[0]) for r in rows] == [0, 39]  # logged at iteration 0 and the last
         assert float(rows[-1].split(",")[1]) == pytest.approx(out["members"][member_seed]["history"][-1]["loss_likelihood"])
+
+
+@pytest.mark.slow
+def test_safety_online_recipe_policy_apprentices_over_an_ensemble(tmp_path):
+    """actor.kind=policy with ensemble.members=2: each member trains its own policies (proposing its loss's
+    next action); the recipe then fits fresh mean and RA policies to the members' mixture for train.iterations
+    steps each, on the demonstrations and both members' online transitions, and evaluates them beside the
+    candidate apprentices of the same mixture."""
+    cmd = [sys.executable, "recipes/safety_online.py", "train.iterations=40", "train.collect_every=20",
+           "train.frames_per_collect=40", "bc.iterations=20", "eval.episodes=2", "eval.max_steps=20",
+           "demos.num_trajectories=1", "loss.num_contrast_actions=8", "actor.num_candidates=8",
+           "ensemble.members=2", "workers=2", "actor.kind=policy", "actor.compare_candidates=true",
+           f"demos.dir={tmp_path / 'demos'}", f"results_dir={tmp_path / 'results'}",
+           f"models_dir={tmp_path / 'models'}", "logger.backend=none", "progress=false"]
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = json.loads((tmp_path / "results" / "safety_SafetyPointGoal1-v0_ensemble2.json").read_text())
+    assert set(out["table"]) == {"QVIRL-mean", "QVIRL-RA", "QVIRL-mean (candidates)", "QVIRL-RA (candidates)",
+                                 "BC", "BC-ensemble"}
+    for member in out["members"]:  # the members trained their own policies alongside their posteriors
+        assert {"QVIRL-mean/loss_actor", "QVIRL-RA/score_mean"} <= set(member["history"][-1])
+    fits = out["ensemble_policies"]
+    assert set(fits) == {"QVIRL-mean", "QVIRL-RA"}
+    for history in fits.values():
+        assert history[-1]["iteration"] == 39 and {"loss_actor", "score_mean", "entropy"} <= set(history[-1])
+    # the RA policy is fitted to a lower score than the mean one (κ > 0 subtracts κσ̄ > 0)
+    assert fits["QVIRL-RA"][-1]["score_mean"] < fits["QVIRL-mean"][-1]["score_mean"]
+    saved = {p.name for p in (tmp_path / "models" / "SafetyPointGoal1-v0" / "ensemble2" / "seed0").glob("*.pt")}
+    assert {"QVIRL-mean.pt", "QVIRL-RA.pt", "BC-ensemble.pt"} <= saved

@@ -62,7 +62,7 @@ actor:
   num_proposals: 50
   proposal_noise: 0.2         # std of the perturbations, as a fraction of half the action range
 ensemble:
-  members: 2                  # K posteriors (member k trained as the single run of seed K*seed + k), the apprentices score their mixture (H3, results/safety_study.md; BC-ensemble: the members' BCs averaged); 1: one posterior
+  members: 2                  # K posteriors (member k trained as the single run of seed K*seed + k), the apprentices score their mixture (H3, results/safety_study.md; BC-ensemble: the members' BCs averaged); 1: one posterior; actor.kind=policy: the apprentice policies are fitted to the mixture after the members train
 baselines: [bc]               # any of bc, avril, avril_online
 bc:
   iterations: 4000
