@@ -141,6 +141,7 @@ def check_safety_reward_sac(cfg) -> None:
 
     c = ConfigChecker(cfg, "safety_reward_sac")
     c.valid("env.name", check_safety_task_name)
+    c.choice("env.action_box", ("posterior", "env"), optional=True)
     c.int_entries("seeds", 0)
     agents = cfg.get("agents") or {}
     if not agents:

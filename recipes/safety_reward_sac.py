@@ -17,6 +17,7 @@ import json
 import shlex
 import sys
 import time
+from functools import partial
 from pathlib import Path
 
 import hydra
@@ -24,13 +25,26 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from torchrl_qvirl import load_model
-from torchrl_qvirl.envs import QVIRLReward
+from torchrl_qvirl.envs import ActionBox, QVIRLReward
 from torchrl_qvirl.envs.safety import check_safety_task_name, make_safety_env
+from torchrl_qvirl.modules.action_box import action_box
 from torchrl_qvirl.record import evaluate_episodes, make_logger, safety_table_markdown
 from torchrl_qvirl.record.atomic import atomic_torch_save, atomic_write_json, atomic_write_text
 from torchrl_qvirl.record.safety import pool_seeds
 from torchrl_qvirl.trainers.checkpoint import config_checkpointer
 from torchrl_qvirl.trainers.sac import SACConfig, train_sac
+
+
+def posterior_box_env(name: str, posterior=None, seed: int | None = None):
+    """The task's env; with ``posterior``, acting only in that posterior's action box (:class:`ActionBox`;
+    the demonstrations' box when safety_online ran with ``env.action_box=demonstrations``, where its reward
+    was learned; nothing is added where that box is the env's own)."""
+    env = make_safety_env(name, seed=seed)
+    if posterior is not None:
+        low, high = action_box(env.action_spec)
+        if not (torch.equal(posterior.action_low, low) and torch.equal(posterior.action_high, high)):
+            env.append_transform(ActionBox(posterior.action_low, posterior.action_high))
+    return env
 
 
 @hydra.main(config_path="config", config_name="safety_reward_sac", version_base="1.3")
@@ -47,12 +61,13 @@ def main(cfg: DictConfig) -> dict:
     results = Path(cfg.results_dir)
     for seed in cfg.seeds:
         posterior = load_model(Path(cfg.posteriors_dir) / name / f"seed{seed}" / "qvirl", env=make_safety_env(name))
+        make_env = partial(posterior_box_env, name, posterior if cfg.env.get("action_box", "posterior") == "posterior" else None)
         table, runs = {}, {}
         for agent, kappa in cfg.agents.items():
             mode = "lcb" if kappa > 0 else "mean"
 
             def scorer_env(kappa=kappa, mode=mode):  # true reward kept, the learned one beside it
-                env = make_safety_env(name)
+                env = make_env()
                 env.append_transform(QVIRLReward(posterior, mode=mode, kappa=kappa, out_key="learned_reward"))
                 return env
 
@@ -68,7 +83,7 @@ def main(cfg: DictConfig) -> dict:
             # transform, ~10x cheaper than one Lemma-1 call per step)
             relabel = QVIRLReward(posterior, mode=mode, kappa=kappa)
             actor, run = train_sac(name, sac_cfg, learned_return, seed=int(seed), postproc=relabel,
-                                   create_env=lambda s: make_safety_env(name, seed=s),
+                                   create_env=lambda s: make_env(seed=s),
                                    progress=cfg.progress, logger=logger, desc=f"SAC on {agent} reward, seed {seed}",
                                    checkpoint=config_checkpointer(cfg, f"{name}/seed{seed}/{agent}",
                                                                   keys=("env", "posteriors_dir", "agents", "sac", "score")))

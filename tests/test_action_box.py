@@ -165,3 +165,30 @@ def test_exploration_noise_shrinks_with_the_box():
         torch.manual_seed(0)
         b = exploration_policy(zero, env_box, 0.3, std=box_noise_scale(env_box, env_box))(td[:5].clone())["action"]
     assert torch.equal(a, b)
+
+
+def test_action_box_transform_narrows_the_spec_and_clamps_what_reaches_the_env():
+    """ActionBox: the env advertises [low, high] (random actions fall inside it), an action outside is clamped
+    on its way to the env (the same next state as the clamped action), and a box outside the env's is refused."""
+    from torchrl.envs import GymEnv, TransformedEnv
+
+    from torchrl_qvirl.envs import ActionBox
+
+    low, high = torch.tensor([-0.5]), torch.tensor([0.25])
+    env = TransformedEnv(GymEnv("Pendulum-v1"), ActionBox(low, high))
+    assert torch.equal(env.action_spec.space.low, low) and torch.equal(env.action_spec.space.high, high)
+    assert torch.equal(env.base_env.action_spec.space.high, torch.tensor([2.0]))  # the env itself is unchanged
+    actions = env.rollout(50)["action"]
+    assert bool((actions >= low).all() & (actions <= high).all()) and actions.min() < 0 < actions.max()
+    base = GymEnv("Pendulum-v1")
+    base.set_seed(3)
+    env.set_seed(3)
+    clamped = base.step(base.reset().set("action", high.clone()))
+    outside = env.step(env.reset().set("action", torch.tensor([1.7])))
+    torch.testing.assert_close(outside["next", "observation"], clamped["next", "observation"], rtol=0, atol=0)
+    with pytest.raises(ValueError, match="not inside the env's box"):
+        TransformedEnv(GymEnv("Pendulum-v1"), ActionBox(torch.tensor([-3.0]), high)).action_spec
+    with pytest.raises(ValueError, match="2 coordinates"):
+        TransformedEnv(GymEnv("Pendulum-v1"), ActionBox(torch.zeros(2) - 1, torch.ones(2))).action_spec
+    with pytest.raises(ValueError, match="low < high"):
+        ActionBox(torch.tensor([0.5]), torch.tensor([0.5]))

@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 from omegaconf import OmegaConf
 
 from torchrl_qvirl.trainers.config_check import ConfigError
@@ -25,16 +26,37 @@ def _config(*overrides):
     return OmegaConf.merge(cfg, OmegaConf.from_dotlist(list(overrides)))
 
 
-def _save_untrained_posterior(folder: Path, seed: int):
-    """A valid (untrained) continuous posterior over the task's specs, where safety_online saves one."""
+def _save_untrained_posterior(folder: Path, seed: int, box: float | None = None):
+    """A valid (untrained) continuous posterior over the task's specs, where safety_online saves one; ``box``:
+    learned in [-box, box] (as safety_online's env.action_box=demonstrations), else in the env's box."""
     from torchrl_qvirl import QVIRLEncoder, QVIRLLoss, save_model
     from torchrl_qvirl.envs.safety import make_safety_env
+    from torchrl_qvirl.modules.action_box import box_spec
 
     env = make_safety_env(TASK)
     obs_dim, act_dim = env.observation_spec["observation"].shape[-1], env.action_spec.shape[-1]
+    spec = env.action_spec if box is None else box_spec(-box * torch.ones(act_dim), box * torch.ones(act_dim), env.action_spec)
     loss = QVIRLLoss(QVIRLEncoder.mlp(obs_dim, None, action_dim=act_dim, num_cells=(16,)), gamma=0.99,
-                     action_spec=env.action_spec, num_contrast_actions=8, num_next_candidates=8)
-    save_model(folder / TASK / f"seed{seed}" / "qvirl", loss, env=env)
+                     action_spec=spec, num_contrast_actions=8, num_next_candidates=8)
+    save_model(folder / TASK / f"seed{seed}" / "qvirl", loss, action_spec=env.action_spec)
+    return loss
+
+
+def test_sac_acts_in_the_box_the_posterior_learned_its_reward_in(tmp_path):
+    """env.action_box=posterior (default): a posterior learned in a narrow box gets an env advertising that box
+    (the SAC actor and the random warm-up act inside it); one learned in the env's box gets the env unchanged."""
+    from safety_reward_sac import posterior_box_env
+
+    from torchrl_qvirl.envs import ActionBox
+
+    narrow = _save_untrained_posterior(tmp_path / "narrow", 0, box=0.04)
+    env = posterior_box_env(TASK, narrow, seed=0)
+    assert torch.equal(env.action_spec.space.high, narrow.action_high) and float(narrow.action_high.max()) == pytest.approx(0.04)
+    actions = env.rollout(20)["action"]
+    assert float(actions.abs().max()) <= 0.04 + 1e-7
+    wide = _save_untrained_posterior(tmp_path / "wide", 0)
+    assert not any(isinstance(t, ActionBox) for t in posterior_box_env(TASK, wide).transform)
+    assert not any(isinstance(t, ActionBox) for t in posterior_box_env(TASK, None).transform)
 
 
 def test_config_lists_every_problem_at_once(tmp_path):

@@ -12,6 +12,7 @@ defaults:
 
 env:
   name: SafetyPointGoal1-v0
+  action_box: posterior                # posterior: SAC acts in the box the posterior's reward was learned in (safety_online's env.action_box: SafetyCarGoal1's demonstrations span |a| <= 0.04) | env: the env's box
 posteriors_dir: models/safety_online   # recipes/safety_online.py's models_dir
 seeds: [0, 1, 2]                       # posterior seeds; seed k also seeds its SAC agents
 agents:                                # name: kappa of the reward mu_R - kappa sigma_R (0: the posterior mean)

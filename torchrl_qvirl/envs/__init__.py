@@ -14,11 +14,13 @@ from torchrl_qvirl.envs.gridworld import (
     gridworld_experiment,
     gridworld_transition,
 )
+from torchrl_qvirl.envs.action_box import ActionBox
 from torchrl_qvirl.envs.qvirl_reward import QVIRLReward
 from torchrl_qvirl.envs.simulated_contrasts import SimulatedContrastActions
 from torchrl_qvirl.envs.tabular import TabularEnv, TabularMDP
 
 __all__ = [
+    "ActionBox",
     "CLASSIC_CONTROL_ENVS",
     "ClassicControlSpec",
     "check_classic_env_name",
