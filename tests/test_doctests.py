@@ -17,6 +17,7 @@ MODULES = [
     "torchrl_qvirl.objectives.reward_distillation",
     "torchrl_qvirl.modules.reward_network",
     "torchrl_qvirl.envs.qvirl_reward",
+    "torchrl_qvirl.envs.action_box",
 ]
 
 
