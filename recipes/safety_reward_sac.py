@@ -8,7 +8,9 @@ and each agent ``name: kappa``: TorchRL's SAC trains online on the task with its
 μ_R − κσ_R (:class:`~torchrl_qvirl.envs.QVIRLReward`, Lemma 1 on each transition, applied to each collected
 batch as the collector's ``postproc``; the true reward never reaches the buffer), keeps the weights
 with the best *learned* return, and those weights' J_R / J_C (the task's own reward and cost) are
-measured on the main job's test episodes. Results: ``results_dir/<task>_seed<k>.json`` and a table over
+measured on the main job's test episodes. SAC acts in the box the posterior learned its reward in
+(``env.action_box=posterior``, :class:`~torchrl_qvirl.envs.ActionBox`: SafetyCarGoal1's demonstrations'
+box; on SafetyPointGoal1 the env's own). Results: ``results_dir/<task>_seed<k>.json`` and a table over
 the seeds, ``results_dir/<task>.md``.
 """
 from __future__ import annotations
