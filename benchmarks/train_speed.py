@@ -73,8 +73,7 @@ def safety_setup(method: str, k: int, bf16: bool):
 
     cfg = OmegaConf.load(ROOT / "recipes" / "config" / "safety_online.yaml")
     cfg.model.matmul_dtype = "bfloat16" if bf16 else "float32"
-    if method == "qvirl_safety_policy":
-        cfg.actor.kind = "policy"
+    cfg.actor.kind = "policy" if method == "qvirl_safety_policy" else "candidates"  # qvirl_safety: the posterior's step alone
     branches = 8 if method == "qvirl_safety_simulated" else 0  # H2: the online rows carry 8 simulator branches each
     if branches:
         cfg.loss.kl_contrast_actions, cfg.loss.kl_contrast_next = branches, "simulated"

@@ -28,7 +28,9 @@ def main() -> None:
         runs[run["task"]].append(run["table"])
         cfg = run["config"]
         members = cfg.get("ensemble", {}).get("members", 1)
+        kind = cfg.get("actor", {}).get("kind", "candidates")
         notes.append(f"- `{path}`: seed {run['seed']}, " + (f"{members} posteriors, " if members > 1 else "") +
+                     ("policy apprentices, " if kind == "policy" else "") +
                      f"{cfg['train']['iterations']} iterations, "
                      f"{cfg['eval']['episodes']} test episodes, {run['wall_seconds'] / 60:.1f} min")
     if not runs:

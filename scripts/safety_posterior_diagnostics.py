@@ -88,7 +88,9 @@ def saved_posterior_profile(cfg, demos, make_env) -> dict:
 
 
 def main(argv: list[str]) -> dict:
-    cfg = OmegaConf.merge(OmegaConf.load(ROOT / "recipes/config/safety_online.yaml"), OmegaConf.from_dotlist(argv))
+    # candidate apprentices unless the overrides say otherwise: the committed diagnostics ran with them
+    cfg = OmegaConf.merge(OmegaConf.load(ROOT / "recipes/config/safety_online.yaml"), {"actor": {"kind": "candidates"}},
+                          OmegaConf.from_dotlist(argv))
     cfg.progress = False
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.threads)

@@ -10,7 +10,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 
 
-@pytest.mark.slow  # the whole recipe with every baseline, on the default 2 members in 2 workers (~2-3 min)
+@pytest.mark.slow  # the whole recipe with every baseline, on the default policy apprentices, 2 workers (~2-3 min)
 def test_safety_online_recipe_end_to_end(tmp_path):
     cmd = [
         sys.executable, "recipes/safety_online.py",
@@ -22,10 +22,12 @@ def test_safety_online_recipe_end_to_end(tmp_path):
     ]
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    out = json.loads((tmp_path / "results" / "safety_SafetyPointGoal1-v0_ensemble2.json").read_text())
-    assert set(out["table"]) == {"QVIRL-mean", "QVIRL-RA", "BC", "BC-ensemble", "AVRIL", "AVRIL-online"}
-    assert out["config"]["ensemble"]["members"] == 2 and out["config"]["workers"] == 2  # the defaults
-    assert [m["seed"] for m in out["members"]] == [0, 1]
+    out = json.loads((tmp_path / "results" / "safety_SafetyPointGoal1-v0.json").read_text())
+    assert set(out["table"]) == {"QVIRL-mean", "QVIRL-RA", "BC", "AVRIL", "AVRIL-online"}
+    # the defaults: one posterior, TanhNormal apprentices trained with it, test episodes over 2 workers
+    assert out["config"]["ensemble"]["members"] == 1 and out["config"]["workers"] == 2
+    assert out["config"]["actor"]["kind"] == "policy"
+    assert {"QVIRL-mean/loss_actor", "QVIRL-RA/score_mean"} <= set(out["history"][-1])
     for row in out["table"].values():
         assert len(row["episode_reward"]) == 3 and len(row["episode_cost"]) == 3
         assert row["mean_cost"] >= 0.0 and row["sem_cost"] >= 0.0
@@ -38,8 +40,8 @@ def test_safety_online_recipe_end_to_end(tmp_path):
     for stem in ("SafetyPointGoal1-v0", "SafetyPointGoal1-v0-noise0.3"):
         pool = load_demonstrations(tmp_path / "demos" / stem)
         assert pool.batch_size[0] >= 100 and float(pool["next", "cost"].abs().sum()) == 0.0
-    assert out["train"]["online_frames"] == 2 * 200  # per member, two collections of 100 frames
-    assert (tmp_path / "results" / "safety_SafetyPointGoal1-v0_ensemble2.png").stat().st_size > 0
+    assert out["train"]["online_frames"] == 200  # two collections of 100 frames
+    assert (tmp_path / "results" / "safety_SafetyPointGoal1-v0.png").stat().st_size > 0
     runs = list((tmp_path / "logs" / "wandb").glob("offline-run-*"))
     assert len(runs) == 1 and list(runs[0].glob("*.wandb")), "no offline wandb run directory with logged data"
     assert "J_R" in proc.stdout and "QVIRL-RA" in proc.stdout and "AVRIL-online" in proc.stdout
@@ -47,12 +49,10 @@ def test_safety_online_recipe_end_to_end(tmp_path):
     from torchrl_qvirl import load_model
     from torchrl_qvirl.envs.safety import make_safety_env
 
-    models = tmp_path / "models" / "SafetyPointGoal1-v0"
-    for member in (0, 1):
-        loaded = load_model(models / f"seed{member}" / "qvirl", env=make_safety_env("SafetyPointGoal1-v0"))
-        assert loaded.continuous and loaded.num_contrast_actions == 20
-        assert (models / f"seed{member}" / "BC.pt").exists()
-    assert {p.name for p in (models / "ensemble2" / "seed0").glob("*.pt")} >= {"BC-ensemble.pt", "AVRIL.pt", "AVRIL-online.pt"}
+    models = tmp_path / "models" / "SafetyPointGoal1-v0" / "seed0"
+    loaded = load_model(models / "qvirl", env=make_safety_env("SafetyPointGoal1-v0"))
+    assert loaded.continuous and loaded.num_contrast_actions == 20
+    assert {p.name for p in models.glob("*.pt")} >= {"QVIRL-mean.pt", "QVIRL-RA.pt", "BC.pt", "AVRIL.pt", "AVRIL-online.pt"}
 
 
 @pytest.mark.parametrize("override, message", [
@@ -62,10 +62,10 @@ def test_safety_online_recipe_end_to_end(tmp_path):
     ("env.name=SafetyPointButton1-v0", "demos.dir=DIR"),  # no scripted controller: how to bring demonstrations
     ("ensemble.members=0", "ensemble.members=0: must be in [1"),
     ("workers=0", "workers=0: must be in [1"),
-    ("actor.proposal=bc", "ensemble.members > 1 scores the members' mixture"),  # the default 2 members
+    ("ensemble.members=2 actor.proposal=bc", "ensemble.members > 1 scores the members' mixture"),
 ])
 def test_safety_online_recipe_rejects_broken_config(tmp_path, override, message):
-    cmd = [sys.executable, "recipes/safety_online.py", override, f"results_dir={tmp_path}",
+    cmd = [sys.executable, "recipes/safety_online.py", *override.split(), f"results_dir={tmp_path}",
            "logger.backend=none", "progress=false"]
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert proc.returncode != 0 and message in proc.stderr
@@ -81,7 +81,7 @@ def test_safety_online_recipe_new_options_end_to_end(tmp_path):
         sys.executable, "recipes/safety_online.py",
         "train.iterations=60", "train.collect_every=30", "train.frames_per_collect=50", "bc.iterations=20",
         "eval.episodes=1", "eval.max_steps=30", "demos.num_trajectories=1", "loss.num_contrast_actions=8",
-        "actor.num_candidates=8", "ensemble.members=1", "actor.kind=policy", "actor.compare_candidates=true", "loss.num_proposed_contrast=4",
+        "actor.num_candidates=8", "actor.kind=policy", "actor.compare_candidates=true", "loss.num_proposed_contrast=4",
         "loss.num_next_candidates=4", "model.matmul_dtype=bfloat16", "train.kl_size_factor=1.0",
         "loss.contrast_boundary_prob=auto", "actor.boundary_prob=auto",
         f"demos.dir={tmp_path / 'demos'}", f"results_dir={tmp_path / 'results'}", f"models_dir={tmp_path / 'models'}",
@@ -109,7 +109,7 @@ def test_safety_online_recipe_resumes_after_a_kill(tmp_path):
             "train.frames_per_collect=40", "bc.iterations=30", "eval.episodes=2", "eval.max_steps=40",
             "demos.num_trajectories=1", "loss.num_contrast_actions=8", "actor.num_candidates=8",
             f"demos.dir={tmp_path / 'demos'}", f"models_dir={tmp_path / 'models'}", "logger.backend=none", "progress=false",
-            "checkpoint.every=20", "ensemble.members=1"]
+            "checkpoint.every=20"]  # the default apprentices: TanhNormal policies, resumed with the posterior
     ref = subprocess.run(base + [f"results_dir={tmp_path / 'a'}"], cwd=ROOT, capture_output=True, text=True, timeout=900)
     assert ref.returncode == 0, ref.stderr[-3000:]
     cmd = base + [f"results_dir={tmp_path / 'b'}", f"checkpoint.dir={tmp_path / 'ckpt'}"]
@@ -134,7 +134,7 @@ def test_safety_online_recipe_with_simulated_contrasts(tmp_path):
     cmd = [sys.executable, "recipes/safety_online.py", "train.iterations=200", "train.collect_every=100",
            "train.frames_per_collect=100", "bc.iterations=50", "eval.episodes=1", "eval.max_steps=50",
            "demos.num_trajectories=1", "loss.num_contrast_actions=20", "actor.num_candidates=20",
-           "loss.kl_contrast_actions=4", "loss.kl_contrast_next=simulated", "loss.kl=meanfield", "ensemble.members=1",
+           "loss.kl_contrast_actions=4", "loss.kl_contrast_next=simulated", "loss.kl=meanfield", "actor.kind=candidates",
            f"demos.dir={tmp_path / 'demos'}", f"results_dir={tmp_path / 'results'}", f"models_dir={tmp_path / 'models'}",
            f"checkpoint.dir={tmp_path / 'ckpt'}", "logger.backend=none", "progress=false"]
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=900)
@@ -158,7 +158,7 @@ def test_safety_online_recipe_demonstration_action_box(tmp_path):
     box): the posterior draws its candidates in the demonstrations' box, and the saved model still
     reloads against the env (whose spec it records)."""
     cmd = [
-        sys.executable, "recipes/safety_online.py", "env.name=SafetyCarGoal1-v0", "env.action_box=demonstrations", "ensemble.members=1",
+        sys.executable, "recipes/safety_online.py", "env.name=SafetyCarGoal1-v0", "env.action_box=demonstrations", "actor.kind=candidates",
         "train.iterations=40", "train.collect_every=20", "train.frames_per_collect=40", "bc.iterations=20",
         "eval.episodes=1", "eval.max_steps=20", "demos.num_trajectories=1", "loss.num_contrast_actions=8",
         "actor.num_candidates=8",
@@ -194,9 +194,9 @@ def test_safety_online_recipe_ensemble_members_are_the_single_runs(tmp_path):
         assert proc.returncode == 0, proc.stderr[-3000:]
         return tmp_path / out
 
-    ensemble = run("ensemble.members=2", "seed=0", "workers=2", "eval.episodes=3", "logger.backend=csv",
+    ensemble = run("ensemble.members=2", "actor.kind=candidates", "seed=0", "workers=2", "eval.episodes=3", "logger.backend=csv",
                    f"logger.log_dir={tmp_path / 'logs'}", out="ensemble")
-    single = run("seed=1", "ensemble.members=1", "workers=1", out="single")
+    single = run("seed=1", "actor.kind=candidates", "workers=1", out="single")
     out = json.loads((ensemble / "results" / "safety_SafetyPointGoal1-v0_ensemble2.json").read_text())
     assert set(out["table"]) == {"QVIRL-mean", "QVIRL-RA", "BC", "BC-ensemble"}
     assert [m["seed"] for m in out["members"]] == [0, 1]

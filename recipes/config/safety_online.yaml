@@ -49,7 +49,7 @@ train:
   kl_size_factor: null        # lambda: the KL weighs as lambda * N_E transitions (an expectation, H1) instead of the growing KL set
   online_capacity: 200000
 actor:
-  kind: candidates            # candidates: argmax over sampled actions (App. B.3) | policy: TanhNormal apprentices trained on mu_Q - kappa sigma_Q
+  kind: policy                # policy: TanhNormal apprentices trained alongside the posterior on mu_Q - kappa sigma_Q, the mean one proposing the loss's next action (the best imitator on both tasks, results/safety_study.md) | candidates: argmax over sampled actions (App. B.3, the paper's)
   quantile: 0.1               # QVIRL-RA maximises the 0.1-quantile: kappa = 1.2816
   alpha_init: 0.1             # actor.kind=policy: entropy coefficient (SAC-tuned to -act_dim entropy unless fixed_alpha)
   fixed_alpha: false
@@ -62,7 +62,7 @@ actor:
   num_proposals: 50
   proposal_noise: 0.2         # std of the perturbations, as a fraction of half the action range
 ensemble:
-  members: 2                  # K posteriors (member k trained as the single run of seed K*seed + k), the apprentices score their mixture (H3, results/safety_study.md; BC-ensemble: the members' BCs averaged); 1: one posterior; actor.kind=policy: the apprentice policies are fitted to the mixture after the members train
+  members: 1                  # K posteriors (member k trained as the single run of seed K*seed + k), the apprentices score their mixture (H3, results/safety_study.md; BC-ensemble: the members' BCs averaged); 1: one posterior; actor.kind=policy: the apprentice policies are fitted to the mixture after the members train
 baselines: [bc]               # any of bc, avril, avril_online
 bc:
   iterations: 4000

@@ -14,6 +14,8 @@ train:
   collect_every: 2000
 ensemble:
   members: 1                  # one posterior per run, as in results/safety_table.md (3 members: 3x the 200k iterations)
+actor:
+  kind: candidates            # the paper's apprentice (App. B.3: argmax over sampled actions), as results/paper_runs ran
 baselines: [bc, avril, avril_online]
 bc:
   iterations: 200000
