@@ -1,5 +1,5 @@
 # Online QVIRL on Safety Gymnasium (Sec. 4.3, Table 2): QVIRL-mean vs QVIRL-RA (0.1-quantile) vs BC.
-# Small defaults: `make demo` runs exactly this (SafetyPointGoal1-v0) in <= 15 min on 2 cores.
+# Small defaults: `make demo` runs exactly this (SafetyPointGoal1-v0): a 12-13 min run on 2 cores, ~14-16 min with the venv (results/safety_study.md).
 #   python recipes/safety_online.py env.name=SafetyCarGoal1-v0 actor.quantile=0.1 train.iterations=20000
 #   python recipes/safety_online.py --config-name safety_online_paper env.name=SafetyPointPush1-v0
 defaults:
