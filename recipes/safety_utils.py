@@ -395,9 +395,11 @@ def ensemble_apprentices(cfg, members: list, demos, action_spec, logger=None) ->
     ``fits``; the candidate ones too with ``actor.compare_candidates``). BC is member 0's, BC-ensemble the
     mean of the members' BC actions (the control: does averaging clones gain what averaging posteriors does?)."""
     encoder = ensemble_encoder([m["loss"] for m in members])
-    actors, fits = candidate_apprentices(cfg, encoder, apprentice_candidates(cfg, demos, action_spec)), {}
-    if cfg.actor.get("kind", "candidates") == "policy":
-        candidates = actors if cfg.actor.compare_candidates else {}
+    policy = cfg.actor.get("kind", "candidates") == "policy"
+    candidates = {} if policy and not cfg.actor.compare_candidates else candidate_apprentices(
+        cfg, encoder, apprentice_candidates(cfg, demos, action_spec))
+    actors, fits = candidates, {}
+    if policy:
         actors, fits = ensemble_policies(cfg, members, demos, action_spec, encoder, logger)
         actors |= {f"{name} (candidates)": actor for name, actor in candidates.items()}
     if "bc" in cfg.baselines:

@@ -10,7 +10,6 @@ box), which is what a reward learned in that box needs (SafetyCarGoal1's demonst
 from __future__ import annotations
 
 import torch
-from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.data import Composite
 from torchrl.envs import Transform
@@ -64,7 +63,4 @@ class ActionBox(Transform):
         return box_spec(self.low, self.high, action_spec)
 
     def _inv_apply_transform(self, action: torch.Tensor) -> torch.Tensor:
-        return torch.maximum(torch.minimum(action, self.high.to(action.dtype)), self.low.to(action.dtype))
-
-    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        return tensordict_reset
+        return action.clamp(self.low.to(action.dtype), self.high.to(action.dtype))
