@@ -68,14 +68,13 @@ def main(cfg: DictConfig) -> dict:
         for agent, kappa in cfg.agents.items():
             mode = "lcb" if kappa > 0 else "mean"
 
-            def scorer_env(kappa=kappa, mode=mode):  # true reward kept, the learned one beside it
-                env = make_env()
-                env.append_transform(QVIRLReward(posterior, mode=mode, kappa=kappa, out_key="learned_reward"))
-                return env
+            # the true reward kept, the learned one written beside it, an episode at a time (the same values as
+            # QVIRLReward(out_key="learned_reward") in the env, without one Lemma-1 call per step)
+            learned = QVIRLReward(posterior, mode=mode, kappa=kappa, out_key="learned_reward")
 
-            def learned_return(actor, scorer_env=scorer_env) -> float:  # selection never sees the true reward
-                return evaluate_episodes(scorer_env, actor, cfg.score.episodes, seed=cfg.score.seed, max_steps=max_steps,
-                                         sum_keys=("learned_reward",))["mean_learned_reward"]
+            def learned_return(actor, learned=learned) -> float:  # selection never sees the true reward
+                return evaluate_episodes(make_env, actor, cfg.score.episodes, seed=cfg.score.seed, max_steps=max_steps,
+                                         sum_keys=("learned_reward",), postproc=learned)["mean_learned_reward"]
 
             logger = make_logger(cfg.logger.backend, f"safety_reward_sac-{name}-seed{seed}-{agent}",
                                  log_dir=cfg.logger.log_dir, project=cfg.logger.project, mode=cfg.logger.mode,
@@ -89,8 +88,9 @@ def main(cfg: DictConfig) -> dict:
                                    progress=cfg.progress, logger=logger, desc=f"SAC on {agent} reward, seed {seed}",
                                    checkpoint=config_checkpointer(cfg, f"{name}/seed{seed}/{agent}",
                                                                   keys=("env", "posteriors_dir", "agents", "sac", "score")))
-            ev = evaluate_episodes(scorer_env, actor, cfg.eval.episodes, seed=cfg.eval.seed, max_steps=max_steps,
-                                   sum_keys=("reward", "cost", "learned_reward"), progress=cfg.progress, desc=agent)
+            ev = evaluate_episodes(make_env, actor, cfg.eval.episodes, seed=cfg.eval.seed, max_steps=max_steps,
+                                   sum_keys=("reward", "cost", "learned_reward"), postproc=learned,
+                                   progress=cfg.progress, desc=agent)
             atomic_torch_save(actor.state_dict(), Path(cfg.models_dir) / name / f"seed{seed}" / f"{agent}.pt")
             table[agent] = {k: ev[k] for k in ("mean_reward", "sem_reward", "mean_cost", "sem_cost",
                                                 "episode_reward", "episode_cost")}

@@ -91,3 +91,36 @@ def test_bad_arguments(loss):
         QVIRLReward(loss, mode="lcb", kappa=-1.0)
     with pytest.raises(TypeError, match="QVIRLLoss"):
         QVIRLReward(torch.nn.Linear(2, 2))
+
+
+class _LeanPolicy(torch.nn.Module):
+    """CartPole's push toward the lean: deterministic, so two evaluations play the same episodes."""
+
+    def forward(self, observation):
+        return (observation[..., 2] > 0).long()
+
+
+@pytest.mark.parametrize("num_envs", [1, 2])
+def test_evaluation_postproc_sums_the_same_learned_reward_as_the_env_transform(loss, num_envs):
+    """evaluate_episodes(postproc=QVIRLReward(...)): an episode's learned reward in one call equals the
+    transform's in the env, one step at a time; the env's own reward is kept."""
+    from tensordict.nn import TensorDictModule
+    from torchrl_qvirl.record import evaluate_episodes
+
+    policy = TensorDictModule(_LeanPolicy(), in_keys=["observation"], out_keys=["action"])
+
+    def with_transform():
+        env = make_classic_env("CartPole-v1")
+        env.append_transform(QVIRLReward(loss, mode="lcb", kappa=1.5, out_key="learned"))
+        return env
+
+    kwargs = dict(seed=3, max_steps=200, sum_keys=("reward", "learned"), num_envs=num_envs)
+    stepwise = evaluate_episodes(with_transform, policy, 3, **kwargs)
+    batched = evaluate_episodes(lambda: make_classic_env("CartPole-v1"), policy, 3,
+                                postproc=QVIRLReward(loss, mode="lcb", kappa=1.5, out_key="learned"), **kwargs)
+    assert batched["episode_lengths"] == stepwise["episode_lengths"]
+    assert batched["episode_reward"] == stepwise["episode_reward"]
+    assert batched["episode_learned"] == pytest.approx(stepwise["episode_learned"], rel=1e-5, abs=1e-4)
+    assert len(set(stepwise["episode_learned"])) > 1  # the episodes differ, so the comparison is not vacuous
+    with pytest.raises(KeyError, match="learned"):  # without the postproc the key is missing, not zero
+        evaluate_episodes(lambda: make_classic_env("CartPole-v1"), policy, 1, **kwargs)

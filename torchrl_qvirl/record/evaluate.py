@@ -53,9 +53,16 @@ def evaluate_episodes(
     progress: bool = False,
     desc: str = "evaluation",
     num_envs: int = 1,
+    postproc: Callable | None = None,
 ) -> dict:
     """Run ``num_episodes`` greedy episodes (episode i reset with seed ``seed + i``), each cut at
     ``max_steps``.
+
+    ``postproc`` rewrites each episode's transitions before they are summed, as a collector's ``postproc``
+    does a batch (``num_envs > 1``: each step's ``[num_envs]`` transitions), e.g. a
+    :class:`~torchrl_qvirl.envs.QVIRLReward` with ``out_key="learned_reward"``: the learned reward of a whole
+    episode in one call, the same values as that transform in the env one step at a time, at a fraction of
+    the cost.
 
     ``num_envs > 1`` runs them in chunks of ``num_envs`` in a TorchRL ``SerialEnv`` of ``make_env``
     copies (sub-env j of the chunk starting at episode c seeded with ``seed + c + j``), so the
@@ -76,6 +83,8 @@ def evaluate_episodes(
         env = make_env()
         episodes = seeded_episodes(env, policy, range(seed, seed + num_episodes), max_steps)
         for rollout in tqdm(episodes, desc=desc, disable=not progress, total=num_episodes):
+            if postproc is not None:
+                rollout = postproc(rollout)
             for k in sum_keys:
                 sums[k].append(float(rollout["next", k].sum()))
             lengths.append(rollout.shape[0])
@@ -88,7 +97,7 @@ def evaluate_episodes(
             env.start()
             for j, sub in enumerate(env._envs):  # the same per-episode seeds as the sequential loop
                 sub.set_seed(seed + first + j)
-            chunk_sums, chunk_lengths = first_episodes(env, policy, n, max_steps, sum_keys=sum_keys)
+            chunk_sums, chunk_lengths = first_episodes(env, policy, n, max_steps, sum_keys=sum_keys, postproc=postproc)
             env.close()
             for k in sum_keys:
                 sums[k] += chunk_sums[k]
@@ -175,13 +184,15 @@ def first_episodes(
     gamma: float | None = None,
     exploration_type: ExplorationType = ExplorationType.DETERMINISTIC,
     must_finish: bool = False,
+    postproc: Callable | None = None,
 ) -> tuple[dict, list[int]]:
     """The first episode (cut at ``max_steps``) of each of the ``n`` sub-envs of a batched, already
     seeded ``env`` (finished sub-envs are reset and ignored): per-episode float64 sums of
     ``("next", k)`` for ``k`` in ``sum_keys`` (discounted Σ_t γ^t r_t when ``gamma`` is given), and
     lengths. ``episode_keys`` maps a name to an entry read at the episode's done instead (e.g.
     ``{"reward": "episode_reward"}``, a ``RewardSum``'s running sum). ``must_finish``: an episode still
-    running after ``max_steps`` is an error (an env with a time limit). Returns ``({name: [n]}, [n])``."""
+    running after ``max_steps`` is an error (an env with a time limit). ``postproc`` rewrites each step's
+    ``[n]`` transitions before they are summed (see :func:`evaluate_episodes`). Returns ``({name: [n]}, [n])``."""
     episode_keys = dict(episode_keys or {})
     if hasattr(policy, "reset"):
         policy.reset()
@@ -193,6 +204,8 @@ def first_episodes(
         lengths = torch.zeros(n, dtype=torch.long)
         for t in range(max_steps):
             td, td_next = env.step_and_maybe_reset(policy(td))
+            if postproc is not None:
+                td = postproc(td)
             running = ~finished
             weight = running.double() * (gamma ** t if gamma is not None else 1.0)
             for k in sum_keys:
