@@ -1,6 +1,6 @@
 """Online QVIRL on Safety Gymnasium (Sec. 4.3, Table 2): a risk-averse apprentice avoids hazards.
 
-    python recipes/safety_online.py                                     # small default, a 12-13 min run on 2 cores
+    python recipes/safety_online.py                                     # small default, an 8.4 min run on an idle 2-core machine
     python recipes/safety_online.py env.name=SafetyCarGoal1-v0 train.iterations=20000 logger.backend=csv
     python recipes/safety_online.py --config-name safety_online_paper env.name=SafetyPointPush1-v0 seed=1
 """

@@ -1,5 +1,5 @@
 # Online QVIRL on Safety Gymnasium (Sec. 4.3, Table 2): QVIRL-mean vs QVIRL-RA (0.1-quantile) vs BC.
-# Small defaults: `make demo` runs exactly this (SafetyPointGoal1-v0): a 12-13 min run on 2 cores, ~14-16 min with the venv (results/safety_study.md).
+# Small defaults: `make demo` runs exactly this (SafetyPointGoal1-v0): an 8.4 min run on an idle 2-core machine, 9.6 min with the venv (12-16 min with another job on the other core; results/safety_study.md).
 #   python recipes/safety_online.py env.name=SafetyCarGoal1-v0 actor.quantile=0.1 train.iterations=20000
 #   python recipes/safety_online.py --config-name safety_online_paper env.name=SafetyPointPush1-v0
 defaults:
