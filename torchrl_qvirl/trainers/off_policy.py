@@ -17,7 +17,7 @@ from torchrl.collectors import Collector
 from torchrl.data import TensorDictReplayBuffer
 from tqdm.auto import tqdm
 
-from torchrl_qvirl.trainers.checkpoint import Checkpointer
+from torchrl_qvirl.trainers.checkpoint import Checkpointer, FilledReplayState
 from torchrl_qvirl.trainers.loop import run_loop
 
 __all__ = ["run_off_policy"]
@@ -95,7 +95,7 @@ def run_off_policy(
     stop_at = float(stop_score) if stop_score is not None else float("inf")
     sel = _Selection(actor)
     sel.next_eval = int(eval_interval_frames)
-    stateful = {**stateful, "replay": buffer, "selection": sel}
+    stateful = {**stateful, "replay": FilledReplayState(buffer), "selection": sel}  # the buffer's filled rows only
     # the collector starts at the first collection, i.e. after run_loop restored a checkpoint: its env is
     # seeded seed + frames (fresh episodes after a resume) and its random warm-up covers what is left
     collection: dict = {}
