@@ -1,4 +1,5 @@
-"""FilledReplayState: a replay buffer checkpointed by its filled rows only, restored to the same buffer."""
+"""FilledReplayState: a replay buffer checkpointed by its filled rows only, restored to the same buffer (the
+off-policy loop's and QVIRLReplay's sources)."""
 from __future__ import annotations
 
 import pytest
@@ -6,7 +7,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
-from torchrl_qvirl.trainers.checkpoint import FilledReplayState
+from torchrl_qvirl.data import FilledReplayState
 
 
 def _buffer(capacity: int = 50) -> TensorDictReplayBuffer:

@@ -218,6 +218,9 @@ def test_state_dict_round_trip_resumes_sampling(mixed):
     for _ in range(4):
         rb.sample()
     state = rb.state_dict()
+    if mixed:  # the online storage (capacity 20) is saved by its 7 filled rows only
+        online = state["sources"]["online"]["_storage"]["_storage"]
+        assert {v.shape[0] for v in online.values() if isinstance(v, torch.Tensor)} == {7}
     fresh = QVIRLReplay(expert, seed=999, **kwargs)  # other seed, empty online storage
     fresh.load_state_dict(state)
     assert fresh.sizes() == rb.sizes()

@@ -13,6 +13,7 @@ from torchrl_qvirl.data.demonstrations import (
 )
 from torchrl_qvirl.data.member_replay import MemberReplay
 from torchrl_qvirl.data.replay import SOURCES, QVIRLReplay
+from torchrl_qvirl.data.replay_state import FilledReplayState
 from torchrl_qvirl.data.rollouts import collect_demonstrations
 
 __all__ = [
@@ -20,6 +21,7 @@ __all__ = [
     "REQUIRED_KEYS",
     "SOURCES",
     "DemonstrationError",
+    "FilledReplayState",
     "MemberReplay",
     "QVIRLReplay",
     "collect_demonstrations",

@@ -14,6 +14,8 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
 
+from torchrl_qvirl.data.replay_state import FilledReplayState
+
 __all__ = ["QVIRLReplay", "SOURCES"]
 
 #: KL sources, in the order of the ``source`` ids written into sampled KL rows.
@@ -173,9 +175,9 @@ class QVIRLReplay:
         return TensorDict(expert=expert, kl=self.sample_kl(), batch_size=[])
 
     def state_dict(self) -> dict:
-        """Everything needed to resume sampling: buffer contents, writer state, the RNG state."""
+        """Everything needed to resume sampling: buffer contents (their filled rows, :class:`FilledReplayState`), writer state, the RNG state."""
         return {
-            "sources": {name: rb.state_dict() for name, rb in self.sources.items()},
+            "sources": {name: FilledReplayState(rb).state_dict() for name, rb in self.sources.items()},
             "generator": self.generator.get_state(),
             "proportions": dict(self.proportions),
         }
@@ -184,7 +186,7 @@ class QVIRLReplay:
         if set(state["sources"]) != set(self.sources):
             raise ValueError(f"checkpoint sources {sorted(state['sources'])} != configured {sorted(self.sources)}")
         for name, rb in self.sources.items():
-            rb.load_state_dict(state["sources"][name])
+            FilledReplayState(rb).load_state_dict(state["sources"][name])
         # TorchRL's load_state_dict gives each buffer a generator of its own: share ours again.
         self.generator.set_state(state["generator"])
         for rb in self.sources.values():

@@ -13,11 +13,10 @@ from typing import Any
 
 import numpy as np
 import torch
-from tensordict import TensorDict, is_tensor_collection
 
 from torchrl_qvirl.record.atomic import atomic_torch_save
 
-__all__ = ["config_checkpointer", "Checkpointer", "FilledReplayState", "get_rng_state", "set_rng_state", "CHECKPOINT_FILE"]
+__all__ = ["config_checkpointer", "Checkpointer", "get_rng_state", "set_rng_state", "CHECKPOINT_FILE"]
 
 CHECKPOINT_FILE = "checkpoint.pt"
 CHECKPOINT_FORMAT = "torchrl_qvirl.loop/1"
@@ -88,42 +87,6 @@ class Checkpointer:
         for name, obj in stateful.items():
             obj.load_state_dict(state["stateful"][name])
         return {"iteration": state["iteration"], "extra": state["extra"], "rng": state["rng"]}
-
-
-class FilledReplayState:
-    """A replay buffer as a checkpointable part that holds only the filled rows of its storage.
-
-    TorchRL's ``TensorStorage.state_dict`` holds the storage's whole capacity: SAC's 1M-transition
-    ``LazyTensorStorage`` after 50k frames is a 670 MB checkpoint, 95 % zeros. Here ``state_dict`` is the
-    buffer's own with each storage leaf cut to its first ``len(storage)`` rows (the ring's index order, so the
-    writer's cursor still points where it did), and ``load_state_dict`` pads them back to the capacity before
-    handing the state to the buffer: the restored buffer holds, samples and overwrites as the saved one. A full
-    (uncut) state, e.g. an older checkpoint's, loads unchanged.
-    """
-
-    def __init__(self, buffer):
-        self.buffer = buffer
-
-    def state_dict(self) -> dict:
-        state = self.buffer.state_dict()
-        storage = state.get("_storage")
-        data = getattr(self.buffer.storage, "_storage", None)
-        if isinstance(storage, dict) and storage.get("initialized") and is_tensor_collection(data):
-            state["_storage"] = {**storage, "_storage": data[: int(storage["_len"])].clone().state_dict()}
-        return state
-
-    def load_state_dict(self, state: dict) -> None:
-        storage = state.get("_storage")
-        if isinstance(storage, dict) and storage.get("initialized") and isinstance(storage.get("_storage"), dict):
-            rows = TensorDict().load_state_dict(storage["_storage"], strict=False)
-            capacity = int(self.buffer.storage.max_size)
-            if rows.batch_size[0] > capacity:
-                raise RuntimeError(f"checkpointed replay holds {rows.batch_size[0]} rows, more than this buffer's {capacity}")
-            if rows.batch_size[0] < capacity:
-                full = rows[:1].expand(capacity).clone().zero_()
-                full[: rows.batch_size[0]] = rows
-                state = {**state, "_storage": {**storage, "_storage": full.state_dict()}}
-        self.buffer.load_state_dict(state)
 
 
 def config_checkpointer(cfg, part: str, *, keys=None, exclude=(), drop=()) -> Checkpointer | None:

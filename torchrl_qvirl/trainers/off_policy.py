@@ -17,7 +17,8 @@ from torchrl.collectors import Collector
 from torchrl.data import TensorDictReplayBuffer
 from tqdm.auto import tqdm
 
-from torchrl_qvirl.trainers.checkpoint import Checkpointer, FilledReplayState
+from torchrl_qvirl.data.replay_state import FilledReplayState
+from torchrl_qvirl.trainers.checkpoint import Checkpointer
 from torchrl_qvirl.trainers.loop import run_loop
 
 __all__ = ["run_off_policy"]
