@@ -6,7 +6,9 @@ main job's step (``recipes/config/safety_online.yaml``: 2x128 ReLU, 100 contrast
 batch 64 + KL batch 64 half online) on SafetyPointGoal1-v0 demonstrations, the online storage filled
 with perturbed demonstrations; ``qvirl_safety_policy`` adds the two apprentice-policy losses and
 the policy-proposed next action (``actor.kind=policy``); ``qvirl_safety_simulated`` the KL at 8 simulated
-contrast actions per online row (H2, ``loss.kl_contrast_next=simulated``). One iteration of a ``vmap<K>`` entry trains
+contrast actions per online row (``loss.kl_contrast_next=simulated``). Offline RL on relabelled MuJoCo data
+(``iql``): TorchRL's IQLLoss step of ``recipes/mujoco_iql.py`` (2x256 ReLU, batch 256, HalfCheetah-v4's sizes:
+observation 17, action 6; loss, backward, Adam, Polyak). One iteration of a ``vmap<K>`` entry trains
 all K members. Timed after warm-up (compilation excluded and reported apart), CPU time of this process.
 
     python benchmarks/train_speed.py --json results/train_speed.json          # the whole table
@@ -40,6 +42,7 @@ from torchrl_qvirl.trainers.update import make_update  # noqa: E402
 
 CLASSIC = ("qvirl", "avril", "bc")
 SAFETY = ("qvirl_safety", "qvirl_safety_policy", "qvirl_safety_simulated")
+OFFLINE_RL = ("iql",)
 
 
 def classic_setup(method: str, k: int, env: str = "CartPole-v1"):
@@ -74,7 +77,7 @@ def safety_setup(method: str, k: int, bf16: bool):
     cfg = OmegaConf.load(ROOT / "recipes" / "config" / "safety_online.yaml")
     cfg.model.matmul_dtype = "bfloat16" if bf16 else "float32"
     cfg.actor.kind = "policy" if method == "qvirl_safety_policy" else "candidates"  # qvirl_safety: the posterior's step alone
-    branches = 8 if method == "qvirl_safety_simulated" else 0  # H2: the online rows carry 8 simulator branches each
+    branches = 8 if method == "qvirl_safety_simulated" else 0  # the online rows carry 8 simulator branches each
     if branches:
         cfg.loss.kl_contrast_actions, cfg.loss.kl_contrast_next = branches, "simulated"
     demos = load_demonstrations(ROOT / "demos" / cfg.env.name)
@@ -102,15 +105,43 @@ def safety_setup(method: str, k: int, bf16: bool):
     return module, list(module.params.values(True, True)), {}, lambda: torch.stack([m[1].sample() for m in members])
 
 
+def iql_setup(k: int, compiled: bool):
+    """(update, sample) of K IQL members on a HalfCheetah-sized dataset (100k random transitions; the step's
+    cost does not depend on the values), exactly the update of :func:`~torchrl_qvirl.trainers.iql.train_iql`."""
+    from tensordict import TensorDict
+    from torchrl.data import Bounded
+
+    from torchrl_qvirl.data import RelabelledReplay
+    from torchrl_qvirl.trainers.iql import IQLConfig, make_iql_members, make_iql_update
+
+    n, obs, act = 100_000, 17, 6
+    done = torch.rand(n, 1) < 0.001
+    data = TensorDict(observation=torch.randn(n, obs), action=torch.rand(n, act) * 2 - 1,
+                      next=TensorDict(observation=torch.randn(n, obs), done=done, terminated=done.clone(), batch_size=[n]),
+                      batch_size=[n])
+    cfg = IQLConfig(compile=compiled)
+    replay = RelabelledReplay(data, torch.randn(k, n), batch_size=cfg.batch_size, seeds=list(range(k)), squeeze=k == 1)
+    module = make_iql_members(obs, Bounded(-torch.ones(act), torch.ones(act), shape=(act,)), cfg, list(range(k)))
+    update, _, _ = make_iql_update(module, cfg)
+    return update, replay.sample
+
+
 def measure(loss: str, k: int, threads: int, compiled: bool, bf16: bool, iterations: int, warmup: int) -> dict:
     torch.set_num_threads(threads)
     torch.manual_seed(0)
+    if loss in OFFLINE_RL:
+        update, sample = iql_setup(k, compiled)
+        return _time(update, sample, iterations, warmup)
     if loss in CLASSIC:
         module, params, extra, sample = classic_setup(loss, k)
     else:
         module, params, extra, sample = safety_setup(loss, k, bf16)
     optimizer = torch.optim.Adam(params, lr=1e-3, weight_decay=1e-3)
     update = make_update(module, optimizer, extra_losses=extra, compile=compiled)
+    return _time(update, sample, iterations, warmup)
+
+
+def _time(update, sample, iterations: int, warmup: int) -> dict:
     start = time.perf_counter()
     for _ in range(warmup):
         update(sample())
@@ -129,7 +160,7 @@ def key(loss, k, threads, compiled, bf16):
 
 def main():
     parser = argparse.ArgumentParser()
-    parser.add_argument("--losses", nargs="+", default=list(CLASSIC + SAFETY))
+    parser.add_argument("--losses", nargs="+", default=list(CLASSIC + SAFETY + OFFLINE_RL))
     parser.add_argument("--ks", nargs="+", type=int, default=[1, 3, 10])
     parser.add_argument("--threads", nargs="+", type=int, default=sorted({1, os.cpu_count() or 1}))
     parser.add_argument("--compiled", nargs="+", default=["eager", "compiled"], choices=["eager", "compiled"])
@@ -163,7 +194,7 @@ def main():
                             if compiled and (k not in args.compiled_ks or threads != 1):
                                 continue
                             n = args.iterations if loss in CLASSIC else max(10, args.iterations // 10)
-                            n = max(10, n // k) if k > 1 and loss in SAFETY else n
+                            n = max(10, n // k) if k > 1 and loss not in CLASSIC else n
                             r = measure(loss, k, threads, compiled, bf16, n, warmup=3 if not compiled else 2)
                             name = key(loss, k, threads, compiled, bf16)
                             for field in ("it_per_s", "cpu_ms_per_it", "warmup_s"):

@@ -1,6 +1,6 @@
 """The step timings of the code before the fast continuous step (commit 6819188), by the same method
 as benchmarks/train_speed.py (update loop after warm-up, one thread, K = 1), for ratios measured in
-one sitting:
+one run:
 
     git worktree add /tmp/base 6819188 && ln -s $PWD/.venv /tmp/base/.venv && cp -r demos /tmp/base/ 2>/dev/null
     (cd /tmp/base && PYTHONPATH=/tmp/base .venv/bin/python $OLDPWD/benchmarks/train_speed_baseline.py)

@@ -7,6 +7,7 @@ from pathlib import Path
 
 from torchrl_qvirl.envs.classic_control import check_classic_env_name
 from torchrl_qvirl.envs.gridworld import GRIDWORLD_EXPERIMENTS
+from torchrl_qvirl.data.mujoco_datasets import D4RL_DATASETS
 from torchrl_qvirl.envs.mujoco import MUJOCO_ENVS
 from torchrl_qvirl.envs.safety import SAFETY_TASKS
 from torchrl_qvirl.trainers.config_check import ConfigChecker
@@ -129,6 +130,9 @@ def check_make_demos(cfg) -> None:
     c.integer("mujoco.dataset_steps", 1)
     c.choice("mujoco.expert_mode", ["random", "deterministic"])
     c.boolean("mujoco.only_demonstrations")
+    c.boolean("mujoco.demonstrations", optional=True)
+    c.entries("mujoco.datasets", lambda k: None if k in D4RL_DATASETS else f"must be one of {list(D4RL_DATASETS)}",
+              optional=True)
     c.output_dir("out_dir")
     c.output_dir("mujoco.dataset_dir")
     c.raise_if_any()

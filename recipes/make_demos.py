@@ -5,6 +5,7 @@ scripted experts (zero-cost episodes only) for Safety Gymnasium tasks.
     python recipes/make_demos.py envs=[SafetyCarGoal1-v0,SafetyPointPush1-v0] num_trajectories=10
     python recipes/make_demos.py envs=[Hopper-v4] num_trajectories=10 mujoco.dataset_steps=1000000
     python recipes/make_demos.py envs=[Hopper-v4] num_trajectories=10 mujoco.only_demonstrations=true
+    python recipes/make_demos.py envs=[Walker2d-v4] mujoco.dataset_steps=300000 mujoco.demonstrations=false 'mujoco.datasets=[medium]'
 
 MuJoCo tasks (Table 1): the SAC expert's demonstration pool plus the D4RL-style datasets
 ``<mujoco.dataset_dir>/<task>-{medium,medium-replay,medium-expert}`` from the expert, the medium snapshot
@@ -22,7 +23,7 @@ from torchrl.envs.utils import ExplorationType
 
 from torchrl_qvirl.record.atomic import atomic_write_json
 from torchrl_qvirl.data import load_demonstrations, save_demonstrations
-from torchrl_qvirl.data.mujoco_datasets import d4rl_style_datasets
+from torchrl_qvirl.data.mujoco_datasets import D4RL_DATASETS, d4rl_style_datasets
 from torchrl_qvirl.experts.classic import load_expert
 from torchrl_qvirl.data.rollouts import collect_demonstrations
 from torchrl_qvirl.data.safety_demos import safety_demonstration_pool
@@ -40,11 +41,13 @@ def _mujoco_pools(cfg: DictConfig, name: str) -> dict:
     specs = dict(observation_spec=env.observation_spec["observation"], action_spec=env.action_spec)
     expert = load_sac_expert(Path(cfg.expert_dir) / f"{name}.pt")
     mode = ExplorationType[str(cfg.mujoco.expert_mode).upper()]  # random | deterministic (checked)
-    demos, stats = collect_demonstrations(lambda: make_mujoco_env(name), expert, cfg.num_trajectories, seed=cfg.seed,
-                                          max_steps=info.max_episode_steps, exploration_type=mode)
-    stats["expert_mode"] = cfg.mujoco.expert_mode
-    save_demonstrations(demos, Path(cfg.out_dir) / name, **specs)
-    atomic_write_json(Path(cfg.out_dir) / f"{name}.json", {"env": name, "seed": cfg.seed, **stats})
+    stats = None
+    if cfg.mujoco.get("demonstrations", True):  # false: keep the pool under out_dir as it is (datasets only)
+        demos, stats = collect_demonstrations(lambda: make_mujoco_env(name), expert, cfg.num_trajectories, seed=cfg.seed,
+                                              max_steps=info.max_episode_steps, exploration_type=mode)
+        stats["expert_mode"] = cfg.mujoco.expert_mode
+        save_demonstrations(demos, Path(cfg.out_dir) / name, **specs)
+        atomic_write_json(Path(cfg.out_dir) / f"{name}.json", {"env": name, "seed": cfg.seed, **stats})
     if cfg.mujoco.only_demonstrations:
         return {"env": name, "demonstrations": stats, "seed": cfg.seed}
     snapshot = Path(cfg.mujoco.snapshot_dir.format(task=name))
@@ -55,11 +58,13 @@ def _mujoco_pools(cfg: DictConfig, name: str) -> dict:
     else:  # medium-replay is that SAC run's own buffer: nothing here can remake it
         print(f"warning: no replay at {snapshot / 'replay'}: {name}-medium-replay is not made (medium and medium-expert are)",
               file=sys.stderr)
+    kinds = tuple(cfg.mujoco.get("datasets") or D4RL_DATASETS)
     pools, data_stats = d4rl_style_datasets(lambda: make_mujoco_env(name), expert, medium, replay,
-                                            int(cfg.mujoco.dataset_steps), seed=cfg.seed, max_steps=info.max_episode_steps)
+                                            int(cfg.mujoco.dataset_steps), seed=cfg.seed, max_steps=info.max_episode_steps,
+                                            kinds=kinds)
     for kind, pool in pools.items():
         save_demonstrations(pool, Path(cfg.mujoco.dataset_dir) / f"{name}-{kind}", **specs)
-    out = {"env": name, "demonstrations": stats, "datasets": data_stats, "seed": cfg.seed,
+    out = {"env": name, "demonstrations": stats, "datasets": data_stats, "seed": cfg.seed, "kinds": list(kinds),
            "dataset_steps": int(cfg.mujoco.dataset_steps)}
     atomic_write_json(Path(cfg.mujoco.dataset_dir) / f"{name}.json", out)
     return out

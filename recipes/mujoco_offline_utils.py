@@ -123,7 +123,8 @@ def train_qvirl(cfg, task: str, action_spec, demos, unlabelled, seed: int, part:
     encoder = QVIRLEncoder.mlp(info.obs_dim, None, action_dim=info.action_dim, embedding_dim=q.embedding_dim,
                                num_cells=tuple(q.num_cells), activation=q.activation,
                                standardizer=standardizer(demos, unlabelled))
-    joint = cfg.actor.kind == "policy" and cfg.actor.get("propose", False)
+    actor = cfg.get("actor") or {}  # a config without an apprentice (recipes/mujoco_iql.py): the posterior alone
+    joint = actor.get("kind") == "policy" and actor.get("propose", False)
     policy, policy_losses, proposals, keys = None, {}, {}, POSTERIOR_KEYS
     if joint:
         policy, policy_losses["mean"] = _policy_loss(cfg, task, action_spec, demos, unlabelled, encoder, apprentice_kappa(cfg))
@@ -135,7 +136,7 @@ def train_qvirl(cfg, task: str, action_spec, demos, unlabelled, seed: int, part:
     replay = mixed_replay(cfg, demos, unlabelled, seed, kl_effective_size=None if size is None else size * demos.batch_size[0])
     stats = train_steps(loss, replay.sample, q.iterations, lr=q.lr, weight_decay=q.weight_decay, prefix="qvirl",
                         progress=cfg.progress, checkpoint=checkpointer(cfg, part, keys), stateful={"replay": replay},
-                        policy_losses=policy_losses, policy_lr=cfg.actor.lr)
+                        policy_losses=policy_losses, policy_lr=actor.get("lr", 3e-4))
     return loss, policy, stats
 
 

@@ -45,7 +45,7 @@ def main(cfg: DictConfig) -> dict:
     print(f"{demo_stats['num_trajectories']} zero-cost demonstrations ({demos.batch_size[0]} transitions), "
           f"expert reward {demo_stats['mean_return']:.2f}, kept {demo_stats['fraction_kept']:.0%} of episodes")
 
-    # ensemble.members=K: K posteriors, member k trained as the single run of seed K*seed + k (H3);
+    # ensemble.members=K: K posteriors, member k trained as the single run of seed K*seed + k;
     # workers=W: the members train side by side in W processes, and the test episodes are split among W
     members = train_members(cfg, demos, action_spec, logger)
     models = Path(cfg.models_dir) / name

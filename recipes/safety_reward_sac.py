@@ -1,4 +1,4 @@
-"""SAC on QVIRL's reward posterior in Safety Gymnasium (the Safety issue's H4; App. D.1 in continuous form).
+"""SAC on QVIRL's reward posterior in Safety Gymnasium (App. D.1 in continuous form).
 
     python recipes/safety_reward_sac.py                                  # posteriors 0-2 (one posterior each)
     python recipes/safety_reward_sac.py seeds=[0] sac.total_frames=20000 posteriors_dir=models/safety_rerun

@@ -309,7 +309,7 @@ def train_avril(cfg, action_spec, demos, make_env, logger=None, online: bool = F
 
 
 def member_seeds(cfg) -> list[int]:
-    """``ensemble.members=K`` (H3): the run of seed s trains K posteriors, member k exactly as the single run
+    """``ensemble.members=K``: the run of seed s trains K posteriors, member k exactly as the single run
     of seed K·s + k would (its own BC, replay and collection), so ``seed=0, 1, 2`` with K = 3 ensemble the
     single runs of seeds 0–2, 3–5 and 6–8. K = 1: ``[seed]``, the single run."""
     k = int(cfg.get("ensemble", {}).get("members", 1))
@@ -430,8 +430,8 @@ def ensemble_policies(cfg, members: list, demos, action_spec, encoder, logger=No
 
 
 def collection_env(cfg, demos, action_spec):
-    """The env factory the apprentice collects from: the task, plus (``loss.kl_contrast_next=simulated``,
-    H2) :class:`~torchrl_qvirl.envs.SimulatedContrastActions` branching ``loss.kl_contrast_actions``
+    """The env factory the apprentice collects from: the task, plus (``loss.kl_contrast_next=simulated``)
+    :class:`~torchrl_qvirl.envs.SimulatedContrastActions` branching ``loss.kl_contrast_actions``
     actions (with the loss's face share) from every state it reaches."""
     name = cfg.env.name
     if cfg.loss.get("kl_contrast_next", "recorded") != "simulated":

@@ -17,7 +17,7 @@ return; the best weights so far are kept (training stops early once ``eval.stop_
 evaluated on ``eval.final_episodes`` fresh episodes and saved to ``output.checkpoint``
 together with ``output.results`` (JSON: mean/std return, frames, wall time, command) and the training
 curve beside it (PNG). With ``output.save_best`` (default) the same three files are also written, marked
-``provisional``, at every new best periodic score: an expert trained over several sittings is on disk (and can be
+``provisional``, at every new best periodic score: an expert trained over several processes is on disk (and can be
 committed) from its first evaluation on, not only in the checkpoint.
 """
 from __future__ import annotations
@@ -36,7 +36,7 @@ from torchrl_qvirl.envs.mujoco import MUJOCO_ENVS, check_mujoco_env_name, make_m
 from torchrl_qvirl.experts.classic import evaluate_policy, save_expert
 from torchrl_qvirl.experts.mujoco import save_sac_expert
 from torchrl_qvirl.record.evaluate import evaluate_episodes
-from torchrl_qvirl.record.experts import count_sittings, plot_training_curve
+from torchrl_qvirl.record.experts import count_training_processes, plot_training_curve
 from torchrl_qvirl.record.atomic import atomic_write_json
 from torchrl_qvirl.trainers.checkpoint import Checkpointer
 from torchrl_qvirl.trainers.dqn import DQNConfig, train_dqn
@@ -206,8 +206,8 @@ def main(cfg: DictConfig) -> dict:
         "gradient_updates": updates,
         "stopped_early": stopped_early,
         "resumed_from": run["resumed_from"],
-        "sittings": count_sittings(history),  # processes the run was trained in (resumed sittings + 1)
-        "train_wall_time_s": round(train_seconds, 1),  # this sitting's; eval_history's wall_s restarts per sitting
+        "training_processes": count_training_processes(history),  # processes the run was trained in (resumes + 1)
+        "train_wall_time_s": round(train_seconds, 1),  # this process's; eval_history's wall_s restarts per process
         "periodic_eval_wall_time_s": round(eval_seconds, 1),
         "final_eval_wall_time_s": round(final_eval_seconds, 1),
         "torch_num_threads": torch.get_num_threads(),

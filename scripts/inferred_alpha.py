@@ -1,4 +1,4 @@
-"""Inferred rationality (issue #12 part 4, paper Sec. 5.1): does ``QVIRLLoss(alpha="learn")`` recover
+"""Inferred rationality (paper Sec. 5.1): does ``QVIRLLoss(alpha="learn")`` recover
 the expert's Boltzmann α on the exact D.1 gridworld?
 
 Set-up (all of it in :func:`experiment`):

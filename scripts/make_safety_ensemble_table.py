@@ -1,4 +1,4 @@
-"""The H3 decision table: independent ensembles of K posteriors (``scripts/safety_ensemble.py`` outputs, one
+"""The ensemble decision table: independent ensembles of K posteriors (``scripts/safety_ensemble.py`` outputs, one
 group of seeds each) against the single runs they are made of and against BC, per ensemble and as mean ± s.e.
 over the ensembles (each ensemble's value is its mean over the same 20 test episodes). An ensemble is a
 ``scripts/safety_ensemble.py`` output or a ``recipes/safety_online.py ensemble.members=K`` results file.
@@ -9,7 +9,8 @@ over the ensembles (each ensemble's value is its mean over the same 20 test epis
         --out results/safety_study/point_h3_ensemble/decision.md
 
 Rows: the mixture's mean and RA apprentices, the mean of the members' BC actions (BC-ensemble), and the
-members' own single-run QVIRL-mean, QVIRL-RA and BC averaged over the group; then the Safety issue's goals.
+members' own single-run QVIRL-mean, QVIRL-RA and BC averaged over the group; then the two goals
+(QVIRL-mean J_R ≥ BC J_R, and J_C(RA) ≤ ½ J_C(mean) at J_R(RA) ≥ 85 % J_R(mean)).
 """
 from __future__ import annotations
 
@@ -80,7 +81,7 @@ def main(argv=None) -> str:
     order = list(tables)
     pooled = pool_seeds(list(tables.values()))  # mean and s.e. over the ensembles
     head = "| apprentice | " + " | ".join(f"seeds {','.join(map(str, s))} J_R / J_C" for s in order)
-    lines = [f"# H3 decision on {args.task}: {len(order)} ensembles of {len(order[0])} posteriors", "",
+    lines = [f"# Posterior-ensemble decision on {args.task}: {len(order)} ensembles of {len(order[0])} posteriors", "",
              head + " | mean ± s.e. over ensembles J_R | J_C |", "|---" * (len(order) + 3) + "|"]
     summary = {}
     for label, p in pooled.items():

@@ -4,8 +4,8 @@
     python scripts/make_safety_study.py --out results/safety_study.md
 
 Per variant and task: J_R / J_C of every apprentice as mean ± s.e. over seeds (each seed's value
-is its mean over the same seeded test episodes), the seeds' own values, and the two goals of the
-Safety issue: QVIRL-mean J_R ≥ BC J_R, and J_C(RA) ≤ ½ J_C(mean) at J_R(RA) ≥ 85 % J_R(mean).
+is its mean over the same seeded test episodes), the seeds' own values, and the two goals:
+QVIRL-mean J_R ≥ BC J_R, and J_C(RA) ≤ ½ J_C(mean) at J_R(RA) ≥ 85 % J_R(mean).
 """
 from __future__ import annotations
 

@@ -5,7 +5,7 @@
 
 ``recipes/train_expert.py`` writes ``<snapshot>/replay`` when the medium policy is taken. Before
 ``transitions_to_pool`` split a resumed collector's reused trajectory ids, a snapshot taken after a resume kept
-only the trajectories whose ids no other sitting had used (Walker2d-v4: 54,388 of 270,000 transitions). The
+only the trajectories whose ids no other process of the run had used (Walker2d-v4: 54,388 of 270,000 transitions). The
 checkpoint's replay buffer (1M rows, never overwritten before 1M frames) still holds the same rows in the same
 order, so its first ``--frames`` rows are the buffer the snapshot saw: this writes their complete trajectories
 as ``<snapshot>/replay`` and records the count and this command in ``<snapshot>/snapshot.json``.

@@ -1,4 +1,4 @@
-"""The Safety issue's H3 (epistemic ensemble), measured post hoc: the K posteriors of K seeds of the
+"""The epistemic ensemble of posteriors, measured post hoc: the K posteriors of K seeds of the
 default main job (saved by ``recipes/safety_online.py`` under ``models_dir``) scored as one mixture
 (``torchrl_qvirl.modules.posterior_ensemble``), its mean and 0.1-quantile apprentices evaluated on the
 main job's 20 test episodes; each member alone too (which reproduces its run's QVIRL-mean figures). ``--bc``

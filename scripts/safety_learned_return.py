@@ -1,4 +1,4 @@
-"""The learned return of the posterior's own apprentices: what SAC on the posterior reward is compared with (H4).
+"""The learned return of the posterior's own apprentices: what SAC on the posterior reward is compared with.
 
     python scripts/safety_learned_return.py --models models/safety_rerun --seeds 0 1 2 \
         --out results/safety_study/h4_sac/apprentices_learned_return.json

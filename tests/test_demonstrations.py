@@ -545,13 +545,13 @@ def test_transitions_to_pool_keeps_complete_trajectories_in_order():
 
 def test_transitions_to_pool_splits_a_resumed_collectors_reused_ids():
     """A collector restarted from a checkpoint numbers its trajectories from 0 again: the same id names a
-    trajectory of each sitting. Both complete ones are kept; the piece cut by the end of the first sitting
-    is dropped (its observations do not chain into the second sitting's)."""
+    trajectory of each process. Both complete ones are kept; the piece cut by the end of the first process
+    is dropped (its observations do not chain into the second process's)."""
     from tensordict import TensorDict as _TD
 
     from torchrl_qvirl.data import transitions_to_pool
 
-    # sitting 1: traj 0 = rows 0-2 (done), traj 1 = rows 3-4 (cut); sitting 2: traj 0 = rows 5-6 (done), traj 1 = 7-9
+    # process 1: traj 0 = rows 0-2 (done), traj 1 = rows 3-4 (cut); process 2: traj 0 = rows 5-6 (done), traj 1 = 7-9
     ids = torch.tensor([0, 0, 0, 1, 1, 0, 0, 1, 1, 1])
     done = torch.tensor([0, 0, 1, 0, 0, 0, 1, 0, 0, 1], dtype=torch.bool)[:, None]
     obs = torch.tensor([0., 1, 2, 10, 11, 20, 21, 30, 31, 32])[:, None]

@@ -18,6 +18,9 @@ MODULES = [
     "torchrl_qvirl.modules.reward_network",
     "torchrl_qvirl.envs.qvirl_reward",
     "torchrl_qvirl.envs.action_box",
+    "torchrl_qvirl.envs.seabo_reward",
+    "torchrl_qvirl.trainers.iql",
+    "torchrl_qvirl.record.provenance",
 ]
 
 

@@ -167,12 +167,13 @@ def test_committed_expert(name, episodes, threshold):
     assert out["mean"] >= threshold, (name, out["returns"])
 
 
-def test_training_curve_counts_sittings_and_writes_a_png(tmp_path):
-    from torchrl_qvirl.record import count_sittings, plot_training_curve
+def test_training_curve_counts_training_processes_and_writes_a_png(tmp_path):
+    from torchrl_qvirl.record import count_training_processes, plot_training_curve
 
     history = [{"frames": 10, "mean": 1.0, "wall_s": 5.0}, {"frames": 20, "mean": 3.0, "wall_s": 9.0},
                {"frames": 30, "mean": 2.0, "wall_s": 2.0}, {"frames": 40, "mean": 4.0, "wall_s": 1.0}]
-    assert count_sittings(history) == 3 and count_sittings(history[:2]) == 1 and count_sittings([]) == 0
+    assert (count_training_processes(history) == 3 and count_training_processes(history[:2]) == 1
+            and count_training_processes([]) == 0)
     path = plot_training_curve(history, tmp_path / "c.png", "SAC Hopper-v4", selected_at=40, final=(4.0, 0.5))
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     with pytest.raises(ValueError, match="no periodic evaluations"):

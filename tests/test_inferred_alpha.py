@@ -1,4 +1,4 @@
-"""Inferred rationality (issue #12 part 4, Sec. 5.1): ``QVIRLLoss(alpha="learn")`` puts a log-normal
+"""Inferred rationality (Sec. 5.1): ``QVIRLLoss(alpha="learn")`` puts a log-normal
 q(α) = LogNormal(m, s²) on the Boltzmann α of Eq. 9, with a log-normal prior, trained with the Q posterior."""
 from __future__ import annotations
 
@@ -181,7 +181,7 @@ def test_fit_tabular_learn_alpha_passes_through_and_keeps_threads():
 
 
 def test_gridworld_inferred_alpha_orders_the_experts():
-    """The issue's experiment, one seed: Boltzmann experts at α = 0.5, 2, 5 on the D.1 gridworld
+    """The inferred-rationality experiment, one seed: Boltzmann experts at α = 0.5, 2, 5 on the D.1 gridworld
     (true reward × 0.2, so that the Q-gaps sit on the 1/α scale), 300 transitions each, reward prior
     at the true reward's scale (D.1's prior scaled alike). E_q[α] orders the experts; each is
     within a factor 2 of the truth (scripts/inferred_alpha.py runs 5 seeds and checks coverage)."""

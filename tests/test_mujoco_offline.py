@@ -214,6 +214,15 @@ def test_d4rl_style_datasets_follow_the_definitions():
     # a lost replay: medium and medium-expert are still made, medium-replay is named missing
     pools, stats = d4rl_style_datasets(lambda: make_mujoco_env("Hopper-v4"), expert, medium, None, 60, progress=False)
     assert set(pools) == {"medium", "medium-expert"} and stats["medium-replay"] == {"missing": True}
+    # a subset: only what is asked for is rolled out (no expert half without medium-expert)
+    pools, stats = d4rl_style_datasets(lambda: make_mujoco_env("Hopper-v4"), expert, medium, replay, 60, progress=False,
+                                       kinds=("medium",))
+    assert set(pools) == {"medium"} and stats["expert_half"] is None
+    pools, _ = d4rl_style_datasets(lambda: make_mujoco_env("Hopper-v4"), expert, medium, replay, 60, progress=False,
+                                   kinds=("medium-replay",))
+    assert set(pools) == {"medium-replay"}
+    with pytest.raises(ValueError, match="subset"):
+        d4rl_style_datasets(lambda: make_mujoco_env("Hopper-v4"), expert, medium, replay, 60, kinds=("expert",))
 
 
 @pytest.mark.slow

@@ -1,4 +1,4 @@
-"""The posterior ensemble (Safety H3): mixture moments of K posteriors, usable by the candidate actor."""
+"""The posterior ensemble: mixture moments of K posteriors, usable by the candidate actor."""
 import pytest
 import torch
 from tensordict import TensorDict

@@ -74,7 +74,7 @@ def test_safety_online_recipe_rejects_broken_config(tmp_path, override, message)
 
 @pytest.mark.slow
 def test_safety_online_recipe_new_options_end_to_end(tmp_path):
-    """A tiny run with this issue's options together: TanhNormal apprentices proposing contrasts and
+    """A tiny run with the Safety recipe's options together: TanhNormal apprentices proposing contrasts and
     the next action, candidate apprentices compared on the same posterior, bf16 hidden layers, the
     KL as an expectation (kl_size_factor), face atoms from the demonstrations' face share (auto)."""
     cmd = [
@@ -129,7 +129,7 @@ def test_safety_online_recipe_resumes_after_a_kill(tmp_path):
     assert a["table"] == b["table"] and a["history"] == b["history"]
 
 
-@pytest.mark.slow  # a tiny run with simulator branches (H2): collection steps 4 branches per state
+@pytest.mark.slow  # a tiny run with simulator branches (simulated contrasts): collection steps 4 branches per state
 def test_safety_online_recipe_with_simulated_contrasts(tmp_path):
     cmd = [sys.executable, "recipes/safety_online.py", "train.iterations=200", "train.collect_every=100",
            "train.frames_per_collect=100", "bc.iterations=50", "eval.episodes=1", "eval.max_steps=50",
@@ -180,7 +180,7 @@ def test_safety_online_recipe_demonstration_action_box(tmp_path):
 
 @pytest.mark.slow
 def test_safety_online_recipe_ensemble_members_are_the_single_runs(tmp_path):
-    """ensemble.members=2 (H3): run seed 0 trains members 0 and 1, member 1 exactly as the single run of seed 1
+    """ensemble.members=2: run seed 0 trains members 0 and 1, member 1 exactly as the single run of seed 1
     (its posterior and its BC equal); the apprentices score the mixture, BC-ensemble averages the members' BCs.
     The ensemble runs with workers=2 (members in two processes, the test episodes split between them), the
     single run in this process: the same member; the workers' training curves reach the run's CSV logger."""

@@ -1,4 +1,4 @@
-"""recipes/safety_reward_sac.py (the Safety issue's H4): config checks and a tiny end-to-end run."""
+"""recipes/safety_reward_sac.py (SAC on the reward posterior): config checks and a tiny end-to-end run."""
 from __future__ import annotations
 
 import json

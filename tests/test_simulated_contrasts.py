@@ -1,4 +1,4 @@
-"""H2 of the Safety issue: simulator-backed contrast actions for Eq. 10's KL.
+"""Simulator-backed contrast actions for Eq. 10's KL.
 
 The branches equal the env stepped from the same state (and a fresh env driven there), the env's own
 trajectory is untouched, the replay keeps the branches beside the demonstrations' rows, and the loss's

@@ -13,6 +13,8 @@ mujoco:                            # MuJoCo tasks: D4RL-style datasets (large: k
   dataset_steps: 1000000           # transitions of medium and of each half of medium-expert (D4RL: 1M)
   expert_mode: deterministic       # the demonstrations: the SAC expert greedy (deterministic) | its samples (random; results/mujoco_table.md)
   only_demonstrations: false       # true: write the demonstration pool only (not the datasets)
+  demonstrations: true             # false: leave the demonstration pool under out_dir as it is (write datasets only)
+  datasets: [medium, medium-replay, medium-expert]   # which datasets to write (the expert is rolled out for medium-expert only)
   dataset_dir: datasets
   snapshot_dir: "datasets/{task}-medium-snapshot"   # the medium policy and replay saved by train_expert.py
 hydra:

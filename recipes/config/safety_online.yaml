@@ -20,7 +20,7 @@ model:
   activation: relu
   embedding_dim: 4
   standardize: true          # standardise observations with the demonstrations' mean/std
-  init_scale: 1.0             # initial sigma_Q (the log-sigma head's bias); 7.09 = 1/sqrt(1-gamma^2), the implicit prior's level (H5)
+  init_scale: 1.0             # initial sigma_Q (the log-sigma head's bias); 7.09 = 1/sqrt(1-gamma^2), the implicit prior's level
   matmul_dtype: float32       # bfloat16: the encoder's hidden layers under autocast (kernel, Eq. 9, KL stay float32)
 loss:
   alpha: 1.0
@@ -30,7 +30,7 @@ loss:
   kl: full                    # full: joint Gaussian KL over each KL minibatch | meanfield (Eq. 10)
   kl_contrast_actions: 0      # >0: Eq. 10 also at this many uniform actions per KL state (App. B.3), next state of the row
   kl_contrast_weight: 1.0     # those actions count as this many extra actions of the state
-  kl_contrast_next: recorded   # simulated (H2): each of the kl_contrast_actions reaches its own next state, stepped in the simulator at collection (envs.SimulatedContrastActions)
+  kl_contrast_next: recorded   # simulated: each of the kl_contrast_actions reaches its own next state, stepped in the simulator at collection (envs.SimulatedContrastActions)
   num_proposed_contrast: 0    # actor.kind=policy: this many of the Eq. 9 contrast actions sampled from the mean policy
   num_next_candidates: 100    # candidates of the next-state argmax (Eq. 6); actor.kind=policy: the mean policy's action is one
   contrast_boundary_prob: auto # each coordinate of the sampled actions on its nearer box face w.p. this; auto: the demonstrations' share of actions on a face, per coordinate (0: the paper's uniform; results/safety_study.md)
@@ -46,7 +46,7 @@ train:
   action_noise: 0.3           # std of the Gaussian perturbation of the apprentice's actions (env.action_box=demonstrations: times that box's width over the env's, per coordinate)
   expert_kl_proportion: 0.5   # share of expert rows in the KL batch (the rest: online rows)
   kl_segment_length: 1        # >1: KL rows in runs of consecutive transitions (results/safety_tuning.md)
-  kl_size_factor: null        # lambda: the KL weighs as lambda * N_E transitions (an expectation, H1) instead of the growing KL set
+  kl_size_factor: null        # lambda: the KL weighs as lambda * N_E transitions (an expectation) instead of the growing KL set
   online_capacity: 200000
 actor:
   kind: policy                # policy: TanhNormal apprentices trained alongside the posterior on mu_Q - kappa sigma_Q, the mean one proposing the loss's next action (the best imitator on both tasks, results/safety_study.md) | candidates: argmax over sampled actions (App. B.3, the paper's)
@@ -62,7 +62,7 @@ actor:
   num_proposals: 50
   proposal_noise: 0.2         # std of the perturbations, as a fraction of half the action range
 ensemble:
-  members: 1                  # K posteriors (member k trained as the single run of seed K*seed + k), the apprentices score their mixture (H3, results/safety_study.md; BC-ensemble: the members' BCs averaged); 1: one posterior; actor.kind=policy: the apprentice policies are fitted to the mixture after the members train
+  members: 1                  # K posteriors (member k trained as the single run of seed K*seed + k), the apprentices score their mixture (the posterior ensemble, results/safety_study.md; BC-ensemble: the members' BCs averaged); 1: one posterior; actor.kind=policy: the apprentice policies are fitted to the mixture after the members train
 baselines: [bc]               # any of bc, avril, avril_online
 bc:
   iterations: 4000

@@ -1,4 +1,4 @@
-# SAC on QVIRL's reward posterior (issue H4, App. D.1's risk-aversion by planning on the reward posterior):
+# SAC on QVIRL's reward posterior (App. D.1's risk-aversion by planning on the reward posterior):
 # the posteriors that recipes/safety_online.py saved (models_dir/<task>/seed<k>/qvirl) replace the
 # task's reward by mu_R (SAC-mean) or mu_R - kappa sigma_R (SAC-RA, Lemma 1 on every transition:
 # torchrl_qvirl.envs.QVIRLReward); TorchRL's SAC trains on it online, its weights are selected by the

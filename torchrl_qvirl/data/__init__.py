@@ -1,4 +1,5 @@
-"""Demonstrations (validated pools, rollouts, the Safety experts' cached pools) and replay buffers."""
+"""Demonstrations (validated pools, rollouts, the Safety experts' cached pools), replay buffers, and reward
+labels of offline datasets."""
 from torchrl_qvirl.data.demonstrations import (
     NPZ_KEYS,
     REQUIRED_KEYS,
@@ -13,7 +14,16 @@ from torchrl_qvirl.data.demonstrations import (
 )
 from torchrl_qvirl.data.member_replay import MemberReplay
 from torchrl_qvirl.data.replay import SOURCES, QVIRLReplay
+from torchrl_qvirl.data.relabelled_replay import RelabelledReplay
 from torchrl_qvirl.data.replay_state import FilledReplayState
+from torchrl_qvirl.data.reward_labels import (
+    label_rewards,
+    load_reward_labels,
+    return_range_scale,
+    save_reward_labels,
+    top_return_trajectories,
+    trajectory_returns,
+)
 from torchrl_qvirl.data.rollouts import collect_demonstrations
 
 __all__ = [
@@ -24,12 +34,19 @@ __all__ = [
     "FilledReplayState",
     "MemberReplay",
     "QVIRLReplay",
+    "RelabelledReplay",
     "collect_demonstrations",
     "concat_rollouts",
+    "label_rewards",
     "load_demonstrations",
+    "load_reward_labels",
+    "return_range_scale",
     "sample_trajectories",
     "save_demonstrations",
+    "save_reward_labels",
+    "top_return_trajectories",
     "trajectory_ids",
+    "trajectory_returns",
     "transitions_to_pool",
     "validate_demonstrations",
 ]

@@ -377,8 +377,8 @@ def transitions_to_pool(td: TensorDictBase, traj_key: NestedKey = ("collector", 
     Rows are grouped by ``traj_key`` (a TorchRL collector's trajectory ids) and, within one id, in storage
     order, split where a trajectory ends (done) or where the observations stop chaining
     (``next.observation`` of a row is not the next row's ``observation``): a collector restarted from a
-    checkpoint numbers its trajectories from 0 again, so one id can name a trajectory of each sitting.
-    A piece that does not end with done (cut by the end of a sitting or of the collection) is dropped.
+    checkpoint numbers its trajectories from 0 again, so one id can name a trajectory of each process.
+    A piece that does not end with done (cut by the end of a process or of the collection) is dropped.
     (TorchRL's ``split_trajectories`` groups by the id's value alone, so it would merge such trajectories.)"""
     if td.batch_dims != 1 or td.batch_size[0] == 0:
         raise DemonstrationError(f"transitions must be a non-empty [N] TensorDict, got batch_size={tuple(td.batch_size)}")

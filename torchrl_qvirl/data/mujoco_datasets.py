@@ -39,16 +39,26 @@ def d4rl_style_datasets(
     seed: int = 0,
     max_steps: int = 1000,
     progress: bool = True,
+    kinds: tuple[str, ...] = D4RL_DATASETS,
 ) -> tuple[dict[str, TensorDictBase], dict]:
-    """The three datasets: ``medium`` (``medium`` policy, random mode, whole episodes up to ``num_steps``
-    transitions), ``medium-replay`` (the given pool), ``medium-expert`` (the medium rollouts plus as many
-    of the ``expert``'s). ``medium_replay=None`` (the SAC replay up to the snapshot is gone: it cannot be
-    regenerated) leaves medium-replay out of ``pools``. Returns ``(pools, stats)``."""
-    med, med_stats = collect_transitions(make_env, medium, num_steps, seed=seed, max_steps=max_steps, progress=progress)
-    exp, exp_stats = collect_transitions(make_env, expert, num_steps, seed=seed + 10_000_000, max_steps=max_steps,
-                                         progress=progress)
-    pools = {"medium": med, "medium-expert": concat_pools(med, exp)}
-    if medium_replay is not None:
+    """The datasets ``kinds`` (default all three): ``medium`` (``medium`` policy, random mode, whole
+    episodes up to ``num_steps`` transitions), ``medium-replay`` (the given pool), ``medium-expert`` (the
+    medium rollouts plus as many of the ``expert``'s; the expert is rolled out only for it).
+    ``medium_replay=None`` (the SAC replay up to the snapshot is gone: it cannot be regenerated) leaves
+    medium-replay out of ``pools``. Returns ``(pools, stats)``."""
+    unknown = sorted(set(kinds) - set(D4RL_DATASETS))
+    if unknown or not kinds:
+        raise ValueError(f"kinds must be a non-empty subset of {D4RL_DATASETS}, got {list(kinds)}")
+    pools, med_stats, exp_stats = {}, None, None
+    if "medium" in kinds or "medium-expert" in kinds:
+        med, med_stats = collect_transitions(make_env, medium, num_steps, seed=seed, max_steps=max_steps, progress=progress)
+        if "medium" in kinds:
+            pools["medium"] = med
+    if "medium-expert" in kinds:
+        exp, exp_stats = collect_transitions(make_env, expert, num_steps, seed=seed + 10_000_000, max_steps=max_steps,
+                                             progress=progress)
+        pools["medium-expert"] = concat_pools(med, exp)
+    if medium_replay is not None and "medium-replay" in kinds:
         pools["medium-replay"] = medium_replay
     replay_stats = {"transitions": medium_replay.batch_size[0]} if medium_replay is not None else {"missing": True}
     stats = {"medium": med_stats, "expert_half": exp_stats, "medium-replay": replay_stats,

@@ -1,5 +1,5 @@
 """Environments: classic control, Safety Gymnasium, a tabular MDP env and the paper's 3x3 gridworlds (appendix D),
-and the learned reward as a transform (:class:`QVIRLReward`). Planning on known dynamics is in :mod:`torchrl_qvirl.planning`."""
+the learned reward as a transform (:class:`QVIRLReward`) and SEABO's search-based reward beside it (:class:`SEABOReward`). Planning on known dynamics is in :mod:`torchrl_qvirl.planning`."""
 
 from torchrl_qvirl.envs.classic_control import (
     CLASSIC_CONTROL_ENVS,
@@ -16,6 +16,7 @@ from torchrl_qvirl.envs.gridworld import (
 )
 from torchrl_qvirl.envs.action_box import ActionBox
 from torchrl_qvirl.envs.qvirl_reward import QVIRLReward
+from torchrl_qvirl.envs.seabo_reward import SEABOReward
 from torchrl_qvirl.envs.simulated_contrasts import SimulatedContrastActions
 from torchrl_qvirl.envs.tabular import TabularEnv, TabularMDP
 
@@ -26,6 +27,7 @@ __all__ = [
     "check_classic_env_name",
     "make_classic_env",
     "QVIRLReward",
+    "SEABOReward",
     "SimulatedContrastActions",
     "TabularEnv",
     "GridworldExperiment",

@@ -1,4 +1,4 @@
-"""Simulator-backed contrast actions for Eq. 10's KL (the Safety issue's H2; App. B.2 allows a simulator).
+"""Simulator-backed contrast actions for Eq. 10's KL (App. B.2 allows a simulator).
 
 App. B.3 runs the KL of Eq. 10 over sampled actions a_m at each state. Its reward needs each action's own
 next state, R(s, a_m) = Q(s, a_m) − γ V(s'(a_m)); a recorded transition has only the next state of the

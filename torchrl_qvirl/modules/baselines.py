@@ -167,7 +167,7 @@ class CandidateArgmaxActor(TensorDictModuleBase):
 class MeanActionEnsemble(TensorDictModuleBase):
     """K deterministic continuous actors (e.g. :func:`make_continuous_bc_actor` of K seeds) as one: the
     mean of their actions ``[*B, act_dim]`` (inside the box when every member's is, the box being convex).
-    The control for the QVIRL posterior ensemble (Safety H3): it asks whether averaging K behavioural
+    The control for the QVIRL posterior ensemble: it asks whether averaging K behavioural
     clones gains what averaging K posteriors does. Not :class:`tensordict.nn.EnsembleModule`: that vmaps
     one module over stacked parameters and returns every member's output; this takes trained members
     as they are and returns their mean."""

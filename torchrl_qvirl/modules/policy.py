@@ -1,4 +1,4 @@
-"""The continuous-action apprentice as a TorchRL policy network (issue: a probabilistic actor).
+"""The continuous-action apprentice as a TorchRL policy network (a probabilistic actor).
 
 Instead of scoring N uniform candidates at every step (App. B.3), a tanh-Gaussian policy is trained
 alongside the posterior to maximise E_{a~π}[μ_Q(s, a) − κ σ_Q(s, a)] + entropy (Eq. 11 as an actor

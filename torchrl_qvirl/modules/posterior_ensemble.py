@@ -1,4 +1,4 @@
-"""An ensemble of K trained Q posteriors scored as one (the Safety issue's H3, epistemic ensemble).
+"""An ensemble of K trained Q posteriors scored as one (an epistemic ensemble).
 
 Each member k gives N(μ_k, σ_k²) at (s, a); the ensemble is their equal mixture, summarised by its
 moments μ̄ = mean_k μ_k and σ̄² = mean_k σ_k² + var_k μ_k (within-member plus between-member variance),

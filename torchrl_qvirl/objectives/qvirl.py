@@ -112,7 +112,7 @@ class QVIRLLoss(RewardTermsMixin, ContinuousCandidatesMixin, InferredAlphaMixin,
             ``kl_contrast_weight`` / M per row (so the M actions count as ``kl_contrast_weight``
             extra actions of the state). Default 0: the KL runs over recorded (s, a) only.
         kl_contrast_next: ``"recorded"`` (above: the row's next state stands in for each a_m's) or
-            ``"simulated"`` (the Safety issue's H2): the M actions and the next state each reaches are
+            ``"simulated"`` (simulated contrast actions): the M actions and the next state each reaches are
             read from the KL rows' ``"contrast_action"`` ``[B, M, act]`` and
             ``"contrast_next_observation"`` ``[B, M, obs]`` entries (recorded at collection time by
             :class:`~torchrl_qvirl.envs.SimulatedContrastActions`), so R(s, a_m) = Q(s, a_m) − γ Q(s'_m, â'_m)

@@ -5,7 +5,7 @@ from torchrl_qvirl.record.classic_control import (
     summarise_classic_control,
 )
 from torchrl_qvirl.record.evaluate import evaluate_episodes, evaluate_methods
-from torchrl_qvirl.record.experts import count_sittings, plot_training_curve
+from torchrl_qvirl.record.experts import count_training_processes, plot_training_curve
 from torchrl_qvirl.record.loggers import LOGGER_BACKENDS, ScalarRecorder, make_logger
 from torchrl_qvirl.record.plots import plot_gridworld_posterior
 from torchrl_qvirl.record.safety import (
@@ -22,7 +22,7 @@ __all__ = [
     "LOGGER_BACKENDS",
     "ScalarRecorder",
     "classic_control_markdown",
-    "count_sittings",
+    "count_training_processes",
     "evaluate_episodes",
     "evaluate_methods",
     "make_logger",

@@ -13,7 +13,7 @@ from torchrl_qvirl.record.stats import nested_bootstrap_ci
 
 __all__ = ["summarise_classic_control", "classic_control_markdown", "plot_classic_control"]
 
-#: Mean returns at 1/3/7/10/15 trajectories quoted in the issue from the paper's Fig. 2 and
+#: Mean returns at 1/3/7/10/15 trajectories read from the paper's Fig. 2 and
 #: ValueWalk's notebook (None: no number quoted).
 
 

@@ -1,4 +1,4 @@
-"""Reports of an expert's training run (``recipes/train_expert.py``): its training curve over sittings."""
+"""Reports of an expert's training run (``recipes/train_expert.py``): its training curve over the run's processes."""
 from __future__ import annotations
 
 from collections.abc import Sequence
@@ -8,12 +8,12 @@ from matplotlib.figure import Figure
 
 from torchrl_qvirl.record.plots import save_figure
 
-__all__ = ["count_sittings", "plot_training_curve"]
+__all__ = ["count_training_processes", "plot_training_curve"]
 
 
-def count_sittings(history: Sequence[dict]) -> int:
-    """How many processes (sittings) a resumed run's periodic evaluations came from: each row's
-    ``wall_s`` counts from its sitting's start, so a new sitting begins wherever it falls."""
+def count_training_processes(history: Sequence[dict]) -> int:
+    """How many processes a resumed run's periodic evaluations came from (resumes + 1): each row's
+    ``wall_s`` counts from its process's start, so a new process begins wherever it falls."""
     walls = [float(h["wall_s"]) for h in history]
     return 1 + sum(1 for a, b in zip(walls, walls[1:]) if b < a) if walls else 0
 

@@ -182,6 +182,31 @@ class ConfigChecker:
         elif not os.access(existing, os.W_OK | os.X_OK):
             self.problems.append(f"{key}={value!r}: {existing} is not writable")
 
+    def no_unknown_keys(self, schema, *, open_sections: Iterable[str] = ("hydra",)) -> None:
+        """Every key of the config is a key of ``schema`` (the recipe's default config, a nested mapping):
+        a key added with hydra's ``+`` (``+train.iteration=5``) would otherwise be ignored. Each unknown
+        key is reported with the nearest valid name. ``open_sections``: dotted sections whose entries are
+        free (e.g. a table keyed by task)."""
+        import difflib
+
+        open_sections = set(open_sections)
+
+        def walk(node, ref, prefix):
+            for key in list(node.keys()):
+                dotted = f"{prefix}{key}"
+                if dotted in open_sections:
+                    continue
+                if key not in ref:
+                    near = difflib.get_close_matches(str(key), [str(k) for k in ref.keys()], n=1)
+                    hint = f" (did you mean {prefix}{near[0]}?)" if near else ""
+                    self.problems.append(f"{dotted}: unknown key{hint}")
+                    continue
+                child, ref_child = node[key], ref[key]
+                if hasattr(child, "keys") and hasattr(ref_child, "keys"):
+                    walk(child, ref_child, f"{dotted}.")
+
+        walk(self.cfg, schema, "")
+
     def raise_if_any(self) -> None:
         if self.problems:
             lines = "\n".join(f"  - {p}" for p in self.problems)

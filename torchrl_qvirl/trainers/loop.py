@@ -15,7 +15,7 @@ from collections.abc import Callable
 
 from tqdm.auto import tqdm
 
-from torchrl_qvirl.trainers.checkpoint import Checkpointer, set_rng_state
+from torchrl_qvirl.trainers.checkpoint import Checkpointer, get_rng_state, set_rng_state
 
 __all__ = ["run_loop"]
 
@@ -61,6 +61,8 @@ def run_loop(
     progress: bool = True,
     desc: str | None = None,
     stop: Callable[[], bool] | None = None,
+    evaluate: Callable[[int], dict] | None = None,
+    evaluate_every: int | None = None,
 ) -> dict:
     """``iterations`` steps of ``update(sample())``; ``collect()`` (returning the frames it added)
     before every ``collect_every``-th step. ``summarise(it, out, extra)`` turns a step's outputs into
@@ -76,19 +78,27 @@ def run_loop(
     ``stop()`` (checked after every step) ends the loop early, with a final checkpoint (e.g. once an
     evaluation reaches its target).
 
-    Returns ``{"seconds", "history", "online_frames", "resumed_from", "stopped_at"}`` (``stopped_at``:
-    the step count at an early stop, else None).
+    ``evaluate(step)`` (returning a dict of figures) runs after every ``evaluate_every``-th step and after
+    the last, with the torch, numpy and Python RNGs saved before and restored after, so evaluating never
+    changes the training that follows; its rows (``{"iteration": step, **figures}``) are checkpointed
+    with the history.
+
+    Returns ``{"seconds", "history", "evaluations", "online_frames", "resumed_from", "stopped_at"}``
+    (``stopped_at``: the step count at an early stop, else None).
     """
     if iterations < 1:
         raise ValueError(f"iterations must be >= 1, got {iterations}")
     if collect is not None and collect_every < 1:
         raise ValueError(f"collect_every must be >= 1, got {collect_every}")
-    start_it, history, frames, resumed_from = 0, [], 0, None
+    if evaluate is not None and (evaluate_every is None or evaluate_every < 1):
+        raise ValueError(f"evaluate needs evaluate_every >= 1, got {evaluate_every}")
+    start_it, history, frames, resumed_from, evaluations = 0, [], 0, None, []
     if checkpoint is not None:
         restored = checkpoint.load(stateful)
         if restored is not None:
             start_it, resumed_from = restored["iteration"], restored["iteration"]
             history, frames = list(restored["extra"]["history"]), int(restored["extra"]["frames"])
+            evaluations = list(restored["extra"].get("evaluations", []))
             if resume_collect is not None and frames:
                 resume_collect(frames)
             set_rng_state(restored["rng"])
@@ -110,13 +120,23 @@ def run_loop(
                         if k != "iteration":
                             logger.log_scalar(f"{prefix}/{k}", v, step=it)
             done = it + 1
+            if evaluate is not None and (done % evaluate_every == 0 or done == iterations):
+                rng = get_rng_state()
+                row = {"iteration": done, **evaluate(done)}
+                set_rng_state(rng)
+                evaluations.append(row)
+                if logger is not None:
+                    for k, v in row.items():
+                        if k != "iteration" and isinstance(v, (int, float)):
+                            logger.log_scalar(f"{prefix}/eval/{k}", v, step=done)
             early = stop is not None and stop()
             if checkpoint is not None and (done % checkpoint.every == 0 or signals.received or early or done == iterations):
-                checkpoint.save(done if not early else iterations, stateful, {"history": history, "frames": frames})
+                checkpoint.save(done if not early else iterations, stateful,
+                                {"history": history, "frames": frames, "evaluations": evaluations})
             if signals.received:
                 raise SystemExit(128 + signals.received)
             if early:
                 stopped_at = done
                 break
-    return {"seconds": time.perf_counter() - start, "history": history, "online_frames": frames,
+    return {"seconds": time.perf_counter() - start, "history": history, "evaluations": evaluations, "online_frames": frames,
             "resumed_from": resumed_from, "stopped_at": stopped_at}

@@ -168,7 +168,7 @@ def train_online(
     def collect() -> int:
         with torch.no_grad():
             data = next(batches)
-        keys = _TRANSITION_KEYS + [k for k in SIMULATED_CONTRAST_KEYS if k in data.keys()]  # H2's branches, when collected
+        keys = _TRANSITION_KEYS + [k for k in SIMULATED_CONTRAST_KEYS if k in data.keys()]  # simulated contrasts, when collected
         replay.extend_online(data.reshape(-1).select(*keys))
         return data.numel()
 

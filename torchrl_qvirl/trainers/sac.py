@@ -6,7 +6,7 @@ TorchRL's ``SACLoss`` (two Q-networks over concat(s, a), their Polyak targets, t
 auto-tuned to −dim(A)), one Adam over all of it, a ``TensorDictReplayBuffer(LazyTensorStorage)``, random
 actions for the first ``init_random_frames``; the steps run in the library's off-policy loop
 (:func:`~torchrl_qvirl.trainers.off_policy.run_off_policy`), so a run checkpoints and resumes: an expert
-trains for hours here (~35 SAC updates/s for 256×256 on one core), over several sittings.
+trains for hours here (~35 SAC updates/s for 256×256 on one core), over several resumed processes.
 """
 from __future__ import annotations
 
@@ -97,7 +97,7 @@ def train_sac(
     ``postproc`` rewrites each collected batch before it is stored (see :func:`run_off_policy`), e.g. a
     :class:`~torchrl_qvirl.envs.QVIRLReward` that replaces the reward of 1000 transitions in one call.
     ``on_best(actor, record)`` runs after each new best score (see :func:`run_off_policy`): the expert recipe
-    writes the best policy so far with it, so an expert of many sittings is never only in a checkpoint.
+    writes the best policy so far with it, so an expert trained over many processes is never only in a checkpoint.
 
     With ``snapshot_dir`` and ``cfg.snapshot_score``: the first evaluation scoring at or above it writes
     ``snapshot_dir/policy.pt`` (the policy then: D4RL's "medium" policy), ``snapshot_dir/replay`` (the
