@@ -1,6 +1,7 @@
 """Factories and checks of recipes/mujoco_iql.py (TorchRL sota-implementations style)."""
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import torch
@@ -184,9 +185,15 @@ def member_names(cfg) -> list[tuple[str, int]]:
     return [(r, s) for s in cfg.seeds for r in cfg.rewards]
 
 
+def progress_path(cfg) -> Path:
+    """``<results_dir>/<task>-<dataset>.progress.jsonl``: one line per IQL evaluation, appended as the run goes
+    (a run that is stopped and resumed keeps adding to it; a step evaluated twice keeps its last line)."""
+    return Path(cfg.results_dir) / f"{cfg.task}-{cfg.dataset}.progress.jsonl"
+
+
 def evaluate_members(cfg, losses, step: int) -> dict:
     """Each IQL member's deterministic actor on the test episodes: ``{"<reward>/seed<k>": normalised, ...}``
-    plus the per-member returns under ``"returns"``."""
+    plus the per-member returns under ``"returns"``; the row is also appended to :func:`progress_path`."""
     out, returns = {}, {}
     for (reward, seed), loss in zip(member_names(cfg), losses):
         ev = evaluate_actor(cfg, iql_member_actor(loss))
@@ -194,4 +201,8 @@ def evaluate_members(cfg, losses, step: int) -> dict:
         returns[f"{reward}/seed{seed}"] = ev["returns"]
     line = ", ".join(f"{k} {v:.1f}" for k, v in out.items())
     print(f"{cfg.task}-{cfg.dataset} IQL step {step}: {line}", flush=True)
+    path = progress_path(cfg)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a") as f:
+        f.write(json.dumps({"iteration": step, "iterations": cfg.iql.iterations, **out, "returns": returns}) + "\n")
     return {**out, "returns": returns}

@@ -37,6 +37,8 @@ def test_recipe_end_to_end_then_resumes(tmp_path):
     assert labels["qvirl_lcb/seed0"]["provenance"]["kappa"] == pytest.approx(1.2816, abs=1e-3)
     assert out["provenance"]["commit"] and out["demonstrations"]["seed0"]["transitions"] > 0
     assert (tmp_path / "labels" / "Hopper-v4-medium" / "dataset_top" / "qvirl_mean-seed1.pt").exists()
+    lines = (tmp_path / "out" / "Hopper-v4-medium.progress.jsonl").read_text().splitlines()
+    assert [json.loads(x)["iteration"] for x in lines] == [15, 30]
     assert (tmp_path / "models" / "Hopper-v4-medium" / "dataset_top" / "seed1" / "qvirl").exists()
     # the same command: labels loaded, posteriors and IQL restored from their checkpoints, the same scores
     again = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=900)
@@ -45,3 +47,18 @@ def test_recipe_end_to_end_then_resumes(tmp_path):
     assert second["iql_timing"]["resumed_from"] == 30
     assert second["iql"] == out["iql"] and second["bc"] == out["bc"]
     assert {k: v["recovery"] for k, v in second["labels"].items()} == {k: v["recovery"] for k, v in labels.items()}
+    # the tables read the result (and a run in progress through its progress file)
+    table = subprocess.run([sys.executable, "scripts/make_mujoco_iql_table.py", str(tmp_path / "out" / "Hopper-v4-medium.json"),
+                            "--out", str(tmp_path / "t.md")], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert table.returncode == 0, table.stderr[-3000:]
+    text = (tmp_path / "t.md").read_text()
+    assert "| Hopper-v4 | medium | 1.00" not in text  # the recovery table has no true-reward column
+    assert text.count("| Hopper-v4 | medium |") == 2 and "(2)" in text
+    done = json.loads((tmp_path / "out" / "Hopper-v4-medium.json").read_text())
+    done["iql"] = {}
+    (tmp_path / "running.json").write_text(json.dumps(done))
+    (tmp_path / "running.progress.jsonl").write_text(
+        (tmp_path / "out" / "Hopper-v4-medium.progress.jsonl").read_text().splitlines()[0] + "\n")
+    table = subprocess.run([sys.executable, "scripts/make_mujoco_iql_table.py", str(tmp_path / "running.json")],
+                           cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert table.returncode == 0 and "(2) at 15 of 30 steps" in table.stdout, table.stdout
