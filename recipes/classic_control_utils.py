@@ -5,7 +5,6 @@ from dataclasses import fields
 
 from config_checks import classic_env_problem
 from torchrl_qvirl.trainers.checkpoint import config_checkpointer
-from torchrl_qvirl.trainers.config_check import ConfigChecker
 from torchrl_qvirl.trainers.offline import METHODS, OfflineConfig
 
 ACTIVATIONS = ("elu", "relu", "tanh", "silu")
@@ -21,7 +20,9 @@ def check_config(cfg) -> None:
     """Every problem of a ``recipes/config/classic_control.yaml`` config at once (a ``ConfigError``),
     before any pool is read or any model trained: each env and its demonstration pool, each method,
     each trajectory count, ranges and types of ``train.*``, the output paths."""
-    c = ConfigChecker(cfg, "classic_control")
+    from config_checks import recipe_checker
+
+    c = recipe_checker(cfg, "classic_control")
 
     c.entries("envs", lambda name: classic_env_problem(name, cfg.get("demo_dir", "demos")))
     c.entries("methods", lambda m: None if m in METHODS else f"must be one of {list(METHODS)}")

@@ -14,6 +14,30 @@ from torchrl_qvirl.trainers.config_check import ConfigChecker
 from torchrl_qvirl.trainers.sac import SACConfig
 
 
+CONFIG_DIR = Path(__file__).resolve().parent / "config"
+
+
+def config_schema(name: str):
+    """The recipe's default config ``recipes/config/<name>.yaml``, with the configs its ``defaults`` list
+    names merged under it (hydra's composition, without hydra): every key a run of it may carry."""
+    from omegaconf import OmegaConf
+
+    cfg = OmegaConf.load(CONFIG_DIR / f"{name}.yaml")
+    merged = OmegaConf.create({})
+    for entry in cfg.get("defaults") or []:
+        if isinstance(entry, str) and entry != "_self_" and (CONFIG_DIR / f"{entry}.yaml").exists():
+            merged = OmegaConf.merge(merged, config_schema(entry))
+    return OmegaConf.merge(merged, {k: v for k, v in cfg.items() if k != "defaults"})
+
+
+def recipe_checker(cfg, recipe: str, *, open_sections=("hydra", "defaults")) -> ConfigChecker:
+    """A :class:`ConfigChecker` for ``recipe`` that already holds the unknown keys of ``cfg`` (a key added
+    with hydra's ``+`` that the recipe's config does not have, with the nearest valid name)."""
+    checker = ConfigChecker(cfg, recipe)
+    checker.no_unknown_keys(config_schema(recipe), open_sections=open_sections)
+    return checker
+
+
 def classic_env_problem(name, demo_dir) -> str | None:
     """A classic-control env name and its demonstration pool under ``demo_dir``: the problem, or None."""
     problem = _classic(name)
@@ -34,7 +58,7 @@ def _classic(name):
 
 
 def check_train_expert(cfg) -> None:
-    c = ConfigChecker(cfg, "train_expert")
+    c = recipe_checker(cfg, "train_expert")
     name = cfg.get("env", {}).get("name")
     if name in MUJOCO_ENVS:  # SAC: the `sac` section, not the DQN ones
         sac = {k: v for k, v in (cfg.get("sac") or {}).items() if k != "eval_episodes"}
@@ -83,7 +107,7 @@ def _common_train_expert(c: ConfigChecker) -> None:
 
 
 def check_gridworld(cfg) -> None:
-    c = ConfigChecker(cfg, "gridworld")
+    c = recipe_checker(cfg, "gridworld")
     c.choice("experiment", sorted(GRIDWORLD_EXPERIMENTS))
     c.choice("kl", ["meanfield", "full"])
     c.choice("reward_parameterization", ["state_action", "state"])
@@ -103,7 +127,7 @@ def check_gridworld(cfg) -> None:
 
 
 def check_make_demos(cfg) -> None:
-    c = ConfigChecker(cfg, "make_demos")
+    c = recipe_checker(cfg, "make_demos")
 
     def env_problem(name):
         if name in SAFETY_TASKS:
@@ -143,7 +167,7 @@ def check_safety_reward_sac(cfg) -> None:
     (``posteriors_dir/<task>/seed<k>/qvirl``, made by ``recipes/safety_online.py``)."""
     from torchrl_qvirl.envs.safety import check_safety_task_name
 
-    c = ConfigChecker(cfg, "safety_reward_sac")
+    c = recipe_checker(cfg, "safety_reward_sac")
     c.valid("env.name", check_safety_task_name)
     c.choice("env.action_box", ("posterior", "env"), optional=True)
     c.int_entries("seeds", 0)

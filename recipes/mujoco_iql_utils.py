@@ -15,20 +15,19 @@ from torchrl_qvirl.envs import QVIRLReward, SEABOReward
 from torchrl_qvirl.envs.mujoco import MUJOCO_ENVS, check_mujoco_env_name, make_mujoco_env
 from torchrl_qvirl.record import evaluate_episodes
 from torchrl_qvirl.record.mujoco import normalised_score
-from torchrl_qvirl.trainers.config_check import ConfigChecker
 from torchrl_qvirl.trainers.iql import IQLConfig, iql_member_actor
 
 REWARDS = ("qvirl_mean", "qvirl_lcb", "seabo", "true_reward", "constant")
 POSTERIOR_REWARDS = ("qvirl_mean", "qvirl_lcb")   # one labelling per seed (the seed's posterior)
 SCALED_REWARDS = ("qvirl_mean", "qvirl_lcb", "true_reward")
 DEMONSTRATIONS = ("dataset_top", "expert_pool")
-CONFIG = Path(__file__).resolve().parent / "config" / "mujoco_iql.yaml"
 
 
 def check_config(cfg) -> None:
     """Every problem of a ``recipes/config/mujoco_iql.yaml`` config at once, before any work."""
-    c = ConfigChecker(cfg, "mujoco_iql")
-    c.no_unknown_keys(OmegaConf.load(CONFIG), open_sections=("hydra", "seabo"))
+    from config_checks import recipe_checker
+
+    c = recipe_checker(cfg, "mujoco_iql", open_sections=("hydra", "defaults", "seabo"))
     task, kind = cfg.get("task"), cfg.get("dataset")
     c.choice("task", sorted(MUJOCO_ENVS))
     c.choice("dataset", list(D4RL_DATASETS))

@@ -12,7 +12,6 @@ from torchrl_qvirl.data import QVIRLReplay
 from torchrl_qvirl.envs.mujoco import MUJOCO_ENVS, check_mujoco_env_name
 from torchrl_qvirl.modules.baselines import make_continuous_bc_actor
 from torchrl_qvirl.trainers.checkpoint import config_checkpointer
-from torchrl_qvirl.trainers.config_check import ConfigChecker
 from torchrl_qvirl.trainers.online import train_steps
 
 DATASETS = ("medium", "medium-replay", "medium-expert")
@@ -40,7 +39,9 @@ def checkpointer(cfg, part: str, keys=POSTERIOR_KEYS, drop=()):
 
 def check_config(cfg) -> None:
     """Every problem of a ``recipes/config/mujoco_offline.yaml`` config at once, before any work."""
-    c = ConfigChecker(cfg, "mujoco_offline")
+    from config_checks import recipe_checker
+
+    c = recipe_checker(cfg, "mujoco_offline")
 
     def task_problem(name):
         if name not in MUJOCO_ENVS:

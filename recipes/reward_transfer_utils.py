@@ -6,7 +6,6 @@ from dataclasses import fields
 
 from config_checks import classic_env_problem
 from torchrl_qvirl.trainers.checkpoint import config_checkpointer
-from torchrl_qvirl.trainers.config_check import ConfigChecker
 from torchrl_qvirl.trainers.dqn import DQNConfig
 from torchrl_qvirl.trainers.offline import OfflineConfig
 
@@ -21,7 +20,9 @@ def checkpointer(cfg, part: str):
 def check_config(cfg) -> None:
     """Every problem of a ``recipes/config/reward_transfer.yaml`` config at once (a ``ConfigError``),
     before any pool is read or any model trained."""
-    c = ConfigChecker(cfg, "reward_transfer")
+    from config_checks import recipe_checker
+
+    c = recipe_checker(cfg, "reward_transfer")
     dqn_known = {f.name for f in fields(DQNConfig)} - {"gamma"}
 
     def env_problem(name):

@@ -22,7 +22,6 @@ from torchrl_qvirl.objectives.avril import AVRILLoss, add_next_action
 from torchrl_qvirl.record.atomic import atomic_write_text
 from torchrl_qvirl.record.loggers import ScalarRecorder
 from torchrl_qvirl.trainers.checkpoint import config_checkpointer
-from torchrl_qvirl.trainers.config_check import ConfigChecker
 from torchrl_qvirl.trainers.online import OnlineConfig, train_online, train_steps
 from torchrl_qvirl.trainers.workers import map_in_processes
 
@@ -33,7 +32,9 @@ LOGGER_BACKENDS = ("wandb", "csv", "tensorboard", "none")
 def check_config(cfg) -> None:
     """Every problem of a ``recipes/config/safety_online.yaml`` config at once (a ``ConfigError``),
     before demonstrations, training or evaluation start."""
-    c = ConfigChecker(cfg, "safety_online")
+    from config_checks import recipe_checker
+
+    c = recipe_checker(cfg, "safety_online")
     c.valid("env.name", check_safety_task_name)
     c.choice("env.action_box", ("env", "demonstrations"), optional=True)
     c.number("env.action_box_margin", 0, optional=True)

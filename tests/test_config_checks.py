@@ -190,3 +190,39 @@ def test_small_recipe_configs_pass_and_list_every_problem(monkeypatch, tmp_path)
     snap.mkdir()
     (snap / "policy.pt").write_text("x")
     config_checks.check_make_demos(_small("make_demos", *mujoco))  # no replay/: accepted
+
+
+RECIPE_CHECKS = {
+    "safety_online": ("safety_utils", "check_config"),
+    "classic_control": ("classic_control_utils", "check_config"),
+    "mujoco_offline": ("mujoco_offline_utils", "check_config"),
+    "mujoco_iql": ("mujoco_iql_utils", "check_config"),
+    "reward_transfer": ("reward_transfer_utils", "check_config"),
+    "gridworld": ("config_checks", "check_gridworld"),
+    "make_demos": ("config_checks", "check_make_demos"),
+    "train_expert": ("config_checks", "check_train_expert"),
+    "safety_reward_sac": ("config_checks", "check_safety_reward_sac"),
+}
+
+
+@pytest.mark.parametrize("recipe", sorted(RECIPE_CHECKS))
+def test_every_recipe_refuses_keys_its_config_does_not_know(recipe, monkeypatch):
+    """A key added with hydra's `+` (a typo of a real one) is refused with the nearest valid name, not ignored."""
+    import importlib
+
+    import config_checks
+
+    monkeypatch.chdir(ROOT)
+    module, name = RECIPE_CHECKS[recipe]
+    check = getattr(importlib.import_module(module), name)
+    cfg = config_checks.config_schema(recipe)
+    cfg.pop("defaults", None)
+    cfg.pop("hydra", None)
+    section = next(k for k, v in cfg.items() if hasattr(v, "keys") and len(v) and k != "seabo")  # seabo: free-form
+    key = next(iter(cfg[section].keys()))
+    bad = OmegaConf.merge(cfg, OmegaConf.create({section: {key + "x": 1}, "no_such_option": 3}))
+    with pytest.raises(ConfigError) as err:
+        check(bad)
+    text = str(err.value)
+    assert f"{section}.{key}x: unknown key (did you mean {section}.{key}?)" in text, text
+    assert "no_such_option: unknown key" in text, text

@@ -21,7 +21,6 @@ from torchrl.objectives import IQLLoss, SoftUpdate
 
 from torchrl_qvirl.data import RelabelledReplay
 from torchrl_qvirl.modules import make_posterior_policy
-from torchrl_qvirl.trainers.checkpoint import Checkpointer
 from torchrl_qvirl.trainers.iql import IQLConfig, iql_member_actor, make_iql_loss, polyak_update_, train_iql
 
 ROOT = Path(__file__).resolve().parents[1]

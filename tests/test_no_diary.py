@@ -1,13 +1,16 @@
 """The code describes the software and its measurements, not how it was made: no work sittings,
-sessions or numbered stops, no references to issues, no study labels (H1-H5) in the tracked files of
-the covered folders."""
+sessions or numbered stops, no references to issues, no study labels (H1-H5) in the tracked (and new, not yet
+committed) files of the covered folders: the package, recipes, scripts, tests, benchmarks, README.md, docs/ and
+results/."""
 import re
 import subprocess
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-#: The folders whose tracked files are checked (README.md, results/ and docs/ are not yet).
-COVERED = ("torchrl_qvirl", "recipes", "scripts", "tests", "benchmarks")
+#: The folders (and files) whose tracked and new files are checked.
+COVERED = ("torchrl_qvirl", "recipes", "scripts", "tests", "benchmarks", "README.md", "results", "docs")
+#: Not checked yet, to be added: the MuJoCo study's files and the training-speed record under results/.
+NOT_YET = ("results/mujoco_", "results/train_speed.")
 _ORDINALS = ("first|second|third|fourth|fifth|sixth|seventh|eighth|ninth|tenth|eleventh|twelfth|thirteenth|"
              "fourteenth|fifteenth|sixteenth|seventeenth|eighteenth|nineteenth|twentieth|[0-9]+(?:st|nd|rd|th)")
 #: What a diary mention looks like. "stop" alone is software (early stopping, ``stop()``, a rollout that
@@ -32,9 +35,11 @@ def _kinds(line: str) -> list[str]:
 
 
 def _tracked_files() -> list[Path]:
-    out = subprocess.run(["git", "ls-files", "-z", "--", *COVERED], cwd=ROOT, capture_output=True, check=True)
+    out = subprocess.run(["git", "ls-files", "-z", "--cached", "--others", "--exclude-standard", "--", *COVERED],
+                         cwd=ROOT, capture_output=True, check=True)
     this = Path(__file__).resolve()  # its patterns would match themselves
-    return [p for p in (ROOT / n for n in out.stdout.decode().split("\0") if n) if p.is_file() and p != this]
+    names = sorted({n for n in out.stdout.decode().split("\0") if n and not n.startswith(NOT_YET)})
+    return [p for p in (ROOT / n for n in names) if p.is_file() and p != this]
 
 
 def diary_hits(paths) -> list[str]:

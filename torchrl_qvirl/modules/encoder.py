@@ -95,6 +95,7 @@ class QPosteriorMLP(nn.Module):
             raise ValueError(f"init_scale must be positive, got {init_scale}")
         self.num_actions = num_actions
         self.embedding_dim = embedding_dim
+        self.init_scale = float(init_scale)
         heads = 1 if num_actions is None else num_actions
         self.body = MLP(
             in_features=in_features,
@@ -102,10 +103,23 @@ class QPosteriorMLP(nn.Module):
             num_cells=list(num_cells),
             activation_class=activation,
         )
-        last = self.body[-1]
+        self._init_scale_bias()
+
+    def _init_scale_bias(self) -> None:
+        """The log σ_Q head's bias at log(init_scale) (in place)."""
+        heads = 1 if self.num_actions is None else self.num_actions
         with torch.no_grad():
-            bias = last.bias.view(heads, 2 + embedding_dim)
-            bias[:, 1] = math.log(init_scale)
+            bias = self.body[-1].bias.view(heads, 2 + self.embedding_dim)
+            bias[:, 1] = math.log(self.init_scale)
+
+    def reset_parameters(self) -> None:
+        """Fresh weights as at construction: every linear layer's default initialisation, then the
+        log σ_Q bias at log(init_scale) (in place, so a loss's functional parameters are reset too; called
+        by ``reset_parameters_recursive`` after the layers themselves)."""
+        for layer in self.body.modules():
+            if isinstance(layer, nn.Linear):
+                layer.reset_parameters()
+        self._init_scale_bias()
 
     def forward(self, features: torch.Tensor):
         if len(self.body) == 1:  # no hidden layer
@@ -165,10 +179,20 @@ class TabularQPosterior(nn.Module):
         if init_scale <= 0:
             raise ValueError(f"init_scale must be positive, got {init_scale}")
         self.num_states, self.num_actions, self.embedding_dim = num_states, num_actions, embedding_dim
+        self.init_scale, self.embedding_init_std = float(init_scale), float(embedding_init_std)
         self.loc = nn.Parameter(torch.zeros(num_states, num_actions))
         self.log_scale = nn.Parameter(torch.full((num_states, num_actions), math.log(init_scale)))
         emb = torch.randn(num_states, num_actions, embedding_dim, generator=generator)
         self.embedding = nn.Parameter(embedding_init_std * emb)
+
+    def reset_parameters(self, generator: torch.Generator | None = None) -> None:
+        """The construction's initialisation, in place: μ_Q = 0, σ_Q = init_scale, and fresh embeddings
+        ``embedding_init_std · N(0, 1)`` (from ``generator``, default the global one)."""
+        with torch.no_grad():
+            self.loc.zero_()
+            self.log_scale.fill_(math.log(self.init_scale))
+            emb = torch.randn(self.embedding.shape, generator=generator, dtype=self.embedding.dtype)
+            self.embedding.copy_(self.embedding_init_std * emb.to(self.embedding.device))
 
     def forward(self, state: torch.Tensor):
         if state.is_floating_point() or state.dtype == torch.bool:

@@ -13,6 +13,7 @@ from torchrl.objectives.common import LossModule
 
 from torchrl_qvirl.functional import gaussian_kl
 from torchrl_qvirl.modules.action_box import action_box, scores_state_action_pairs, uniform_box_actions
+from torchrl_qvirl.objectives.conventions import LossConventionsMixin, unique_keys
 
 __all__ = ["AVRILLoss", "add_next_action"]
 
@@ -34,7 +35,14 @@ def add_next_action(td: TensorDictBase, action_key: NestedKey = "action") -> Ten
     return td
 
 
-class AVRILLoss(LossModule):
+def _entry(td: TensorDictBase, key: NestedKey, where: str = "") -> torch.Tensor:
+    value = td.get(key, default=None)
+    if value is None:
+        raise KeyError(f"AVRILLoss: {where}batch has no entry {key!r}")
+    return value
+
+
+class AVRILLoss(LossConventionsMixin, LossModule):
     r"""Approximate Variational Reward Imitation Learning.
 
     A reward encoder q_φ(R | s) = N(μ_φ, σ_φ²) and a Q-network Q_θ are trained jointly on::
@@ -163,10 +171,23 @@ class AVRILLoss(LossModule):
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
 
+    def _draws_random_numbers(self) -> bool:
+        """Continuous actions draw the contrast actions and next-state candidates."""
+        return self.continuous
+
     @property
     def in_keys(self):
-        obs = [k for k in self.q_network.in_keys if k != self.tensor_keys.action]
-        return obs + [self.tensor_keys.action] + [("next", k) for k in obs] + [("next", self.tensor_keys.terminated)]
+        """The entries :meth:`forward` reads from an expert batch (an ``"expert"`` / ``"kl"`` split is
+        optional): the networks' observation entries, the action, ``("next", <observation>)`` and
+        ``("next", terminated)``; with ``next_action="demonstrated"`` also ``("next", action)`` and
+        ``("next", has_action)`` (written by :func:`add_next_action`)."""
+        keys = self.tensor_keys
+        obs = [k for k in self.q_network.in_keys if k != keys.action]
+        out = obs + [keys.action] + [k for k in self.reward_network.in_keys if k != keys.action]
+        out += [("next", k) for k in obs] + [("next", keys.terminated)]
+        if self.next_action == "demonstrated":
+            out += [("next", keys.action), ("next", keys.has_action)]
+        return unique_keys(out)
 
     def _q(self, td: TensorDictBase) -> torch.Tensor:
         """Discrete: ``Q(s, ·) [*B, A]``. Continuous: ``Q(s, a) [*B]`` at ``td``'s action."""
@@ -224,7 +245,7 @@ class AVRILLoss(LossModule):
     def _td_and_kl(self, td: TensorDictBase, use_demonstrated: bool):
         """Per-row TD term −log q(R = Q(s, a) − γ Q(s', a')) and KL ``[B]``, plus the reward moments."""
         keys = self.tensor_keys
-        next_td = td.get("next")
+        next_td = _entry(td, "next")
         if self.continuous:
             self._continuous_action(td, keys.action)  # validates the shape
             action = None
@@ -249,7 +270,7 @@ class AVRILLoss(LossModule):
                 has = self._demonstrated_next(next_td).reshape(next_a.shape)
                 next_a = torch.where(has, self._action(next_td, keys.action), next_a)
             q_next_a = q_next.gather(-1, next_a.unsqueeze(-1)).squeeze(-1)
-        terminated = next_td.get(keys.terminated).reshape(q_sa.shape)
+        terminated = _entry(next_td, keys.terminated, "('next', ...) ").reshape(q_sa.shape)
         reward_sample = q_sa - self.gamma * (~terminated).to(q_sa.dtype) * q_next_a
         loc, log_scale = self._reward(td, action)
         log_q = -0.5 * ((reward_sample - loc) / log_scale.exp()).pow(2) - log_scale - _HALF_LOG_2PI

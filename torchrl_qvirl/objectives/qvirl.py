@@ -11,7 +11,7 @@ from typing import Literal
 import torch
 from tensordict import TensorDict, TensorDictBase, TensorDictParams
 from tensordict.nn import TensorDictModule, dispatch
-from tensordict.utils import NestedKey
+from tensordict.utils import NestedKey, unravel_key
 from torch import nn
 from torchrl.data.tensor_specs import Bounded
 from torchrl.objectives.common import LossModule
@@ -21,6 +21,7 @@ from torchrl_qvirl.modules.action_box import (action_box, canonical_action_space
                                               scores_state_action_pairs, set_boundary_prob)
 from torchrl_qvirl.modules.kernels import RBFKernel
 from torchrl_qvirl.objectives.continuous_candidates import ContinuousCandidatesMixin
+from torchrl_qvirl.objectives.conventions import LossConventionsMixin, under_sampling_mode, unique_keys
 from torchrl_qvirl.objectives.entries import get_entry as _get
 from torchrl_qvirl.objectives.inferred_alpha import ALPHA_DEFAULTS, ALPHA_INIT_SCALE, InferredAlphaMixin, _check_alpha
 from torchrl_qvirl.objectives.reward_terms import KERNEL_NUGGET, RewardTermsMixin
@@ -33,7 +34,7 @@ PriorValue = float | torch.Tensor | Callable[[TensorDictBase], torch.Tensor]
 
 
 
-class QVIRLLoss(RewardTermsMixin, ContinuousCandidatesMixin, InferredAlphaMixin, LossModule):
+class QVIRLLoss(LossConventionsMixin, RewardTermsMixin, ContinuousCandidatesMixin, InferredAlphaMixin, LossModule):
     r"""Negative ELBO of Q-based Variational IRL (Eq. 4, 10; Eq. 15 for sampled transitions).
 
     The ELBO over a demonstration set D (size N_E) and a KL set D_KL (size N_KL) is::
@@ -365,7 +366,12 @@ class QVIRLLoss(RewardTermsMixin, ContinuousCandidatesMixin, InferredAlphaMixin,
         return int(self.dataset_sizes[1]) if self._has_num_kl else None
 
     def set_dataset_sizes(self, num_expert: int | None = None, num_kl: int | None = None) -> None:
-        """Update N_E / N_KL (e.g. as the online storage grows)."""
+        """Update N_E / N_KL (e.g. as the online storage grows). The sizes live in the ``dataset_sizes``
+        buffer, so ``state_dict`` / ``load_state_dict`` carry them (0 there stands for ``None``: the batch
+        is the whole set)."""
+        for name, value in (("num_expert", num_expert), ("num_kl", num_kl)):
+            if value is not None and value <= 0:
+                raise ValueError(f"{name} must be a positive dataset size, got {value}")
         if num_expert is not None:
             self._has_num_expert = True
             self.dataset_sizes[0] = float(num_expert)
@@ -373,14 +379,43 @@ class QVIRLLoss(RewardTermsMixin, ContinuousCandidatesMixin, InferredAlphaMixin,
             self._has_num_kl = True
             self.dataset_sizes[1] = float(num_kl)
 
+    def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs):
+        super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs)
+        key = prefix + "dataset_sizes"
+        if key not in state_dict:  # a state dict from before the sizes were saved: keep the constructor's
+            if key in missing_keys:
+                missing_keys.remove(key)
+            return
+        sizes = state_dict[key]
+        if isinstance(sizes, torch.Tensor) and sizes.shape == (2,) and not sizes.is_meta:
+            # sizes are positive when given (checked above and in __init__), 0 when not
+            self._has_num_expert, self._has_num_kl = bool(sizes[0] > 0), bool(sizes[1] > 0)
+
+    def _draws_random_numbers(self) -> bool:
+        """Continuous actions draw contrast actions and next-state candidates; ``alpha="learn"`` draws α."""
+        return self.continuous or self.learn_alpha
+
     @property
     def in_keys(self):
-        obs_keys = list(self.encoder_network.in_keys)
-        keys = [(self.tensor_keys.expert, k) for k in obs_keys]
-        keys.append((self.tensor_keys.expert, self.tensor_keys.action))
-        keys += [(self.tensor_keys.expert, "next", k) for k in obs_keys]
-        keys.append((self.tensor_keys.expert, "next", self.tensor_keys.terminated))
-        return keys
+        """The entries :meth:`forward` reads from a strictly-batch input (the expert batch under ``"expert"``;
+        a ``"kl"`` batch and ``"kl_weight"`` are optional): the encoder's observation entries, the action, and,
+        without known dynamics, the next observation entries and ``("next", terminated)``."""
+        keys = self.tensor_keys
+        expert = keys.expert
+        obs_keys = [k for k in self.encoder_network.in_keys if not (self.continuous and unravel_key(k) == unravel_key(keys.action))]
+        out = [(expert, k) for k in obs_keys] + [(expert, keys.action)]
+        proposal = self._proposal[0]
+        if proposal is not None and self.num_proposed_contrast:  # the proposal samples contrasts at s
+            out += [(expert, k) for k in proposal.in_keys]
+        if not self.known_dynamics:  # the KL over the expert batch reads its next states (Eq. 15)
+            out += [(expert, "next", k) for k in obs_keys] + [(expert, "next", keys.terminated)]
+            if proposal is not None:  # the proposal's deterministic action at s' is an Eq. 6 candidate
+                out += [(expert, "next", k) for k in proposal.in_keys]
+            if self.kl_contrast_next == "simulated":  # the branches recorded with the (expert-as-KL) rows
+                from torchrl_qvirl.envs.simulated_contrasts import CONTRAST_ACTION_KEY, CONTRAST_NEXT_OBSERVATION_KEY
+
+                out += [(expert, CONTRAST_ACTION_KEY), (expert, CONTRAST_NEXT_OBSERVATION_KEY)]
+        return unique_keys(out)
 
     # ------------------------------------------------------------------ encoder calls
     def _posterior(self, td: TensorDictBase):
@@ -415,6 +450,7 @@ class QVIRLLoss(RewardTermsMixin, ContinuousCandidatesMixin, InferredAlphaMixin,
         self.encoder_network_params.detach().clone().to_module(network)
         return network
 
+    @under_sampling_mode
     def reward_posterior(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
         """Posterior moments of the reward of each transition (Lemma 1, Eq. 15): ``(μ_R, σ_R)``, each ``[*B]``.
 

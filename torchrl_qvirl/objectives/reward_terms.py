@@ -10,6 +10,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from torchrl_qvirl.functional import gaussian_kl, gaussian_kl_full, reward_moments, tabular_reward_moments, transition_reward_covariance
+from torchrl_qvirl.objectives.conventions import under_sampling_mode
 from torchrl_qvirl.objectives.entries import get_entry as _get
 
 __all__ = ["KERNEL_NUGGET", "RewardTermsMixin"]
@@ -81,6 +82,7 @@ class RewardTermsMixin:
         eye = torch.eye(corr.shape[-1], dtype=corr.dtype, device=corr.device)
         return (1.0 - KERNEL_NUGGET) * corr + KERNEL_NUGGET * eye
 
+    @under_sampling_mode
     def tabular_rewards(self):
         """Reward posterior of every (s, a) under known dynamics (Lemma 1):
         ``(points [S·A], r_loc [S, A], r_scale [S, A], r_cov [S·A, S·A])``."""

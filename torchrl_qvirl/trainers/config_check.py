@@ -205,7 +205,14 @@ class ConfigChecker:
                 if hasattr(child, "keys") and hasattr(ref_child, "keys"):
                     walk(child, ref_child, f"{dotted}.")
 
-        walk(self.cfg, schema, "")
+        def plain(node):  # interpolations left unresolved: a broken one is another check's problem
+            try:
+                from omegaconf import DictConfig, OmegaConf
+            except ImportError:  # plain dicts only
+                return node
+            return OmegaConf.to_container(node, resolve=False) if isinstance(node, DictConfig) else node
+
+        walk(plain(self.cfg), plain(schema), "")
 
     def raise_if_any(self) -> None:
         if self.problems:
