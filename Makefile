@@ -32,3 +32,77 @@ test-slow: $(STAMP)
 
 clean:
 	rm -rf $(VENV)
+
+# One command per result of the reproduction-status table (README.md): each writes into results/ on purpose
+# (the recipes' own defaults write to the git-ignored outputs/). Costs on a 2-core CPU are in results/README.md.
+SEEDS ?= 0 1 2
+MUJOCO_TASKS ?= Hopper-v4 HalfCheetah-v4 Walker2d-v4
+MUJOCO_DATASETS ?= medium medium-replay medium-expert
+SAFETY_PAPER_TASKS ?= SafetyCarGoal1-v0 SafetyPointPush1-v0 SafetyRacecarCircle1-v0
+NOLOG := progress=false logger.backend=none
+
+.PHONY: reproduce-gridworld reproduce-classic-control reproduce-mujoco-datasets reproduce-mujoco-table \
+	reproduce-mujoco-iql reproduce-safety reproduce-safety-paper-tasks reproduce-safety-reward-sac \
+	reproduce-reward-transfer reproduce-inferred-alpha
+
+reproduce-gridworld: $(STAMP)  ## App. D: D.1 and D.2 beside the NUTS reference (results/gridworld_reference_*.json)
+	$(PY) recipes/gridworld.py experiment=d1 kl=meanfield results_path=results/gridworld_d1_meanfield.json
+	$(PY) recipes/gridworld.py experiment=d1 kl=full results_path=results/gridworld_d1_full.json
+	for p in state_action state; do $(PY) recipes/gridworld.py experiment=d2 kl=full reward_parameterization=$$p \
+		results_path=results/gridworld_d2_full_$$p.json; done
+	$(PY) recipes/gridworld.py experiment=d2 kl=meanfield reward_parameterization=state_action \
+		results_path=results/gridworld_d2_meanfield_state_action.json
+
+reproduce-classic-control: $(STAMP)  ## Fig. 2: CartPole, Acrobot (3k iterations) and LunarLander (10k), 10 draws
+	$(PY) recipes/classic_control.py 'envs=[CartPole-v1,Acrobot-v1]' seeds=10 train.iterations=3000 eval_episodes=300 \
+		progress=false results_path=results/classic_control_cartpole_acrobot.json \
+		plot_path=results/classic_control_cartpole_acrobot.png
+	$(PY) recipes/classic_control.py 'envs=[LunarLander-v2]' seeds=10 train.iterations=10000 eval_episodes=300 \
+		progress=false results_path=results/classic_control_lunarlander.json plot_path=results/classic_control_lunarlander.png
+	$(PY) scripts/replot_classic_control.py results/classic_control_cartpole_acrobot.json \
+		results/classic_control_lunarlander.json --out results/classic_control.png --json results/classic_control.json \
+		--table results/classic_control.md
+
+reproduce-mujoco-datasets: $(STAMP)  ## the D4RL-style datasets (git-ignored) from the committed experts and snapshots
+	for t in $(MUJOCO_TASKS); do OMP_NUM_THREADS=1 $(PY) recipes/make_demos.py "envs=[$$t]" mujoco.dataset_steps=300000 \
+		mujoco.demonstrations=false; done
+
+reproduce-mujoco-table: reproduce-mujoco-datasets  ## Table 1, the paper's argmax apprentice, 9 rows x 3 seeds
+	for t in $(MUJOCO_TASKS); do for d in $(MUJOCO_DATASETS); do $(PY) recipes/mujoco_offline.py "tasks=[$$t]" \
+		"datasets=[$$d]" qvirl.iterations=20000 progress=false results_path=results/mujoco_offline/$$t-$$d.json \
+		table_path=results/mujoco_offline/$$t-$$d.md checkpoint.dir=ckpt/mujoco_offline; done; done
+	$(PY) scripts/make_mujoco_table.py $(foreach t,$(MUJOCO_TASKS),$(foreach d,$(MUJOCO_DATASETS),results/mujoco_offline/$(t)-$(d).json)) \
+		--out results/mujoco_table.md
+
+reproduce-mujoco-iql: reproduce-mujoco-datasets  ## Table 1 with SEABO's protocol: each reward labels the data, IQL learns
+	for t in $(MUJOCO_TASKS); do for d in $(MUJOCO_DATASETS); do $(PY) recipes/mujoco_iql.py task=$$t dataset=$$d \
+		"seeds=[$(shell echo $(SEEDS) | tr ' ' ',')]" progress=false checkpoint.dir=ckpt/mujoco_iql \
+		results_dir=results/mujoco_iql; done; done
+	$(PY) scripts/make_mujoco_iql_table.py results/mujoco_iql/*.json --out results/mujoco_iql.md
+
+reproduce-safety: $(STAMP)  ## Table 2's imitation and safety claims: the default main job, 3 seeds, both tasks
+	for k in $(SEEDS); do $(PY) recipes/safety_online.py $(NOLOG) seed=$$k results_dir=results \
+		models_dir=models/safety_online; done
+	for k in $(SEEDS); do $(PY) recipes/safety_online.py $(NOLOG) workers=1 seed=$$k env.name=SafetyCarGoal1-v0 \
+		actor.compare_candidates=true results_dir=results/safety_study/car_policy models_dir=models/car_policy; done
+
+reproduce-safety-paper-tasks: $(STAMP)  ## Table 2's three tasks with the paper's settings, 10k iterations, one seed
+	for t in $(SAFETY_PAPER_TASKS); do $(PY) recipes/safety_online.py --config-name safety_online_paper env.name=$$t \
+		train.iterations=10000 train.collect_every=1000 bc.iterations=10000 avril.iterations=10000 eval.episodes=20 \
+		results_dir=results/paper_runs models_dir=models/paper_runs logger.backend=none; done
+	$(PY) scripts/make_safety_table.py --results results results/paper_runs --out results/safety_table.md
+
+reproduce-safety-reward-sac: $(STAMP)  ## SAC on the learned reward mu_R and on mu_R - kappa sigma_R (App. D.1's use)
+	for task in SafetyPointGoal1-v0:reward_sac SafetyCarGoal1-v0:car_reward_sac; do t=$${task%%:*}; out=$${task##*:}; \
+		for k in $(SEEDS); do $(PY) recipes/safety_online.py $(NOLOG) seed=$$k env.name=$$t \
+			results_dir=outputs/$$out/posteriors models_dir=models/$$out/posteriors; done; \
+		for k in $(SEEDS); do $(PY) recipes/safety_reward_sac.py env.name=$$t "seeds=[$$k]" \
+			posteriors_dir=models/$$out/posteriors results_dir=results/safety_study/$$out models_dir=models/$$out/sac \
+			checkpoint.dir=ckpt/$$out progress=false; done; done
+
+reproduce-reward-transfer: $(STAMP)  ## DQN on the learned reward (CartPole, Acrobot)
+	$(PY) recipes/reward_transfer.py progress=false results_path=results/reward_transfer.json \
+		table_path=results/reward_transfer.md plot_path=results/reward_transfer.png
+
+reproduce-inferred-alpha: $(STAMP)  ## alpha inferred with the reward (Sec. 5.1)
+	$(PY) scripts/inferred_alpha.py

@@ -4,7 +4,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import torch
-from torchrl.objectives import BCLoss
+from torchrl_qvirl.objectives import BCLoss
 
 from torchrl_qvirl import (InputStandardizer, PosteriorPolicyLoss, QVIRLActor, QVIRLEncoder, QVIRLLoss, make_posterior_policy,
                            risk_coefficient)

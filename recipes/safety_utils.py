@@ -6,7 +6,7 @@ from pathlib import Path
 
 import torch
 from omegaconf import OmegaConf
-from torchrl.objectives import BCLoss
+from torchrl_qvirl.objectives import BCLoss
 
 from torchrl_qvirl import (InputStandardizer, PosteriorPolicyLoss, QVIRLActor, QVIRLEncoder, QVIRLLoss, make_posterior_policy,
                            risk_coefficient)

@@ -79,7 +79,7 @@ def _make_logger(cfg: DictConfig):
     from torchrl.record.loggers import get_logger
 
     kwargs = {"wandb_kwargs": {"mode": "offline", "config": _resolved(cfg)}} if cfg.logger.backend == "wandb" else {}
-    return get_logger(cfg.logger.backend, logger_name="results/experts/logs", experiment_name=cfg.logger.exp_name, **kwargs)
+    return get_logger(cfg.logger.backend, logger_name="outputs/experts/logs", experiment_name=cfg.logger.exp_name, **kwargs)
 
 
 def _returns(env_name: str, actor, num_episodes: int, seed: int) -> dict:

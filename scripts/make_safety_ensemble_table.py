@@ -4,9 +4,9 @@ over the ensembles (each ensemble's value is its mean over the same 20 test epis
 ``scripts/safety_ensemble.py`` output or a ``recipes/safety_online.py ensemble.members=K`` results file.
 
     python scripts/make_safety_ensemble_table.py --task SafetyPointGoal1-v0 \\
-        --ensembles results/safety_study/point_h3_ensemble/*.json \\
-        --runs results/safety_study/amd_default results/safety_study/point_h3_default \\
-        --out results/safety_study/point_h3_ensemble/decision.md
+        --ensembles results/safety_study/point_ensemble/*.json \\
+        --runs results/safety_study/amd_default results/safety_study/point_ensemble_members \\
+        --out results/safety_study/point_ensemble/decision.md
 
 Rows: the mixture's mean and RA apprentices, the mean of the members' BC actions (BC-ensemble), and the
 members' own single-run QVIRL-mean, QVIRL-RA and BC averaged over the group; then the two goals

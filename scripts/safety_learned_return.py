@@ -1,7 +1,7 @@
 """The learned return of the posterior's own apprentices: what SAC on the posterior reward is compared with.
 
     python scripts/safety_learned_return.py --models models/safety_rerun --seeds 0 1 2 \
-        --out results/safety_study/h4_sac/apprentices_learned_return.json
+        --out results/safety_study/reward_sac/apprentices_learned_return.json
 
 For each saved posterior (``recipes/safety_online.py``'s ``models_dir/<task>/seed<k>/qvirl``) its QVIRL-mean
 and QVIRL-RA apprentices run the main job's 20 test episodes: ``--apprentices candidates`` (the recipe's

@@ -9,8 +9,6 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 #: The folders (and files) whose tracked and new files are checked.
 COVERED = ("torchrl_qvirl", "recipes", "scripts", "tests", "benchmarks", "README.md", "results", "docs")
-#: Not checked yet, to be added: the MuJoCo study's files and the training-speed record under results/.
-NOT_YET = ("results/mujoco_", "results/train_speed.")
 _ORDINALS = ("first|second|third|fourth|fifth|sixth|seventh|eighth|ninth|tenth|eleventh|twelfth|thirteenth|"
              "fourteenth|fifteenth|sixteenth|seventeenth|eighteenth|nineteenth|twentieth|[0-9]+(?:st|nd|rd|th)")
 #: What a diary mention looks like. "stop" alone is software (early stopping, ``stop()``, a rollout that
@@ -38,7 +36,7 @@ def _tracked_files() -> list[Path]:
     out = subprocess.run(["git", "ls-files", "-z", "--cached", "--others", "--exclude-standard", "--", *COVERED],
                          cwd=ROOT, capture_output=True, check=True)
     this = Path(__file__).resolve()  # its patterns would match themselves
-    names = sorted({n for n in out.stdout.decode().split("\0") if n and not n.startswith(NOT_YET)})
+    names = sorted({n for n in out.stdout.decode().split("\0") if n})
     return [p for p in (ROOT / n for n in names) if p.is_file() and p != this]
 
 

@@ -1,4 +1,7 @@
 """torchrl-qvirl: Q-based Variational Bayesian IRL (QVIRL) as TorchRL components."""
+from torchrl_qvirl._dependency_notices import drop_unused_notices
+
+drop_unused_notices()  # before anything imports gymnasium
 from torchrl_qvirl import functional
 from torchrl_qvirl.modules import (
     THOMPSON_NUGGET,

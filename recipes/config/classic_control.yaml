@@ -31,9 +31,9 @@ checkpoint:
   every: 5000
 threads: 1
 progress: true
-models_dir: models/classic_control   # final models: QVIRL posteriors (save_model) and BC/AVRIL state_dicts
-results_path: results/classic_control.json
-plot_path: results/classic_control.png
+models_dir: outputs/classic_control/models   # final models: QVIRL posteriors (save_model) and BC/AVRIL state_dicts
+results_path: outputs/classic_control/classic_control.json
+plot_path: outputs/classic_control/classic_control.png
 hydra:
   run:
     dir: .

@@ -14,12 +14,12 @@ lr: 0.1
 seed: 0
 risk_kappa: 2.0                    # D.1's risk-averse apprentice plans on mean - kappa * std
 reference_path: results/gridworld_reference_${experiment}.json   # MCMC reference (scripts/make_gridworld_reference.py)
-results_path: results/gridworld_${experiment}.json
+results_path: outputs/gridworld/gridworld_${experiment}.json
 plot_path: null                    # default: results_path with .png
 checkpoint:
   dir: null                        # DIR: the fit checkpoints under DIR; the same command resumes
   every: 2000
-models_dir: models/gridworld       # the fitted posterior (save_model) under <models_dir>/<results_path stem>; null: not saved
+models_dir: outputs/gridworld/models       # the fitted posterior (save_model) under <models_dir>/<results_path stem>; null: not saved
 
 hydra:
   run:

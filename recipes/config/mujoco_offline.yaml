@@ -50,9 +50,9 @@ eval:
   seed: 200000
 threads: 1
 progress: true
-models_dir: models/mujoco_offline
-results_path: results/mujoco_offline.json
-table_path: results/mujoco_table.md
+models_dir: outputs/mujoco_offline/models
+results_path: outputs/mujoco_offline/mujoco_offline.json
+table_path: outputs/mujoco_offline/mujoco_table.md
 checkpoint:
   dir: null                    # DIR: each (task, dataset, seed, method) checkpoints under DIR; the same command resumes
   every: 10000

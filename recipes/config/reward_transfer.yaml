@@ -55,10 +55,10 @@ checkpoint:
   every: 5000
 threads: 1
 progress: true
-models_dir: models/reward_transfer   # QVIRL posteriors (save_model) and DQN agents, per env and seed
-results_path: results/reward_transfer.json
-table_path: results/reward_transfer.md
-plot_path: results/reward_transfer.png
+models_dir: outputs/reward_transfer/models   # QVIRL posteriors (save_model) and DQN agents, per env and seed
+results_path: outputs/reward_transfer/reward_transfer.json
+table_path: outputs/reward_transfer/reward_transfer.md
+plot_path: outputs/reward_transfer/reward_transfer.png
 hydra:
   run:
     dir: .

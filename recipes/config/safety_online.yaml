@@ -89,8 +89,8 @@ seed: 0
 threads: 1                    # intra-op threads of each process
 workers: 2                    # processes (this machine's 2 cores): the ensemble's members train side by side and the test episodes are split among them; the same results as 1
 progress: true
-results_dir: results
-models_dir: models/safety_online   # final models: <task>/seed<k>/qvirl (save_model) and <method>.pt state_dicts
+results_dir: outputs/safety_online   # commit a result by copying it to results/ (or a make reproduce-* target)
+models_dir: outputs/safety_online/models   # final models: <task>/seed<k>/qvirl (save_model) and <method>.pt state_dicts
 hydra:
   run:
     dir: .

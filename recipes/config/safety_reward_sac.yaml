@@ -13,7 +13,7 @@ defaults:
 env:
   name: SafetyPointGoal1-v0
   action_box: posterior                # posterior: SAC acts in the box the posterior's reward was learned in (safety_online's env.action_box: SafetyCarGoal1's demonstrations span |a| <= 0.04) | env: the env's box
-posteriors_dir: models/safety_online   # recipes/safety_online.py's models_dir
+posteriors_dir: outputs/safety_online/models   # recipes/safety_online.py's models_dir
 seeds: [0, 1, 2]                       # posterior seeds; seed k also seeds its SAC agents
 agents:                                # name: kappa of the reward mu_R - kappa sigma_R (0: the posterior mean)
   SAC-mean: 0.0
@@ -47,8 +47,8 @@ checkpoint:
   every: 5000
 threads: 1
 progress: true
-results_dir: results/safety_reward_sac # <task>_seed<k>.json per seed and <task>.md over the seeds
-models_dir: models/safety_reward_sac   # the agents' weights, <task>/seed<k>/<agent>.pt
+results_dir: outputs/safety_reward_sac # <task>_seed<k>.json per seed and <task>.md over the seeds
+models_dir: outputs/safety_reward_sac/models   # the agents' weights, <task>/seed<k>/<agent>.pt
 hydra:
   run:
     dir: .

@@ -49,9 +49,9 @@ eval:
   final_seed: 100_000
 
 output:
-  checkpoint: experts/${env.name}.pt
+  checkpoint: outputs/experts/${env.name}.pt   # the recipes read experts/: copying one there is deliberate
   snapshot_dir: datasets/${env.name}-medium-snapshot   # MuJoCo only (large: kept out of git)
-  results: results/experts/${env.name}.json
+  results: outputs/experts/${env.name}.json
   save_best: true              # also write checkpoint + results (marked provisional) at every new best periodic score
 
 sac:                           # MuJoCo tasks (Hopper-v4, HalfCheetah-v4, Walker2d-v4): SAC instead of DQN

@@ -14,7 +14,7 @@ from typing import Literal
 import torch
 from tensordict import TensorDictBase
 from torch import nn
-from torchrl.objectives import BCLoss
+from torchrl_qvirl.objectives import BCLoss
 
 from torchrl_qvirl.data.member_replay import MemberReplay
 from torchrl_qvirl.modules.actor import QVIRLActor

@@ -159,7 +159,8 @@ def train_online(
         return env
 
     collector = Collector(create_env, policy, frames_per_batch=cfg.frames_per_collect, total_frames=-1,
-                          exploration_type=ExplorationType.RANDOM)
+                          exploration_type=ExplorationType.RANDOM,
+                          auto_register_policy_transforms=False)  # MLP policies need no InitTracker
     batches = iter(collector)
     policy_losses = dict(policy_losses or {})
     optimizer = _adam(loss, policy_losses, cfg.lr, cfg.weight_decay, cfg.policy_lr)
