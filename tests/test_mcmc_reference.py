@@ -4,12 +4,15 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import subprocess
+import sys
+
 import torch
-from pyro.ops.stats import effective_sample_size
 
 from torchrl_qvirl.envs import gridworld_d2
 from torchrl_qvirl.planning import boltzmann_log_likelihood, greedy_policy, optimal_q, value_iteration, value_iteration_num_iters
 from torchrl_qvirl.reference import combine_chains, compare_to_reference, nuts_reward_posterior, posterior_summary
+from pyro.ops.stats import effective_sample_size  # after torchrl_qvirl.reference, which keeps torch's validation default
 
 BELLMAN_ATOL = 1e-5
 #: Allowed |NUTS mean - exact mean| in Monte-Carlo standard errors (sd / sqrt(ESS)).
@@ -254,3 +257,14 @@ def test_compare_to_reference():
     assert "q_vs_q" not in out
     assert out["decisions"]["mean"]["match"] and not out["decisions"]["mean_minus_2std"]["match"]
     assert out["summary"]["decisions_match"] is False
+
+
+def test_importing_the_reference_keeps_torch_distribution_validation_default():
+    """pyro's import sets ``Distribution.set_default_validate_args(True)``; TorchRL sets it False and its
+    TanhNormal fails the support check when it is True, so importing the NUTS reference must leave it."""
+    code = ("import torch; from torchrl.modules import TanhNormal; before = torch.distributions.Distribution._validate_args; "
+            "import torchrl_qvirl.reference.mcmc; import torchrl_qvirl; "
+            "print(before, torch.distributions.Distribution._validate_args)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    assert out == ["False", "False"], out
+

@@ -20,11 +20,18 @@ from __future__ import annotations
 import time
 from typing import Literal
 
-import pyro
 import torch
-from pyro.infer import MCMC, NUTS
-from pyro.ops.stats import effective_sample_size, split_gelman_rubin
-from torch import Tensor
+
+# Importing pyro sets torch's process-wide default ``Distribution.set_default_validate_args(__debug__)``,
+# which undoes TorchRL's ``False`` and makes TorchRL's TanhNormal fail its support check inside IQL's
+# actor loss. Our NUTS sampler validates nothing through that default, so the caller's setting is kept.
+_VALIDATE_ARGS_BEFORE_PYRO = torch.distributions.Distribution._validate_args
+import pyro  # noqa: E402
+from pyro.infer import MCMC, NUTS  # noqa: E402
+from pyro.ops.stats import effective_sample_size, split_gelman_rubin  # noqa: E402
+
+torch.distributions.Distribution.set_default_validate_args(_VALIDATE_ARGS_BEFORE_PYRO)
+from torch import Tensor  # noqa: E402
 
 from torchrl_qvirl.planning.tabular import boltzmann_log_likelihood, optimal_q
 
