@@ -1,15 +1,17 @@
-# Two commands on a fresh machine: `make demo` (the main job) and `make test` (the tests).
-# Both create and fill .venv first from constraints.txt (the verified pins; pyproject.toml holds the
-# ranges): torch at its pin first (an open range pulls a multi-GB CUDA build), then the package with
-# every extra and the tests, then safety-gymnasium with --no-deps (its pygame==2.1.0 has no 3.11 wheel).
+# Two commands on a fresh machine: `make demo` (the main job) and `make test` (the tests); `make docs` builds
+# the documentation. All create and fill .venv first from constraints.txt (the verified pins; pyproject.toml
+# holds the ranges): torch at its pin first (an open range pulls a multi-GB CUDA build), then the package with
+# every extra and the tests, then safety-gymnasium with --no-deps (its pygame==2.1.0 has no 3.11 wheel);
+# `make docs` adds the [docs] extra (sphinx, furo, sphinx-gallery, myst-parser) at its pins.
 PYTHON ?= python3.11
 VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+DOCS_STAMP := $(VENV)/.installed-docs
 CONSTRAINTS := constraints.txt
 pin = $(shell grep -E '^$(1)==' $(CONSTRAINTS) | head -n 1)
 
-.PHONY: demo test test-slow venv clean
+.PHONY: demo test test-slow docs venv clean
 
 venv: $(STAMP)
 
@@ -30,8 +32,17 @@ test: $(STAMP)
 test-slow: $(STAMP)
 	$(PY) -m pytest -q -m slow
 
+$(DOCS_STAMP): $(STAMP)
+	$(PY) -m pip install -q -c $(CONSTRAINTS) -e ".[docs]"
+	touch $(DOCS_STAMP)
+
+# The site in docs/_build/html: the guide, the API reference, the tutorials (run by sphinx-gallery, a few
+# minutes) and the reproduction page; any warning fails the build.
+docs: $(DOCS_STAMP)
+	$(PY) -m sphinx -b html -W --keep-going docs docs/_build/html
+
 clean:
-	rm -rf $(VENV)
+	rm -rf $(VENV) docs/_build docs/auto_tutorials docs/sg_execution_times.rst
 
 # One command per result of the reproduction-status table (README.md): each writes into results/ on purpose
 # (the recipes' own defaults write to the git-ignored outputs/). Costs on a 2-core CPU are in results/README.md.

@@ -29,7 +29,7 @@ def check_config(cfg) -> None:
     c.int_entries("num_trajectories", 1)
     c.integer("seeds", 1)
     c.integer("eval_episodes", 1)
-    c.integer("eval_seed")
+    c.seed("eval_seed")
     for key in ("iterations", "batch_size", "embedding_dim"):
         c.integer(f"train.{key}", 1)
     c.number("train.lr", 0, open_min=True)

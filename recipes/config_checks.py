@@ -38,14 +38,53 @@ def recipe_checker(cfg, recipe: str, *, open_sections=("hydra", "defaults")) -> 
     return checker
 
 
+def pool_problem(path, *, obs_dim: int | None = None) -> str | None:
+    """The problem of the demonstration pool or dataset at ``path`` (a tensordict memmap directory) that
+    shows without reading its data, or None: not a directory, an unreadable ``meta.json``, a missing or
+    truncated ``<key>.memmap`` (:func:`~torchrl_qvirl.data.demonstrations.check_memmap_files`: sizes
+    from the metadata), a key of :data:`~torchrl_qvirl.data.REQUIRED_KEYS` missing, observations not
+    ``obs_dim`` wide. Reads the ``meta.json`` files and the files' sizes only (milliseconds for a pool of
+    any size), so a recipe checks every pool it will load before the first one trains; the values
+    (and digests) are checked when the pool is loaded."""
+    import json
+
+    from torchrl_qvirl.data import REQUIRED_KEYS
+    from torchrl_qvirl.data.demonstrations import DemonstrationError, check_memmap_files
+
+    path = Path(str(path))
+    if not path.is_dir():
+        return f"{path} is not a demonstration pool (a tensordict memmap directory)"
+    try:
+        check_memmap_files(path)
+        metas = {(): json.loads((path / "meta.json").read_text())}
+        if (path / "next" / "meta.json").exists():
+            metas[("next",)] = json.loads((path / "next" / "meta.json").read_text())
+    except (DemonstrationError, OSError, ValueError) as err:
+        return f"corrupt pool: {err}"
+    keys = {(*prefix, k): v for prefix, meta in metas.items() for k, v in meta.items()
+            if isinstance(v, dict) and "shape" in v}
+    missing = [".".join(k) if isinstance(k, tuple) else k for k in REQUIRED_KEYS
+               if (k if isinstance(k, tuple) else (k,)) not in keys]
+    if missing:
+        return f"corrupt pool {path}: its meta.json lists no {missing}"
+    width = list(keys[("observation",)]["shape"])[1:]
+    if obs_dim is not None and width != [obs_dim]:
+        return f"pool {path}: observations of shape {width}, the env's are [{obs_dim}] (a pool of another env?)"
+    return None
+
+
 def classic_env_problem(name, demo_dir) -> str | None:
-    """A classic-control env name and its demonstration pool under ``demo_dir``: the problem, or None."""
+    """A classic-control env name and its demonstration pool under ``demo_dir`` (:func:`pool_problem`):
+    the problem, or None."""
     problem = _classic(name)
     if problem:
         return problem
     pool = Path(str(demo_dir)) / name
     if not pool.exists():
         return f"no demonstration pool at {pool} (make it: python recipes/make_demos.py envs=[{name}])"
+    problem = pool_problem(pool, obs_dim=check_classic_env_name(name).obs_dim)
+    if problem:
+        return f"{problem} (remake it: python recipes/make_demos.py envs=[{name}])"
     return None
 
 
@@ -81,7 +120,7 @@ def check_train_expert(cfg) -> None:
                 "buffer.size", "buffer.batch_size", "eval.interval_frames", "eval.episodes"):
         c.integer(key, 1)
     c.integer("collector.init_random_frames", 0)
-    c.integer("seed")
+    c.seed("seed")
     for key in ("collector.eps_start", "collector.eps_end"):
         c.number(key, 0, 1)
     c.number("optim.lr", 0, open_min=True)
@@ -97,8 +136,8 @@ def check_train_expert(cfg) -> None:
 def _common_train_expert(c: ConfigChecker) -> None:
     for key in ("eval.final_episodes", "num_threads"):
         c.integer(key, 1)
-    c.integer("eval.seed")
-    c.integer("eval.final_seed")
+    c.seed("eval.seed")
+    c.seed("eval.final_seed")
     c.output_file("output.checkpoint")
     c.output_file("output.results")
     c.boolean("output.save_best")
@@ -115,7 +154,7 @@ def check_gridworld(cfg) -> None:
         c.problem("reward_parameterization=state ties R(s, ·) through a prior covariance: it needs kl=full")
     for key in ("iterations", "embedding_dim"):
         c.integer(key, 1)
-    c.integer("seed")
+    c.seed("seed")
     c.number("lr", 0, open_min=True)
     c.number("tie_scale", 0, open_min=True)
     c.number("risk_kappa", 0)
@@ -138,8 +177,11 @@ def check_make_demos(cfg) -> None:
             # the snapshot's replay is optional: without it medium-replay is not made (make_demos warns)
             needed = (expert,) if cfg.mujoco.get("only_demonstrations") else (expert, snapshot / "policy.pt")
             missing = [str(p) for p in needed if not p.exists()]
-            return (f"missing {missing} (train the expert: python recipes/train_expert.py env.name={name})"
-                    if missing else None)
+            if missing:
+                return f"missing {missing} (train the expert: python recipes/train_expert.py env.name={name})"
+            replay = snapshot / "replay"  # read for medium-replay when it exists: checked now, not after other envs
+            problem = pool_problem(replay, obs_dim=MUJOCO_ENVS[name].obs_dim) if replay.exists() else None
+            return f"the snapshot's replay: {problem}" if problem else None
         problem = _classic(name)
         if problem:
             return f"{problem} (or a Safety task: {sorted(SAFETY_TASKS)})"
@@ -150,7 +192,7 @@ def check_make_demos(cfg) -> None:
 
     c.entries("envs", env_problem)
     c.integer("num_trajectories", 1)
-    c.integer("seed")
+    c.seed("seed")
     c.integer("mujoco.dataset_steps", 1)
     c.choice("mujoco.expert_mode", ["random", "deterministic"])
     c.boolean("mujoco.only_demonstrations")
@@ -170,7 +212,7 @@ def check_safety_reward_sac(cfg) -> None:
     c = recipe_checker(cfg, "safety_reward_sac")
     c.valid("env.name", check_safety_task_name)
     c.choice("env.action_box", ("posterior", "env"), optional=True)
-    c.int_entries("seeds", 0)
+    c.seed_entries("seeds")
     agents = cfg.get("agents") or {}
     if not agents:
         c.problem("agents: give at least one `name: kappa` (kappa >= 0 of mu_R - kappa sigma_R)")
@@ -190,8 +232,8 @@ def check_safety_reward_sac(cfg) -> None:
                       f"models_dir={cfg.get('posteriors_dir')})")
     for key in ("score.episodes", "eval.episodes", "threads"):
         c.integer(key, 1)
-    c.integer("score.seed")
-    c.integer("eval.seed")
+    c.seed("score.seed")
+    c.seed("eval.seed")
     c.integer("eval.max_steps", 1, allow_none=True)
     c.choice("logger.backend", ("wandb", "csv", "tensorboard", "none"))
     c.boolean("progress")

@@ -24,8 +24,9 @@ DEMONSTRATIONS = ("dataset_top", "expert_pool")
 
 
 def check_config(cfg) -> None:
-    """Every problem of a ``recipes/config/mujoco_iql.yaml`` config at once, before any work."""
-    from config_checks import recipe_checker
+    """Every problem of a ``recipes/config/mujoco_iql.yaml`` config at once, before any work (the
+    dataset and the expert pool checked from their metadata: ``config_checks.pool_problem``)."""
+    from config_checks import pool_problem, recipe_checker
 
     c = recipe_checker(cfg, "mujoco_iql", open_sections=("hydra", "defaults", "seabo"))
     task, kind = cfg.get("task"), cfg.get("dataset")
@@ -33,15 +34,20 @@ def check_config(cfg) -> None:
     c.choice("dataset", list(D4RL_DATASETS))
     if task in MUJOCO_ENVS and kind in D4RL_DATASETS:
         data = Path(str(cfg.get("dataset_dir", "datasets"))) / f"{task}-{kind}"
+        remake = (f"python recipes/make_demos.py 'envs=[{task}]' mujoco.demonstrations=false "
+                  f"'mujoco.datasets=[{kind}]'")
         if not data.exists():
-            c.problem(f"dataset: no {kind} dataset at {data} (python recipes/make_demos.py 'envs=[{task}]' "
-                      f"mujoco.demonstrations=false 'mujoco.datasets=[{kind}]')")
+            c.problem(f"dataset: no {kind} dataset at {data} ({remake})")
+        elif problem := pool_problem(data, obs_dim=MUJOCO_ENVS[task].obs_dim):
+            c.problem(f"dataset: {problem} ({remake})")
     c.choice("demonstration", list(DEMONSTRATIONS))
     if cfg.get("demonstration") == "expert_pool" and task in MUJOCO_ENVS:
         pool = Path(str(cfg.get("expert_dir", "demos"))) / task
         if not pool.exists():
             c.problem(f"demonstration=expert_pool: no expert pool at {pool}")
-    c.int_entries("seeds", 0)
+        elif problem := pool_problem(pool, obs_dim=MUJOCO_ENVS[task].obs_dim):
+            c.problem(f"demonstration=expert_pool: {problem}")
+    c.seed_entries("seeds")
     seeds = list(cfg.get("seeds") or [])
     if len(set(seeds)) != len(seeds):
         c.problem(f"seeds={seeds}: repeated seeds")
@@ -55,7 +61,7 @@ def check_config(cfg) -> None:
                 "qvirl.embedding_dim", "qvirl.num_contrast_actions", "iql.iterations", "iql.batch_size",
                 "bc.iterations", "eval.episodes", "eval.every", "threads"):
         c.integer(key, 1)
-    c.integer("eval.seed")
+    c.seed("eval.seed")
     c.number("qvirl.expert_kl_proportion", 0, 1)
     for key in ("qvirl.lr", "qvirl.prior_scale", "qvirl.alpha", "bc.lr", "iql.lr", "iql.temperature"):
         c.number(key, 0, open_min=True)

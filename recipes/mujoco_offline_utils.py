@@ -44,16 +44,28 @@ def check_config(cfg) -> None:
     c = recipe_checker(cfg, "mujoco_offline")
 
     def task_problem(name):
+        """Every input of the task (its expert pool and each dataset, metadata only: pool_problem), so a
+        bad one for the last task is found before the first task trains."""
+        from config_checks import pool_problem
+
         if name not in MUJOCO_ENVS:
             return f"must be one of {sorted(MUJOCO_ENVS)}"
+        obs_dim, problems = MUJOCO_ENVS[name].obs_dim, []
         pool = Path(str(cfg.get("expert_dir", "demos"))) / name
         if not pool.exists():
-            return f"no expert pool at {pool} (train the expert, then python recipes/make_demos.py envs=[{name}])"
+            problems.append(f"no expert pool at {pool} (train the expert, then "
+                            f"python recipes/make_demos.py envs=[{name}])")
+        elif problem := pool_problem(pool, obs_dim=obs_dim):
+            problems.append(f"expert pool: {problem} (python recipes/make_demos.py envs=[{name}])")
         for kind in cfg.get("datasets") or []:
             data = Path(str(cfg.get("dataset_dir", "datasets"))) / f"{name}-{kind}"
-            if kind in DATASETS and not data.exists():
-                return f"no {kind} dataset at {data} (python recipes/make_demos.py envs=[{name}])"
-        return None
+            if kind not in DATASETS:
+                continue
+            if not data.exists():
+                problems.append(f"no {kind} dataset at {data} (python recipes/make_demos.py envs=[{name}])")
+            elif problem := pool_problem(data, obs_dim=obs_dim):
+                problems.append(f"{kind} dataset: {problem} (python recipes/make_demos.py envs=[{name}])")
+        return "; ".join(problems) or None
 
     c.entries("tasks", task_problem)
     c.entries("datasets", lambda k: None if k in DATASETS else f"must be one of {list(DATASETS)}")
@@ -68,7 +80,7 @@ def check_config(cfg) -> None:
                 "qvirl.embedding_dim", "qvirl.num_contrast_actions", "actor.num_candidates", "actor.iterations", "bc.iterations",
                 "eval.episodes", "threads"):
         c.integer(key, 1)
-    c.integer("eval.seed")
+    c.seed("eval.seed")
     c.number("qvirl.expert_kl_proportion", 0, 1)
     for key in ("qvirl.lr", "qvirl.prior_scale", "qvirl.alpha", "bc.lr", "actor.lr", "actor.alpha_init"):
         c.number(key, 0, open_min=True)

@@ -59,8 +59,8 @@ def check_config(cfg) -> None:
         c.problem(f"qvirl: unknown keys {unknown} (known: {sorted(known)})")
     for key in ("score.episodes", "eval.episodes", "threads"):
         c.integer(key, 1)
-    c.integer("score.seed")
-    c.integer("eval.seed")
+    c.seed("score.seed")
+    c.seed("eval.seed")
     c.boolean("progress")
     c.output_dir("models_dir")
     c.checkpointing()

@@ -29,10 +29,10 @@ def _patch_for_faults():
         calls = {"n": 0}
         original = ckpt.atomic_torch_save
 
-        def stalled(obj, path):
+        def stalled(obj, path, **kwargs):
             calls["n"] += 1
             if calls["n"] < stall:
-                return original(obj, path)
+                return original(obj, path, **kwargs)
 
             def half(f):
                 f.write(b"PK\x03\x04" + b"\0" * 4096)  # the start of a torch zip, then the process hangs

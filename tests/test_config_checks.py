@@ -226,3 +226,127 @@ def test_every_recipe_refuses_keys_its_config_does_not_know(recipe, monkeypatch)
     text = str(err.value)
     assert f"{section}.{key}x: unknown key (did you mean {section}.{key}?)" in text, text
     assert "no_such_option: unknown key" in text, text
+
+
+# ------------------------------------------------------------------ every input pool, before any training
+def _pool(path: Path, obs_dim: int, n: int = 6) -> Path:
+    """A small demonstration pool (tensordict memmap, the layout recipes/make_demos.py writes)."""
+    import torch
+    from tensordict import TensorDict
+
+    flags = torch.zeros(n, 1, dtype=torch.bool)
+    flags[-1] = True
+    td = TensorDict(observation=torch.randn(n, obs_dim), action=torch.zeros(n, dtype=torch.long),
+                    traj_id=torch.zeros(n, dtype=torch.long), step=torch.arange(n),
+                    next=TensorDict(observation=torch.randn(n, obs_dim), reward=torch.zeros(n, 1), terminated=flags,
+                                    truncated=torch.zeros(n, 1, dtype=torch.bool), done=flags, batch_size=[n]),
+                    batch_size=[n])
+    td.memmap(prefix=str(path), num_threads=0)
+    return path
+
+
+def _truncate(file: Path) -> None:
+    file.write_bytes(file.read_bytes()[: file.stat().st_size // 2])
+
+
+def test_classic_recipes_check_every_envs_pool_before_training(tmp_path, monkeypatch):
+    """The pool of the second env (corrupt, or another env's) was found only after the first env trained
+    (the check saw that the folder exists); both classic recipes now read each pool's metadata first."""
+    import reward_transfer_utils
+
+    monkeypatch.chdir(ROOT)
+    _pool(tmp_path / "CartPole-v1", 4)
+    _truncate(_pool(tmp_path / "Acrobot-v1", 6) / "next" / "observation.memmap")
+    _pool(tmp_path / "LunarLander-v2", 4)  # CartPole's observations, not LunarLander's 8
+    envs = "envs=[CartPole-v1,Acrobot-v1,LunarLander-v2]"
+    for check in (classic_control_utils.check_config, reward_transfer_utils.check_config):
+        name = "classic_control" if check is classic_control_utils.check_config else "reward_transfer"
+        with pytest.raises(ConfigError) as err:
+            check(_config(name, envs, f"demo_dir={tmp_path}"))
+        text = str(err.value)
+        assert "envs[0]" not in text, text
+        assert (f"envs[1]='Acrobot-v1': corrupt pool: {tmp_path / 'Acrobot-v1' / 'next' / 'observation.memmap'}: "
+                "72 bytes, expected 144") in text, text
+        assert (f"envs[2]='LunarLander-v2': pool {tmp_path / 'LunarLander-v2'}: observations of shape [4], the env's "
+                "are [8] (a pool of another env?) (remake it: python recipes/make_demos.py envs=[LunarLander-v2])") in text, text
+    (tmp_path / "CartPole-v1" / "meta.json").write_text("{not json")
+    with pytest.raises(ConfigError, match=r"envs\[0\]='CartPole-v1': corrupt pool: .*meta.json: unreadable memmap metadata"):
+        classic_control_utils.check_config(_config("classic_control", "envs=[CartPole-v1]", f"demo_dir={tmp_path}"))
+
+
+def test_mujoco_recipes_check_every_pool_and_dataset_before_training(tmp_path, monkeypatch):
+    """mujoco_offline returned the first missing input of a task only and never looked inside one;
+    mujoco_iql saw that the dataset folder exists. Now every expert pool and dataset of every task is
+    checked from its metadata, and every problem is listed."""
+    import mujoco_iql_utils
+    import mujoco_offline_utils
+
+    monkeypatch.chdir(ROOT)
+    experts, data = tmp_path / "demos", tmp_path / "datasets"
+    _pool(experts / "Hopper-v4", 11)
+    _pool(experts / "HalfCheetah-v4", 17)
+    _pool(data / "Hopper-v4-medium", 11)
+    _pool(data / "Hopper-v4-medium-replay", 17)  # another task's dataset
+    _pool(data / "HalfCheetah-v4-medium", 17)
+    (_pool(data / "HalfCheetah-v4-medium-replay", 17) / "action.memmap").unlink()
+    with pytest.raises(ConfigError) as err:
+        mujoco_offline_utils.check_config(_config(
+            "mujoco_offline", "tasks=[Hopper-v4,HalfCheetah-v4]", "datasets=[medium,medium-replay]",
+            f"expert_dir={experts}", f"dataset_dir={data}"))
+    text = str(err.value)
+    assert "tasks[0]='Hopper-v4': medium-replay dataset: pool " in text and "observations of shape [17], the env's are [11]" in text, text
+    assert (f"tasks[1]='HalfCheetah-v4': medium-replay dataset: corrupt pool: {data / 'HalfCheetah-v4-medium-replay' / 'action.memmap'}: "
+            "missing") in text, text
+    mujoco_offline_utils.check_config(_config("mujoco_offline", "tasks=[Hopper-v4,HalfCheetah-v4]", "datasets=[medium]",
+                                              f"expert_dir={experts}", f"dataset_dir={data}"))
+    with pytest.raises(ConfigError, match=r"dataset: corrupt pool: .*action.memmap: missing .*make_demos"):
+        mujoco_iql_utils.check_config(_config("mujoco_iql", "task=HalfCheetah-v4", "dataset=medium-replay",
+                                              f"dataset_dir={data}"))
+    _truncate(experts / "Hopper-v4" / "observation.memmap")
+    with pytest.raises(ConfigError, match=r"demonstration=expert_pool: corrupt pool: .*observation.memmap: 132 bytes, expected 264"):
+        mujoco_iql_utils.check_config(_config("mujoco_iql", "task=Hopper-v4", "dataset=medium", "demonstration=expert_pool",
+                                              f"dataset_dir={data}", f"expert_dir={experts}"))
+
+
+# ------------------------------------------------------------------ seeds
+def _seed_keys(cfg, prefix=""):
+    """Every ``seed``/``*_seed`` key of a config and every ``seeds`` list (the counts named seeds excluded)."""
+    for key, value in cfg.items():
+        path = f"{prefix}{key}"
+        if hasattr(value, "items"):
+            yield from _seed_keys(value, path + ".")
+        elif key == "seed" or str(key).endswith("_seed") or (key == "seeds" and hasattr(value, "__len__")):
+            yield path, value
+
+
+@pytest.mark.parametrize("recipe", sorted(RECIPE_CHECKS))
+def test_every_recipe_refuses_negative_seeds(recipe, monkeypatch):
+    """``python recipes/safety_online.py seed=-1`` failed only after BC trained (the env refused the seed);
+    every recipe's check now refuses a negative seed, and a seed beyond numpy's 2**32 - 1."""
+    import importlib
+
+    import config_checks
+
+    monkeypatch.chdir(ROOT)
+    module, name = RECIPE_CHECKS[recipe]
+    check = getattr(importlib.import_module(module), name)
+    cfg = config_checks.config_schema(recipe)
+    cfg.pop("defaults", None)
+    cfg.pop("hydra", None)
+    keys = list(_seed_keys(cfg))
+    assert keys, recipe
+    overrides = {}
+    for key, value in keys:
+        overrides[key] = [0, -1] if key.endswith("seeds") else -1
+    bad = OmegaConf.merge(cfg, OmegaConf.from_dotlist([f"{k}={v}" for k, v in overrides.items()]))
+    with pytest.raises(ConfigError) as err:
+        check(bad)
+    text = str(err.value)
+    rule = "a seed must be an integer in [0, 4294967295] (gymnasium and numpy refuse negative seeds)"
+    for key in overrides:
+        shown = f"{key}[1]=-1" if key.endswith("seeds") else f"{key}=-1"
+        assert f"{shown}: {rule}" in text, (key, text)
+    first, _ = keys[0]
+    huge = OmegaConf.merge(cfg, OmegaConf.from_dotlist([f"{first}={[2**32] if first.endswith('seeds') else 2**32}"]))
+    with pytest.raises(ConfigError, match="4294967296.*a seed must be an integer"):
+        check(huge)

@@ -2,6 +2,7 @@
 and the committed CartPole expert pool."""
 from __future__ import annotations
 
+import os
 import re
 from pathlib import Path
 
@@ -31,7 +32,8 @@ ACT_SPEC = Categorical(2)
 
 def make_pool(lengths=(3, 2, 4), obs_dim=OBS, num_actions=2, seed=0, first_id=0) -> TensorDict:
     """Valid pool: trajectories of ``lengths`` (ids first_id, first_id+1, ...); each ends with
-    ``terminated`` except the last, which ends ``truncated``."""
+    ``terminated`` except the last, which ends ``truncated``; inside one, each row's next observation
+    is the next row's observation."""
     gen = torch.Generator().manual_seed(seed)
     n = sum(lengths)
     traj = torch.cat([torch.full((t,), first_id + i, dtype=torch.long) for i, t in enumerate(lengths)])
@@ -41,11 +43,17 @@ def make_pool(lengths=(3, 2, 4), obs_dim=OBS, num_actions=2, seed=0, first_id=0)
     truncated = torch.zeros(n, 1, dtype=torch.bool)
     terminated[ends[:-1]] = True
     truncated[ends[-1]] = True
+    observation = torch.randn(n, obs_dim, generator=gen)
+    action = torch.randint(num_actions, (n,), generator=gen)
+    next_observation = torch.randn(n, obs_dim, generator=gen)
+    inside = torch.ones(n, dtype=torch.bool)
+    inside[ends] = False  # rows whose next row continues their trajectory: the observations chain
+    next_observation[:-1][inside[:-1]] = observation[1:][inside[:-1]]
     return TensorDict(
-        observation=torch.randn(n, obs_dim, generator=gen),
-        action=torch.randint(num_actions, (n,), generator=gen),
+        observation=observation,
+        action=action,
         next=TensorDict(
-            observation=torch.randn(n, obs_dim, generator=gen),
+            observation=next_observation,
             reward=torch.randn(n, 1, generator=gen),
             terminated=terminated,
             truncated=truncated,
@@ -569,3 +577,114 @@ def test_transitions_to_pool_splits_a_resumed_collectors_reused_ids():
     inter["next", "done"][3] = True  # traj 1 now ends at its second row
     pool = transitions_to_pool(inter)
     assert pool["action"].squeeze(-1).tolist() == [0, 1, 2, 3, 4] and pool["traj_id"].tolist() == [0, 0, 0, 1, 1]
+
+
+# ------------------------------------------------------------------ digests, chaining, refused targets
+def _flip(path: Path, offset: int, mask: int = 0x01) -> None:
+    data = bytearray(path.read_bytes())
+    data[offset] ^= mask
+    path.write_bytes(bytes(data))
+
+
+def test_a_flipped_byte_in_a_pool_is_refused_naming_the_file(tmp_path):
+    """Sizes are unchanged, values stay finite: only the digest written with the pool tells."""
+    td, path = _saved(tmp_path)
+    target = path / "next" / "reward.memmap"
+    _flip(target, 4 * 2 + 3)  # row 2's float32 exponent byte: a finite, wrong reward
+    with pytest.raises(DemonstrationError, match=rf"{re.escape(str(target))}: SHA-256 differs"):
+        load_demonstrations(path)
+    # the rule for pools written before digests existed: no digests.json, loaded with the size checks only
+    (path / "digests.json").unlink()
+    loaded = load_demonstrations(path)
+    assert loaded["next", "reward"][2] != td["next", "reward"][2]
+
+
+def test_committed_pools_carry_digests_and_load():
+    pools = [p for p in sorted((ROOT / "demos").iterdir()) if p.is_dir()]
+    pools += sorted((ROOT / "datasets").glob("*-snapshot/replay"))
+    assert len(pools) >= 15
+    for pool in pools:
+        assert (pool / "digests.json").exists(), pool
+        assert load_demonstrations(pool).batch_size[0] > 0
+
+
+def test_rows_that_do_not_chain_are_refused_naming_the_pool_and_row(tmp_path):
+    td = make_pool((5, 4, 6))
+    broken = td.clone()
+    broken["next", "observation"][6] += 1.0  # inside traj 1 (rows 5..8)
+    path = save_demonstrations(broken, tmp_path / "broken")
+    with pytest.raises(DemonstrationError, match=rf"{re.escape(str(path))}: row 6's 'next.observation' is not "
+                                                 r"row 7's 'observation' inside traj_id 1"):
+        load_demonstrations(path)
+    assert load_demonstrations(path, chained=False).batch_size[0] == 15
+    swapped = td.clone()
+    rows = torch.arange(15)
+    rows[[1, 2]] = rows[[2, 1]]  # rows 1 and 2 swapped in time, 'step' left in order
+    for key in ("observation", "action", ("next", "observation"), ("next", "reward")):
+        swapped.set(key, td.get(key)[rows])
+    np.savez(tmp_path / "swapped.npz", **_npz_arrays(swapped))
+    with pytest.raises(DemonstrationError, match=r"swapped\.npz: row 0's 'next.observation' is not row 1's"):
+        load_demonstrations(tmp_path / "swapped.npz")
+
+
+def test_npz_zero_d_array_is_named(tmp_path):
+    arrays = _npz_arrays(make_pool())
+    arrays["observation"] = np.array(1.0)
+    np.savez(tmp_path / "pool.npz", **arrays)
+    with pytest.raises(DemonstrationError, match=r"pool\.npz: \['observation'\] are 0-d arrays"):
+        load_demonstrations(tmp_path / "pool.npz")
+
+
+def test_npz_float_terminated_is_named_not_a_done_position(tmp_path):
+    arrays = _npz_arrays(make_pool((4, 3)))
+    del arrays["done"]
+    arrays["terminated"] = np.where(arrays["terminated"], 1.0, 0.99)  # a discount, not a flag
+    np.savez(tmp_path / "pool.npz", **arrays)
+    with pytest.raises(DemonstrationError, match=r"pool\.npz: 'terminated' must be boolean \(or 0/1\), row 0 is 0\.99"):
+        load_demonstrations(tmp_path / "pool.npz")
+
+
+def test_edited_meta_json_shape_names_the_file(tmp_path):
+    import json
+
+    _, path = _saved(tmp_path)
+    (path / "digests.json").unlink(missing_ok=True)  # caught even without digests
+    meta = json.loads((path / "meta.json").read_text())
+    meta["shape"] = [14]
+    (path / "meta.json").write_text(json.dumps(meta))
+    meta_json = re.escape(str(path / "meta.json"))
+    with pytest.raises(DemonstrationError, match=rf"{meta_json}: '\w+' has shape \[15(, 3)?\], "
+                                                 r"which does not start with the batch shape \[14\]"):
+        load_demonstrations(path)
+
+
+def test_save_refuses_a_target_that_is_not_a_pool(tmp_path):
+    td = make_pool()
+    folder = tmp_path / "mine"
+    folder.mkdir()
+    (folder / "thesis.tex").write_text("mine")
+    with pytest.raises(FileExistsError, match=r"mine: holds files that are not a demonstrations"):
+        save_demonstrations(td, folder)
+    assert (folder / "thesis.tex").read_text() == "mine"
+    plain = tmp_path / "notes.txt"
+    plain.write_text("mine")
+    with pytest.raises(FileExistsError, match=r"notes\.txt: a file is there"):
+        save_demonstrations(td, plain)
+    assert plain.read_text() == "mine"
+    save_demonstrations(td, folder, overwrite=True)
+    assert not (folder / "thesis.tex").exists() and (load_demonstrations(folder) == td).all()
+    other = make_pool(seed=1)
+    save_demonstrations(other, folder)  # a pool of ours: replaced
+    (folder / "digests.json").unlink()  # written before digests: recognised by its meta.json
+    save_demonstrations(td, folder)
+    assert (load_demonstrations(folder) == td).all()
+
+
+def test_saved_pool_files_follow_the_umask(tmp_path):
+    old = os.umask(0o022)
+    try:
+        _, path = _saved(tmp_path)
+    finally:
+        os.umask(old)
+    assert {p.stat().st_mode & 0o777 for p in path.rglob("*") if p.is_file()} == {0o644}
+    assert {p.stat().st_mode & 0o777 for p in [path, *path.rglob("*")] if p.is_dir()} == {0o755}

@@ -1,4 +1,5 @@
-"""The ``Examples:`` blocks of the public losses, actors and modules run as doctests."""
+"""The ``Examples:`` blocks run as doctests: those of every module that defines an exported class or function
+(``tests/api_exports.py``), and of the modules listed below."""
 import doctest
 import importlib
 
@@ -6,7 +7,10 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-MODULES = [
+from api_exports import defining_modules
+
+#: Modules with Examples blocks beside the defining modules of the exports.
+EXTRA_MODULES = [
     "torchrl_qvirl.modules.encoder",
     "torchrl_qvirl.modules.actor",
     "torchrl_qvirl.modules.distributions",
@@ -22,6 +26,7 @@ MODULES = [
     "torchrl_qvirl.trainers.iql",
     "torchrl_qvirl.record.provenance",
 ]
+MODULES = sorted(set(EXTRA_MODULES) | set(defining_modules()))
 
 
 @pytest.mark.parametrize("name", MODULES)

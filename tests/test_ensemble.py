@@ -400,3 +400,22 @@ def test_data_dependent_branch_names_the_loss():
     batch = continuous_batches("avril", 1)[0]
     with pytest.raises(RuntimeError, match="AVRILLoss branches on per-member tensor values"):
         VmappedLoss(losses)(batch)
+
+
+def test_value_checks_raise_eagerly_and_leave_the_vmapped_step_alone():
+    """The functional API's value checks (here: a fractional termination flag, read as True by ``.bool()``
+    before) raise in an eager call of a member's loss; inside VmappedLoss they are skipped (torch.vmap
+    cannot branch on a batched tensor's values), so K members still take vmapped Adam steps equal to
+    the members' separate steps."""
+    losses = make_losses("qvirl")
+    separate = [copy.deepcopy(loss) for loss in losses]
+    vloss = VmappedLoss(losses)
+    data = batches("qvirl", steps=3)
+    bad = data[0][0].clone()
+    bad.set(("kl", "next", "terminated"), torch.full_like(bad["kl", "next", "terminated"], 0.5, dtype=torch.float32))
+    with pytest.raises(ValueError, match="terminated must be bool or 0/1 flags; got values such as \\[0.5"):
+        separate[0](bad)
+    _step_together(vloss, separate, data, lambda params: torch.optim.Adam(params, lr=1e-2))
+    assert_params_equal(vloss, separate)
+    out = vloss(data[-1])
+    assert all(torch.isfinite(v).all() for k, v in out.items() if k.startswith("loss_"))

@@ -147,3 +147,34 @@ def test_one_member_trains_as_member_zero_of_an_ensemble(method):
         torch.testing.assert_close(a[key], b[key], rtol=1e-4, atol=1e-5, msg=key)
     other = together[1].state_dict()
     assert any(not torch.allclose(a[k].float(), other[k].float()) for k in a if a[k].is_floating_point())
+
+
+@pytest.mark.parametrize("method, members", [("qvirl", 2), ("avril", 1)])
+def test_a_diverging_run_says_it_diverged(tmp_path, method, members):
+    """lr = 1e8 (``recipes/classic_control.py train.lr=1e8``) blows the networks up within a few steps.
+    Vmapped members (the functional checks skipped) give a non-finite loss term; one eager AVRIL member
+    had its overflowing scale refused deep inside the KL ("scale must be a non-negative standard
+    deviation"). Both now raise TrainingDivergedError: the iteration, the term, lr / 10 to try; and the
+    checkpoint holds the last finite step, not the non-finite parameters."""
+    from torchrl_qvirl.trainers.checkpoint import Checkpointer
+    from torchrl_qvirl.trainers.loop import TrainingDivergedError
+
+    pool = load_demonstrations(ROOT / "demos" / "CartPole-v1")
+    demos = [sample_trajectories(pool, 1, seed=s) for s in range(members)]
+    cfg = OfflineConfig(iterations=40, lr=1e8)  # the recipe's networks (2x64)
+    checkpoint = Checkpointer(tmp_path / "ckpt", every=1)
+    with pytest.raises(TrainingDivergedError, match="^training diverged at iteration [0-9]+ of 40: ") as info:
+        train_offline(method, demos, 4, 2, cfg, seed=0, progress=False, checkpoint=checkpoint)
+    err = info.value
+    message = str(err)
+    assert message.endswith("; try a smaller learning rate, e.g. lr=1e+07 (the configured lr 1e+08 / 10)"), message
+    assert 0 < err.iteration < 40 and err.lrs == [1e8]
+    assert err.term is not None and err.term.startswith("loss_") and err.term in message
+    if members > 1:
+        assert f"the loss term {err.term} is " in message and "for members" in message
+    else:
+        assert "NonFiniteValueError" in message or "are non-finite" in message
+    saved = torch.load(checkpoint.path, weights_only=False)
+    assert saved["iteration"] <= err.iteration
+    flat = [v for v in saved["stateful"]["loss"].values() if isinstance(v, torch.Tensor) and v.is_floating_point()]
+    assert flat and all(torch.isfinite(v).all() for v in flat)

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import math
 
+import pytest
 import torch
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
@@ -200,3 +201,187 @@ def test_nan_guard_keeps_the_plain_gradient_where_the_kernel_rounds_to_one():
     for g, w in zip(got, want):
         assert torch.equal(g, w)
     assert got[0][0, 1].abs().sum() > 0  # the gradient that a `where` on k = 1 would drop
+
+
+# ------------------------------------------------------------------ the functional API's value checks
+def _inputs():
+    """Valid arguments of every function of the functional API (B = 4 transitions, A = 3 actions,
+    a 2-state, 2-action MDP)."""
+    gen = torch.Generator().manual_seed(0)
+    emb = torch.randn(8, 2, generator=gen)
+    joint = RBFKernel()(emb, emb)  # [2B, 2B]
+    t = torch.zeros(4, dtype=torch.bool)
+    return {
+        "meanfield_log_prob": dict(loc=torch.zeros(1, 3), scale=torch.ones(1, 3), corr=torch.eye(3)[None]),
+        "meanfield_log_prob_at": dict(loc=torch.zeros(2, 3), scale=torch.ones(2, 3), corr_row=torch.ones(2, 3),
+                                      index=torch.tensor([0, 2])),
+        "reward_moments": dict(q_loc=torch.zeros(4), q_scale=torch.ones(4), next_q_loc=torch.zeros(4),
+                               next_q_scale=torch.ones(4), cross_corr=torch.full((4,), 0.5), gamma=0.9, terminated=t),
+        "transition_reward_covariance": dict(q_scale=torch.ones(4), next_q_scale=torch.ones(4), joint_corr=joint,
+                                             gamma=0.9, terminated=t),
+        "tabular_reward_moments": dict(q_loc=torch.zeros(2, 2), q_scale=torch.ones(2, 2), corr=RBFKernel()(emb[:4], emb[:4]),
+                                       transition=torch.full((2, 2, 2), 0.5), gamma=0.9,
+                                       terminal=torch.tensor([False, True])),
+        "gaussian_kl": dict(loc=torch.zeros(4), scale=torch.ones(4), prior_loc=torch.zeros(4), prior_scale=1.0),
+        "gaussian_kl_full": dict(loc=torch.zeros(4), cov=torch.eye(4) + 0.5, prior_loc=torch.zeros(4),
+                                 prior_cov=torch.eye(4)),
+    }
+
+
+def _call(name, **changes):
+    from torchrl_qvirl import functional as F
+
+    return getattr(F, name)(**{**_inputs()[name], **changes})
+
+
+def _with(x, index, value):
+    x = x.clone().float() if not x.is_floating_point() else x.clone()
+    x[index] = value
+    return x
+
+
+NON_FINITE_LOCATIONS = [
+    ("meanfield_log_prob", "loc"), ("meanfield_log_prob_at", "loc"), ("reward_moments", "q_loc"),
+    ("reward_moments", "next_q_loc"), ("tabular_reward_moments", "q_loc"), ("gaussian_kl", "loc"),
+    ("gaussian_kl", "prior_loc"), ("gaussian_kl_full", "loc"), ("gaussian_kl_full", "prior_loc"),
+]
+
+
+@pytest.mark.parametrize("value", [float("nan"), float("inf"), -float("inf")])
+@pytest.mark.parametrize("name, arg", NON_FINITE_LOCATIONS)
+def test_non_finite_locations_are_refused_naming_the_argument(name, arg, value):
+    """A NaN or ±inf location raised nowhere (it came out as NaN): now a ValueError naming it."""
+    from torchrl_qvirl.functional import NonFiniteValueError
+
+    x = _inputs()[name][arg]
+    with pytest.raises(NonFiniteValueError, match=f"^{arg} must be finite \\(no NaN or inf\\); got values such as \\[{value}\\]"):
+        _call(name, **{arg: _with(x, (0,) * x.ndim, value)})
+
+
+@pytest.mark.parametrize("name, arg", [("meanfield_log_prob", "scale"), ("reward_moments", "q_scale"),
+                                       ("transition_reward_covariance", "next_q_scale"),
+                                       ("tabular_reward_moments", "q_scale"), ("gaussian_kl", "scale")])
+def test_infinite_scales_are_refused(name, arg):
+    """σ = inf gave NaN ((inf - inf)² in Eq. 9's pair variance, inf · 0 in Σ_Q): refused like a NaN."""
+    from torchrl_qvirl.functional import NonFiniteValueError
+
+    x = _inputs()[name][arg]
+    with pytest.raises(NonFiniteValueError, match=f"^{arg} must be a non-negative standard deviation; got values such as \\[inf\\]"):
+        _call(name, **{arg: _with(x, (0,) * x.ndim, float("inf"))})
+    with pytest.raises(ValueError, match=f"^{arg} must be a non-negative standard deviation") as err:
+        _call(name, **{arg: _with(x, (0,) * x.ndim, -1.0)})
+    assert type(err.value) is ValueError  # a negative scale is a wrong input, not an overflow
+
+
+def test_prior_scale_must_be_positive():
+    with pytest.raises(ValueError, match="prior_scale must be a positive standard deviation; got values such as \\[0.0\\]"):
+        _call("gaussian_kl", prior_scale=0.0)
+
+
+def test_alpha_beyond_alpha_max_is_refused_and_alpha_max_is_finite_on_extreme_inputs():
+    """α = 1e20 gave NaN (α² overflows float32; inf · 0 on the diagonal a' = a): refused with the range;
+    at α = ALPHA_MAX the most extreme finite inputs give no NaN and no +inf."""
+    from torchrl_qvirl import QVIRLEncoder, QVIRLLoss
+    from torchrl_qvirl import functional as F
+
+    for alpha in (1e20, torch.tensor(1e20), float("nan"), torch.tensor(float("nan")), 2 * F.ALPHA_MAX):
+        with pytest.raises(ValueError, match="alpha must be positive and at most ALPHA_MAX = 10000"):
+            _call("meanfield_log_prob", alpha=alpha)
+        with pytest.raises(ValueError, match="alpha must be positive and at most ALPHA_MAX"):
+            _call("meanfield_log_prob_at", alpha=alpha)
+    with pytest.raises(ValueError, match="alpha must be at most ALPHA_MAX"):
+        QVIRLLoss(QVIRLEncoder.mlp(2, 2, num_cells=(4,)), alpha=1e20)
+    big = torch.finfo(torch.float32).max / 2
+    for dtype in (torch.float32, torch.float64):
+        for loc in ([0.0, 1.0, 2.0], [big, -big, 0.0]):
+            for scale in ([1e20, 1.0, 0.0], [0.0, 0.0, 0.0], [big, big, 1.0]):
+                for corr in (torch.eye(3), torch.ones(3, 3)):
+                    args = (torch.tensor([loc], dtype=dtype), torch.tensor([scale], dtype=dtype), corr[None].to(dtype))
+                    out = F.meanfield_log_prob(*args, F.ALPHA_MAX)
+                    assert not torch.isnan(out).any() and (out < float("inf")).all(), (loc, scale, corr, out)
+
+
+def test_covariances_have_the_variance_bounds_of_reward_moments():
+    """σ = 1e20 (σσ' overflows float32): transition_reward_covariance and tabular_reward_moments gave
+    NaN/inf; now they share reward_moments' bounds [VARIANCE_EPS, VARIANCE_MAX] (and diag(r_cov) = σ_R²)."""
+    from torchrl_qvirl import functional as F
+    from torchrl_qvirl.functional.checks import VARIANCE_MAX
+
+    huge = torch.full((4,), 1e20)
+    kw = _inputs()["transition_reward_covariance"]
+    cov = F.transition_reward_covariance(huge, huge, kw["joint_corr"], 0.9, kw["terminated"])
+    assert torch.isfinite(cov).all(), cov
+    assert (cov.abs() <= VARIANCE_MAX).all() and (cov.diagonal() >= F.VARIANCE_EPS).all()
+    tab = _inputs()["tabular_reward_moments"]
+    r_loc, r_scale, r_cov = F.tabular_reward_moments(tab["q_loc"], torch.full((2, 2), 1e20), tab["corr"],
+                                                     tab["transition"], 0.9, tab["terminal"], return_cov=True)
+    assert torch.isfinite(r_cov).all() and torch.isfinite(r_scale).all(), (r_scale, r_cov)
+    assert (r_cov.abs() <= VARIANCE_MAX).all()
+    torch.testing.assert_close(r_cov.diagonal(), r_scale.reshape(-1).pow(2))
+    # the floor: Var R = 0 exactly (k = 1, σ = γσ') is VARIANCE_EPS in the covariance as in reward_moments
+    ones = torch.ones(2, 2)
+    _, r_scale, r_cov = F.tabular_reward_moments(tab["q_loc"], torch.zeros(2, 2), torch.ones(4, 4), tab["transition"],
+                                                 0.9, tab["terminal"], return_cov=True)
+    torch.testing.assert_close(r_cov.diagonal(), torch.full((4,), F.VARIANCE_EPS))
+    torch.testing.assert_close(r_scale, ones * F.VARIANCE_EPS**0.5)
+
+
+def _asymmetric(x):
+    x = x.clone()
+    x[..., 0, 1] += 0.3
+    return x
+
+
+@pytest.mark.parametrize("name, changes, match", [
+    ("gaussian_kl_full", {"cov": torch.eye(4) + torch.tril(torch.full((4, 4), 0.5))}, "cov must be symmetric"),
+    ("gaussian_kl_full", {"prior_cov": torch.eye(4) + torch.triu(torch.full((4, 4), 0.5), 1)}, "prior_cov must be symmetric"),
+    ("meanfield_log_prob", {"corr": _asymmetric(torch.eye(3)[None])}, "corr must be symmetric"),
+    ("transition_reward_covariance", {"joint_corr": _asymmetric(torch.eye(8))}, "joint_corr must be symmetric"),
+    ("tabular_reward_moments", {"corr": _asymmetric(torch.eye(4))}, "corr must be symmetric"),
+    ("tabular_reward_moments", {"transition": torch.full((2, 2, 2), 0.45)}, "transition rows must sum to 1; the largest deviation is 0.1"),
+    ("tabular_reward_moments", {"transition": torch.tensor([[[1.5, -0.5]] * 2] * 2)}, "transition must be probabilities in \\[0, 1\\]"),
+])
+def test_malformed_inputs_are_refused(name, changes, match):
+    """Non-symmetric covariances/kernels (the Cholesky read the lower triangle only) and transition rows
+    not summing to 1 were used as given."""
+    with pytest.raises(ValueError, match=match):
+        _call(name, **changes)
+
+
+def test_fractional_indices_and_flags_are_refused_integral_ones_accepted():
+    """A fractional index was truncated by ``.long()`` and a fractional termination flag read as True by
+    ``.bool()``: now refused; integral float indices and 0/1 float flags equal the long/bool ones, and
+    the valid arguments of every function pass every check."""
+    for name, changes, match in [
+        ("tabular_reward_moments", {"terminal": torch.tensor([0.0, 0.5])}, "terminal must be bool or 0/1 flags; got values such as \\[0.5\\]"),
+        ("reward_moments", {"terminated": torch.tensor([0.0, 0.2, 1.0, 0.0])}, "terminated must be bool or 0/1 flags; got values such as \\[0.2"),
+        ("transition_reward_covariance", {"terminated": torch.tensor([0.0, 0.0, 0.7, 1.0])}, "terminated must be bool or 0/1 flags"),
+        ("reward_moments", {"terminated": torch.tensor([0, 2, 0, 0])}, "terminated must be bool or 0/1 flags; got values such as \\[2\\]"),
+        ("meanfield_log_prob_at", {"index": torch.tensor([0.0, 1.5])}, "index must be integer indices; got values such as \\[1.5\\]"),
+        ("meanfield_log_prob_at", {"index": torch.tensor([0, 3])}, "index must be indices in \\[0, 3\\); got values such as \\[3\\]"),
+        ("meanfield_log_prob_at", {"index": torch.tensor([-1, 0])}, "index must be indices in \\[0, 3\\)"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            _call(name, **changes)
+    for name in _inputs():
+        out = _call(name)
+        assert all(torch.isfinite(o).all() for o in (out if isinstance(out, tuple) else (out,)))
+    torch.testing.assert_close(_call("meanfield_log_prob_at", index=torch.tensor([0.0, 2.0])), _call("meanfield_log_prob_at"))
+    flags = torch.tensor([0.0, 1.0, 0.0, 1.0])
+    torch.testing.assert_close(_call("reward_moments", terminated=flags), _call("reward_moments", terminated=flags.bool()))
+
+
+def test_value_checks_can_be_turned_off_like_torch_distributions_validation():
+    """set_value_checks(False) skips the value checks (a NaN location comes out as NaN, as before the
+    checks) and returns the previous setting; turned back on, the same call raises."""
+    from torchrl_qvirl import functional as F
+
+    q_loc = torch.tensor([float("nan"), 0.0, 0.0, 0.0])
+    previous = F.set_value_checks(False)
+    try:
+        r_loc, _ = _call("reward_moments", q_loc=q_loc)
+    finally:
+        assert F.set_value_checks(previous) is False
+    assert previous is True and torch.isnan(r_loc[0])
+    with pytest.raises(F.NonFiniteValueError, match="q_loc must be finite"):
+        _call("reward_moments", q_loc=q_loc)

@@ -185,3 +185,62 @@ def test_tabular_fit_resumes_from_its_checkpoint(tmp_path):
     resumed = fit_tabular_qvirl(*args, iterations=120, log_every=20, checkpoint=ckpt)
     assert torch.equal(resumed.q_loc, full.q_loc) and torch.equal(resumed.reward_sa_scale, full.reward_sa_scale)
     assert resumed.history == full.history
+
+
+class _Weights:
+    """A stateful part holding one tensor, as a module's state_dict would."""
+
+    def __init__(self, value=None):
+        self.value = value
+
+    def state_dict(self):
+        return {"w": self.value}
+
+    def load_state_dict(self, state):
+        self.value = state["w"]
+
+
+def test_a_damaged_checkpoint_is_refused_and_one_written_before_digests_resumes(tmp_path):
+    from torchrl_qvirl.trainers.checkpoint import Checkpointer
+
+    weights = torch.arange(64, dtype=torch.float32) + 0.5
+    Checkpointer(tmp_path, every=1).save(5, {"net": _Weights(weights)}, {"history": [], "frames": 0})
+    path = tmp_path / "checkpoint.pt"
+    data = bytearray(path.read_bytes())
+    at = bytes(data).find(weights.numpy().tobytes())
+    assert at > 0
+    data[at + 4 * 10 + 3] ^= 0x01  # weight 10's exponent: 10.5 becomes a finite, wrong value
+    path.write_bytes(bytes(data))
+    with pytest.raises(ValueError, match=r"checkpoint\.pt: SHA-256 differs from the one recorded in "
+                                         r".*checkpoint\.pt\.sha256"):
+        Checkpointer(tmp_path, every=1).load({"net": _Weights()})
+    # the rule for checkpoints written before digests existed: no checkpoint.pt.sha256, resumed unverified
+    (tmp_path / "checkpoint.pt.sha256").unlink()
+    net = _Weights()
+    assert Checkpointer(tmp_path, every=1).load({"net": net})["iteration"] == 5
+    assert net.value[10] != weights[10] and torch.equal(net.value[11:], weights[11:])
+
+
+def test_a_checkpoint_of_another_config_names_only_the_entries_that_differ(tmp_path):
+    from torchrl_qvirl.trainers.checkpoint import Checkpointer
+
+    saved = {"lr": 1e-3, "seed": 0, "net": {"num_cells": [256, 256], "activation": "tanh"}, "notes": "x" * 500}
+    now = {"lr": 1e-3, "seed": 1, "net": {"num_cells": [256, 256], "activation": "relu"}, "notes": "x" * 500,
+           "kl": "full"}
+    Checkpointer(tmp_path, every=1, tag=saved).save(3, {"net": _Weights(torch.zeros(1))}, {"history": [], "frames": 0})
+    with pytest.raises(RuntimeError) as err:
+        Checkpointer(tmp_path, every=1, tag=now).load({"net": _Weights()})
+    message = str(err.value)
+    assert "belongs to another run" in message
+    assert "net.activation: 'tanh' in the checkpoint, 'relu' now" in message
+    assert "seed: 0 in the checkpoint, 1 now" in message and "kl: absent in the checkpoint, 'full' now" in message
+    assert "lr" not in message and "num_cells" not in message and "xxxx" not in message
+
+
+def test_a_resume_says_the_step_it_resumes_from(tmp_path, capsys):
+    from torchrl_qvirl.trainers.checkpoint import Checkpointer
+
+    Checkpointer(tmp_path, every=1).save(7, {"net": _Weights(torch.zeros(1))}, {"history": [], "frames": 0})
+    capsys.readouterr()
+    Checkpointer(tmp_path, every=1).load({"net": _Weights()})
+    assert f"resumed from step 7 ({tmp_path / 'checkpoint.pt'})" in capsys.readouterr().err

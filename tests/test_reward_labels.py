@@ -151,7 +151,11 @@ def test_reward_recovery_rank_correlations():
 
 def _iql_cfg(tmp_path, *overrides):
     cfg = OmegaConf.load(ROOT / "recipes" / "config" / "mujoco_iql.yaml")
-    (tmp_path / "datasets" / "Hopper-v4-medium").mkdir(parents=True, exist_ok=True)
+    pool = tmp_path / "datasets" / "Hopper-v4-medium"
+    if not pool.exists():  # a small dataset with Hopper's 11-wide observations (the check reads its metadata)
+        data = _dataset()
+        data.set("observation", torch.zeros(data.batch_size[0], 11)).set(("next", "observation"), torch.zeros(data.batch_size[0], 11))
+        data.memmap(prefix=str(pool), num_threads=0)
     base = [f"dataset_dir={tmp_path / 'datasets'}", f"results_dir={tmp_path / 'out'}", f"labels_dir={tmp_path / 'l'}",
             f"models_dir={tmp_path / 'm'}"]
     return OmegaConf.merge(cfg, OmegaConf.from_dotlist(base + list(overrides)))

@@ -239,6 +239,21 @@ def test_any_level1_task_reads_its_dims_and_says_how_to_bring_demonstrations(tmp
     assert pool.batch_size[0] == 30 and stats["num_trajectories"] == 1
 
 
+@pytest.mark.parametrize("stats", ['{"num_trajectories": 1, "se', "", '{"seed": 0}'],
+                         ids=["truncated", "empty", "no-count"])
+def test_a_broken_stats_file_of_a_cached_pool_is_named(tmp_path, stats):
+    from torchrl_qvirl.data import DemonstrationError
+    from torchrl_qvirl.data.safety_demos import safety_demonstration_pool
+
+    name = "SafetyPointGoal1-v0"
+    (tmp_path / f"{name}-noise0.3").mkdir()
+    broken = tmp_path / f"{name}-noise0.3.json"
+    broken.write_text(stats)
+    with pytest.raises(DemonstrationError, match=rf"{broken}: (unreadable pool stats|pool stats without).*"
+                                                 "delete it to rebuild the pool"):
+        safety_demonstration_pool(name, 1, directory=tmp_path, action_noise=0.3)
+
+
 def _random_steps(env, episodes: int, steps: int) -> torch.Tensor:
     """[episodes * steps, obs + 2]: observation, reward and cost of seeded random-action episodes."""
     generator = torch.Generator().manual_seed(0)

@@ -131,3 +131,113 @@ def test_tabular_fit_with_state_priors_round_trips(tmp_path):
     a, b = fit.loss(exp.demonstrations), loaded(exp.demonstrations)
     torch.testing.assert_close(a["loss_kl"], b["loss_kl"], rtol=0, atol=0)
     torch.testing.assert_close(loaded.tabular_rewards()[1], fit.loss.tabular_rewards()[1])
+
+
+# ------------------------------------------------------------------ digests, refused targets, named damage
+def _mlp_loss(seed=0, cells=(8,)):
+    torch.manual_seed(seed)
+    return QVIRLLoss(QVIRLEncoder.mlp(4, 2, num_cells=cells))
+
+
+def _as_saved_before_digests(path):
+    """The layout of a model saved before digests existed: no digests.json, no files_sha256 in model.json."""
+    (path / "digests.json").unlink(missing_ok=True)
+    meta = json.loads((path / "model.json").read_text())
+    meta.pop("files_sha256", None)
+    (path / "model.json").write_text(json.dumps(meta, indent=1))
+
+
+def _flip_weight_exponent(path, weight: torch.Tensor) -> None:
+    data = bytearray(path.read_bytes())
+    at = bytes(data).find(weight.detach().numpy().tobytes())
+    assert at > 0
+    data[at + 3] ^= 0x01  # the first float32's exponent: a finite, wrong weight
+    path.write_bytes(bytes(data))
+
+
+def test_damaged_or_swapped_weights_are_refused_naming_the_file(tmp_path):
+    a, b = _mlp_loss(0), _mlp_loss(1)
+    pa, pb = save_model(tmp_path / "a", a), save_model(tmp_path / "b", b)
+    weight = next(iter(a.state_dict().values()))
+    _flip_weight_exponent(pa / "state_dict.pt", weight)
+    with pytest.raises(ValueError, match=r"a/state_dict\.pt: SHA-256 differs"):
+        load_model(pa)
+    save_model(pa, a)
+    (pa / "state_dict.pt").write_bytes((pb / "state_dict.pt").read_bytes())  # b's weights, the same shapes
+    with pytest.raises(ValueError, match=r"a/state_dict\.pt: SHA-256 differs"):
+        load_model(pa)
+    (pa / "digests.json").write_bytes((pb / "digests.json").read_bytes())  # b's manifest too
+    with pytest.raises(ValueError, match=r"a/model\.json: SHA-256 differs"):
+        load_model(pa)
+    (pa / "digests.json").unlink()  # no manifest: model.json still names a's weights
+    with pytest.raises(ValueError, match=r"a/state_dict\.pt: SHA-256 differs from the one .*model\.json recorded"):
+        load_model(pa)
+
+
+def test_a_model_saved_before_digests_loads(tmp_path):
+    loss = _mlp_loss()
+    path = save_model(tmp_path / "m", loss)
+    assert set(json.loads((path / "model.json").read_text())["files_sha256"]) == {"state_dict.pt", "init_tensors.pt"}
+    assert (path / "digests.json").exists()
+    _as_saved_before_digests(path)
+    td = _transitions(5, 4, torch.randint(2, (5,)))
+    torch.testing.assert_close(load_model(path).reward_posterior(td)[0], loss.reward_posterior(td)[0])
+
+
+@pytest.mark.parametrize("file", ["state_dict.pt", "init_tensors.pt"])
+@pytest.mark.parametrize("damage", ["truncated", "empty"])
+def test_truncated_or_empty_tensor_files_are_named(tmp_path, file, damage):
+    path = save_model(tmp_path / "m", _mlp_loss())
+    data = (path / file).read_bytes()
+    (path / file).write_bytes(data[: len(data) // 2] if damage == "truncated" else b"")
+    with pytest.raises(ValueError, match=rf"m/{file}: SHA-256 differs"):
+        load_model(path)
+    _as_saved_before_digests(path)
+    with pytest.raises(ValueError, match=rf"m/{file}: unreadable \(.*\); the save is damaged"):
+        load_model(path)
+
+
+@pytest.mark.parametrize("entry", ["specs", "encoder"])
+def test_model_json_without_an_entry_is_named(tmp_path, entry):
+    path = save_model(tmp_path / "m", _mlp_loss())
+    meta = json.loads((path / "model.json").read_text())
+    del meta[entry]
+    (path / "model.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match=rf"model\.json: no \['{entry}'\] entries"):
+        load_model(path)
+
+
+def test_another_architectures_weights_are_named(tmp_path):
+    path = save_model(tmp_path / "m", _mlp_loss(cells=(8,)))
+    other = save_model(tmp_path / "wide", _mlp_loss(cells=(16,)))
+    _as_saved_before_digests(path)
+    (path / "state_dict.pt").write_bytes((other / "state_dict.pt").read_bytes())
+    with pytest.raises(ValueError, match=r"m/state_dict\.pt: weights of another architecture than .*model\.json "
+                                         r"describes \(saved vs expected shapes: '[^']+' \[16, 4\] vs \[8, 4\]"):
+        load_model(path)
+
+
+def test_saving_refuses_a_target_that_is_not_a_model_and_keeps_siblings(tmp_path):
+    loss = _mlp_loss()
+    folder = tmp_path / "results"
+    folder.mkdir()
+    (folder / "table.md").write_text("mine")
+    with pytest.raises(FileExistsError, match=r"results: holds files that are not a model this library wrote"):
+        save_model(folder, loss)
+    assert (folder / "table.md").read_text() == "mine"
+    plain = tmp_path / "m"
+    plain.write_text("mine")
+    with pytest.raises(FileExistsError, match=r"m: a file is there"):
+        save_model(plain, loss)
+    assert plain.read_text() == "mine"
+    backup = tmp_path / ".m.backup"
+    backup.mkdir()
+    (backup / "state_dict.pt").write_text("an older model, kept by hand")
+    save_model(plain, loss, overwrite=True)
+    save_model(plain, loss)  # a model of ours: replaced
+    assert (backup / "state_dict.pt").read_text() == "an older model, kept by hand"
+    from torchrl_qvirl.record.atomic import atomic_directory
+
+    pool = atomic_directory(tmp_path / "pool", lambda d: (d / "meta.json").write_text("{}"), kind="demonstrations")
+    with pytest.raises(FileExistsError, match=r"pool: holds files that are not a model .*names a demonstrations"):
+        save_model(pool, loss)

@@ -11,11 +11,15 @@ the sampling settings of App. B.3) plus the env's observation/action specs and t
                            kernel, dataset sizes, tensor priors and dynamics)
     <dir>/init_tensors.pt  tensor constructor arguments (known dynamics, tensor priors, per-coordinate
                            face probabilities), so the rebuilt loss has the same buffers
+    <dir>/digests.json     the SHA-256 of the three files (model.json also records those of the two
+                           tensor files, so another model's state_dict.pt is refused)
 
 ``torch.save`` of the whole module would pickle code paths instead; this format loads with
 ``torch.load(weights_only=True)``. The directory is written atomically (a crash leaves the previous
-save whole). Not saved: a ``proposal`` policy (trained by its own loss; pass it again), callable priors
-other than the library's (``StatePrior``, ``TiedStatePriorCovariance``; a clear error says so).
+save whole), and only over a saved model (a folder of other files, or a file, is refused). A model
+saved before digests existed (no ``digests.json``, no ``files_sha256``) loads unverified. Not saved: a
+``proposal`` policy (trained by its own loss; pass it again), callable priors other than the library's
+(``StatePrior``, ``TiedStatePriorCovariance``; a clear error says so).
 """
 from __future__ import annotations
 
@@ -30,11 +34,18 @@ from torchrl_qvirl.modules.encoder import QVIRLEncoder
 from torchrl_qvirl.modules.kernels import RBFKernel
 from torchrl_qvirl.objectives.qvirl import QVIRLLoss
 from torchrl_qvirl.record.atomic import atomic_directory
+from torchrl_qvirl.record.digests import DigestError, file_sha256, verify_folder
 
 __all__ = ["save_model", "load_model", "FORMAT_VERSION", "ModelSpecError"]
 
 #: Version of the on-disk layout; :func:`load_model` refuses others.
 FORMAT_VERSION = 1
+MODEL_KIND = "model"
+MODEL_FILE, STATE_FILE, INIT_FILE = "model.json", "state_dict.pt", "init_tensors.pt"
+#: The model.json entries load_model reads.
+_REQUIRED_ENTRIES = ("encoder", "kernel", "loss", "tensor_keys", "specs", "metadata")
+#: How many mismatched weights an architecture error lists.
+_MAX_SHOWN = 5
 
 
 class ModelSpecError(ValueError):
@@ -138,10 +149,13 @@ def save_model(
     observation_spec: TensorSpec | None = None,
     action_spec: TensorSpec | None = None,
     metadata: dict | None = None,
+    overwrite: bool = False,
 ) -> Path:
     """Save a trained :class:`QVIRLLoss` (its encoder, kernel, hyper-parameters, observation statistics)
     with the env's specs into directory ``path`` (atomically). Specs come from ``env`` or are given;
-    ``metadata`` (JSON-able) is stored as is. Returns the directory."""
+    ``metadata`` (JSON-able) is stored as is. A saved model at ``path`` is replaced; anything else
+    there (a regular file, a folder of other files) raises ``FileExistsError`` unless ``overwrite=True``.
+    Returns the directory."""
     if not isinstance(loss, QVIRLLoss):
         raise TypeError(f"save_model expects a QVIRLLoss, got {type(loss).__name__}")
     encoder = loss.encoder_network
@@ -171,33 +185,74 @@ def save_model(
         "metadata": metadata or {},
     }
     try:
-        text = json.dumps(config, indent=1)
+        json.dumps(config)
     except TypeError as err:
         raise TypeError(f"save_model: metadata or a hyper-parameter is not JSON-serialisable ({err})") from None
     state = {k: v.detach().cpu().clone() for k, v in loss.state_dict().items()}
 
     def fill(folder: Path) -> None:
-        (folder / "model.json").write_text(text)
-        torch.save(state, folder / "state_dict.pt")
-        torch.save(init_tensors, folder / "init_tensors.pt")
+        torch.save(state, folder / STATE_FILE)
+        torch.save(init_tensors, folder / INIT_FILE)
+        # the tensors' digests identify this model's weights: another model's state_dict.pt is refused
+        config["files_sha256"] = {name: file_sha256(folder / name) for name in (STATE_FILE, INIT_FILE)}
+        (folder / MODEL_FILE).write_text(json.dumps(config, indent=1))
 
-    return atomic_directory(path, fill)
+    return atomic_directory(path, fill, kind=MODEL_KIND, legacy_file=MODEL_FILE, overwrite=overwrite)
 
 
 def _read(path: Path) -> dict:
+    """model.json, parsed and checked for its entries, then every file checked against digests.json
+    (when there is one): a damaged model.json is named for what is wrong with it."""
     if not path.is_dir():
         raise FileNotFoundError(f"{path}: no saved model (a directory made by save_model)")
-    meta = path / "model.json"
+    meta = path / MODEL_FILE
+    if not meta.exists():
+        raise FileNotFoundError(f"{meta}: missing (not a directory made by save_model?)")
     try:
         config = json.loads(meta.read_text())
-    except FileNotFoundError:
-        raise FileNotFoundError(f"{meta}: missing (not a directory made by save_model?)") from None
-    except json.JSONDecodeError as err:
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise ValueError(f"{meta}: not valid JSON ({err}); the save is damaged") from None
+    if not isinstance(config, dict):
+        raise ValueError(f"{meta}: not a JSON object; the save is damaged")
     version = config.get("format_version")
     if version != FORMAT_VERSION:
         raise ValueError(f"{meta}: format version {version!r}, this library reads {FORMAT_VERSION}")
+    missing = [k for k in _REQUIRED_ENTRIES if k not in config]
+    if missing:
+        raise ValueError(f"{meta}: no {missing} entries (edited, or not written by save_model); the save is damaged")
+    verify_folder(path)
     return config
+
+
+def _load_tensors(path: Path, config: dict, map_location) -> dict:
+    """``torch.load`` of one tensor file, checked against the digest model.json recorded for it."""
+    expected = config.get("files_sha256", {}).get(path.name)
+    if expected is not None and file_sha256(path) != expected:
+        raise DigestError(f"{path}: SHA-256 differs from the one {path.parent / MODEL_FILE} recorded for it "
+                          "(damaged, or another model's file)")
+    try:
+        return torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as err:  # noqa: BLE001 -- truncated, empty or not a torch file: say which
+        raise ValueError(f"{path}: unreadable ({type(err).__name__}: {err}); the save is damaged") from None
+
+
+def _load_weights(loss: QVIRLLoss, state: dict, path: Path) -> None:
+    """``loss.load_state_dict(state)``, refusing weights whose shapes differ from the architecture
+    model.json describes (tensordict's in-place write error would name neither the file nor the weights)."""
+    expected = loss.state_dict()
+    problems = [f"'{k}' {list(state[k].shape)} vs {list(v.shape)}" for k, v in expected.items()
+                if k in state and isinstance(v, torch.Tensor) and isinstance(state[k], torch.Tensor)
+                and state[k].shape != v.shape]
+    if problems:
+        shown = "; ".join(problems[:_MAX_SHOWN]) + (f"; and {len(problems) - _MAX_SHOWN} more"
+                                                      if len(problems) > _MAX_SHOWN else "")
+        raise ValueError(f"{path}: weights of another architecture than {path.parent / MODEL_FILE} describes "
+                         f"(saved vs expected shapes: {shown})")
+    try:
+        loss.load_state_dict(state)
+    except Exception as err:  # noqa: BLE001 -- missing or unexpected weights: name the file
+        raise ValueError(f"{path}: does not fit the model {path.parent / MODEL_FILE} describes "
+                         f"({type(err).__name__}: {err})") from None
 
 
 def _compare(what: str, saved: dict | None, got: dict) -> None:
@@ -224,6 +279,12 @@ def load_model(path: str | Path, *, env=None, map_location: str | torch.device =
     the saved ones (kind, shape, dtype, number of actions or box), else :class:`ModelSpecError`.
     The saved specs and metadata are on the returned loss as ``loss.saved_specs`` (``{"observation",
     "action"}`` TorchRL specs or None) and ``loss.saved_metadata``.
+
+    Raises:
+        DigestError: a file differs from its digest in ``digests.json`` or ``model.json`` (damaged,
+            edited, or another model's weights); the message names the file.
+        ValueError: ``model.json`` misses entries, a tensor file is unreadable, or the weights do not fit
+            the architecture ``model.json`` describes.
     """
     path = Path(path)
     config = _read(path)
@@ -237,7 +298,7 @@ def load_model(path: str | Path, *, env=None, map_location: str | torch.device =
     encoder = QVIRLEncoder.from_build_config(build)
     args = dict(config["loss"])
     args["action_spec"] = _spec_from_summary(args.get("action_spec"))
-    tensors = torch.load(path / "init_tensors.pt", map_location=map_location, weights_only=True)
+    tensors = _load_tensors(path / INIT_FILE, config, map_location)
     known = _saved_callables()
     for name, value in list(args.items()):
         if isinstance(value, dict) and "callable" in value:  # a library prior saved by its tensors
@@ -246,8 +307,8 @@ def load_model(path: str | Path, *, env=None, map_location: str | torch.device =
     args.update(tensors)
     loss = QVIRLLoss(encoder, kernel=RBFKernel(learnable=config["kernel"]["learnable"]), **args)
     loss.set_keys(**{k: _key_from_json(v) for k, v in config["tensor_keys"].items()})
-    state = torch.load(path / "state_dict.pt", map_location=map_location, weights_only=True)
-    loss.load_state_dict(state)
+    state = _load_tensors(path / STATE_FILE, config, map_location)
+    _load_weights(loss, state, path / STATE_FILE)
     loss.saved_specs = {k: _spec_from_summary(v) for k, v in specs.items()}
     loss.saved_metadata = config["metadata"]
     return loss.to(map_location)

@@ -7,8 +7,8 @@ Layout (``N`` transitions, rows of one trajectory contiguous and in time order):
     ("next", "terminated") [N, 1] bool     ("next", "truncated")   [N, 1] bool
     ("next", "done")       [N, 1] bool     traj_id [N] int64       step [N] int64
 
-Saved with tensordict's memmap (:meth:`TensorDict.memmap`), so a pool is read lazily.
-Plain ``.npz`` files are accepted with the keys of :data:`NPZ_KEYS`.
+Saved with tensordict's memmap (:meth:`TensorDict.memmap`), so a pool is read lazily, with a
+``digests.json`` holding each file's SHA-256. Plain ``.npz`` files are accepted with the keys of :data:`NPZ_KEYS`.
 """
 from __future__ import annotations
 
@@ -25,6 +25,7 @@ from tensordict.utils import NestedKey
 from torchrl.data.tensor_specs import Bounded, Categorical, OneHot, TensorSpec
 
 from torchrl_qvirl.record.atomic import atomic_directory
+from torchrl_qvirl.record.digests import DigestError, verify_folder
 
 __all__ = [
     "DemonstrationError",
@@ -67,6 +68,9 @@ NPZ_KEYS: dict[str, NestedKey] = {
 }
 _NPZ_OPTIONAL = ("done", "step")
 _FLAG_KEYS = (("next", "terminated"), ("next", "truncated"), ("next", "done"))
+#: The ``kind`` in a pool's digest manifest; a pool written before manifests is recognised by its meta.json.
+POOL_KIND = "demonstrations"
+_POOL_LEGACY_FILE = "meta.json"
 
 
 class DemonstrationError(ValueError):
@@ -81,6 +85,26 @@ def _first_index(mask: torch.Tensor) -> int:
     """First row (dim 0) where ``mask`` (any trailing dims) holds."""
     rows = mask.reshape(mask.shape[0], -1).any(-1)
     return int(rows.nonzero()[0, 0])
+
+
+def _chains(observation: torch.Tensor, next_observation: torch.Tensor) -> torch.Tensor:
+    """``[N - 1]`` bool: row ``i``'s next observation is row ``i + 1``'s observation (all trailing dims)."""
+    n = observation.shape[0]
+    return (next_observation[:-1] == observation[1:]).reshape(max(n - 1, 0), -1).all(-1)
+
+
+def _check_chaining(td: TensorDictBase, observation_key: NestedKey, where: Path) -> None:
+    """Inside a trajectory, each row's next observation must be the next row's observation: rows out of
+    time order (or a corrupt pool) break the chain. Run after :func:`validate_demonstrations`."""
+    traj = td.get("traj_id").reshape(-1)
+    inside = (traj[1:] == traj[:-1]) & ~td.get(("next", "done")).reshape(-1)[:-1]
+    bad = inside & ~_chains(td.get(observation_key), td.get(("next", observation_key)))
+    if bad.any():
+        i = _first_index(bad)
+        name = _key_name(observation_key)
+        raise DemonstrationError(f"{where}: row {i}'s 'next.{name}' is not row {i + 1}'s '{name}' inside traj_id "
+                                 f"{int(traj[i])} (rows out of time order, or a corrupt pool; pass chained=False "
+                                 "for a pool whose rows do not chain by design)")
 
 
 def trajectory_ids(td: TensorDictBase) -> torch.Tensor:
@@ -217,10 +241,15 @@ def _check_trajectories(td: TensorDictBase) -> None:
                                  "(two episodes under one id?)")
 
 
-def save_demonstrations(td: TensorDictBase, path: str | Path, **validate_kwargs) -> Path:
-    """Validate and write ``td`` as a tensordict memmap directory at ``path``."""
+def save_demonstrations(td: TensorDictBase, path: str | Path, *, overwrite: bool = False, **validate_kwargs) -> Path:
+    """Validate and write ``td`` as a tensordict memmap directory at ``path``, atomically, with a
+    ``digests.json`` of every file's SHA-256 (checked by :func:`load_demonstrations`).
+
+    An existing pool at ``path`` is replaced; anything else there (a regular file, a folder of other
+    files) raises ``FileExistsError`` unless ``overwrite=True``, so a mistyped path destroys nothing."""
     validate_demonstrations(td, **validate_kwargs)
-    return atomic_directory(path, lambda tmp: td.memmap(prefix=str(tmp), num_threads=0))
+    return atomic_directory(path, lambda tmp: td.memmap(prefix=str(tmp), num_threads=0), kind=POOL_KIND,
+                            legacy_file=_POOL_LEGACY_FILE, overwrite=overwrite)
 
 
 def _read_meta(path: Path) -> dict:
@@ -230,9 +259,11 @@ def _read_meta(path: Path) -> dict:
         raise DemonstrationError(f"{path}: unreadable memmap metadata (truncated or corrupt?): {err}") from err
 
 
-def check_memmap_files(path: str | Path) -> None:
-    """Check a tensordict memmap directory before reading it: every ``meta.json`` parses and every
-    tensor it lists has its ``<key>.memmap`` file with exactly ``prod(shape) * itemsize`` bytes.
+def check_memmap_files(path: str | Path, batch_shape: list | None = None) -> None:
+    """Check a tensordict memmap directory before reading it: every ``meta.json`` parses, every
+    tensor it lists has its ``<key>.memmap`` file with exactly ``prod(shape) * itemsize`` bytes, and
+    every tensor's (and nested TensorDict's) shape starts with the batch shape (``batch_shape``: the
+    enclosing folder's).
 
     ``TensorDict.load_memmap`` does not check sizes: it reads a short file's missing rows as zeros
     and grows the file back to its full size on disk, hiding the damage.
@@ -245,14 +276,21 @@ def check_memmap_files(path: str | Path) -> None:
     if not meta_path.exists():
         raise DemonstrationError(f"{path}: not a tensordict memmap directory (no meta.json)")
     meta = _read_meta(meta_path)
+    batch = meta.get("shape")
+    if not isinstance(batch, list) or (batch_shape is not None and batch[:len(batch_shape)] != batch_shape):
+        raise DemonstrationError(f"{meta_path}: batch shape {batch!r}, expected a list starting with the enclosing "
+                                 f"pool's {batch_shape} (meta.json edited or corrupt)")
     for key, entry in meta.items():
         if not isinstance(entry, dict):
             continue
         if entry.get("type") == "TensorDict" or (path / key / "meta.json").exists():
-            check_memmap_files(path / key)
+            check_memmap_files(path / key, batch)
             continue
         if "shape" not in entry or "dtype" not in entry:
             continue
+        if list(entry["shape"])[:len(batch)] != batch:
+            raise DemonstrationError(f"{meta_path}: '{key}' has shape {entry['shape']}, which does not start with "
+                                     f"the batch shape {batch} (meta.json edited or corrupt)")
         dtype = getattr(torch, str(entry["dtype"]).removeprefix("torch."), None)
         if not isinstance(dtype, torch.dtype):
             raise DemonstrationError(f"{meta_path}: unknown dtype {entry['dtype']!r} for '{key}'")
@@ -274,6 +312,10 @@ def _from_npz(path: Path) -> TensorDict:
             if missing:
                 raise DemonstrationError(f"{path}: the .npz file is missing the keys {missing} (see NPZ_KEYS)")
             arrays = {k: torch.as_tensor(data[k]) for k in NPZ_KEYS if k in files}
+            scalars = [k for k, v in arrays.items() if v.ndim == 0]
+            if scalars:
+                raise DemonstrationError(f"{path}: {scalars} are 0-d arrays (one value); every key needs one "
+                                         "row per transition, shape [N, ...]")
     except (zipfile.BadZipFile, EOFError, OSError, ValueError) as err:
         if isinstance(err, DemonstrationError):
             raise
@@ -288,7 +330,13 @@ def _from_npz(path: Path) -> TensorDict:
             arrays[k] = arrays[k].unsqueeze(-1)
     for k in ("terminated", "truncated", "done"):
         if k in arrays:
-            arrays[k] = arrays[k].bool()
+            flag = arrays[k]
+            bad = (flag != 0) & (flag != 1)
+            if bad.any():
+                i = _first_index(bad)
+                raise DemonstrationError(f"{path}: '{k}' must be boolean (or 0/1), row {i} is "
+                                         f"{flag[i].reshape(-1)[0].item()} ({flag.dtype})")
+            arrays[k] = flag.bool()
     if "done" not in arrays:
         arrays["done"] = arrays["terminated"] | arrays["truncated"]
     traj = arrays["traj_id"].reshape(-1)
@@ -314,32 +362,43 @@ def load_demonstrations(
     action_spec: TensorSpec | None = None,
     observation_key: NestedKey = "observation",
     action_key: NestedKey = "action",
+    chained: bool = True,
 ) -> TensorDictBase:
     """Load and validate a demonstration set: a tensordict memmap directory or an ``.npz`` file.
 
-    A memmap directory is checked file by file against its ``meta.json`` first
-    (:func:`check_memmap_files`) and then copied into memory, so the pool on disk is never written.
+    A memmap directory is checked file by file against its ``meta.json`` (:func:`check_memmap_files`),
+    then against its ``digests.json`` (every pool :func:`save_demonstrations` writes has one; a pool
+    without one, written before digests existed or by other means, is checked for sizes only), and copied
+    into memory, so the pool on disk is never written. With ``chained``, each row's next observation
+    must be the following row's observation inside a trajectory (rows in time order).
 
     Raises:
         FileNotFoundError: nothing at ``path``.
-        DemonstrationError: a file is unreadable or of the wrong size (the message names it), or the
-            data fails :func:`validate_demonstrations`.
+        DemonstrationError: a file's digest differs, a file is unreadable or of the wrong size (the
+            message names it), the data fails :func:`validate_demonstrations`, or rows do not chain.
     """
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"no demonstrations at {path}")
     if path.is_dir():
-        check_memmap_files(path)
+        check_memmap_files(path)  # sizes first: a truncated file is named with its expected size
+        try:
+            verify_folder(path)
+        except DigestError as err:
+            raise DemonstrationError(str(err)) from None
         # copied into memory: no in-place op on the loaded pool can write the files
         td = TensorDict.load_memmap(str(path)).to_tensordict()
     elif path.suffix == ".npz":
         td = _from_npz(path)
     else:
         raise DemonstrationError(f"{path}: expected a tensordict memmap directory or an .npz file")
-    return validate_demonstrations(
+    validate_demonstrations(
         td, observation_spec=observation_spec, action_spec=action_spec,
         observation_key=observation_key, action_key=action_key,
     )
+    if chained:
+        _check_chaining(td, observation_key, path)
+    return td
 
 
 def sample_trajectories(td: TensorDictBase, num_trajectories: int, seed: int) -> TensorDictBase:
@@ -388,8 +447,7 @@ def transitions_to_pool(td: TensorDictBase, traj_key: NestedKey = ("collector", 
     ids = ids.reshape(-1)
     order = torch.sort(ids, stable=True).indices  # rows of one id together, each id's rows in storage order
     sorted_ids, done = ids[order], td.get(("next", "done")).reshape(-1)[order]
-    obs, next_obs = td.get("observation")[order], td.get(("next", "observation"))[order]
-    chained = (next_obs[:-1] == obs[1:]).reshape(order.numel() - 1, -1).all(-1)
+    chained = _chains(td.get("observation")[order], td.get(("next", "observation"))[order])
     starts = torch.ones_like(done)
     starts[1:] = (sorted_ids[1:] != sorted_ids[:-1]) | done[:-1] | ~chained
     counts = torch.bincount(torch.cumsum(starts.long(), 0) - 1)

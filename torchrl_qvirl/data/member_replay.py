@@ -36,6 +36,18 @@ class MemberReplay:
     Keyword Args:
         batch_size: B, expert rows (and KL rows) per member and step.
         seed: seeds the members' sampling generators (member k: ``1000 · seed + k``).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_qvirl.envs import gridworld_d2
+        >>> demos = gridworld_d2().demonstrations               # [22] transitions of 5 trajectories
+        >>> from torchrl_qvirl.data import MemberReplay
+        >>> replay = MemberReplay([demos[:10], demos[10:]], batch_size=4, seed=0)    # K = 2 members
+        >>> batch = replay.sample()
+        >>> batch.batch_size, batch["expert"].batch_size
+        (torch.Size([2]), torch.Size([2, 4]))
+        >>> set(batch["expert", "traj_id"][1].tolist()) <= set(demos[10:]["traj_id"].tolist())   # member 1's rows only
+        True
     """
 
     def __init__(self, demonstrations: Sequence[TensorDictBase], *, batch_size: int = 64, seed: int = 0):

@@ -34,6 +34,19 @@ class RelabelledReplay:
         batch_size: B.
         seeds: K member seeds (default ``0 .. K-1``).
         squeeze: K = 1 samples ``[B]`` (for a plain, un-vmapped loss).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_qvirl.envs import gridworld_d2
+        >>> demos = gridworld_d2().demonstrations               # [22] transitions of 5 trajectories
+        >>> from torchrl_qvirl.data import RelabelledReplay
+        >>> labels = torch.stack([torch.zeros(22), torch.ones(22)])            # K = 2 reward columns
+        >>> replay = RelabelledReplay(demos, labels, batch_size=5, seeds=[0, 0])
+        >>> batch = replay.sample()
+        >>> batch.batch_size, batch["next", "reward"][:, :, 0].tolist()
+        (torch.Size([2, 5]), [[0.0, 0.0, 0.0, 0.0, 0.0], [1.0, 1.0, 1.0, 1.0, 1.0]])
+        >>> torch.equal(batch[0]["observation"], batch[1]["observation"])      # the same seed: the same rows
+        True
     """
 
     def __init__(self, dataset: TensorDictBase, rewards: torch.Tensor, *, batch_size: int = 256,

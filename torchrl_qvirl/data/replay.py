@@ -57,6 +57,21 @@ class QVIRLReplay:
             instead of a sum over it, so its weight does not grow with the online storage
             (e.g. S = λ·N_E).
         memmap: store on disk with :class:`LazyMemmapStorage` instead of memory.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_qvirl.envs import gridworld_d2
+        >>> demos = gridworld_d2().demonstrations               # [22] transitions of 5 trajectories
+        >>> from torchrl_qvirl.data import QVIRLReplay
+        >>> replay = QVIRLReplay(demos, batch_size=8, online_capacity=100, seed=0)
+        >>> batch = replay.sample()                             # the input of QVIRLLoss
+        >>> batch["expert"].batch_size, batch["kl"].batch_size
+        (torch.Size([8]), torch.Size([8]))
+        >>> batch["kl", "kl_weight"][0].item()                  # N_E / B: unbiased for the KL summed over D
+        2.75
+        >>> replay.extend_online(demos[:4])                     # apprentice transitions join the KL set
+        >>> sorted(replay.sample()["kl", "source"].unique().tolist())   # 0: expert, 2: online
+        [0, 2]
     """
 
     def __init__(

@@ -20,6 +20,19 @@ class FilledReplayState:
     the capacity with zeros, as the unfilled rows were, before handing the state to the buffer. The restored buffer
     holds, samples and overwrites as the saved one, and a full (uncut) state, e.g. an older checkpoint's, loads
     unchanged. A memory-mapped storage (its data already on disk) is left as TorchRL saves it.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl.data import LazyTensorStorage, ReplayBuffer
+        >>> from torchrl_qvirl.data import FilledReplayState
+        >>> buffer = ReplayBuffer(storage=LazyTensorStorage(1000))
+        >>> _ = buffer.extend(TensorDict(x=torch.arange(10.0), batch_size=[10]))
+        >>> state = FilledReplayState(buffer).state_dict()              # 10 rows saved, not 1000
+        >>> restored = ReplayBuffer(storage=LazyTensorStorage(1000))
+        >>> FilledReplayState(restored).load_state_dict(state)
+        >>> len(restored), restored.storage[:10]["x"].tolist() == list(range(10))
+        (10, True)
     """
 
     def __init__(self, buffer: ReplayBuffer):

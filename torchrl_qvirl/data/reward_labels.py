@@ -26,7 +26,19 @@ def label_rewards(dataset: TensorDictBase, reward: Callable[[TensorDictBase], Te
     stored transitions and writing ``("next", key)``) gives the ``[N]`` dataset, ``chunk_size`` rows at a
     time, without autograd. Seeded: the torch RNG is forked and seeded with ``seed`` (a model that
     draws, as QVIRL's next-state candidates do, then labels the same way whatever ran before), and the
-    caller's RNG is left untouched. Raises if a label is not finite."""
+    caller's RNG is left untouched. Raises if a label is not finite.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_qvirl.envs import gridworld_d2
+        >>> demos = gridworld_d2().demonstrations               # [22] transitions of 5 trajectories
+        >>> from torchrl_qvirl.data import label_rewards
+        >>> def entered_goal(td):                                # any transform writing ("next", "reward")
+        ...     return td.set(("next", "reward"), td["next", "observation"][:, 2:3])
+        >>> labels = label_rewards(demos, entered_goal, chunk_size=8)
+        >>> labels.shape, labels.sum().item()                   # the 5 runs enter the goal once each
+        (torch.Size([22]), 5.0)
+    """
     if dataset.batch_dims != 1 or dataset.batch_size[0] == 0:
         raise ValueError(f"dataset must be a non-empty [N] TensorDict, got batch_size={tuple(dataset.batch_size)}")
     if chunk_size < 1:
@@ -47,7 +59,17 @@ def label_rewards(dataset: TensorDictBase, reward: Callable[[TensorDictBase], Te
 
 
 def trajectory_returns(dataset: TensorDictBase, rewards: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(ids, returns)``: each trajectory's (``traj_id``) undiscounted sum of ``rewards [N]``, ids sorted."""
+    """``(ids, returns)``: each trajectory's (``traj_id``) undiscounted sum of ``rewards [N]``, ids sorted.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_qvirl.envs import gridworld_d2
+        >>> demos = gridworld_d2().demonstrations               # [22] transitions of 5 trajectories
+        >>> from torchrl_qvirl.data import trajectory_returns
+        >>> ids, returns = trajectory_returns(demos, torch.ones(22))     # the trajectories' lengths
+        >>> ids.tolist(), returns.tolist()
+        ([0, 1, 2, 3, 4], [4.0, 4.0, 6.0, 4.0, 4.0])
+    """
     ids = dataset.get("traj_id").reshape(-1)
     rewards = torch.as_tensor(rewards).reshape(-1).double()
     if rewards.numel() != ids.numel():
@@ -58,7 +80,16 @@ def trajectory_returns(dataset: TensorDictBase, rewards: torch.Tensor) -> tuple[
 
 def return_range_scale(dataset: TensorDictBase, rewards: torch.Tensor) -> float:
     """``RETURN_RANGE / (max − min trajectory return)`` under ``rewards`` (IQL's rule on locomotion data);
-    raises when every trajectory has the same return (nothing to scale by)."""
+    raises when every trajectory has the same return (nothing to scale by).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_qvirl.envs import gridworld_d2
+        >>> demos = gridworld_d2().demonstrations               # [22] transitions of 5 trajectories
+        >>> from torchrl_qvirl.data import return_range_scale
+        >>> return_range_scale(demos, torch.ones(22))          # 1000 / (6 - 4)
+        500.0
+    """
     _, returns = trajectory_returns(dataset, rewards)
     spread = float(returns.max() - returns.min())
     if not spread > 0:
@@ -70,7 +101,17 @@ def top_return_trajectories(dataset: TensorDictBase, num_trajectories: int = 1, 
                             rewards: torch.Tensor | None = None) -> TensorDictBase:
     """The ``num_trajectories`` trajectories of highest return (``rewards``, default the dataset's own
     ``("next", "reward")``), rows in dataset order: SEABO's demonstration (its top-1 trajectory).
-    Only trajectories that end in the dataset (a ``done`` last row) compete."""
+    Only trajectories that end in the dataset (a ``done`` last row) compete.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_qvirl.envs import gridworld_d2
+        >>> demos = gridworld_d2().demonstrations               # [22] transitions of 5 trajectories
+        >>> from torchrl_qvirl.data import top_return_trajectories
+        >>> best = top_return_trajectories(demos, 1, rewards=torch.ones(22))     # the longest run
+        >>> best["traj_id"].unique().tolist(), best.batch_size[0]
+        ([2], 6)
+    """
     rewards = dataset.get(("next", "reward")).reshape(-1) if rewards is None else rewards
     ids, returns = trajectory_returns(dataset, rewards)
     done = dataset.get(("next", "done")).reshape(-1)
@@ -89,7 +130,17 @@ def _labels_path(directory: Path, name: str) -> Path:
 def save_reward_labels(directory: str | Path, name: str, rewards: torch.Tensor, provenance: dict) -> Path:
     """``directory/<name>.pt`` (the ``[N]`` labels) and ``directory/<name>.json`` (``provenance``: the reward
     model, its settings, the dataset, the seed; plus N and the labels' summary), both written atomically.
-    ``directory`` holds labels only (it is not the dataset's pool folder, whose saving replaces it whole)."""
+    ``directory`` holds labels only (it is not the dataset's pool folder, whose saving replaces it whole).
+
+    Examples:
+        >>> import tempfile
+        >>> import torch
+        >>> from torchrl_qvirl.data import load_reward_labels, save_reward_labels
+        >>> with tempfile.TemporaryDirectory() as folder:
+        ...     path = save_reward_labels(folder, "qvirl_mean", torch.tensor([0.5, 1.0, 1.5]), {"model": "qvirl", "seed": 0})
+        ...     path.name, load_reward_labels(folder, "qvirl_mean", num_transitions=3, provenance={"seed": 0}).tolist()
+        ('qvirl_mean.pt', [0.5, 1.0, 1.5])
+    """
     rewards = torch.as_tensor(rewards, dtype=torch.float32).reshape(-1).clone()
     meta = {**provenance, "num_transitions": rewards.numel(),
             "summary": {"mean": float(rewards.mean()), "std": float(rewards.std()) if rewards.numel() > 1 else 0.0,
@@ -103,7 +154,23 @@ def load_reward_labels(directory: str | Path, name: str, *, num_transitions: int
                        provenance: dict | None = None) -> torch.Tensor | None:
     """The labels saved by :func:`save_reward_labels`, or None when there are none. ``num_transitions``
     and the entries of ``provenance`` must match what was saved (labels of another dataset or model are
-    refused, naming the file and the entries that differ)."""
+    refused, naming the file and the entries that differ).
+
+    Examples:
+        >>> import tempfile
+        >>> import torch
+        >>> from torchrl_qvirl.data import load_reward_labels, save_reward_labels
+        >>> with tempfile.TemporaryDirectory() as folder:
+        ...     missing = load_reward_labels(folder, "seabo")                    # none saved yet
+        ...     _ = save_reward_labels(folder, "seabo", torch.zeros(4), {"beta": 0.5})
+        ...     labels = load_reward_labels(folder, "seabo", num_transitions=4, provenance={"beta": 0.5})
+        ...     try:
+        ...         load_reward_labels(folder, "seabo", provenance={"beta": 1.0})   # made with other settings
+        ...     except ValueError:
+        ...         refused = True
+        >>> missing, labels.shape, refused
+        (None, torch.Size([4]), True)
+    """
     path = _labels_path(Path(directory), name)
     if not path.exists():
         return None

@@ -38,6 +38,18 @@ def collect_demonstrations(
     :data:`REQUIRED_KEYS` (plus ``extra_keys``) are stored.
 
     Returns ``(pool [N], stats)`` with per-episode returns of the kept and tried episodes.
+
+    Examples:
+        >>> from functools import partial
+        >>> from torchrl_qvirl.data import collect_demonstrations
+        >>> from torchrl_qvirl.envs import make_classic_env
+        >>> from torchrl_qvirl.experts import UniformRandomPolicy
+        >>> pool, stats = collect_demonstrations(partial(make_classic_env, "CartPole-v1"), UniformRandomPolicy("CartPole-v1"),
+        ...                                      num_trajectories=2, seed=0, progress=False)
+        >>> pool["traj_id"].unique().tolist(), bool(pool["next", "done"][-1])
+        ([0, 1], True)
+        >>> stats["num_trajectories"], stats["episodes_tried"], stats["mean_return"] == pool.batch_size[0] / 2
+        (2, 2, True)
     """
     env = make_env()
     attempts = max_attempts or 4 * num_trajectories

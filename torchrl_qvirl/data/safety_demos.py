@@ -2,16 +2,32 @@
 from __future__ import annotations
 
 import json
-import shutil
 from pathlib import Path
 
-from torchrl_qvirl.data.demonstrations import load_demonstrations, sample_trajectories, save_demonstrations
+from torchrl_qvirl.data.demonstrations import (DemonstrationError, load_demonstrations, sample_trajectories,
+                                               save_demonstrations)
 from torchrl_qvirl.data.rollouts import collect_demonstrations
 from torchrl_qvirl.envs.safety import check_safety_task_name, has_scripted_expert, make_safety_env
 from torchrl_qvirl.experts.safety import NoScriptedExpertError, _no_expert_message, make_safety_expert
 from torchrl_qvirl.record.atomic import atomic_write_json
 
 __all__ = ["safety_demonstration_pool"]
+
+
+_STATS_KEYS = ("num_trajectories", "seed")
+
+
+def _read_stats(path: Path) -> dict:
+    """A cached pool's stats file, or :class:`DemonstrationError` naming it (delete it to rebuild the pool)."""
+    try:
+        stats = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise DemonstrationError(f"{path}: unreadable pool stats ({type(err).__name__}: {err}); delete it to "
+                                 "rebuild the pool") from None
+    missing = [k for k in _STATS_KEYS if not isinstance(stats, dict) or k not in stats]
+    if missing:
+        raise DemonstrationError(f"{path}: pool stats without {missing}; delete it to rebuild the pool")
+    return stats
 
 
 def safety_demonstration_pool(name: str, num_trajectories: int = 10, *, seed: int = 0, directory=None,
@@ -42,7 +58,7 @@ def safety_demonstration_pool(name: str, num_trajectories: int = 10, *, seed: in
         path = Path(directory) / stem
         stats_path = path.parent / f"{stem}.json"
         if path.exists() and stats_path.exists():
-            stats = json.loads(stats_path.read_text())
+            stats = _read_stats(stats_path)
             if (stats["num_trajectories"] >= num_trajectories and stats["seed"] == seed
                     and stats.get("action_noise", 0.0) == action_noise):
                 pool = load_demonstrations(path, observation_spec=obs_spec, action_spec=act_spec)
@@ -63,9 +79,7 @@ def safety_demonstration_pool(name: str, num_trajectories: int = 10, *, seed: in
     )
     stats |= {"task": name, "seed": seed, "transitions": pool.batch_size[0], "expert": "privileged scripted",
               "action_noise": action_noise, "noise_scale": noise.get("noise_scale")}
-    if path is not None:
-        if path.exists():
-            shutil.rmtree(path)
+    if path is not None:  # replaces a pool there; refuses a folder of other files
         save_demonstrations(pool, path, observation_spec=obs_spec, action_spec=act_spec)
         atomic_write_json(stats_path, stats)
     return pool, stats

@@ -15,6 +15,7 @@ from torchrl_qvirl.envs.gridworld import (
     gridworld_transition,
 )
 from torchrl_qvirl.envs.action_box import ActionBox
+from torchrl_qvirl.envs.hazard_gridworld import HazardGridworldExperiment, hazard_gridworld
 from torchrl_qvirl.envs.qvirl_reward import QVIRLReward
 from torchrl_qvirl.envs.seabo_reward import SEABOReward
 from torchrl_qvirl.envs.simulated_contrasts import SimulatedContrastActions
@@ -35,5 +36,6 @@ __all__ = [
     "gridworld_d2",
     "gridworld_experiment",
     "gridworld_transition",
+    "HazardGridworldExperiment", "hazard_gridworld",
     "TabularMDP",
 ]

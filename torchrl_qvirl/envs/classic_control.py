@@ -37,6 +37,12 @@ class ClassicControlSpec:
             (``results/experts/<env>.json``).
         random_return: mean return of a uniform-random policy over 100 episodes.
         target_return: the expert level aimed at (paper Sec. 4.1 PPO experts).
+
+    Examples:
+        >>> from torchrl_qvirl.envs import CLASSIC_CONTROL_ENVS, ClassicControlSpec
+        >>> spec = CLASSIC_CONTROL_ENVS["CartPole-v1"]
+        >>> isinstance(spec, ClassicControlSpec), spec.obs_dim, spec.num_actions, spec.max_episode_steps
+        (True, 4, 2, 500)
     """
 
     obs_dim: int
@@ -76,7 +82,17 @@ CLASSIC_CONTROL_ENVS: dict[str, ClassicControlSpec] = {
 
 
 def check_classic_env_name(name: str) -> ClassicControlSpec:
-    """Return the :class:`ClassicControlSpec` of ``name``; raise a clear ``ValueError`` otherwise."""
+    """Return the :class:`ClassicControlSpec` of ``name``; raise a clear ``ValueError`` otherwise.
+
+    Examples:
+        >>> from torchrl_qvirl.envs import check_classic_env_name
+        >>> check_classic_env_name("Acrobot-v1").num_actions
+        3
+        >>> check_classic_env_name("Pendulum-v1")    # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+            ...
+        ValueError: ...
+    """
     try:
         return CLASSIC_CONTROL_ENVS[name]
     except (KeyError, TypeError):
@@ -145,6 +161,17 @@ def make_classic_env(
         a ``TransformedEnv`` whose tensordicts carry ``"observation"``, ``"action"``,
         ``"reward"``, ``"done"``/``"terminated"``/``"truncated"``, ``"step_count"`` and
         ``"episode_reward"``.
+
+    Examples:
+        >>> from torchrl_qvirl.envs import make_classic_env
+        >>> env = make_classic_env("CartPole-v1", seed=0)
+        >>> env.action_spec.n, env.observation_spec["observation"].shape
+        (2, torch.Size([4]))
+        >>> rollout = env.rollout(3)                 # random actions
+        >>> rollout["next", "episode_reward"].squeeze(-1).tolist(), rollout["next", "step_count"].squeeze(-1).tolist()
+        ([1.0, 2.0, 3.0], [1, 2, 3])
+        >>> make_classic_env("CartPole-v1", num_envs=4).batch_size     # vectorised in-process
+        torch.Size([4])
     """
     check_classic_env_name(name)
     if num_envs is None:

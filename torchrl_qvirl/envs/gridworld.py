@@ -87,6 +87,16 @@ def gridworld_transition(slip: float = 0.0) -> Tensor:
     the intended move has total probability ``1 - slip + slip / 5``. Moves off
     the grid stay in place. Terminal rows are ordinary rows here; the
     terminal mask lives in :class:`TabularMDP`.
+
+    Examples:
+        >>> from torchrl_qvirl.envs import gridworld_transition
+        >>> p = gridworld_transition(slip=0.1)       # [S, A, S'] with actions up, right, down, left
+        >>> p.shape
+        torch.Size([9, 4, 9])
+        >>> round(p[4, 0, 1].item(), 4), round(p[4, 0, 4].item(), 4)   # up from the centre; a slip may stay
+        (0.92, 0.02)
+        >>> bool(p.sum(-1).sub(1).abs().max() < 1e-6)
+        True
     """
     if not 0.0 <= slip <= 1.0:
         raise ValueError(f"slip must be in [0, 1], got {slip}")
@@ -167,6 +177,14 @@ class GridworldExperiment:
         description: the modelling choices, in words.
         decision_state: state whose apprentice decision the experiment is
             about (D.1: 8, cut through the unknown state 5 or go around), or None.
+
+    Examples:
+        >>> from torchrl_qvirl.envs import GridworldExperiment, gridworld_d2
+        >>> exp = gridworld_d2()
+        >>> isinstance(exp, GridworldExperiment), exp.name, exp.mdp.num_states
+        (True, 'd2', 9)
+        >>> exp.demonstrations.batch_size, exp.states[:5].tolist(), exp.actions[:5].tolist()
+        (torch.Size([22]), [0, 3, 4, 5, 0], [2, 1, 1, 0, 2])
     """
 
     name: str
@@ -222,6 +240,14 @@ def gridworld_d2() -> GridworldExperiment:
     the third run slips once from 5 to 8 and recovers
     (``... 5 -up-> 8 -up-> 5 -up-> 2``). No step from the terminal state is
     recorded (the expert's action there is not observed).
+
+    Examples:
+        >>> from torchrl_qvirl.envs import gridworld_d2
+        >>> exp = gridworld_d2()
+        >>> exp.mdp.reward.tolist(), exp.mdp.gamma
+        ([0.0, -30.0, 100.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0], 0.8)
+        >>> exp.prior_scale.unique().tolist()        # N(0, 66^2) on every reward
+        [66.0]
     """
     reward = torch.zeros(NUM_GRID_STATES)
     reward[GOAL_STATE] = D2_GOAL_REWARD
@@ -277,6 +303,14 @@ def gridworld_d1() -> GridworldExperiment:
     R(5) at the point where that argmax switches (-9.0 +- 1.1 vs exact -12.7 +- 5.3) and both of its
     apprentices cut through 5. The demonstration above informs R(5) through the likelihood at
     state 4 directly, which the Gaussian posterior represents.
+
+    Examples:
+        >>> from torchrl_qvirl.envs import gridworld_d1
+        >>> exp = gridworld_d1()
+        >>> exp.mdp.reward.tolist()                  # the goal 2, the hazard 1 and the unknown state 5
+        [-1.0, -3.0, 30.0, -1.0, -1.0, -12.0, -1.0, -1.0, -1.0]
+        >>> exp.prior_scale[5].item(), exp.decision_state
+        (10.0, 8)
     """
     reward = torch.full((NUM_GRID_STATES,), D1_STEP_REWARD)
     reward[GOAL_STATE] = D1_GOAL_REWARD
@@ -322,7 +356,13 @@ GRIDWORLD_EXPERIMENTS = {"d1": gridworld_d1, "d2": gridworld_d2}
 
 
 def gridworld_experiment(name: str) -> GridworldExperiment:
-    """The appendix-D experiment ``"d1"`` or ``"d2"``."""
+    """The appendix-D experiment ``"d1"`` or ``"d2"``.
+
+    Examples:
+        >>> from torchrl_qvirl.envs import gridworld_experiment
+        >>> gridworld_experiment("d1").name, gridworld_experiment("d2").demonstrations.batch_size[0]
+        ('d1', 22)
+    """
     if name not in GRIDWORLD_EXPERIMENTS:
         raise ValueError(f"unknown gridworld experiment {name!r}; choose from {sorted(GRIDWORLD_EXPERIMENTS)}")
     return GRIDWORLD_EXPERIMENTS[name]()

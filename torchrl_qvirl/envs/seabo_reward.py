@@ -14,7 +14,7 @@ __all__ = ["SEABOReward"]
 class SEABOReward(Transform):
     r"""``r(s, a, s') = α · exp(−β · d / |A|)``, d the Euclidean distance of concat(s, a, s') to its
     nearest neighbour among the demonstration's transitions (a k-d tree, k = 1; scipy's ``cKDTree``),
-    |A| the action dimension; written into ``("next", out_key)`` ``[*B, 1]``.
+    ``|A|`` the action dimension; written into ``("next", out_key)`` ``[*B, 1]``.
 
     SEABO builds the tree on the raw (unnormalised) concatenation and does not rescale the reward; its
     per-task settings are α = 1, β = 0.5, except hopper-medium-replay (β = 1) and hopper-medium-expert

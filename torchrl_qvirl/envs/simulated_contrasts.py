@@ -66,6 +66,16 @@ class SimulatedContrastActions(Transform):
     Append it to a :func:`~torchrl_qvirl.envs.make_safety_env` env (one env; a ``SerialEnv`` of such envs
     works, each holding its own). A task with a random frame skip or action noise is refused: its
     branches would not be the step the env takes.
+
+    Examples:
+        >>> from torchrl_qvirl.envs import SimulatedContrastActions
+        >>> from torchrl_qvirl.envs.safety import make_safety_env
+        >>> env = make_safety_env("SafetyPointGoal1-v0")
+        >>> _ = env.append_transform(SimulatedContrastActions(num_actions=3, seed=0))   # M = 3 branches a state
+        >>> _ = env.set_seed(0)
+        >>> rollout = env.rollout(4)
+        >>> rollout["contrast_action"].shape, rollout["contrast_next_observation"].shape   # [T, M, act], [T, M, obs]
+        (torch.Size([4, 3, 2]), torch.Size([4, 3, 60]))
     """
 
     def __init__(self, num_actions: int, *, boundary_prob=0.0, seed: int = 0):

@@ -32,6 +32,18 @@ class TabularMDP:
         terminal: ``[S]`` bool, whether acting from ``s`` ends the episode.
         gamma: discount factor in ``[0, 1)``.
         initial_state: index of the start state.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_qvirl.envs import TabularMDP
+        >>> transition = torch.zeros(2, 2, 2)        # state 0: action 0 stays, action 1 moves to the goal 1
+        >>> transition[0, 0, 0] = transition[0, 1, 1] = transition[1, :, 1] = 1.0
+        >>> mdp = TabularMDP(transition, reward=torch.tensor([0.0, 1.0]), terminal=torch.tensor([False, True]), gamma=0.9)
+        >>> mdp.num_states, mdp.num_actions
+        (2, 2)
+        >>> mdp.observations()                       # one-hot observations [S, S]
+        tensor([[1., 0.],
+                [0., 1.]])
     """
 
     transition: Tensor
@@ -109,6 +121,20 @@ class TabularEnv(EnvBase):
     ``reset(TensorDict({"observation": one_hot}), set_state=True)`` starts
     from the given state instead of ``mdp.initial_state``. Next states are
     drawn with a ``torch.Generator`` seeded by :meth:`set_seed`.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_qvirl.envs import TabularEnv, gridworld_d1
+        >>> env = TabularEnv(gridworld_d1().mdp, seed=0)           # deterministic 3x3 gridworld, start state 4
+        >>> env.reset()["observation"].argmax().item()
+        4
+        >>> def up_then_right(td):                                 # actions: 0 up, 1 right, 2 down, 3 left
+        ...     td["action"] = torch.tensor(0 if td["observation"].argmax() == 4 else 1)
+        ...     return td
+        >>> rollout = env.rollout(5, up_then_right)                # 4 -up-> 1 -right-> 2 (the goal, terminal)
+        >>> rollout["next", "observation"].argmax(-1).tolist(), rollout["next", "reward"].squeeze(-1).tolist()
+        ([1, 2, 2], [-1.0, -3.0, 30.0])
     """
 
     _supports_set_state = True

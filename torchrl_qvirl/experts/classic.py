@@ -62,6 +62,15 @@ def make_expert_policy(
     It reads ``"observation"`` and writes ``"action_value"``, ``"chosen_action_value"`` and a
     categorical ``int64`` ``"action"`` (the argmax), matching :func:`make_classic_env`.
     Unbatched and batched inputs (``[*B, obs_dim]``) both work.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_qvirl.experts import make_expert_policy
+        >>> policy = make_expert_policy("CartPole-v1", num_cells=(32,))
+        >>> td = policy(TensorDict(observation=torch.zeros(5, 4), batch_size=[5]))
+        >>> td["action_value"].shape, td["action"].shape, td["action"].dtype
+        (torch.Size([5, 2]), torch.Size([5]), torch.int64)
     """
     info = check_classic_env_name(env_name)
     if activation not in _ACTIVATIONS:
@@ -82,6 +91,14 @@ class UniformRandomPolicy:
 
     Writes an ``int64`` ``"action"`` of the tensordict's batch shape and ignores the
     exploration type.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> from torchrl_qvirl.experts import UniformRandomPolicy
+        >>> policy = UniformRandomPolicy("Acrobot-v1", seed=0)
+        >>> actions = policy(TensorDict(batch_size=[1000]))["action"]
+        >>> actions.dtype, sorted(actions.unique().tolist())
+        (torch.int64, [0, 1, 2])
     """
 
     def __init__(self, env_name: str, seed: int = 0):
@@ -99,6 +116,16 @@ def save_expert(policy: nn.Module, path: str | Path, metadata: dict[str, Any]) -
     ``metadata`` must hold plain Python values (it is loaded with ``weights_only=True``) and
     must name ``env_name``; ``num_cells`` / ``activation`` default to the
     :func:`make_expert_policy` defaults when absent. Returns the path written.
+
+    Examples:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> from torchrl_qvirl.experts import make_expert_policy, save_expert
+        >>> policy = make_expert_policy("CartPole-v1", num_cells=(32,))
+        >>> with tempfile.TemporaryDirectory() as folder:
+        ...     path = save_expert(policy, Path(folder) / "cartpole.pt", {"env_name": "CartPole-v1", "num_cells": [32]})
+        ...     path.name, path.stat().st_size > 0
+        ('cartpole.pt', True)
     """
     if "env_name" not in metadata:
         raise ValueError("metadata must contain 'env_name'")
@@ -117,6 +144,22 @@ def load_expert(path: str | Path, *, device: str | torch.device = "cpu", return_
 
     Returns the policy (a ``QValueActor`` in eval mode), or ``(policy, metadata)`` with
     ``return_metadata=True``.
+
+    Examples:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_qvirl.experts import load_expert, make_expert_policy, save_expert
+        >>> policy = make_expert_policy("CartPole-v1", num_cells=(32,))
+        >>> with tempfile.TemporaryDirectory() as folder:
+        ...     path = save_expert(policy, Path(folder) / "cartpole.pt", {"env_name": "CartPole-v1", "num_cells": [32]})
+        ...     loaded, metadata = load_expert(path, return_metadata=True)
+        >>> metadata["env_name"], loaded.training
+        ('CartPole-v1', False)
+        >>> obs = TensorDict(observation=torch.randn(3, 4), batch_size=[3])
+        >>> torch.equal(loaded(obs.clone())["action_value"], policy(obs.clone())["action_value"])
+        True
     """
     ckpt = torch.load(Path(path), map_location=device, weights_only=True)
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
@@ -152,8 +195,16 @@ def evaluate_policy(
     rewritten reward. ``gamma``: report discounted returns Σ_t γ^t r_t instead of the sums.
 
     Returns:
-        ``{"mean": float, "std": float, "returns": list[float], "lengths": list[int],
-        "num_episodes": int, "seed": int}`` (``std`` is the population std).
+        a dict with the floats ``"mean"`` and ``"std"`` (the population std), the lists ``"returns"``
+        (float) and ``"lengths"`` (int), and the ints ``"num_episodes"`` and ``"seed"``.
+
+    Examples:
+        >>> from torchrl_qvirl.experts import UniformRandomPolicy, evaluate_policy
+        >>> out = evaluate_policy("CartPole-v1", UniformRandomPolicy("CartPole-v1", seed=0), num_episodes=4, seed=0)
+        >>> out["num_episodes"], out["returns"] == [float(n) for n in out["lengths"]]   # CartPole: +1 a step
+        (4, True)
+        >>> out == evaluate_policy("CartPole-v1", UniformRandomPolicy("CartPole-v1", seed=0), num_episodes=4, seed=0)
+        True
     """
     info = check_classic_env_name(env_name)
     if num_episodes < 1:

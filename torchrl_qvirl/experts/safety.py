@@ -57,7 +57,20 @@ __all__ = ["NoScriptedExpertError", "SafetyScriptedExpert", "evaluate_safety_exp
 
 
 class NoScriptedExpertError(ValueError):
-    """The privileged scripted expert has no controller for this task."""
+    """The privileged scripted expert has no controller for this task.
+
+    Examples:
+        >>> from torchrl_qvirl.envs.safety import make_safety_env
+        >>> from torchrl_qvirl.experts import NoScriptedExpertError, make_safety_expert
+        >>> env = make_safety_env("SafetyPointGoal1-v0")
+        >>> try:
+        ...     make_safety_expert(env, "SafetyPointButton1-v0")    # no controller for the button tasks
+        ... except NoScriptedExpertError as err:
+        ...     print(str(err)[:57])
+        no privileged scripted expert for 'SafetyPointButton1-v0'
+        >>> issubclass(NoScriptedExpertError, ValueError)
+        True
+    """
 
 
 def _no_expert_message(name: str) -> str:
@@ -92,11 +105,23 @@ class SafetyScriptedExpert(TensorDictModuleBase):
         noise_seed: seed of the perturbations' private generator (reproducible demonstrations).
         noise_scale: per-coordinate scale ``[act]`` of the noise (default: half the box width);
             :func:`~torchrl_qvirl.data.safety_demos.safety_demonstration_pool` passes the clean
-            expert's largest |action| per coordinate, so the noise is relative to how the expert acts.
+            expert's largest ``|action|`` per coordinate, so the noise is relative to how the expert acts.
 
     Controllers keep a little state (plans, modes); they are reset at every TensorDict whose
     ``"step_count"`` is 0 (the start of an episode of a :func:`make_safety_env` env), or by
     :meth:`reset`.
+
+    Examples:
+        >>> from torchrl_qvirl.envs.safety import make_safety_env
+        >>> from torchrl_qvirl.experts import SafetyScriptedExpert
+        >>> env = make_safety_env("SafetyPointGoal1-v0")
+        >>> _ = env.set_seed(0)
+        >>> expert = SafetyScriptedExpert(env, action_noise=0.3, noise_seed=0)   # a noisy, reproducible demonstrator
+        >>> rollout = env.rollout(10, expert)
+        >>> rollout["action"].shape, bool(rollout["action"].abs().max() <= 1.0)    # inside the [-1, 1] box
+        (torch.Size([10, 2]), True)
+        >>> rollout["next", "cost"].shape                        # the Safety env's cost beside the reward
+        torch.Size([10, 1])
     """
 
     in_keys = ["observation"]
@@ -169,7 +194,22 @@ class SafetyScriptedExpert(TensorDictModuleBase):
 
 def make_safety_expert(env, name: str | None = None, **kwargs) -> SafetyScriptedExpert:
     """The scripted expert of ``env``'s task (see :class:`SafetyScriptedExpert`; ``kwargs``: its
-    ``action_noise``, ``noise_seed``, ``noise_scale``)."""
+    ``action_noise``, ``noise_seed``, ``noise_scale``).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_qvirl.envs.safety import make_safety_env
+        >>> from torchrl_qvirl.experts import SafetyScriptedExpert, make_safety_expert
+        >>> env = make_safety_env("SafetyPointGoal1-v0")
+        >>> expert = make_safety_expert(env)                     # the task's controller, read from the env
+        >>> isinstance(expert, SafetyScriptedExpert)
+        True
+        >>> _ = env.set_seed(0)
+        >>> first = env.rollout(5, expert)["action"]
+        >>> _ = env.set_seed(0)
+        >>> torch.equal(first, env.rollout(5, expert)["action"])  # no noise: the same actions from the same start
+        True
+    """
     return SafetyScriptedExpert(env, name, **kwargs)
 
 
@@ -187,6 +227,14 @@ def evaluate_safety_expert(name: str, num_episodes: int = 10, seed: int = 0, *, 
     Returns ``mean_reward``, ``mean_cost``, ``sem_reward``, ``sem_cost`` (standard errors),
     ``zero_cost_fraction``, ``episode_rewards``, ``episode_costs``, ``episode_lengths``,
     ``steps_per_second`` (env + expert, through the TorchRL env) and ``wall_s``.
+
+    Examples:
+        >>> from torchrl_qvirl.experts import evaluate_safety_expert
+        >>> out = evaluate_safety_expert("SafetyPointGoal1-v0", num_episodes=2, seed=0, max_steps=20)
+        >>> out["episode_lengths"], len(out["episode_costs"])
+        ([20, 20], 2)
+        >>> 0.0 <= out["zero_cost_fraction"] <= 1.0
+        True
     """
     spec = check_safety_task_name(name)
     steps = spec.max_episode_steps if max_steps is None else max_steps

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import torch
 
-from torchrl_qvirl.functional.checks import check_scale
+from torchrl_qvirl.functional.checks import check_finite, check_scale, check_symmetric
 
 __all__ = ["gaussian_kl", "gaussian_kl_full", "CHOLESKY_JITTER"]
 
@@ -19,12 +19,21 @@ def gaussian_kl(
 ) -> torch.Tensor:
     """Elementwise KL( N(loc, scale²) || N(prior_loc, prior_scale²) ), the mean-field term of Eq. 10.
 
-    ``log σ_p - log σ + (σ² + (μ - μ_p)²) / (2 σ_p²) - 1/2``, broadcast over all inputs.
+    ``log σ_p - log σ + (σ² + (μ - μ_p)²) / (2 σ_p²) - 1/2``, broadcast over all inputs
+    (σ = 0 gives +inf, the KL's limit).
+
+    Raises:
+        ValueError: outside :func:`torch.vmap` and ``torch.compile``
+            (:mod:`~torchrl_qvirl.functional.checks`), naming the argument: a NaN or ±inf in ``loc`` or
+            ``prior_loc``; a negative, NaN or inf ``scale``; a ``prior_scale`` that is not positive and finite.
+        NonFiniteValueError: (a ``ValueError``) when the bad value is a NaN or ±inf.
     """
+    check_finite("loc", loc)
+    check_finite("prior_loc", prior_loc)  # a number is checked as one (no tensor reduction)
+    check_scale("scale", scale)
+    check_scale("prior_scale", prior_scale, positive=True)
     prior_loc = torch.as_tensor(prior_loc, dtype=loc.dtype, device=loc.device)
     prior_scale = torch.as_tensor(prior_scale, dtype=loc.dtype, device=loc.device)
-    check_scale("scale", scale)
-    check_scale("prior_scale", prior_scale)
     var_ratio = (scale / prior_scale).pow(2)
     mean_term = ((loc - prior_loc) / prior_scale).pow(2)
     return 0.5 * (var_ratio + mean_term - 1.0) - torch.log(scale / prior_scale)
@@ -59,13 +68,25 @@ def gaussian_kl_full(
 
     Returns:
         ``[...]`` KL values. A relative jitter (:data:`CHOLESKY_JITTER`) is added to both diagonals.
+
+    Raises:
+        ValueError: on mismatched shapes, or a ``cov``/``prior_cov`` that is not positive definite; and,
+            outside :func:`torch.vmap` and ``torch.compile`` (:mod:`~torchrl_qvirl.functional.checks`),
+            naming the argument: a NaN or ±inf in ``loc``, ``prior_loc``, ``cov`` or ``prior_cov``; a
+            ``cov`` or ``prior_cov`` that is not symmetric (the Cholesky factorisation would read only
+            its lower triangle).
+        NonFiniteValueError: (a ``ValueError``) when the bad value is a NaN or ±inf.
     """
     n = loc.shape[-1]
     if cov.shape[-2:] != (n, n) or prior_cov.shape[-2:] != (n, n):
         raise ValueError(
             f"cov {tuple(cov.shape)} and prior_cov {tuple(prior_cov.shape)} must be [..., {n}, {n}]"
         )
+    check_finite("loc", loc)
+    check_finite("prior_loc", prior_loc)
     prior_loc = torch.as_tensor(prior_loc, dtype=loc.dtype, device=loc.device).expand_as(loc)
+    check_symmetric("cov", cov)
+    check_symmetric("prior_cov", prior_cov)
     chol_q = _cholesky(cov, "cov")
     chol_p = _cholesky(prior_cov.expand_as(cov), "prior_cov")
     # tr(Σ_p⁻¹ Σ) = ||L_p⁻¹ L_q||_F²

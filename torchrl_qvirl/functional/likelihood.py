@@ -5,19 +5,20 @@ import math
 
 import torch
 
-from torchrl_qvirl.functional.checks import VARIANCE_MAX, check_correlation, check_scale
+from torchrl_qvirl.functional.checks import (
+    VARIANCE_MAX,
+    check_alpha,
+    check_correlation,
+    check_finite,
+    check_index,
+    check_scale,
+    check_symmetric,
+)
 
 __all__ = ["meanfield_log_prob", "meanfield_log_prob_at", "PROBIT_CONSTANT"]
 
 #: 3 / pi^2: the variance scaling of Lu et al. (2021)'s mean-field softmax approximation.
 PROBIT_CONSTANT = 3.0 / math.pi**2
-
-
-def _check_alpha(alpha) -> None:
-    """A clear error for a non-positive number α (a tensor α is not inspected: no data-dependent
-    control flow, e.g. under :func:`torch.vmap`)."""
-    if not isinstance(alpha, torch.Tensor) and alpha <= 0:
-        raise ValueError(f"alpha must be positive, got {alpha}")
 
 
 def meanfield_log_prob(
@@ -36,19 +37,26 @@ def meanfield_log_prob(
     computed as ``-logsumexp`` over a'. ``v`` is evaluated as
     ``(σ_a - σ_a')² + 2 σ_a σ_a' (1 - k_aa')`` so it stays non-negative without
     cancellation when σ → 0 or k → 1, and capped at :data:`~torchrl_qvirl.functional.checks.VARIANCE_MAX`
-    (σ up to float32's range gives finite values, not NaN). Negative scales, correlations outside
-    [−1, 1] and NaNs raise a ``ValueError`` (outside vmap/compile).
+    (σ up to float32's range gives finite values, not NaN). With α ≤
+    :data:`~torchrl_qvirl.functional.checks.ALPHA_MAX` every finite input gives finite values (or -inf).
 
     Args:
         loc: μ_Q, ``[..., A]``.
-        scale: σ_Q > 0, ``[..., A]``.
-        corr: kernel correlations k(e_a, e_a'), ``[..., A, A]`` (diagonal 1).
-        alpha: Boltzmann rationality α > 0: a number, or a tensor broadcastable to ``[..., A]``
-            (e.g. a 0-d draw of an inferred α; tensors are not checked, so that they can be vmapped).
+        scale: σ_Q ≥ 0, ``[..., A]``.
+        corr: kernel correlations k(e_a, e_a'), ``[..., A, A]`` (symmetric, diagonal 1).
+        alpha: Boltzmann rationality α in (0, ALPHA_MAX]: a number, or a tensor broadcastable to
+            ``[..., A]`` (e.g. a 0-d draw of an inferred α).
 
     Returns:
         ``[..., A]`` log-probabilities of every action; they sum (in prob space)
         to ≈ 1 but not exactly, as the approximation is not normalised.
+
+    Raises:
+        ValueError: on mismatched shapes; and, outside :func:`torch.vmap` and ``torch.compile``
+            (:mod:`~torchrl_qvirl.functional.checks`), naming the argument: a NaN or ±inf in ``loc``;
+            a negative, NaN or inf ``scale``; ``corr`` outside [−1, 1] or not symmetric; α outside
+            (0, ALPHA_MAX] (or NaN).
+        NonFiniteValueError: (a ``ValueError``) when the bad value is a NaN or ±inf.
     """
     if loc.shape != scale.shape:
         raise ValueError(f"loc {tuple(loc.shape)} and scale {tuple(scale.shape)} must match")
@@ -56,9 +64,11 @@ def meanfield_log_prob(
         raise ValueError(
             f"corr must be [..., A, A] with A={loc.shape[-1]}, got {tuple(corr.shape)}"
         )
-    _check_alpha(alpha)
+    check_alpha(alpha)
+    check_finite("loc", loc)
     check_scale("scale", scale)
     check_correlation("corr", corr)
+    check_symmetric("corr", corr, magnitude=1.0)
     mu_diff = loc.unsqueeze(-1) - loc.unsqueeze(-2)  # [..., a, a'] = μ_a - μ_a'
     s_a, s_b = scale.unsqueeze(-1), scale.unsqueeze(-2)
     one_minus_k = (1.0 - corr).clamp_min(0.0)
@@ -84,20 +94,28 @@ def meanfield_log_prob_at(
     Args:
         loc, scale: ``[..., A]``.
         corr_row: k(e_a, e_a') for the chosen a against every a', ``[..., A]`` (1 at a' = a).
-        index: ``[...]`` integer index of a.
-        alpha: Boltzmann rationality α > 0: a number, or a tensor broadcastable to ``[..., A]``
-            (e.g. a 0-d draw of an inferred α; tensors are not checked, so that they can be vmapped).
+        index: ``[...]`` index of a: integers in [0, A) (an integer dtype, or floats with integral values).
+        alpha: Boltzmann rationality α in (0, ALPHA_MAX]: a number, or a tensor broadcastable to
+            ``[..., A]`` (e.g. a 0-d draw of an inferred α).
 
     Returns:
         ``[...]`` log p(a | s).
+
+    Raises:
+        ValueError: on mismatched shapes; and, outside :func:`torch.vmap` and ``torch.compile``, naming
+            the argument: a NaN or ±inf in ``loc``; a negative, NaN or inf ``scale``; ``corr_row``
+            outside [−1, 1]; an ``index`` that is fractional or outside [0, A); α outside (0, ALPHA_MAX].
+        NonFiniteValueError: (a ``ValueError``) when the bad value is a NaN or ±inf.
     """
     if loc.shape != scale.shape or corr_row.shape != loc.shape:
         raise ValueError(f"loc {tuple(loc.shape)}, scale {tuple(scale.shape)} and corr_row {tuple(corr_row.shape)} must match")
     if index.shape != loc.shape[:-1]:
         raise ValueError(f"index must be {tuple(loc.shape[:-1])}, got {tuple(index.shape)}")
-    _check_alpha(alpha)
+    check_alpha(alpha)
+    check_finite("loc", loc)
     check_scale("scale", scale)
     check_correlation("corr_row", corr_row)
+    check_index("index", index, loc.shape[-1])
     idx = index.long().unsqueeze(-1)
     mu_a, s_a = loc.gather(-1, idx), scale.gather(-1, idx)
     one_minus_k = (1.0 - corr_row).clamp_min(0.0)

@@ -8,7 +8,15 @@ from __future__ import annotations
 
 import torch
 
-from torchrl_qvirl.functional.checks import VARIANCE_MAX, check_correlation, check_scale
+from torchrl_qvirl.functional.checks import (
+    VARIANCE_MAX,
+    check_correlation,
+    check_finite,
+    check_flags,
+    check_scale,
+    check_symmetric,
+    check_transition,
+)
 
 __all__ = [
     "reward_moments",
@@ -31,15 +39,37 @@ def _check_gamma(gamma) -> None:
         raise ValueError(f"gamma must be in [0, 1), got {gamma!r}")
 
 
-def _continuation(gamma: float, terminated: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+def _continuation(gamma: float, terminated: torch.Tensor, like: torch.Tensor, name: str = "terminated") -> torch.Tensor:
     """γ·(1 - terminated), shaped like ``like``."""
     _check_gamma(gamma)
     terminated = torch.as_tensor(terminated, device=like.device)
     if terminated.shape != like.shape:
         raise ValueError(
-            f"terminated has shape {tuple(terminated.shape)}, expected {tuple(like.shape)}"
+            f"{name} has shape {tuple(terminated.shape)}, expected {tuple(like.shape)}"
         )
+    check_flags(name, terminated)
     return gamma * (~terminated.bool()).to(like.dtype)
+
+
+def _bounded_variance(var: torch.Tensor, *, matrix: bool = False) -> torch.Tensor:
+    """Reward variances floored at :data:`VARIANCE_EPS` and capped at
+    :data:`~torchrl_qvirl.functional.checks.VARIANCE_MAX`, the same bounds for every function here.
+
+    With ``matrix``, ``var`` is a covariance ``[..., n, n]``: its diagonal is bounded so and its other
+    entries are capped at ±VARIANCE_MAX (so ``diag(cov)`` equals the bounded variances). Values within
+    the bounds pass unchanged, bit for bit, with their gradient.
+    """
+    if not matrix:
+        return var.clamp(VARIANCE_EPS, VARIANCE_MAX)
+    capped = var.clamp(-VARIANCE_MAX, VARIANCE_MAX)
+    return torch.diagonal_scatter(capped, capped.diagonal(dim1=-2, dim2=-1).clamp_min(VARIANCE_EPS), dim1=-2, dim2=-1)
+
+
+def _q_covariance(scale: torch.Tensor, corr: torch.Tensor) -> torch.Tensor:
+    """Σ_Q = σσᵀ ⊙ K, ``[..., n, n]`` from ``scale`` ``[..., n]`` and ``corr`` ``[..., n, n]``; the
+    product σσ' is capped at VARIANCE_MAX before the kernel multiplies it, so σ beyond 1.8e19 (σσ'
+    overflowing float32) gives no inf · 0 = NaN where k = 0, and the products with A stay finite."""
+    return (scale.unsqueeze(-1) * scale.unsqueeze(-2)).clamp_max(VARIANCE_MAX) * corr
 
 
 def reward_moments(
@@ -59,20 +89,29 @@ def reward_moments(
         σ_R² = σ² - 2 c σ σ' k + c² σ'²        (A Σ Aᵀ with A = [1, -c])
 
     evaluated as ``(σ - cσ')² + 2cσσ'(1 - k)`` (non-negative, no cancellation), floored at
-    :data:`VARIANCE_EPS` and capped at :data:`~torchrl_qvirl.functional.checks.VARIANCE_MAX`. Negative
-    scales, correlations outside [−1, 1] and NaNs raise a ``ValueError`` (outside vmap/compile).
+    :data:`VARIANCE_EPS` and capped at :data:`~torchrl_qvirl.functional.checks.VARIANCE_MAX`
+    (the bounds of :func:`transition_reward_covariance` and :func:`tabular_reward_moments` too).
 
     Args:
         q_loc, q_scale: μ_Q(s, a), σ_Q(s, a) of the taken action, ``[...]``.
         next_q_loc, next_q_scale: μ_Q(s', â'), σ_Q(s', â') at the greedy next action, ``[...]``.
         cross_corr: k(e(s, a), e(s', â')), ``[...]``.
-        gamma: discount γ.
-        terminated: bool ``[...]``.
+        gamma: discount γ in [0, 1).
+        terminated: ``[...]`` bool (or 0/1 numbers).
 
     Returns:
         ``(r_loc, r_scale)``, each ``[...]``.
+
+    Raises:
+        ValueError: on a ``terminated`` of another shape, or γ outside [0, 1); and, outside
+            :func:`torch.vmap` and ``torch.compile`` (:mod:`~torchrl_qvirl.functional.checks`), naming the
+            argument: a NaN or ±inf in ``q_loc`` or ``next_q_loc``; a negative, NaN or inf ``q_scale`` or
+            ``next_q_scale``; ``cross_corr`` outside [−1, 1]; a ``terminated`` value other than 0/1.
+        NonFiniteValueError: (a ``ValueError``) when the bad value is a NaN or ±inf.
     """
     c = _continuation(gamma, terminated, q_loc)
+    check_finite("q_loc", q_loc)
+    check_finite("next_q_loc", next_q_loc)
     check_scale("q_scale", q_scale)
     check_scale("next_q_scale", next_q_scale)
     check_correlation("cross_corr", cross_corr)
@@ -82,7 +121,7 @@ def reward_moments(
     # inputs give the plain product's value and gradient, bit for bit
     cross = torch.nan_to_num(2.0 * c * q_scale * next_q_scale * one_minus_k, nan=0.0)
     var = (q_scale - c * next_q_scale).pow(2) + cross
-    return r_loc, var.clamp(VARIANCE_EPS, VARIANCE_MAX).sqrt()
+    return r_loc, _bounded_variance(var).sqrt()
 
 
 def transition_reward_covariance(
@@ -99,21 +138,29 @@ def transition_reward_covariance(
 
     Args:
         q_scale, next_q_scale: ``[B]``.
-        joint_corr: ``[2B, 2B]`` kernel matrix over the embeddings of (s_i, a_i) then (s'_i, â'_i).
-        gamma: discount γ.
-        terminated: bool ``[B]``.
+        joint_corr: ``[2B, 2B]`` symmetric kernel matrix over the embeddings of (s_i, a_i) then (s'_i, â'_i).
+        gamma: discount γ in [0, 1).
+        terminated: ``[B]`` bool (or 0/1 numbers).
 
     Returns:
-        ``[B, B]`` covariance of R.
+        ``[B, B]`` covariance of R: variances bounded as in :func:`reward_moments` (floored at
+        :data:`VARIANCE_EPS`, capped at VARIANCE_MAX), covariances capped at ±VARIANCE_MAX.
+
+    Raises:
+        ValueError: on a ``terminated`` of another shape, or γ outside [0, 1); and, outside
+            :func:`torch.vmap` and ``torch.compile`` (:mod:`~torchrl_qvirl.functional.checks`), naming the
+            argument: a negative, NaN or inf ``q_scale`` or ``next_q_scale``; ``joint_corr`` outside
+            [−1, 1] or not symmetric; a ``terminated`` value other than 0/1.
+        NonFiniteValueError: (a ``ValueError``) when the bad value is a NaN or ±inf.
     """
     c = _continuation(gamma, terminated, q_scale)
     check_scale("q_scale", q_scale)
     check_scale("next_q_scale", next_q_scale)
     check_correlation("joint_corr", joint_corr)
+    check_symmetric("joint_corr", joint_corr, magnitude=1.0)
     a_mat = torch.cat([torch.diag_embed(torch.ones_like(c)), torch.diag_embed(-c)], dim=-1)
-    scale = torch.cat([q_scale, next_q_scale], dim=-1)
-    cov_q = scale.unsqueeze(-1) * scale.unsqueeze(-2) * joint_corr
-    return a_mat @ cov_q @ a_mat.transpose(-2, -1)
+    cov_q = _q_covariance(torch.cat([q_scale, next_q_scale], dim=-1), joint_corr)
+    return _bounded_variance(a_mat @ cov_q @ a_mat.transpose(-2, -1), matrix=True)
 
 
 def greedy_next_index(q_loc: torch.Tensor) -> torch.Tensor:
@@ -139,14 +186,24 @@ def tabular_reward_moments(
 
     Args:
         q_loc, q_scale: ``[S, A]``.
-        corr: ``[S·A, S·A]`` kernel correlations of all (s, a) pairs (row-major s·A + a).
-        transition: P[s, a, s'], ``[S, A, S]``.
-        gamma: discount γ.
-        terminal: bool ``[S]``; a terminal state has R(s, a) = Q(s, a).
+        corr: ``[S·A, S·A]`` symmetric kernel correlations of all (s, a) pairs (row-major s·A + a).
+        transition: P[s, a, s'], ``[S, A, S]``: entries ≥ 0, every row P[s, a, :] summing to 1.
+        gamma: discount γ in [0, 1).
+        terminal: ``[S]`` bool (or 0/1 numbers); a terminal state has R(s, a) = Q(s, a).
         return_cov: also return the ``[S·A, S·A]`` covariance A Σ_Q Aᵀ.
 
     Returns:
-        ``(r_loc [S, A], r_scale [S, A])`` or ``(r_loc, r_scale, r_cov)``.
+        ``(r_loc [S, A], r_scale [S, A])`` or ``(r_loc, r_scale, r_cov)``; variances bounded as in
+        :func:`reward_moments` (floored at :data:`VARIANCE_EPS`, capped at VARIANCE_MAX; ``diag(r_cov)``
+        equals ``r_scale²``), covariances capped at ±VARIANCE_MAX.
+
+    Raises:
+        ValueError: on mismatched shapes, or γ outside [0, 1); and, outside :func:`torch.vmap` and
+            ``torch.compile`` (:mod:`~torchrl_qvirl.functional.checks`), naming the argument: a NaN or
+            ±inf in ``q_loc``; a negative, NaN or inf ``q_scale``; ``corr`` outside [−1, 1] or not
+            symmetric; a ``transition`` with negative entries or rows not summing to 1 (up to
+            TRANSITION_TOLERANCE); a ``terminal`` value other than 0/1.
+        NonFiniteValueError: (a ``ValueError``) when the bad value is a NaN or ±inf.
     """
     num_states, num_actions = q_loc.shape
     n = num_states * num_actions
@@ -159,20 +216,21 @@ def tabular_reward_moments(
         raise ValueError(f"corr must be [S·A, S·A] = {(n, n)}, got {tuple(corr.shape)}")
     if terminal.shape != (num_states,):
         raise ValueError(f"terminal must be [S] = ({num_states},), got {tuple(terminal.shape)}")
-    _check_gamma(gamma)
+    cont = _continuation(gamma, terminal, q_loc[:, 0], name="terminal")  # [S]
+    check_finite("q_loc", q_loc)
     check_scale("q_scale", q_scale)
     check_correlation("corr", corr)
-    cont = gamma * (~terminal.bool()).to(q_loc.dtype)  # [S]
+    check_symmetric("corr", corr, magnitude=1.0)
+    check_transition("transition", transition)
     p_flat = transition.to(q_loc.dtype).reshape(n, num_states) * cont.repeat_interleave(num_actions).unsqueeze(-1)
     select = torch.nn.functional.one_hot(greedy_next_index(q_loc.detach()), n).to(q_loc.dtype)
     a_mat = torch.eye(n, dtype=q_loc.dtype, device=q_loc.device) - p_flat @ select
     q_flat = q_loc.reshape(n)
     s_flat = q_scale.reshape(n)
     r_loc = a_mat @ q_flat
-    cov_q = s_flat.unsqueeze(-1) * s_flat.unsqueeze(-2) * corr
-    a_cov = a_mat @ cov_q
-    var = (a_cov * a_mat).sum(-1).clamp_min(VARIANCE_EPS)
+    a_cov = a_mat @ _q_covariance(s_flat, corr)
+    var = _bounded_variance((a_cov * a_mat).sum(-1))
     out = (r_loc.reshape(num_states, num_actions), var.sqrt().reshape(num_states, num_actions))
     if return_cov:
-        return out + (a_cov @ a_mat.T,)
+        return out + (_bounded_variance(a_cov @ a_mat.T, matrix=True),)
     return out

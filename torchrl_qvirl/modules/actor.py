@@ -41,6 +41,15 @@ def risk_coefficient(mode: RiskMode, kappa: float | None = None, quantile: float
     * ``lcb``: κ as given.
     * ``quantile``: the q-quantile of N(μ, σ²) is μ + σ Φ⁻¹(q), so κ = -Φ⁻¹(q) (q = 0.1 → 1.2816).
     * ``cvar``: the lower-tail CVaR at level q of N(μ, σ²) is μ - σ φ(Φ⁻¹(q)) / q, so κ = φ(Φ⁻¹(q)) / q.
+
+    Examples:
+        >>> from torchrl_qvirl.modules import risk_coefficient
+        >>> risk_coefficient("mean"), risk_coefficient("lcb", kappa=2.0)
+        (0.0, 2.0)
+        >>> round(risk_coefficient("quantile", quantile=0.1), 4)             # -Phi^-1(0.1)
+        1.2816
+        >>> round(risk_coefficient("cvar", quantile=0.1), 4)                 # phi(Phi^-1(0.1)) / 0.1
+        1.755
     """
     if mode == "mean":
         return 0.0
@@ -63,6 +72,17 @@ class RiskAverseSelector(TensorDictModuleBase):
 
     Reads ``q_loc``, ``q_scale`` ``[*B, A]``; writes ``action`` (categorical ``[*B]`` or one-hot
     ``[*B, A]``), ``action_score [*B, A]``, ``chosen_q_loc [*B, 1]``, ``chosen_q_scale [*B, 1]``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_qvirl.modules import RiskAverseSelector
+        >>> td = TensorDict(q_loc=torch.tensor([[1.0, 0.8]]), q_scale=torch.tensor([[0.5, 0.1]]), batch_size=[1])
+        >>> RiskAverseSelector(kappa=0.0)(td.clone())["action"]              # the mean apprentice: argmax mu
+        tensor([0])
+        >>> out = RiskAverseSelector(kappa=1.0)(td.clone())                  # argmax mu - sigma = [0.5, 0.7]
+        >>> out["action"], out["chosen_q_loc"]
+        (tensor([1]), tensor([[0.8000]]))
     """
 
     def __init__(

@@ -73,6 +73,20 @@ class QPosteriorMLP(nn.Module):
         matmul_dtype: ``"bfloat16"`` runs the hidden layers under ``torch.autocast`` (AMX/AVX512-BF16
             matmuls on CPU, tensor cores on GPU); the output layer and everything after it (kernel,
             Eq. 9, the KL) stay float32. ``None`` / ``"float32"``: all float32.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_qvirl.modules import QPosteriorMLP
+        >>> _ = torch.manual_seed(0)
+        >>> head = QPosteriorMLP(4, 3, embedding_dim=4, num_cells=(16,))      # discrete: 3 actions
+        >>> loc, scale, emb = head(torch.randn(5, 4))
+        >>> loc.shape, scale.shape, emb.shape
+        (torch.Size([5, 3]), torch.Size([5, 3]), torch.Size([5, 3, 4]))
+        >>> bool((scale > 0).all())
+        True
+        >>> loc, scale, emb = QPosteriorMLP(4 + 2, None, num_cells=(16,))(torch.randn(5, 6))   # continuous: (s, a)
+        >>> loc.shape, emb.shape
+        (torch.Size([5]), torch.Size([5, 4]))
     """
 
     def __init__(
@@ -164,6 +178,19 @@ class TabularQPosterior(nn.Module):
     Input: one-hot states ``[*B, S]`` (float or bool) or integer state indices ``[*B]`` / ``[*B, 1]``
     (an integer one-hot cannot be told from indices: cast it to float or bool first).
     Output: ``[*B, A]``, ``[*B, A]``, ``[*B, A, E]``.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_qvirl.modules import TabularQPosterior
+        >>> table = TabularQPosterior(num_states=9, num_actions=4, init_scale=66.0, generator=torch.Generator().manual_seed(0))
+        >>> loc, scale, emb = table(torch.tensor([0, 4]))                    # state indices [B=2]
+        >>> loc.shape, scale.shape, emb.shape
+        (torch.Size([2, 4]), torch.Size([2, 4]), torch.Size([2, 4, 4]))
+        >>> [round(v, 3) for v in scale[0].tolist()]                         # sigma_Q starts at init_scale
+        [66.0, 66.0, 66.0, 66.0]
+        >>> one_hot = torch.nn.functional.one_hot(torch.tensor([0, 4]), 9).float()
+        >>> torch.equal(table(one_hot)[2], emb)                              # one-hot states read the same rows
+        True
     """
 
     def __init__(

@@ -18,6 +18,18 @@ class RBFKernel(nn.Module):
     Args:
         lengthscale: ℓ > 0.
         learnable: make log ℓ a trainable parameter.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_qvirl.modules import RBFKernel
+        >>> kernel = RBFKernel(lengthscale=1.0)
+        >>> e = torch.tensor([[0.0, 0.0], [1.0, 0.0], [0.0, 2.0]])   # three embeddings [N=3, E=2]
+        >>> kernel(e, e)                                              # exp(-d^2 / 2): ones on the diagonal
+        tensor([[1.0000, 0.6065, 0.1353],
+                [0.6065, 1.0000, 0.0821],
+                [0.1353, 0.0821, 1.0000]])
+        >>> RBFKernel(2.0, learnable=True).log_lengthscale.requires_grad
+        True
     """
 
     def __init__(self, lengthscale: float = 1.0, learnable: bool = False):

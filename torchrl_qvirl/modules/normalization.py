@@ -17,7 +17,19 @@ STD_FLOOR = 1e-6
 
 
 class InputStandardizer(nn.Module):
-    """``[*B, F] → [*B, F]``: (x − loc) / scale with fixed ``loc`` / ``scale`` buffers ``[F]``."""
+    """``[*B, F] → [*B, F]``: (x − loc) / scale with fixed ``loc`` / ``scale`` buffers ``[F]``.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_qvirl.modules import InputStandardizer
+        >>> x = torch.tensor([[1.0, 10.0, 5.0], [3.0, 30.0, 5.0]])
+        >>> norm = InputStandardizer.from_data(x)            # the third entry is constant: centred only
+        >>> norm.loc, norm.scale
+        (tensor([ 2., 20.,  5.]), tensor([ 1.4142, 14.1421,  1.0000]))
+        >>> norm(x)
+        tensor([[-0.7071, -0.7071,  0.0000],
+                [ 0.7071,  0.7071,  0.0000]])
+    """
 
     def __init__(self, loc: torch.Tensor, scale: torch.Tensor):
         super().__init__()

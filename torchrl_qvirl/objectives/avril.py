@@ -23,7 +23,19 @@ _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 def add_next_action(td: TensorDictBase, action_key: NestedKey = "action") -> TensorDictBase:
     """Write ``("next", action_key)``: the demonstrated action of the following row of the same
     trajectory (``traj_id``), and ``("next", "has_action")`` (False on each trajectory's last row,
-    where the next action is unknown; the row keeps its own action as a placeholder)."""
+    where the next action is unknown; the row keeps its own action as a placeholder).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_qvirl.objectives import add_next_action
+        >>> td = TensorDict(action=torch.tensor([0, 1, 1, 0, 1]), traj_id=torch.tensor([0, 0, 0, 1, 1]), batch_size=[5])
+        >>> td = add_next_action(td)
+        >>> td["next", "action"]                       # each trajectory's last row keeps its own action
+        tensor([1, 1, 1, 1, 1])
+        >>> td["next", "has_action"].squeeze(-1)
+        tensor([ True,  True, False,  True, False])
+    """
     traj = td.get("traj_id").reshape(-1)
     action = td.get(action_key)
     same = torch.zeros_like(traj, dtype=torch.bool)

@@ -6,7 +6,7 @@ import math
 
 import torch
 
-from torchrl_qvirl.functional import gaussian_kl
+from torchrl_qvirl.functional import ALPHA_MAX, gaussian_kl
 
 __all__ = ["ALPHA_DEFAULTS", "ALPHA_INIT_SCALE", "InferredAlphaMixin"]
 
@@ -18,7 +18,7 @@ ALPHA_INIT_SCALE = 0.1
 
 
 def _check_alpha(alpha, **alpha_kwargs) -> bool:
-    """Validate ``alpha`` (a positive number or ``"learn"``) and the ``alpha="learn"`` keyword arguments
+    """Validate ``alpha`` (a number in (0, :data:`~torchrl_qvirl.functional.ALPHA_MAX`] or ``"learn"``) and the ``alpha="learn"`` keyword arguments
     (``alpha_prior_loc``, ``alpha_prior_scale``, ``alpha_init``; ``None`` = not given); True when α is learnt."""
     given = {name: value for name, value in alpha_kwargs.items() if value is not None}
     if not isinstance(alpha, str):
@@ -30,6 +30,9 @@ def _check_alpha(alpha, **alpha_kwargs) -> bool:
             raise ValueError(f"alpha must be a positive number or 'learn', got {alpha!r}") from None
         if isinstance(alpha, bool) or not math.isfinite(value) or value <= 0:
             raise ValueError(f"alpha must be positive, got {alpha!r}")
+        if value > ALPHA_MAX:
+            raise ValueError(f"alpha must be at most ALPHA_MAX = {ALPHA_MAX:g} (beyond it Eq. 9 overflows float32 "
+                             f"and the demonstrator is greedy to float precision), got {alpha!r}")
         return False
     if alpha != "learn":
         raise ValueError(f"alpha must be a positive number or 'learn', got {alpha!r}")

@@ -57,7 +57,7 @@ class QVIRLLoss(LossConventionsMixin, RewardTermsMixin, ContinuousCandidatesMixi
       estimate of the KL sum (as written by a mixing replay buffer); it replaces N_KL / B_KL.
 
     With known dynamics (``transition`` [S, A, S], ``terminal`` [S], ``state_observations``
-    [S, *obs]), the KL runs exactly over every (s, a) of the finite MDP (Eq. 10) and the ``"kl"``
+    ``[S, *obs]``), the KL runs exactly over every (s, a) of the finite MDP (Eq. 10) and the ``"kl"``
     entry is ignored.
 
     Args:

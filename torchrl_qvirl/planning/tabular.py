@@ -38,7 +38,13 @@ POLICY_ITERATION_RTOL = 1e-12
 
 
 def value_iteration_num_iters(gamma: float, tol: float = VALUE_ITERATION_TOL) -> int:
-    """Number of sweeps ``n`` with ``gamma**n / (1 - gamma) <= tol`` (at least 1)."""
+    """Number of sweeps ``n`` with ``gamma**n / (1 - gamma) <= tol`` (at least 1).
+
+    Examples:
+        >>> from torchrl_qvirl.planning import value_iteration_num_iters
+        >>> value_iteration_num_iters(0.8), value_iteration_num_iters(0.8, tol=1e-3)
+        (90, 39)
+    """
     if not 0.0 <= gamma < 1.0:
         raise ValueError(f"gamma must be in [0, 1), got {gamma}")
     if gamma == 0.0:
@@ -113,6 +119,20 @@ def value_iteration(
 
     Returns:
         ``[..., S, A]`` optimal Q, same dtype as the promoted reward/transition.
+
+    Examples:
+        >>> import torch
+        >>> transition = torch.zeros(2, 2, 2)        # state 0: action 0 stays, action 1 moves to the goal 1
+        >>> transition[0, 0, 0] = transition[0, 1, 1] = transition[1, :, 1] = 1.0
+        >>> terminal = torch.tensor([False, True])
+        >>> reward = torch.tensor([0.0, 1.0])         # state-only: 1 at the goal
+        >>> from torchrl_qvirl.planning import value_iteration
+        >>> value_iteration(transition, reward, terminal, gamma=0.9)   # Q(0, stay) = 0.9 * 0.9, Q(0, go) = 0.9
+        tensor([[0.8100, 0.9000],
+                [1.0000, 1.0000]])
+        >>> value_iteration(transition, torch.stack([reward, 2 * reward]), terminal, gamma=0.9,
+        ...                 state_reward=True).shape   # a batch [K=2, S] of rewards (S = A here: say which)
+        torch.Size([2, 2, 2])
     """
     if num_iters is None:
         num_iters = value_iteration_num_iters(gamma, tol)
@@ -226,6 +246,22 @@ def optimal_q(
 
     Returns:
         ``[..., S, A]`` ``Q*``; differentiable w.r.t. ``reward`` (first order).
+
+    Examples:
+        >>> import torch
+        >>> transition = torch.zeros(2, 2, 2)        # state 0: action 0 stays, action 1 moves to the goal 1
+        >>> transition[0, 0, 0] = transition[0, 1, 1] = transition[1, :, 1] = 1.0
+        >>> terminal = torch.tensor([False, True])
+        >>> reward = torch.tensor([0.0, 1.0])         # state-only: 1 at the goal
+        >>> from torchrl_qvirl.planning import optimal_q
+        >>> reward = reward.requires_grad_()
+        >>> q = optimal_q(transition, reward, terminal, gamma=0.9)
+        >>> q.detach()
+        tensor([[0.8100, 0.9000],
+                [1.0000, 1.0000]])
+        >>> q[0, 1].backward()                        # Q(0, go) = R(0) + gamma R(1)
+        >>> reward.grad
+        tensor([1.0000, 0.9000])
     """
     reward_sa, discounted = _bellman_operands(transition, reward, terminal, gamma, state_reward)
     return _PolicyIterationQ.apply(reward_sa, discounted, initial_policy, max_iters)
@@ -244,6 +280,15 @@ def boltzmann_log_likelihood(q: Tensor, states: Tensor, actions: Tensor, alpha: 
 
     Returns:
         ``[...]`` total log-likelihood.
+
+    Examples:
+        >>> import math
+        >>> import torch
+        >>> from torchrl_qvirl.planning import boltzmann_log_likelihood
+        >>> q = torch.tensor([[0.0, math.log(3.0)], [0.0, 0.0]])      # p(a=1 | s=0) = 3/4, p(a | s=1) = 1/2
+        >>> ll = boltzmann_log_likelihood(q, states=torch.tensor([0, 1]), actions=torch.tensor([1, 0]))
+        >>> round(float(ll), 4) == round(math.log(0.75) + math.log(0.5), 4)
+        True
     """
     if states.shape != actions.shape or states.ndim != 1:
         raise ValueError(
@@ -257,5 +302,12 @@ def boltzmann_log_likelihood(q: Tensor, states: Tensor, actions: Tensor, alpha: 
 
 
 def greedy_policy(q: Tensor) -> Tensor:
-    """``[..., S]`` int64 greedy actions ``argmax_a Q(s, a)`` of ``q`` ``[..., S, A]``."""
+    """``[..., S]`` int64 greedy actions ``argmax_a Q(s, a)`` of ``q`` ``[..., S, A]``.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_qvirl.planning import greedy_policy
+        >>> greedy_policy(torch.tensor([[0.81, 0.9], [1.0, 1.0]]))   # ties go to the first action
+        tensor([1, 0])
+    """
     return q.argmax(-1)

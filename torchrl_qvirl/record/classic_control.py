@@ -18,7 +18,18 @@ __all__ = ["summarise_classic_control", "classic_control_markdown", "plot_classi
 
 
 def summarise_classic_control(results: dict, level: float = 0.9) -> dict:
-    """{env: {method: [(n_traj, mean, low, high), ...]}} with nested-bootstrap intervals."""
+    """{env: {method: [(n_traj, mean, low, high), ...]}} with nested-bootstrap intervals.
+
+    Examples:
+        >>> results = {"records": [
+        ...     {"env": "CartPole-v1", "method": "qvirl", "n_traj": n, "returns": returns}
+        ...     for n, returns in ((1, [480.0, 500.0]), (1, [490.0, 500.0]), (3, [500.0, 500.0]))],
+        ...     "references": {"CartPole-v1": {"expert_return": 500.0, "random_return": 22.0}}}
+        >>> from torchrl_qvirl.record import summarise_classic_control
+        >>> rows = summarise_classic_control(results)["CartPole-v1"]["qvirl"]   # (n_traj, mean, low, high)
+        >>> [(n, mean) for n, mean, low, high in rows]
+        [(1, 492.5), (3, 500.0)]
+    """
     groups = defaultdict(list)
     for r in results["records"]:
         groups[(r["env"], r["method"], r["n_traj"])].append(r["returns"])
@@ -30,7 +41,20 @@ def summarise_classic_control(results: dict, level: float = 0.9) -> dict:
 
 def classic_control_markdown(results: dict, level: float = 0.9) -> str:
     """Markdown table: mean return [nested-bootstrap interval] per env × method × number of
-    trajectories, with the models per cell, and the quoted targets (:data:`PAPER_TARGETS`) beside."""
+    trajectories, with the models per cell, and the quoted targets (:data:`PAPER_TARGETS`) beside.
+
+    Examples:
+        >>> results = {"records": [
+        ...     {"env": "CartPole-v1", "method": "qvirl", "n_traj": n, "returns": returns}
+        ...     for n, returns in ((1, [480.0, 500.0]), (1, [490.0, 500.0]), (3, [500.0, 500.0]))],
+        ...     "references": {"CartPole-v1": {"expert_return": 500.0, "random_return": 22.0}}}
+        >>> from torchrl_qvirl.record import classic_control_markdown
+        >>> table = classic_control_markdown(results)
+        >>> table.splitlines()[0]
+        '| env | method | 1 traj | 3 traj |'
+        >>> "| CartPole-v1 | expert / random return | 500.0 / 22.0 |" in table
+        True
+    """
     summary = summarise_classic_control(results, level=level)
     counts = defaultdict(int)
     for r in results["records"]:
@@ -51,6 +75,23 @@ def classic_control_markdown(results: dict, level: float = 0.9) -> str:
 
 
 def plot_classic_control(results: dict, path: str | Path) -> Path:
+    """Fig. 2-like PNG at ``path``: per env, the mean return against the number of trajectories for each
+    method with its nested-bootstrap band, and the expert's and a random policy's returns as lines
+    (``results["references"]``); returns the path written.
+
+    Examples:
+        >>> results = {"records": [
+        ...     {"env": "CartPole-v1", "method": "qvirl", "n_traj": n, "returns": returns}
+        ...     for n, returns in ((1, [480.0, 500.0]), (1, [490.0, 500.0]), (3, [500.0, 500.0]))],
+        ...     "references": {"CartPole-v1": {"expert_return": 500.0, "random_return": 22.0}}}
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> from torchrl_qvirl.record import plot_classic_control
+        >>> with tempfile.TemporaryDirectory() as folder:
+        ...     path = plot_classic_control(results, Path(folder) / "fig2.png")
+        ...     path.name, path.stat().st_size > 0
+        ('fig2.png', True)
+    """
     summary = summarise_classic_control(results)
     envs = list(summary)
     fig = Figure(figsize=(5 * len(envs), 4))

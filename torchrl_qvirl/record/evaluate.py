@@ -71,6 +71,18 @@ def evaluate_episodes(
 
     Returns, for each key k of ``sum_keys`` (read at ``("next", k)``): ``episode_<k>`` (list),
     ``mean_<k>`` and ``sem_<k>`` (standard error), plus ``episode_lengths`` and ``wall_s``.
+
+    Examples:
+        >>> from functools import partial
+        >>> from torchrl_qvirl.envs import make_classic_env
+        >>> from torchrl_qvirl.experts import UniformRandomPolicy
+        >>> from torchrl_qvirl.record import evaluate_episodes
+        >>> make_env = partial(make_classic_env, "CartPole-v1")
+        >>> out = evaluate_episodes(make_env, UniformRandomPolicy("CartPole-v1", seed=0), 3, seed=0, sum_keys=("reward",))
+        >>> len(out["episode_reward"]), out["episode_reward"] == [float(n) for n in out["episode_lengths"]]
+        (3, True)
+        >>> out["mean_reward"] == sum(out["episode_reward"]) / 3
+        True
     """
     if num_episodes < 1:
         raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
@@ -142,7 +154,18 @@ def evaluate_methods(
     (:func:`~torchrl_qvirl.trainers.workers.map_in_processes`; ``make_env`` and the policies must then
     pickle: a ``functools.partial``, not a lambda); every episode is the one the sequential loop plays,
     so the results are the same. Returns name → the :func:`evaluate_episodes` dict (``wall_s``: the
-    chunks' summed wall time)."""
+    chunks' summed wall time).
+
+    Examples:
+        >>> from functools import partial
+        >>> from torchrl_qvirl.envs import make_classic_env
+        >>> from torchrl_qvirl.experts import UniformRandomPolicy
+        >>> from torchrl_qvirl.record import evaluate_methods
+        >>> policies = {"random-0": UniformRandomPolicy("CartPole-v1", seed=0), "random-1": UniformRandomPolicy("CartPole-v1", seed=1)}
+        >>> out = evaluate_methods(partial(make_classic_env, "CartPole-v1"), policies, 2, seed=0, sum_keys=("reward",))
+        >>> sorted(out), len(out["random-0"]["episode_reward"])
+        (['random-0', 'random-1'], 2)
+    """
     if workers == 1:
         return {name: evaluate_episodes(make_env, policy, num_episodes, seed=seed, max_steps=max_steps, sum_keys=sum_keys,
                                         progress=progress, desc=name, num_envs=num_envs)

@@ -13,7 +13,14 @@ __all__ = ["count_training_processes", "plot_training_curve"]
 
 def count_training_processes(history: Sequence[dict]) -> int:
     """How many processes a resumed run's periodic evaluations came from (resumes + 1): each row's
-    ``wall_s`` counts from its process's start, so a new process begins wherever it falls."""
+    ``wall_s`` counts from its process's start, so a new process begins wherever it falls.
+
+    Examples:
+        >>> from torchrl_qvirl.record import count_training_processes
+        >>> history = [{"wall_s": 10.0}, {"wall_s": 20.0}, {"wall_s": 5.0}, {"wall_s": 15.0}]   # resumed once
+        >>> count_training_processes(history)
+        2
+    """
     walls = [float(h["wall_s"]) for h in history]
     return 1 + sum(1 for a, b in zip(walls, walls[1:]) if b < a) if walls else 0
 
@@ -22,7 +29,19 @@ def plot_training_curve(history: Sequence[dict], path: str | Path, title: str,
                         selected_at: int | None = None, final: tuple[float, float] | None = None) -> Path:
     """The periodic evaluations' mean return against the frames collected (``history`` rows
     ``{"frames", "mean"}``), the selected weights' frame marked and their final evaluation
-    (mean, std) drawn as a band there; written to ``path`` (PNG)."""
+    (mean, std) drawn as a band there; written to ``path`` (PNG).
+
+    Examples:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> from torchrl_qvirl.record import plot_training_curve
+        >>> history = [{"frames": 1000, "mean": 20.0}, {"frames": 2000, "mean": 180.0}, {"frames": 3000, "mean": 500.0}]
+        >>> with tempfile.TemporaryDirectory() as folder:
+        ...     path = plot_training_curve(history, Path(folder) / "curve.png", "CartPole-v1", selected_at=3000,
+        ...                                final=(498.0, 4.0))
+        ...     path.name, path.stat().st_size > 0
+        ('curve.png', True)
+    """
     if not history:
         raise ValueError("no periodic evaluations to plot")
     fig = Figure(figsize=(6, 3.5))

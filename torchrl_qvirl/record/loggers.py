@@ -23,7 +23,20 @@ def make_logger(
     """A TorchRL logger. ``backend="wandb"`` runs in ``mode="offline"`` by default (no account or
     network; the run directory lands under ``log_dir/wandb``); ``mode="online"`` uploads.
     ``run_id`` (wandb): the run's id, resumed when it exists (``resume="allow"``), so a run resumed
-    from a checkpoint keeps logging into the same wandb run. ``"none"`` returns ``None``."""
+    from a checkpoint keeps logging into the same wandb run. ``"none"`` returns ``None``.
+
+    Examples:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> from torchrl_qvirl.record import make_logger
+        >>> make_logger("none", "run") is None
+        True
+        >>> with tempfile.TemporaryDirectory() as folder:
+        ...     logger = make_logger("csv", "run", log_dir=folder)
+        ...     logger.log_scalar("loss", 0.5, step=1)
+        ...     sorted(p.name for p in Path(folder).rglob("*.csv"))
+        ['loss.csv']
+    """
     if backend not in LOGGER_BACKENDS:
         raise ValueError(f"logger backend must be one of {LOGGER_BACKENDS}, got {backend!r}")
     if backend == "none":
@@ -45,7 +58,17 @@ class ScalarRecorder:
     """Keeps ``log_scalar(name, value, step)`` calls in memory, so that what a worker process logs
     (:func:`~torchrl_qvirl.trainers.workers.map_in_processes`: an ensemble member's training curves)
     reaches the run's logger in the parent, ``replay(logger)``, with the same names and steps.
-    Not a TorchRL ``Logger``: it writes nothing itself and a wandb run cannot be shared across processes."""
+    Not a TorchRL ``Logger``: it writes nothing itself and a wandb run cannot be shared across processes.
+
+    Examples:
+        >>> from torchrl_qvirl.record import ScalarRecorder
+        >>> worker = ScalarRecorder()                     # in a worker process
+        >>> worker.log_scalar("train/loss", 0.25, step=10)
+        >>> parent = ScalarRecorder()                     # any logger with log_scalar, e.g. the run's
+        >>> worker.replay(parent)
+        >>> parent.scalars
+        [('train/loss', 0.25, 10)]
+    """
 
     def __init__(self):
         self.scalars: list[tuple[str, float, int | None]] = []

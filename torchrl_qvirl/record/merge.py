@@ -19,6 +19,17 @@ def merge_results(parts: Iterable[str | Path | Mapping]) -> dict:
     :func:`classic_control_markdown` and :func:`plot_classic_control` take, as
     ``scripts/replot_classic_control.py`` does for its inputs; the MuJoCo output into the shape
     :func:`~torchrl_qvirl.record.mujoco.mujoco_table_markdown` takes.
+
+    Examples:
+        >>> from torchrl_qvirl.record import merge_results
+        >>> a = {"command": "python recipes/classic_control.py num_trajectories=[1]", "records": [{"n_traj": 1}],
+        ...      "references": {"CartPole-v1": {"expert_return": 500.0}}}
+        >>> b = {"command": "python recipes/classic_control.py num_trajectories=[3]", "records": [{"n_traj": 3}]}
+        >>> merged = merge_results([a, b])              # paths of result files work too
+        >>> merged["records"], list(merged["references"])
+        ([{'n_traj': 1}, {'n_traj': 3}], ['CartPole-v1'])
+        >>> [part["command"].split()[-1] for part in merged["parts"]]
+        ['num_trajectories=[1]', 'num_trajectories=[3]']
     """
     merged: dict = {"parts": [], "records": [], "runs": [], "rows": [], "references": {}, "paper_targets": {}}
     for part in parts:

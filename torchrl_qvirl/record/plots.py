@@ -62,7 +62,21 @@ def plot_gridworld_posterior(
 ) -> Path:
     """Fig. 4-like plot: per state, the QVIRL Gaussian pdf of V(s) (left) and R(s) (right) over the
     MCMC reference (histogram of ``reference["value_samples"]``/``["reward_samples"]`` ``[K, S]``, or
-    a dashed Gaussian of ``reference["value_loc"]``/``["value_scale"]`` etc. when no samples)."""
+    a dashed Gaussian of ``reference["value_loc"]``/``["value_scale"]`` etc. when no samples).
+
+    Examples:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> from torchrl_qvirl.record import plot_gridworld_posterior
+        >>> value_loc, value_scale = [float(s) for s in range(9)], [1.0] * 9          # QVIRL's V(s) and R(s) per state
+        >>> reward_loc, reward_scale = [0.0] * 9, [2.0] * 9
+        >>> reference = {"value_loc": value_loc, "value_scale": [1.5] * 9, "reward_loc": reward_loc, "reward_scale": [2.5] * 9}
+        >>> with tempfile.TemporaryDirectory() as folder:
+        ...     path = plot_gridworld_posterior(Path(folder) / "d2.png", value_loc, value_scale, reward_loc, reward_scale,
+        ...                                     reference=reference, title="QVIRL vs a reference")
+        ...     path.name, path.stat().st_size > 0
+        ('d2.png', True)
+    """
     reference = reference or {}
     fig = Figure(figsize=(11, 5))
     outer = fig.add_gridspec(1, 2, wspace=0.15, top=0.85)

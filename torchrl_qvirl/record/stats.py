@@ -15,7 +15,16 @@ def nested_bootstrap_ci(
     seed: int = 0,
 ) -> tuple[float, float, float]:
     """(mean, low, high) of the mean return with a nested bootstrap interval (Fig. 2):
-    the outer loop resamples the trained models, the inner loop the episodes of each model."""
+    the outer loop resamples the trained models, the inner loop the episodes of each model.
+
+    Examples:
+        >>> from torchrl_qvirl.record import nested_bootstrap_ci
+        >>> mean, low, high = nested_bootstrap_ci([[480.0, 500.0], [490.0, 500.0], [450.0, 470.0]], seed=0)
+        >>> mean                                 # the mean over models of each model's mean return
+        481.6666666666667
+        >>> low <= mean <= high, 450.0 <= low, high <= 500.0
+        (True, True, True)
+    """
     if not returns_per_model or any(len(r) == 0 for r in returns_per_model):
         raise ValueError("nested_bootstrap_ci needs at least one model, each with at least one episode")
     if not 0.0 < level < 1.0:
@@ -32,7 +41,15 @@ def nested_bootstrap_ci(
 
 
 def mean_and_sem(values: Sequence[float]) -> tuple[float, float]:
-    """Mean and standard error of the mean (population std / sqrt(n); 0 for n = 1)."""
+    """Mean and standard error of the mean (population std / sqrt(n); 0 for n = 1).
+
+    Examples:
+        >>> from torchrl_qvirl.record import mean_and_sem
+        >>> mean_and_sem([1.0, 2.0, 3.0])       # std 1 over sqrt(3)
+        (2.0, 0.5773502691896258)
+        >>> mean_and_sem([4.0])
+        (4.0, 0.0)
+    """
     x = np.asarray(values, dtype=np.float64)
     if x.size == 0:
         raise ValueError("mean_and_sem needs at least one value")

@@ -118,6 +118,19 @@ def nuts_reward_posterior(
         ``chain_runtime_s`` (per chain, warmup included); ``chains`` (the
         per-chain samples and diagnostics, see :func:`combine_chains`); and
         ``settings`` (the arguments, JSON-friendly).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_qvirl.envs import gridworld_d1
+        >>> from torchrl_qvirl.reference import nuts_reward_posterior
+        >>> exp = gridworld_d1()                                   # 9 state rewards, only R(5) uncertain a priori
+        >>> mdp = exp.mdp
+        >>> samples = nuts_reward_posterior(mdp.transition, mdp.terminal, mdp.gamma, exp.states, exp.actions,
+        ...                                 exp.prior_loc, exp.prior_scale, num_samples=10, warmup_steps=10, seed=0)
+        >>> samples["reward"].shape, samples["q"].shape, samples["value"].shape      # K = 10 samples
+        (torch.Size([10, 9]), torch.Size([10, 9, 4]), torch.Size([10, 9]))
+        >>> samples["reward"].dtype, samples["settings"]["num_samples"]
+        (torch.float64, 10)
     """
     if reward_parameterization not in ("state", "state_action"):
         raise ValueError(
@@ -259,6 +272,19 @@ def combine_chains(results: list[dict]) -> dict:
 
     Chains are concatenated in order; ``r_hat``/``ess`` are recomputed across
     all of them; ``runtime_s`` is the summed sampling time (not wall time).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_qvirl.envs import gridworld_d1
+        >>> from torchrl_qvirl.reference import combine_chains, nuts_reward_posterior
+        >>> exp = gridworld_d1()
+        >>> mdp = exp.mdp
+        >>> chains = [nuts_reward_posterior(mdp.transition, mdp.terminal, mdp.gamma, exp.states, exp.actions,
+        ...                                 exp.prior_loc, exp.prior_scale, num_samples=5, warmup_steps=5, seed=seed)
+        ...           for seed in (0, 1)]                           # e.g. one chain per process
+        >>> pooled = combine_chains(chains)
+        >>> pooled["reward"].shape, pooled["r_hat"].shape          # R-hat across both chains, per reward
+        (torch.Size([10, 9]), torch.Size([9]))
     """
     if not results:
         raise ValueError("combine_chains needs at least one result")
@@ -302,7 +328,20 @@ def _loc_scale(x: Tensor) -> tuple[list, list]:
 
 
 def reward_at_mean_greedy(samples: dict) -> Tensor:
-    """``[K, S]`` reward per state: ``R_k(s)``, or ``R_k(s, a*(s))`` at the posterior-mean greedy action."""
+    """``[K, S]`` reward per state: ``R_k(s)``, or ``R_k(s, a*(s))`` at the posterior-mean greedy action.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_qvirl.envs import gridworld_d1
+        >>> from torchrl_qvirl.reference import nuts_reward_posterior
+        >>> exp = gridworld_d1()                                   # 9 state rewards, only R(5) uncertain a priori
+        >>> mdp = exp.mdp
+        >>> samples = nuts_reward_posterior(mdp.transition, mdp.terminal, mdp.gamma, exp.states, exp.actions,
+        ...                                 exp.prior_loc, exp.prior_scale, num_samples=10, warmup_steps=10, seed=0)
+        >>> from torchrl_qvirl.reference import reward_at_mean_greedy
+        >>> torch.equal(reward_at_mean_greedy(samples), samples["reward"])   # a state-only reward: R_k(s) itself
+        True
+    """
     reward = samples["reward"]
     if reward.ndim == 2:
         return reward
@@ -321,6 +360,21 @@ def posterior_summary(samples: dict) -> dict:
     * ``value_loc``/``value_scale`` ``[S]``: ``V(s) = max_a Q(s, a)``;
     * ``value_at_mean_greedy_loc``/``..._scale`` ``[S]``: ``Q(s, a*(s))`` (Eq. 6 convention);
     * ``q_loc``/``q_scale`` ``[S][A]``; ``mean_greedy_action`` ``[S]``.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_qvirl.envs import gridworld_d1
+        >>> from torchrl_qvirl.reference import nuts_reward_posterior
+        >>> exp = gridworld_d1()                                   # 9 state rewards, only R(5) uncertain a priori
+        >>> mdp = exp.mdp
+        >>> samples = nuts_reward_posterior(mdp.transition, mdp.terminal, mdp.gamma, exp.states, exp.actions,
+        ...                                 exp.prior_loc, exp.prior_scale, num_samples=10, warmup_steps=10, seed=0)
+        >>> from torchrl_qvirl.reference import posterior_summary
+        >>> summary = posterior_summary(samples)                  # the schema of TabularFit.summary
+        >>> len(summary["reward_loc"]), len(summary["q_loc"]), len(summary["q_loc"][0])
+        (9, 9, 4)
+        >>> summary["reward_loc"][5] == float(samples["reward"][:, 5].mean())
+        True
     """
     q = samples["q"]
     reward_sa = samples["reward"]
@@ -380,9 +434,23 @@ def compare_to_reference(result: dict, reference: dict, reward_parameterization:
             to ``"state"`` when the file has no such entry (D.1).
 
     Returns:
-        ``{"reference_parameterization", "<qvirl>_vs_<reference>": per-state
-        errors..., "decisions": ..., "summary": aggregates}``: per state the mean
-        error, the error in reference stds and the std ratio QVIRL / reference.
+        a dict with ``"reference_parameterization"``, ``"<qvirl>_vs_<reference>"`` (per-state errors),
+        ``"decisions"`` and ``"summary"`` (aggregates); per state the mean error, the error in
+        reference stds and the std ratio QVIRL / reference.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_qvirl.envs import gridworld_d1
+        >>> from torchrl_qvirl.reference import nuts_reward_posterior
+        >>> exp = gridworld_d1()                                   # 9 state rewards, only R(5) uncertain a priori
+        >>> mdp = exp.mdp
+        >>> samples = nuts_reward_posterior(mdp.transition, mdp.terminal, mdp.gamma, exp.states, exp.actions,
+        ...                                 exp.prior_loc, exp.prior_scale, num_samples=10, warmup_steps=10, seed=0)
+        >>> from torchrl_qvirl.reference import compare_to_reference, posterior_summary
+        >>> reference = {"posteriors": {"state": posterior_summary(samples)}}    # the layout of the reference files
+        >>> comparison = compare_to_reference(posterior_summary(samples), reference, "state")
+        >>> comparison["reference_parameterization"], comparison["summary"]["reward_vs_reward"]["mean_abs_standardized_error"]
+        ('state', 0.0)
     """
     posteriors = reference["posteriors"]
     ref_param = reward_parameterization if reward_parameterization in posteriors else "state"

@@ -14,9 +14,14 @@ from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
-__all__ = ["ConfigError", "ConfigChecker"]
+__all__ = ["ConfigError", "ConfigChecker", "SEED_MAX"]
 
 _MISSING = object()
+
+#: Largest seed accepted: numpy's and gymnasium's seeds are integers in [0, 2**32 - 1] (a negative
+#: seed passes torch.manual_seed and fails only when an env or a numpy generator is seeded, late).
+SEED_MAX = 2**32 - 1
+SEED_RULE = f"a seed must be an integer in [0, {SEED_MAX}] (gymnasium and numpy refuse negative seeds)"
 
 
 class ConfigError(ValueError):
@@ -134,6 +139,16 @@ class ConfigChecker:
                 return f"must be in [{minimum}, {maximum if maximum is not None else 'inf'}]"
             return None
         self.entries(key, check, optional=optional)
+
+    def seed(self, key: str, optional=False) -> None:
+        """``key`` is a seed: an integer in [0, :data:`SEED_MAX`]."""
+        value = self._value(key, optional)
+        if value is not _MISSING and not (_is_int(value) and 0 <= value <= SEED_MAX):
+            self.problems.append(f"{key}={value!r}: {SEED_RULE}")
+
+    def seed_entries(self, key: str, optional=False) -> None:
+        """``key`` is a list of seeds, each an integer in [0, :data:`SEED_MAX`]."""
+        self.entries(key, lambda s: None if _is_int(s) and 0 <= s <= SEED_MAX else SEED_RULE, optional=optional)
 
     def valid(self, key: str, check: Callable[[Any], Any], optional=False) -> None:
         """``check(value)`` raises (ValueError/TypeError/...) for a bad value; its message is kept."""

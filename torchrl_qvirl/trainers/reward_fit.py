@@ -27,7 +27,26 @@ def fit_reward_network(
     ``network_kwargs`` passed on) by :class:`RewardDistillationLoss` on minibatches of ``transitions``
     ``[N]`` (any (s, a, s') the reward should be known at: demonstrations, online or random
     transitions), through the library's one loop (:func:`~torchrl_qvirl.trainers.online.train_steps`).
-    Returns the network and the loop's record."""
+    Returns the network and the loop's record.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_qvirl import QVIRLEncoder, QVIRLLoss, RewardPosteriorNetwork
+        >>> from torchrl_qvirl.trainers import fit_reward_network
+        >>> _ = torch.manual_seed(0)
+        >>> posterior = QVIRLLoss(QVIRLEncoder.mlp(4, 2, num_cells=(16,)))           # a trained posterior
+        >>> n = 32
+        >>> transitions = TensorDict(observation=torch.randn(n, 4), action=torch.randint(2, (n,)),
+        ...                          next=TensorDict(observation=torch.randn(n, 4),
+        ...                                          terminated=torch.zeros(n, 1, dtype=torch.bool), batch_size=[n]),
+        ...                          batch_size=[n])
+        >>> network, record = fit_reward_network(posterior, transitions, iterations=20, batch_size=16, num_cells=(16,))
+        >>> isinstance(network, RewardPosteriorNetwork)
+        True
+        >>> network(TensorDict(observation=torch.randn(3, 4), batch_size=[3]))["reward_scale"].shape   # (s, a) alone
+        torch.Size([3, 2])
+    """
     if transitions.batch_dims != 1 or transitions.batch_size[0] == 0:
         raise ValueError(f"transitions must be a non-empty [N] TensorDict, got batch_size={tuple(transitions.batch_size)}")
     torch.manual_seed(seed)

@@ -27,6 +27,22 @@ class TabularFit:
     Per-state summaries are taken at the greedy action a*(s) = argmax_a μ_Q(s, a):
     V(s) = Q(s, a*(s)), and ``reward_loc``/``reward_scale`` are μ_R(s, a*(s)), σ_R(s, a*(s)).
     ``alpha_posterior`` is q(α) of a fit with ``alpha="learn"`` (``None`` for a fixed α).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_qvirl.envs import gridworld_d1
+        >>> from torchrl_qvirl.trainers import fit_tabular_qvirl
+        >>> exp = gridworld_d1()
+        >>> mdp = exp.mdp
+        >>> fit = fit_tabular_qvirl(mdp.transition, mdp.terminal, mdp.gamma, exp.demonstrations, exp.prior_loc,
+        ...                         exp.prior_scale, kl="full", iterations=30, log_every=10, seed=0)
+        >>> from torchrl_qvirl.trainers import TabularFit
+        >>> isinstance(fit, TabularFit), fit.value_loc.shape             # per state, at the greedy action
+        (True, torch.Size([9]))
+        >>> torch.equal(fit.value_loc, fit.q_loc.gather(-1, fit.greedy_action.unsqueeze(-1)).squeeze(-1))
+        True
+        >>> fit.planned_q(kappa=2.0).shape                                # value iteration on mu_R - 2 sigma_R
+        torch.Size([9, 4])
     """
 
     q_loc: torch.Tensor
@@ -139,12 +155,34 @@ class TiedStatePriorCovariance:
 
 
 def state_prior(values: torch.Tensor) -> StatePrior:
-    """Per-(s, a) prior moment from a per-state tensor ``[S]`` (a callable for :class:`QVIRLLoss`)."""
+    """Per-(s, a) prior moment from a per-state tensor ``[S]`` (a callable for :class:`QVIRLLoss`).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_qvirl.trainers import state_prior
+        >>> prior_loc = state_prior(torch.tensor([0.0, 5.0, 10.0]))       # per state [S = 3]
+        >>> points = TensorDict(observation=torch.eye(3)[[2, 0, 2]], batch_size=[3])   # one-hot KL points
+        >>> prior_loc(points)                                             # each point's state's value
+        tensor([10.,  0., 10.])
+    """
     return StatePrior(values)
 
 
 def tied_state_prior_covariance(prior_scale: torch.Tensor, tie_scale: float) -> TiedStatePriorCovariance:
-    """:class:`TiedStatePriorCovariance` (a callable ``prior_covariance`` for :class:`QVIRLLoss`)."""
+    """:class:`TiedStatePriorCovariance` (a callable ``prior_covariance`` for :class:`QVIRLLoss`).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_qvirl.trainers import tied_state_prior_covariance
+        >>> cov = tied_state_prior_covariance(torch.tensor([2.0, 3.0]), tie_scale=0.5)
+        >>> points = TensorDict(observation=torch.eye(2)[[0, 0, 1]], batch_size=[3])   # (s=0, a), (s=0, a'), (s=1, a)
+        >>> cov(points)                                                   # sigma_s^2 within a state, + tie^2 on the diagonal
+        tensor([[4.2500, 4.0000, 0.0000],
+                [4.0000, 4.2500, 0.0000],
+                [0.0000, 0.0000, 9.2500]])
+    """
     return TiedStatePriorCovariance(prior_scale, tie_scale)
 
 
@@ -197,6 +235,21 @@ def fit_tabular_qvirl(
     Cholesky of an S·A covariance) are much faster with one OpenMP thread than with several (on this
     stack 0.015 ms vs 7.9 ms for 36x36), so callers should ``torch.set_num_threads(1)`` around it
     (as ``recipes/gridworld.py`` does).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_qvirl.envs import gridworld_d1
+        >>> from torchrl_qvirl.trainers import fit_tabular_qvirl
+        >>> exp = gridworld_d1()
+        >>> mdp = exp.mdp
+        >>> fit = fit_tabular_qvirl(mdp.transition, mdp.terminal, mdp.gamma, exp.demonstrations, exp.prior_loc,
+        ...                         exp.prior_scale, kl="full", iterations=30, log_every=10, seed=0)
+        >>> fit.q_loc.shape, fit.reward_sa_scale.shape
+        (torch.Size([9, 4]), torch.Size([9, 4]))
+        >>> [row["iteration"] for row in fit.history]          # every log_every iterations and the last
+        [0, 10, 20, 29]
+        >>> sorted(fit.summary())[:4]
+        ['kl', 'q_loc', 'q_scale', 'reward_loc']
     """
     if reward_parameterization not in ("state", "state_action"):
         raise ValueError(f"reward_parameterization must be 'state' or 'state_action', got {reward_parameterization!r}")

@@ -1,0 +1,44 @@
+# The risk ladder on the 7x7 hazard gridworld: does acting on mu - kappa sigma avoid a hazard that only the
+# expert's absence reveals? One command per rung:
+#   python recipes/risk_ladder.py rung=exact
+#   python recipes/risk_ladder.py rung=unknown_dynamics
+defaults:
+  - _self_
+  - override hydra/job_logging: stdout   # no <recipe>.log file in the working dir
+
+rung: exact                        # exact (known dynamics) | unknown_dynamics (Eq. 15 on sampled transitions)
+seeds: [0, 1, 2]                   # each seed: its own demonstrations (the slips), the same for every method
+methods:                           # per rung; each method is <kind>_<reward parameterisation>
+  exact: [nuts_state, full_state, full_state_action, meanfield_state_action]   # or nuts_state_action
+  unknown_dynamics: [meanfield_state_action, full_state_action]
+quantile: 0.1                      # risk-averse apprentices act on mu - kappa sigma, kappa = -Phi^-1(quantile) = 1.28
+env:
+  alpha: 10.0                      # the likelihood's Boltzmann rationality (true Q gaps ~0.1)
+  prior_scale: 1.0                 # N(0, prior_scale^2) on every reward
+  runs_per_start: 2                # demonstration runs from each of the 4 expert starts
+nuts:                              # the reference posterior (torchrl_qvirl.reference.nuts_reward_posterior)
+  num_samples: 250
+  warmup_steps: 150
+  max_tree_depth: 6                # at most 64 leapfrog steps per sample
+qvirl:
+  iterations: 1500
+  lr: 0.05
+  embedding_dim: 4
+  tie_scale: 0.1                   # std of R(s,a) - R(s) for the state parameterisation (full KL)
+online:                            # unknown_dynamics only
+  collect_every: 150               # gradient steps between collections by the perturbed mean apprentice
+  episodes_per_start: 4
+  epsilon: 0.3                     # each step a uniform action with this probability
+  starts: expert                   # expert (the demonstrations' starts) | all (every non-terminal state)
+eval:
+  episodes_per_start: 500          # test episodes from each test start
+  max_steps: 50
+  seed: 1000
+results_dir: outputs/risk_ladder
+
+hydra:
+  run:
+    dir: .
+  output_subdir: null
+  job:
+    chdir: false

@@ -1,0 +1,153 @@
+"""Does a risk-averse apprentice avoid a hazard that only the expert's absence reveals?
+
+The 7x7 hazard gridworld (:func:`torchrl_qvirl.envs.hazard_gridworld.hazard_gridworld`), a vague
+N(0, 1) prior on every reward, demonstrations that go around the hazard, test starts from which
+every shortest path crosses it. Each rung is one command:
+
+    python recipes/risk_ladder.py rung=exact              # known dynamics: NUTS reference and tabular QVIRL
+    python recipes/risk_ladder.py rung=unknown_dynamics   # Eq. 15 on sampled transitions, KL on visited rows
+
+For each seed (its own demonstrations; the same for every method) and method, the mean and the
+risk-averse (μ − κσ, κ for the 0.1-quantile) apprentices are evaluated from the test starts:
+hazard-visit rate and return. Writes ``<results_dir>/risk_ladder_<rung>.json`` and one map per seed.
+"""
+from __future__ import annotations
+
+import math
+import sys
+import time
+from pathlib import Path
+
+import hydra
+import torch
+from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDict
+
+from torchrl_qvirl import QVIRLEncoder, QVIRLLoss, risk_coefficient
+from torchrl_qvirl.envs.hazard_gridworld import hazard_gridworld, perturbed_transitions
+from torchrl_qvirl.record.atomic import atomic_write_json
+from torchrl_qvirl.record.provenance import provenance
+from torchrl_qvirl.reference import nuts_reward_posterior
+from torchrl_qvirl.trainers import fit_tabular_qvirl
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # the recipe's utils (see classic_control.py)
+from risk_ladder_utils import (  # noqa: E402
+    PosteriorTables,
+    apprentice_policies,
+    check_config,
+    evaluate_policy,
+    markdown_table,
+    nuts_tables,
+    plot_maps,
+    summarise_seeds,
+    uncertainty_diagnostics,
+    visited_kl_rows,
+)
+
+
+def fit_exact(method: str, exp, cfg: DictConfig, seed: int) -> PosteriorTables:
+    """Known dynamics: the NUTS reference posterior or tabular QVIRL (``<kind>_<reward parameterisation>``)."""
+    kind, parameterization = method.split("_", 1)
+    mdp = exp.mdp
+    if kind == "nuts":
+        samples = nuts_reward_posterior(
+            mdp.transition, mdp.terminal, mdp.gamma, exp.states, exp.actions, exp.prior_loc, exp.prior_scale,
+            alpha=exp.alpha, reward_parameterization=parameterization, num_samples=cfg.nuts.num_samples,
+            warmup_steps=cfg.nuts.warmup_steps, seed=seed, max_tree_depth=cfg.nuts.max_tree_depth)
+        return nuts_tables(samples)
+    fit = fit_tabular_qvirl(
+        mdp.transition, mdp.terminal, mdp.gamma, exp.demonstrations, exp.prior_loc, exp.prior_scale,
+        alpha=exp.alpha, kl=kind, reward_parameterization=parameterization, tie_scale=cfg.qvirl.tie_scale,
+        embedding_dim=cfg.qvirl.embedding_dim, iterations=cfg.qvirl.iterations, lr=cfg.qvirl.lr, seed=seed,
+        log_every=max(1, cfg.qvirl.iterations // 10))
+    return PosteriorTables(fit.q_loc, fit.q_scale, fit.reward_sa_loc, fit.reward_sa_scale, seconds=fit.seconds,
+                           diagnostics={"final": fit.history[-1]})
+
+
+def q_table(loss: QVIRLLoss) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(μ_Q, σ_Q)`` ``[S, A]`` of a tabular encoder trained inside ``loss`` (its parameters live in the loss)."""
+    with loss.encoder_network_params.to_module(loss.encoder_network), torch.no_grad():
+        q_loc, q_scale, _ = loss.encoder_network.module.table()
+    return q_loc.detach().clone(), q_scale.detach().clone()
+
+
+def fit_unknown_dynamics(method: str, exp, cfg: DictConfig, seed: int) -> PosteriorTables:
+    """Tabular QVIRL without the dynamics (App. B.2): Eq. 15 on the expert's transitions and on those of the
+    ε-perturbed mean apprentice, collected every ``online.collect_every`` steps; the KL runs on the visited
+    (s, a) only (:func:`visited_kl_rows`)."""
+    kl = method.split("_", 1)[0]
+    mdp, q = exp.mdp, cfg.qvirl
+    generator = torch.Generator().manual_seed(seed)
+    encoder = QVIRLEncoder.tabular(mdp.num_states, mdp.num_actions, embedding_dim=q.embedding_dim,
+                                   init_scale=cfg.env.prior_scale, generator=generator)
+    loss = QVIRLLoss(encoder, alpha=exp.alpha, gamma=mdp.gamma, prior_loc=0.0, prior_scale=cfg.env.prior_scale, kl=kl)
+    optimizer = torch.optim.Adam(loss.parameters(), lr=q.lr)
+    scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, q.iterations, eta_min=q.lr * 0.01)
+    starts = exp.expert_starts if cfg.online.starts == "expert" else tuple(int(s) for s in (~mdp.terminal).nonzero().reshape(-1))
+    expert = exp.demonstrations.select("observation", "action", ("next", "observation"), ("next", "terminated"))
+    transitions = expert
+    kl_rows = visited_kl_rows(transitions)
+    history, start = [], time.perf_counter()
+    for it in range(q.iterations):
+        if it > 0 and it % cfg.online.collect_every == 0:  # the perturbed apprentice's rows join the KL set
+            policy = q_table(loss)[0].argmax(-1)
+            online = perturbed_transitions(mdp, policy, starts, cfg.online.episodes_per_start,
+                                           epsilon=cfg.online.epsilon, max_steps=cfg.eval.max_steps, generator=generator)
+            transitions = torch.cat([transitions, online.select(*expert.keys(include_nested=True, leaves_only=True))])
+            kl_rows = visited_kl_rows(transitions)
+        out = loss(TensorDict(expert=exp.demonstrations, kl=kl_rows))
+        total = out["loss_likelihood"] + out["loss_kl"]
+        optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        optimizer.step()
+        scheduler.step()
+        if it % max(1, q.iterations // 10) == 0 or it == q.iterations - 1:
+            history.append({"iteration": it, "loss": total.item(), "expert_accuracy": out["expert_accuracy"].item(),
+                            "kl_rows": kl_rows.shape[0]})
+    q_loc, q_scale = q_table(loss)
+    visited_pairs = int(torch.unique(kl_rows.get("observation").argmax(-1) * mdp.num_actions + kl_rows.get("action")).numel())
+    return PosteriorTables(q_loc, q_scale, seconds=time.perf_counter() - start,
+                           diagnostics={"final": history[-1], "online_transitions": transitions.shape[0] - expert.shape[0],
+                                        "visited_state_actions": visited_pairs})
+
+
+@hydra.main(config_path="config", config_name="risk_ladder", version_base="1.3")
+def main(cfg: DictConfig) -> dict:
+    check_config(cfg)  # every problem at once, before any work
+    torch.set_num_threads(1)  # tiny LAPACK calls (NUTS' solves, the full KL's Cholesky) are fastest on one thread
+    kappa = risk_coefficient("quantile", quantile=cfg.quantile)
+    fit = fit_exact if cfg.rung == "exact" else fit_unknown_dynamics
+    results_dir = Path(cfg.results_dir)
+    per_seed, exp = [], None
+    for seed in cfg.seeds:
+        exp = hazard_gridworld(seed, alpha=cfg.env.alpha, prior_scale=cfg.env.prior_scale,
+                               runs_per_start=cfg.env.runs_per_start)
+        evaluate = lambda policy: evaluate_policy(exp, policy, cfg.eval.episodes_per_start, cfg.eval.max_steps,  # noqa: E731
+                                                  cfg.eval.seed)
+        apprentices = {"true_reward": {"optimal": evaluate(exp.mdp.optimal_q().argmax(-1))}}
+        tables, diagnostics = {}, {}
+        for method in cfg.methods[cfg.rung]:
+            tables[method] = fit(method, exp, cfg, seed)
+            policies = apprentice_policies(exp, tables[method], kappa)
+            apprentices[method] = {name: evaluate(policy) for name, policy in policies.items()}
+            diagnostics[method] = {"seconds": round(tables[method].seconds, 2), **(tables[method].diagnostics or {}),
+                                   "uncertainty": uncertainty_diagnostics(exp, tables[method])}
+            print(f"seed {seed} {method} ({tables[method].seconds:.0f} s): " + ", ".join(
+                f"{name} hazard {s['hazard_rate']:.3f} return {s['return']:.3f}" for name, s in apprentices[method].items()))
+        plot = results_dir / f"risk_ladder_{cfg.rung}_seed{seed}.png"
+        plot_maps(plot, exp, tables, kappa, f"{cfg.rung}, seed {seed}: risk-averse apprentices act on μ − {kappa:.2f}σ")
+        per_seed.append({"seed": seed, "demonstration_transitions": exp.demonstrations.shape[0],
+                         "apprentices": apprentices, "diagnostics": diagnostics, "plot": str(plot)})
+    summary = summarise_seeds(per_seed)
+    table = markdown_table(cfg.rung, summary)
+    out = {"rung": cfg.rung, "description": exp.description, "kappa": kappa, "summary": summary, "table": table,
+           "per_seed": per_seed, "config": OmegaConf.to_container(cfg, resolve=True), "provenance": provenance()}
+    results_path = results_dir / f"risk_ladder_{cfg.rung}.json"
+    atomic_write_json(results_path, out)
+    print(table)
+    print(f"wrote {results_path}")
+    return out
+
+
+if __name__ == "__main__":
+    main()

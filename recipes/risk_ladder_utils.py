@@ -1,0 +1,246 @@
+"""Glue of ``recipes/risk_ladder.py``: the config check, posterior tables of each method, the
+apprentices read from them, their evaluation from the test starts, the maps and the table."""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from matplotlib.figure import Figure
+from tensordict import TensorDict
+
+from torchrl_qvirl.envs.hazard_gridworld import HazardGridworldExperiment, episode_statistics, exact_episode_statistics
+from torchrl_qvirl.planning import value_iteration
+from torchrl_qvirl.record.plots import save_figure
+
+RUNGS = ("exact", "unknown_dynamics")
+#: Methods of the exact rung: the NUTS reference and tabular QVIRL, each with its reward parameterisation.
+EXACT_METHODS = ("nuts_state", "nuts_state_action", "full_state", "full_state_action", "meanfield_state_action")
+UNKNOWN_DYNAMICS_METHODS = ("meanfield_state_action", "full_state_action")
+ARROWS = {0: (0.0, 0.32), 1: (0.32, 0.0), 2: (0.0, -0.32), 3: (-0.32, 0.0)}  # (dx, dy) of up/right/down/left
+
+
+def check_config(cfg) -> None:
+    """Every problem of a ``risk_ladder`` config at once (a ``ConfigError``), before any work."""
+    from config_checks import recipe_checker
+
+    c = recipe_checker(cfg, "risk_ladder")
+    c.choice("rung", RUNGS)
+    c.seed_entries("seeds")
+    c.number("env.alpha", 0, open_min=True)
+    c.number("env.prior_scale", 0, open_min=True)
+    c.integer("env.runs_per_start", 1)
+    c.number("quantile", 0, 0.5, open_min=True, open_max=True)
+    for rung, methods in (("exact", EXACT_METHODS), ("unknown_dynamics", UNKNOWN_DYNAMICS_METHODS)):
+        c.entries(f"methods.{rung}", lambda m, methods=methods: None if m in methods else f"must be one of {list(methods)}")
+    for key in ("nuts.num_samples", "nuts.max_tree_depth", "qvirl.iterations", "qvirl.embedding_dim",
+                "online.collect_every", "online.episodes_per_start", "eval.episodes_per_start", "eval.max_steps"):
+        c.integer(key, 1)
+    c.integer("nuts.warmup_steps", 0)
+    c.number("qvirl.lr", 0, open_min=True)
+    c.number("qvirl.tie_scale", 0, open_min=True)
+    c.number("online.epsilon", 0, 1)
+    c.choice("online.starts", ["expert", "all"])
+    c.seed("eval.seed")
+    c.output_dir("results_dir")
+    c.raise_if_any()
+
+
+@dataclass
+class PosteriorTables:
+    """``[S, A]`` posterior moments of Q (and of R when the dynamics are known; None otherwise)."""
+
+    q_loc: torch.Tensor
+    q_scale: torch.Tensor
+    r_loc: torch.Tensor | None = None
+    r_scale: torch.Tensor | None = None
+    seconds: float = 0.0
+    diagnostics: dict | None = None
+
+
+def nuts_tables(samples: dict) -> PosteriorTables:
+    """Marginal moments of the NUTS samples (``nuts_reward_posterior``): Q ``[K, S, A]``; R ``[K, S]``
+    (state parameterisation, repeated over actions) or ``[K, S, A]``."""
+    q, reward = samples["q"], samples["reward"]
+    if reward.ndim == 2:
+        reward = reward.unsqueeze(-1).expand_as(q)
+    ess = samples["ess"]
+    diagnostics = {"runtime_s": round(samples["runtime_s"], 2), "divergences": int(samples["divergences"]),
+                   "ess_min": round(float(ess.min()), 1), "ess_median": round(float(ess.median()), 1),
+                   "r_hat_max": round(float(samples["r_hat"].max()), 3),
+                   "mean_accept_prob": round(float(samples["mean_accept_prob"]), 3),
+                   "potential_evals_per_iteration": round(float(samples["potential_evals_per_iteration"]), 1)}
+    return PosteriorTables(q.mean(0).float(), q.std(0).float(), reward.mean(0).float(), reward.std(0).float(),
+                           seconds=samples["runtime_s"], diagnostics=diagnostics)
+
+
+def apprentice_policies(exp: HazardGridworldExperiment, tables: PosteriorTables, kappa: float) -> dict:
+    """``name -> [S]`` greedy actions: μ_Q and μ_Q − κσ_Q (the library's tabular apprentices, Eq. 11) and,
+    with a reward posterior, value iteration on μ_R and on μ_R − κσ_R (App. D.1)."""
+    mdp = exp.mdp
+    out = {"mean_q": tables.q_loc.argmax(-1), "risk_averse_q": (tables.q_loc - kappa * tables.q_scale).argmax(-1)}
+    if tables.r_loc is not None:
+        for name, k in (("mean_r_plan", 0.0), ("risk_averse_r_plan", kappa)):
+            reward = (tables.r_loc - k * tables.r_scale).double()
+            out[name] = value_iteration(mdp.transition, reward, mdp.terminal, mdp.gamma, state_reward=False).argmax(-1)
+    return out
+
+
+def evaluate_policy(exp: HazardGridworldExperiment, policy: torch.Tensor, episodes_per_start: int, max_steps: int,
+                    seed: int) -> dict:
+    """Hazard-visit rate and return over ``episodes_per_start`` episodes from each test start (pooled), with
+    the exact expectations beside them and the first action at each test start."""
+    per_start, rates, returns, disc = {}, [], [], []
+    for i, start in enumerate(exp.test_starts):
+        generator = torch.Generator().manual_seed(seed + i)
+        sim = episode_statistics(exp.mdp, policy, start, exp.hazard, episodes_per_start, max_steps=max_steps,
+                                 generator=generator)
+        exact = exact_episode_statistics(exp.mdp, policy, start, exp.hazard, max_steps=max_steps)
+        rates.append(sim["hazard_visit"].double())
+        returns.append(sim["return"])
+        disc.append(sim["discounted_return"])
+        per_start[str(exp.cell(start))] = {
+            "hazard_rate": round(float(sim["hazard_visit"].double().mean()), 4),
+            "return": round(float(sim["return"].mean()), 4),
+            "exact_hazard_probability": round(exact["hazard_probability"], 4),
+            "exact_return": round(exact["expected_return"], 4),
+            "first_action": "urdl"[int(policy[start])],
+        }
+    rate, ret, dret = torch.cat(rates), torch.cat(returns), torch.cat(disc)
+    num = rate.numel()
+    return {"hazard_rate": float(rate.mean()), "hazard_rate_sem": float(rate.std() / math.sqrt(num)),
+            "return": float(ret.mean()), "return_sem": float(ret.std() / math.sqrt(num)),
+            "discounted_return": float(dret.mean()), "episodes": num, "per_start": per_start}
+
+
+def _cell_groups(exp: HazardGridworldExperiment) -> dict:
+    visited = torch.zeros_like(exp.hazard)
+    visited[exp.states] = True
+    free = ~exp.hazard & ~visited & ~exp.mdp.terminal
+    return {"hazard": exp.hazard, "demonstrated": visited & ~exp.mdp.terminal, "unvisited_safe": free}
+
+
+def uncertainty_diagnostics(exp: HazardGridworldExperiment, tables: PosteriorTables) -> dict:
+    """Where σ is large: the mean σ_Q and σ_R (at the μ_Q-greedy action) over the hazard, the demonstrated
+    and the other unvisited cells; and how much σ_Q varies across a state's actions relative to μ_Q (the
+    Safety study's diagnostic): the median over non-terminal states of range_a σ_Q / range_a μ_Q."""
+    greedy = tables.q_loc.argmax(-1, keepdim=True)
+    out = {}
+    for name, mask in _cell_groups(exp).items():
+        entry = {"cells": int(mask.sum()), "sigma_q": round(float(tables.q_scale.gather(-1, greedy).squeeze(-1)[mask].mean()), 4)}
+        if tables.r_scale is not None:
+            entry["sigma_r"] = round(float(tables.r_scale.gather(-1, greedy).squeeze(-1)[mask].mean()), 4)
+        out[name] = entry
+    live = ~exp.mdp.terminal
+    spread = lambda t: (t.amax(-1) - t.amin(-1))[live]  # noqa: E731
+    out["sigma_over_mu_action_range_median"] = round(float((spread(tables.q_scale) / spread(tables.q_loc).clamp_min(1e-9)).median()), 4)
+    return out
+
+
+def visited_kl_rows(transitions: TensorDict) -> TensorDict:
+    """The KL set of the unknown-dynamics rung: the distinct (s, a, s') rows of ``transitions`` (expert and
+    online), each with ``kl_weight = count(s, a, s') / count(s, a)``: every visited (s, a) carries one unit of
+    KL, Eq. 15's reward averaged over its sampled next states; unvisited pairs carry none."""
+    s = transitions.get("observation").argmax(-1)
+    a = transitions.get("action")
+    n = transitions.get(("next", "observation")).argmax(-1)
+    num_states = transitions.get("observation").shape[-1]
+    num_actions = int(a.max()) + 1
+    key = (s * num_actions + a) * num_states + n
+    unique, inverse, counts = torch.unique(key, return_inverse=True, return_counts=True)
+    first = torch.full((unique.shape[0],), key.numel(), dtype=torch.int64).scatter_reduce(
+        0, inverse, torch.arange(key.numel()), reduce="amin")
+    rows = transitions[first].select("observation", "action", ("next", "observation"), ("next", "terminated"))
+    pair = unique // num_states
+    pair_counts = torch.zeros(num_states * num_actions, dtype=torch.int64).index_add_(0, pair, counts)
+    rows.set("kl_weight", (counts / pair_counts[pair]).float())
+    return rows
+
+
+def summarise_seeds(per_seed: list[dict]) -> dict:
+    """``method -> apprentice -> {hazard_rate, return}: {"mean", "std", "per_seed"}`` over seeds."""
+    out: dict = {}
+    for entry in per_seed:
+        for method, apprentices in entry["apprentices"].items():
+            for name, stats in apprentices.items():
+                slot = out.setdefault(method, {}).setdefault(name, {"hazard_rate": [], "return": []})
+                slot["hazard_rate"].append(stats["hazard_rate"])
+                slot["return"].append(stats["return"])
+    for apprentices in out.values():
+        for slot in apprentices.values():
+            for key in ("hazard_rate", "return"):
+                values = np.asarray(slot[key])
+                slot[key] = {"mean": round(float(values.mean()), 4), "std": round(float(values.std(ddof=1)) if len(values) > 1 else 0.0, 4),
+                             "per_seed": [round(float(v), 4) for v in values]}
+    return out
+
+
+def markdown_table(rung: str, summary: dict) -> str:
+    """One row per (method, apprentice): hazard-visit rate and return, mean ± std over seeds."""
+    lines = ["| rung | method | apprentice | hazard-visit rate | return |", "|---|---|---|---|---|"]
+    for method, apprentices in summary.items():
+        for name, slot in apprentices.items():
+            h, r = slot["hazard_rate"], slot["return"]
+            lines.append(f"| {rung} | {method} | {name} | {h['mean']:.3f} ± {h['std']:.3f} | {r['mean']:.3f} ± {r['std']:.3f} |")
+    return "\n".join(lines)
+
+
+def _draw_map(ax, exp: HazardGridworldExperiment, values: torch.Tensor, title: str, policy=None, cmap="viridis"):
+    size = exp.grid_size
+    grid = values.reshape(size, size).numpy()
+    image = ax.imshow(grid, cmap=cmap, origin="upper")
+    ax.figure.colorbar(image, ax=ax, fraction=0.046, pad=0.03)
+    visited = set(exp.states.tolist())
+    for s in range(size * size):
+        row, col = divmod(s, size)
+        if bool(exp.hazard[s]):
+            ax.add_patch(_rect(col, row, "red"))
+        if s == exp.goal:
+            ax.text(col, row, "G", ha="center", va="center", color="white", fontsize=10, weight="bold")
+            continue
+        if s in exp.test_starts:
+            ax.text(col - 0.45, row - 0.2, "T", color="orange", fontsize=7, weight="bold")
+        if s in visited:
+            ax.plot(col - 0.33, row, "s", color="white", markeredgecolor="black", markersize=3.5)
+        if policy is not None:
+            dx, dy = ARROWS[int(policy[s])]
+            ax.arrow(col - dx / 2, row + dy / 2, dx, -dy, head_width=0.12, color="white", length_includes_head=True)
+    ax.set_xticks([])
+    ax.set_yticks([])
+    ax.set_title(title, fontsize=8)
+
+
+def _rect(col, row, color):
+    from matplotlib.patches import Rectangle
+
+    return Rectangle((col - 0.5, row - 0.5), 1.0, 1.0, fill=False, edgecolor=color, linewidth=1.5)
+
+
+def plot_maps(path: str | Path, exp: HazardGridworldExperiment, tables: dict[str, PosteriorTables], kappa: float,
+              title: str) -> Path:
+    """One row per method: σ_Q(s, â), max_a μ_Q − κσ_Q with the risk-averse Q apprentice's arrows and, with a
+    reward posterior, σ_R(s, â) and μ_R − κσ_R at â with the risk-averse plan's arrows (â = argmax μ_Q).
+    Red squares: hazard; small white squares: demonstrated states; T: test starts."""
+    cols = 4 if any(t.r_loc is not None for t in tables.values()) else 2
+    fig = Figure(figsize=(3.3 * cols, 2.9 * len(tables)))
+    axes = np.asarray(fig.subplots(len(tables), cols, squeeze=False))
+    for row, (method, t) in enumerate(tables.items()):
+        greedy = t.q_loc.argmax(-1, keepdim=True)
+        at = lambda x: x.gather(-1, greedy).squeeze(-1)  # noqa: E731
+        score = t.q_loc - kappa * t.q_scale
+        _draw_map(axes[row, 0], exp, at(t.q_scale), f"{method}: σ_Q(s, argmax μ_Q)")
+        _draw_map(axes[row, 1], exp, score.amax(-1), f"{method}: max_a μ_Q − {kappa:.2f}σ_Q", policy=score.argmax(-1))
+        if cols == 4:
+            if t.r_loc is None:
+                axes[row, 2].axis("off")
+                axes[row, 3].axis("off")
+                continue
+            policy = apprentice_policies(exp, t, kappa)["risk_averse_r_plan"]
+            _draw_map(axes[row, 2], exp, at(t.r_scale), f"{method}: σ_R(s, argmax μ_Q)", cmap="magma")
+            _draw_map(axes[row, 3], exp, at(t.r_loc - kappa * t.r_scale), f"{method}: μ_R − {kappa:.2f}σ_R, plan",
+                      policy=policy, cmap="magma")
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    return save_figure(fig, path)
