@@ -94,16 +94,23 @@ def test_api_reference_documents_every_export():
     assert all(f"\n   {page}\n" in index for page in pages), "an API page is missing from docs/api/index.rst"
 
 
+#: What the documentation build writes into docs/ (git-ignored): not sources.
+GENERATED = ("_build", "auto_tutorials", "sg_execution_times.rst")
+
+
 def _doc_files() -> list[Path]:
+    """README.md and every markdown, reStructuredText and Python source under docs/ (the pages, the API
+    pages, the tutorials, conf.py), not what the build generates."""
     files = [ROOT / "README.md"]
-    for pattern in ("*.md", "*.rst", "api/*.rst", "tutorials/*.py", "tutorials/*.rst"):
-        files += sorted(DOCS.glob(pattern))
+    files += sorted(p for p in DOCS.rglob("*") if p.suffix in (".md", ".rst", ".py") and p.is_file()
+                    and not set(p.relative_to(DOCS).parts) & set(GENERATED))
     return files
 
 
 def test_dotted_names_in_readme_and_docs_import():
     files = _doc_files()
     assert len(files) >= 8, files
+    assert {"guide.md", "index.md", "reproducing.md", "conf.py", "gridworld_posterior.py"} <= {p.name for p in files}
     names = {(path.relative_to(ROOT).as_posix(), name) for path in files for name in DOTTED.findall(path.read_text())}
     assert len(names) > 50, len(names)
     broken = sorted(f"{file}: {name}" for file, name in names if not resolves(name))

@@ -268,3 +268,21 @@ def test_importing_the_reference_keeps_torch_distribution_validation_default():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
     assert out == ["False", "False"], out
 
+
+
+def test_sampling_keeps_torch_distribution_validation_default():
+    """pyro's MCMC.run restores pyro's own validation flag (True since its import) on exit, not torch's
+    default; sampling must leave TorchRL's ``False`` in place (IQL's TanhNormal actor loss fails otherwise)."""
+    from torchrl_qvirl.envs import gridworld_d1
+
+    exp = gridworld_d1()
+    mdp = exp.mdp
+    before = torch.distributions.Distribution._validate_args
+    try:
+        for setting in (False, True):
+            torch.distributions.Distribution.set_default_validate_args(setting)
+            nuts_reward_posterior(mdp.transition, mdp.terminal, mdp.gamma, exp.states, exp.actions, exp.prior_loc,
+                                  exp.prior_scale, num_samples=10, warmup_steps=10, seed=0)
+            assert torch.distributions.Distribution._validate_args is setting
+    finally:
+        torch.distributions.Distribution.set_default_validate_args(before)

@@ -49,7 +49,23 @@ _MAX_SHOWN = 5
 
 
 class ModelSpecError(ValueError):
-    """A saved model does not fit the env it is loaded for (observation or action spec)."""
+    """A saved model does not fit the env it is loaded for (observation or action spec).
+
+    Examples:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> from torchrl.envs import GymEnv
+        >>> from torchrl_qvirl import ModelSpecError, QVIRLEncoder, QVIRLLoss, load_model, save_model
+        >>> folder = tempfile.TemporaryDirectory()
+        >>> loss = QVIRLLoss(QVIRLEncoder.mlp(4, 2, num_cells=(16,)), gamma=0.99, num_expert=100)
+        >>> path = save_model(Path(folder.name) / "model", loss, env=GymEnv("CartPole-v1"))
+        >>> try:
+        ...     load_model(path, env=GymEnv("Acrobot-v1"))               # 6 observations, 3 actions
+        ... except ModelSpecError as err:
+        ...     print(isinstance(err, ValueError), err)
+        True the env's observation spec does not match the saved model's: shape [6] vs [4]; low ...
+        >>> folder.cleanup()
+    """
 
 
 def _versions() -> dict:
@@ -155,7 +171,25 @@ def save_model(
     with the env's specs into directory ``path`` (atomically). Specs come from ``env`` or are given;
     ``metadata`` (JSON-able) is stored as is. A saved model at ``path`` is replaced; anything else
     there (a regular file, a folder of other files) raises ``FileExistsError`` unless ``overwrite=True``.
-    Returns the directory."""
+    Returns the directory.
+
+    Examples:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl.envs import GymEnv
+        >>> from torchrl_qvirl import QVIRLEncoder, QVIRLLoss, load_model, save_model
+        >>> loss = QVIRLLoss(QVIRLEncoder.mlp(4, 2, num_cells=(16,)), gamma=0.99, num_expert=100)
+        >>> folder = tempfile.TemporaryDirectory()
+        >>> path = save_model(Path(folder.name) / "model", loss, env=GymEnv("CartPole-v1"), metadata={"seed": 0})
+        >>> sorted(p.name for p in path.iterdir())
+        ['digests.json', 'init_tensors.pt', 'model.json', 'state_dict.pt']
+        >>> obs = TensorDict(observation=torch.randn(3, 4), batch_size=[3])
+        >>> torch.equal(load_model(path).encoder_network(obs.clone())["q_loc"], loss.encoder_network(obs)["q_loc"])
+        True
+        >>> folder.cleanup()
+    """
     if not isinstance(loss, QVIRLLoss):
         raise TypeError(f"save_model expects a QVIRLLoss, got {type(loss).__name__}")
     encoder = loss.encoder_network
@@ -285,6 +319,23 @@ def load_model(path: str | Path, *, env=None, map_location: str | torch.device =
             edited, or another model's weights); the message names the file.
         ValueError: ``model.json`` misses entries, a tensor file is unreadable, or the weights do not fit
             the architecture ``model.json`` describes.
+
+    Examples:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> import torch
+        >>> from torchrl.envs import GymEnv
+        >>> from torchrl_qvirl import QVIRLEncoder, QVIRLLoss, load_model, save_model
+        >>> env = GymEnv("CartPole-v1")
+        >>> folder = tempfile.TemporaryDirectory()
+        >>> loss = QVIRLLoss(QVIRLEncoder.mlp(4, 2, num_cells=(16,)), gamma=0.99, num_expert=100, prior_scale=2.0)
+        >>> path = save_model(Path(folder.name) / "model", loss, env=env, metadata={"env": "CartPole-v1"})
+        >>> back = load_model(path, env=env)                            # the env's specs are checked
+        >>> type(back).__name__, back.saved_metadata, back.saved_specs["action"].space.n
+        ('QVIRLLoss', {'env': 'CartPole-v1'}, 2)
+        >>> all(torch.equal(a, b) for a, b in zip(back.state_dict().values(), loss.state_dict().values()))
+        True
+        >>> folder.cleanup()
     """
     path = Path(path)
     config = _read(path)

@@ -53,7 +53,7 @@ loss = QVIRLLoss(encoder, gamma=0.99, num_expert=demos.shape[0])
 replay = QVIRLReplay(demos, batch_size=64, seed=0)
 optim = torch.optim.Adam(loss.parameters(), lr=1e-3, weight_decay=1e-3)
 curve = []
-for step in range(2500):
+for step in range(2000):
     out = loss(replay.sample())
     optim.zero_grad()
     (out["loss_likelihood"] + out["loss_kl"]).backward()
@@ -94,8 +94,8 @@ print("learned reward of 8 apprentice steps:", [round(r, 3) for r in rollout["ne
 # reward is never seen during training or selection. With γ equal to the loss's, μ_Q's greedy policy is
 # optimal for μ_R in a deterministic env, so DQN can recover the apprentice's behaviour from the reward alone.
 #
-# Here DQN trains for 20 000 frames with a quarter update per frame.
-cfg = DQNConfig(total_frames=20_000, init_random_frames=1_024, annealing_frames=8_000, eval_interval_frames=5_000,
+# Here DQN trains for 15 000 frames with a quarter update per frame.
+cfg = DQNConfig(total_frames=15_000, init_random_frames=1_024, annealing_frames=6_000, eval_interval_frames=5_000,
                 updates_per_frame=0.25, gamma=0.99)
 scorer = QVIRLReward(loss, mode="mean")
 

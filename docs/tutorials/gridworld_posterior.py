@@ -51,7 +51,7 @@ print("true reward per state", mdp.reward.tolist())
 # embedding per state-action pair) with :class:`~torchrl_qvirl.QVIRLLoss` by full-batch Adam with a cosine
 # step-size decay. ``kl="full"`` is the joint Gaussian KL over all S·A rewards;
 # ``reward_parameterization="state_action"`` gives every R(s, a) the prior of its state. The recipe runs
-# 20 000 iterations at ``lr=0.1``; 2000 iterations at ``lr=1.0`` keep this page to seconds.
+# 20 000 iterations at ``lr=0.1``; 2000 iterations at ``lr=1.0`` keep this fit to about half a minute.
 fit = fit_tabular_qvirl(
     mdp.transition, mdp.terminal, mdp.gamma, exp.demonstrations, exp.prior_loc, exp.prior_scale,
     alpha=exp.alpha, kl="full", reward_parameterization="state_action", iterations=2000, lr=1.0, seed=0,

@@ -74,7 +74,20 @@ _POOL_LEGACY_FILE = "meta.json"
 
 
 class DemonstrationError(ValueError):
-    """A demonstration set failed validation; the message names the key and the offending row."""
+    """A demonstration set failed validation; the message names the key and the offending row.
+
+    Examples:
+        >>> from torchrl_qvirl.data import DemonstrationError, validate_demonstrations
+        >>> from torchrl_qvirl.envs import TabularEnv, gridworld_d2
+        >>> exp = gridworld_d2()
+        >>> bad = exp.demonstrations.clone()
+        >>> bad["action"][3] = 7                                        # the gridworld has 4 actions
+        >>> try:
+        ...     validate_demonstrations(bad, action_spec=TabularEnv(exp.mdp).action_spec)
+        ... except DemonstrationError as err:
+        ...     print(isinstance(err, ValueError), err)
+        True 'action' at row 3 is 7, outside the 4 actions [0, 3]
+    """
 
 
 def _key_name(key: NestedKey) -> str:
@@ -108,7 +121,17 @@ def _check_chaining(td: TensorDictBase, observation_key: NestedKey, where: Path)
 
 
 def trajectory_ids(td: TensorDictBase) -> torch.Tensor:
-    """Distinct ``traj_id`` values in order of first appearance."""
+    """Distinct ``traj_id`` values in order of first appearance.
+
+    Examples:
+        >>> from torchrl_qvirl.data import trajectory_ids
+        >>> from torchrl_qvirl.envs import gridworld_d2
+        >>> demos = gridworld_d2().demonstrations                       # 22 transitions of 5 runs
+        >>> trajectory_ids(demos).tolist()
+        [0, 1, 2, 3, 4]
+        >>> trajectory_ids(demos[4:14]).tolist()                        # rows 4-13: runs 1 and 2
+        [1, 2]
+    """
     ids = td.get("traj_id")
     uniq, first = np.unique(ids.numpy(), return_index=True)
     return torch.as_tensor(uniq[np.argsort(first)])
@@ -139,6 +162,21 @@ def validate_demonstrations(
     never reappears after another one started) with ``step`` increasing by one.
 
     Returns ``td`` unchanged, for chaining.
+
+    Examples:
+        >>> from torchrl_qvirl.data import DemonstrationError, validate_demonstrations
+        >>> from torchrl_qvirl.envs import TabularEnv, gridworld_d2
+        >>> exp = gridworld_d2()
+        >>> env = TabularEnv(exp.mdp)
+        >>> demos = validate_demonstrations(exp.demonstrations, observation_spec=env.observation_spec["observation"],
+        ...                                 action_spec=env.action_spec)
+        >>> demos is exp.demonstrations                                 # returned unchanged
+        True
+        >>> try:
+        ...     validate_demonstrations(exp.demonstrations[:3])           # run 0 without its last row
+        ... except DemonstrationError as err:
+        ...     print("refused:", "done" in str(err))
+        refused: True
     """
     if td.batch_dims != 1:
         raise DemonstrationError(f"demonstrations must have one batch dim [N], got batch_size={tuple(td.batch_size)}")
@@ -246,7 +284,27 @@ def save_demonstrations(td: TensorDictBase, path: str | Path, *, overwrite: bool
     ``digests.json`` of every file's SHA-256 (checked by :func:`load_demonstrations`).
 
     An existing pool at ``path`` is replaced; anything else there (a regular file, a folder of other
-    files) raises ``FileExistsError`` unless ``overwrite=True``, so a mistyped path destroys nothing."""
+    files) raises ``FileExistsError`` unless ``overwrite=True``, so a mistyped path destroys nothing.
+
+    Examples:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> from torchrl_qvirl.data import load_demonstrations, save_demonstrations
+        >>> from torchrl_qvirl.envs import gridworld_d2
+        >>> demos = gridworld_d2().demonstrations
+        >>> folder = tempfile.TemporaryDirectory()
+        >>> path = save_demonstrations(demos, Path(folder.name) / "pool")
+        >>> sorted(p.name for p in path.iterdir())                      # a tensordict memmap and its digests
+        ['action.memmap', 'digests.json', 'meta.json', 'next', 'observation.memmap', 'step.memmap', 'traj_id.memmap']
+        >>> bool((load_demonstrations(path) == demos).all())
+        True
+        >>> try:
+        ...     save_demonstrations(demos, Path(folder.name))           # a folder that is not a pool is refused
+        ... except FileExistsError:
+        ...     print("refused")
+        refused
+        >>> folder.cleanup()
+    """
     validate_demonstrations(td, **validate_kwargs)
     return atomic_directory(path, lambda tmp: td.memmap(prefix=str(tmp), num_threads=0), kind=POOL_KIND,
                             legacy_file=_POOL_LEGACY_FILE, overwrite=overwrite)
@@ -376,6 +434,27 @@ def load_demonstrations(
         FileNotFoundError: nothing at ``path``.
         DemonstrationError: a file's digest differs, a file is unreadable or of the wrong size (the
             message names it), the data fails :func:`validate_demonstrations`, or rows do not chain.
+
+    Examples:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> from torchrl_qvirl.data import DemonstrationError, load_demonstrations, save_demonstrations
+        >>> from torchrl_qvirl.envs import TabularEnv, gridworld_d2
+        >>> exp = gridworld_d2()
+        >>> folder = tempfile.TemporaryDirectory()
+        >>> path = save_demonstrations(exp.demonstrations, Path(folder.name) / "pool")
+        >>> demos = load_demonstrations(path, action_spec=TabularEnv(exp.mdp).action_spec)   # checked, in memory
+        >>> demos.batch_size, bool((demos["action"] == exp.demonstrations["action"]).all())
+        (torch.Size([22]), True)
+        >>> data = bytearray((path / "action.memmap").read_bytes())
+        >>> data[0] ^= 1                                                # one flipped bit
+        >>> _ = (path / "action.memmap").write_bytes(bytes(data))
+        >>> try:
+        ...     load_demonstrations(path)
+        ... except DemonstrationError as err:
+        ...     print("refused:", "action.memmap" in str(err))
+        refused: True
+        >>> folder.cleanup()
     """
     path = Path(path)
     if not path.exists():
@@ -403,7 +482,19 @@ def load_demonstrations(
 
 def sample_trajectories(td: TensorDictBase, num_trajectories: int, seed: int) -> TensorDictBase:
     """Draw ``num_trajectories`` distinct trajectories uniformly without replacement (seeded), as
-    the paper draws 1, 3, 7, 10, 15 trajectories from a pool. Rows keep their original order."""
+    the paper draws 1, 3, 7, 10, 15 trajectories from a pool. Rows keep their original order.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_qvirl.data import sample_trajectories, trajectory_ids
+        >>> from torchrl_qvirl.envs import gridworld_d2
+        >>> demos = gridworld_d2().demonstrations                       # 5 runs
+        >>> two = sample_trajectories(demos, 2, seed=0)
+        >>> trajectory_ids(two).tolist(), two.batch_size                # two whole runs, in their original order
+        ([0, 4], torch.Size([8]))
+        >>> torch.equal(sample_trajectories(demos, 2, seed=0)["traj_id"], two["traj_id"])   # seeded
+        True
+    """
     ids = trajectory_ids(td)
     if not 1 <= num_trajectories <= ids.numel():
         raise DemonstrationError(
@@ -417,7 +508,21 @@ def sample_trajectories(td: TensorDictBase, num_trajectories: int, seed: int) ->
 
 def concat_rollouts(rollouts: Sequence[TensorDictBase], start_traj_id: int = 0) -> TensorDict:
     """Concatenate single-trajectory rollouts ``[T_i]`` into the demonstration layout, numbering
-    ``traj_id`` from ``start_traj_id`` and ``step`` from 0."""
+    ``traj_id`` from ``start_traj_id`` and ``step`` from 0.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_qvirl.data import concat_rollouts, validate_demonstrations
+        >>> from torchrl_qvirl.envs import TabularEnv, gridworld_d2
+        >>> env = TabularEnv(gridworld_d2().mdp)
+        >>> _ = torch.manual_seed(0)
+        >>> rollouts = [env.rollout(50) for _ in range(2)]              # two episodes, each ending with done
+        >>> pool = validate_demonstrations(concat_rollouts(rollouts))
+        >>> pool.batch_size[0] == sum(r.batch_size[0] for r in rollouts), pool["traj_id"].unique().tolist()
+        (True, [0, 1])
+        >>> pool["step"][:3].tolist()
+        [0, 1, 2]
+    """
     out = []
     for i, r in enumerate(rollouts):
         r = r.clone(False)
@@ -438,7 +543,18 @@ def transitions_to_pool(td: TensorDictBase, traj_key: NestedKey = ("collector", 
     (``next.observation`` of a row is not the next row's ``observation``): a collector restarted from a
     checkpoint numbers its trajectories from 0 again, so one id can name a trajectory of each process.
     A piece that does not end with done (cut by the end of a process or of the collection) is dropped.
-    (TorchRL's ``split_trajectories`` groups by the id's value alone, so it would merge such trajectories.)"""
+    (TorchRL's ``split_trajectories`` groups by the id's value alone, so it would merge such trajectories.)
+
+    Examples:
+        >>> from torchrl_qvirl.data import transitions_to_pool
+        >>> from torchrl_qvirl.envs import gridworld_d2
+        >>> demos = gridworld_d2().demonstrations
+        >>> collected = demos[:10].exclude("traj_id", "step")           # runs 0 and 1 (4 rows each), 2 rows of run 2
+        >>> _ = collected.set(("collector", "traj_ids"), demos["traj_id"][:10])  # as a TorchRL collector numbers them
+        >>> pool = transitions_to_pool(collected)                       # the unfinished run is dropped
+        >>> pool["traj_id"].tolist(), pool["step"].tolist()
+        ([0, 0, 0, 0, 1, 1, 1, 1], [0, 1, 2, 3, 0, 1, 2, 3])
+    """
     if td.batch_dims != 1 or td.batch_size[0] == 0:
         raise DemonstrationError(f"transitions must be a non-empty [N] TensorDict, got batch_size={tuple(td.batch_size)}")
     ids = td.get(traj_key, default=None)

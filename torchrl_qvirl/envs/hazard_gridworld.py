@@ -145,6 +145,16 @@ class HazardGridworldExperiment(GridworldExperiment):
         expert_starts: the states the demonstration runs start from.
         test_starts: the states apprentices are evaluated from (never an expert start).
         seed: the seed of the demonstrations' slips.
+
+    Examples:
+        >>> from torchrl_qvirl.envs import HazardGridworldExperiment, hazard_gridworld
+        >>> exp = hazard_gridworld(seed=0)
+        >>> isinstance(exp, HazardGridworldExperiment), exp.grid_size, exp.goal, int(exp.hazard.sum())
+        (True, 7, 27, 9)
+        >>> exp.expert_starts, exp.test_starts
+        ((0, 7, 35, 42), (14, 21, 28))
+        >>> bool(exp.hazard[exp.states].any())                          # no demonstrated state is a hazard cell
+        False
     """
 
     grid_size: int = HAZARD_GRID_SIZE
@@ -191,6 +201,16 @@ def hazard_gridworld(
     the step acted from the goal (``terminated``) or, cut at ``DEMO_MAX_STEPS``, truncated.
     The prior is ``N(0, prior_scale²)`` on every reward; ``alpha`` is the likelihood's Boltzmann
     rationality (:class:`GridworldExperiment`).
+
+    Examples:
+        >>> from torchrl_qvirl.envs import hazard_gridworld
+        >>> exp = hazard_gridworld(seed=0, runs_per_start=2)            # 2 runs from each of the 4 expert starts
+        >>> exp.mdp.num_states, exp.mdp.num_actions, exp.mdp.gamma, exp.alpha
+        (49, 4, 0.9, 10.0)
+        >>> exp.demonstrations["traj_id"].unique().numel()
+        8
+        >>> sorted(set(exp.mdp.reward.tolist()))                        # hazard, every other cell, goal
+        [-1.0, -0.05..., 1.0]
     """
     if runs_per_start < 1:
         raise ValueError(f"runs_per_start must be positive, got {runs_per_start}")

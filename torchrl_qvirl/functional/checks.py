@@ -72,7 +72,17 @@ TRANSITION_TOLERANCE = 1e-4
 
 
 class NonFiniteValueError(ValueError):
-    """A NaN or ±inf where a function of the functional API needs finite values."""
+    """A NaN or ±inf where a function of the functional API needs finite values.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_qvirl.functional import NonFiniteValueError, gaussian_kl
+        >>> try:
+        ...     gaussian_kl(torch.tensor([0.0, float("nan")]), torch.ones(2), 0.0, 1.0)
+        ... except NonFiniteValueError as err:
+        ...     print(isinstance(err, ValueError), err)
+        True loc must be finite (no NaN or inf); got values such as [nan]
+    """
 
 
 _ENABLED = True
@@ -82,7 +92,17 @@ def set_value_checks(enabled: bool) -> bool:
     """Turn the value checks of the functional API on or off (on by default), as
     ``torch.distributions.Distribution.set_default_validate_args`` does for distributions; returns the
     previous setting. Off, a NaN passes through as NaN (a training loop's divergence check still sees
-    it in the loss); shapes and Python-number arguments (γ, α, a prior's numbers) are always checked."""
+    it in the loss); shapes and Python-number arguments (γ, α, a prior's numbers) are always checked.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_qvirl.functional import gaussian_kl, set_value_checks
+        >>> previous = set_value_checks(False)          # off: a NaN passes through as NaN
+        >>> gaussian_kl(torch.tensor([float("nan")]), torch.ones(1), 0.0, 1.0)
+        tensor([nan])
+        >>> set_value_checks(previous)                  # back on; it returns the setting it replaced
+        False
+    """
     global _ENABLED
     previous, _ENABLED = _ENABLED, bool(enabled)
     return previous

@@ -27,6 +27,17 @@ def gaussian_kl(
             (:mod:`~torchrl_qvirl.functional.checks`), naming the argument: a NaN or ±inf in ``loc`` or
             ``prior_loc``; a negative, NaN or inf ``scale``; a ``prior_scale`` that is not positive and finite.
         NonFiniteValueError: (a ``ValueError``) when the bad value is a NaN or ±inf.
+
+    Examples:
+        >>> import math, torch
+        >>> from torchrl_qvirl.functional import gaussian_kl
+        >>> kl = gaussian_kl(torch.tensor([0.0, 1.0]), torch.tensor([1.0, 0.5]), prior_loc=0.0, prior_scale=1.0)
+        >>> [round(v, 4) for v in kl.tolist()]              # the prior itself: 0
+        [0.0, 0.8181]
+        >>> round(math.log(1 / 0.5) + (0.5**2 + 1.0**2) / 2 - 0.5, 4)      # the formula for N(1, 0.5²)
+        0.8181
+        >>> float(gaussian_kl(torch.zeros(1), torch.zeros(1), 0.0, 1.0))   # σ = 0: the limit +inf
+        inf
     """
     check_finite("loc", loc)
     check_finite("prior_loc", prior_loc)  # a number is checked as one (no tensor reduction)
@@ -76,6 +87,17 @@ def gaussian_kl_full(
             ``cov`` or ``prior_cov`` that is not symmetric (the Cholesky factorisation would read only
             its lower triangle).
         NonFiniteValueError: (a ``ValueError``) when the bad value is a NaN or ±inf.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_qvirl.functional import gaussian_kl, gaussian_kl_full
+        >>> loc, scale = torch.tensor([0.0, 1.0]), torch.tensor([1.0, 0.5])
+        >>> full = gaussian_kl_full(loc, torch.diag(scale**2), 0.0, torch.eye(2))    # a diagonal covariance:
+        >>> round(float(full), 4), round(float(gaussian_kl(loc, scale, 0.0, 1.0).sum()), 4)   # the mean-field sum
+        (0.8181, 0.8181)
+        >>> cov = torch.tensor([[1.0, 0.9], [0.9, 1.0]])       # unit variances, correlated: -½ log det = -½ log 0.19
+        >>> round(float(gaussian_kl_full(torch.zeros(2), cov, 0.0, torch.eye(2))), 3)
+        0.83
     """
     n = loc.shape[-1]
     if cov.shape[-2:] != (n, n) or prior_cov.shape[-2:] != (n, n):

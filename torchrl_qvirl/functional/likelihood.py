@@ -57,6 +57,17 @@ def meanfield_log_prob(
             a negative, NaN or inf ``scale``; ``corr`` outside [−1, 1] or not symmetric; α outside
             (0, ALPHA_MAX] (or NaN).
         NonFiniteValueError: (a ``ValueError``) when the bad value is a NaN or ±inf.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_qvirl.functional import meanfield_log_prob
+        >>> loc, corr = torch.tensor([[1.0, 0.0, -1.0]]), torch.eye(3).expand(1, 3, 3)
+        >>> certain = meanfield_log_prob(loc, torch.zeros(1, 3), corr, alpha=2.0)   # σ = 0: softmax(α μ)
+        >>> torch.allclose(certain, torch.log_softmax(2.0 * loc, -1))
+        True
+        >>> uncertain = meanfield_log_prob(loc, torch.ones(1, 3), corr, alpha=2.0)  # σ > 0 flattens p(a | s)
+        >>> uncertain.shape, bool(uncertain[0, 0] < certain[0, 0]), bool(uncertain[0, 2] > certain[0, 2])
+        (torch.Size([1, 3]), True, True)
     """
     if loc.shape != scale.shape:
         raise ValueError(f"loc {tuple(loc.shape)} and scale {tuple(scale.shape)} must match")
@@ -106,6 +117,16 @@ def meanfield_log_prob_at(
             the argument: a NaN or ±inf in ``loc``; a negative, NaN or inf ``scale``; ``corr_row``
             outside [−1, 1]; an ``index`` that is fractional or outside [0, A); α outside (0, ALPHA_MAX].
         NonFiniteValueError: (a ``ValueError``) when the bad value is a NaN or ±inf.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_qvirl.functional import meanfield_log_prob, meanfield_log_prob_at
+        >>> loc, scale = torch.tensor([[1.0, 0.0, -1.0], [0.0, 2.0, 1.0]]), torch.ones(2, 3)
+        >>> corr = torch.eye(3).expand(2, 3, 3)
+        >>> index = torch.tensor([0, 2])                                  # the demonstrated action of each row
+        >>> at = meanfield_log_prob_at(loc, scale, corr[torch.arange(2), index], index)
+        >>> at.shape, torch.allclose(at, meanfield_log_prob(loc, scale, corr)[torch.arange(2), index])
+        (torch.Size([2]), True)
     """
     if loc.shape != scale.shape or corr_row.shape != loc.shape:
         raise ValueError(f"loc {tuple(loc.shape)}, scale {tuple(scale.shape)} and corr_row {tuple(corr_row.shape)} must match")

@@ -108,6 +108,18 @@ def reward_moments(
             argument: a NaN or ±inf in ``q_loc`` or ``next_q_loc``; a negative, NaN or inf ``q_scale`` or
             ``next_q_scale``; ``cross_corr`` outside [−1, 1]; a ``terminated`` value other than 0/1.
         NonFiniteValueError: (a ``ValueError``) when the bad value is a NaN or ±inf.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_qvirl.functional import reward_moments
+        >>> r_loc, r_scale = reward_moments(
+        ...     q_loc=torch.tensor([1.0, 1.0]), q_scale=torch.tensor([0.5, 0.5]),
+        ...     next_q_loc=torch.tensor([2.0, 2.0]), next_q_scale=torch.tensor([0.5, 0.5]),
+        ...     cross_corr=torch.ones(2), gamma=0.5, terminated=torch.tensor([False, True]))
+        >>> r_loc.tolist()                 # 1 - 0.5·2; a terminated transition: R = Q(s, a)
+        [0.0, 1.0]
+        >>> [round(v, 4) for v in r_scale.tolist()]    # |0.5 - 0.5·0.5| (k = 1); terminated: σ_Q(s, a)
+        [0.25, 0.5]
     """
     c = _continuation(gamma, terminated, q_loc)
     check_finite("q_loc", q_loc)
@@ -152,6 +164,14 @@ def transition_reward_covariance(
             argument: a negative, NaN or inf ``q_scale`` or ``next_q_scale``; ``joint_corr`` outside
             [−1, 1] or not symmetric; a ``terminated`` value other than 0/1.
         NonFiniteValueError: (a ``ValueError``) when the bad value is a NaN or ±inf.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_qvirl.functional import transition_reward_covariance
+        >>> cov = transition_reward_covariance(torch.ones(2), torch.ones(2), joint_corr=torch.eye(4), gamma=0.5,
+        ...                                    terminated=torch.tensor([False, True]))
+        >>> cov.tolist()                   # independent Q-values: 1 + 0.5²; terminated: 1
+        [[1.25, 0.0], [0.0, 1.0]]
     """
     c = _continuation(gamma, terminated, q_scale)
     check_scale("q_scale", q_scale)
@@ -164,7 +184,15 @@ def transition_reward_covariance(
 
 
 def greedy_next_index(q_loc: torch.Tensor) -> torch.Tensor:
-    """Flat (s·A + â(s)) index of the greedy action â(s) = argmax_a μ_Q(s, a) of every state, ``[S]``."""
+    """Flat (s·A + â(s)) index of the greedy action â(s) = argmax_a μ_Q(s, a) of every state, ``[S]``.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_qvirl.functional import greedy_next_index
+        >>> q_loc = torch.tensor([[0.0, 2.0, 1.0], [3.0, 0.0, 1.0]])    # S = 2 states, A = 3 actions
+        >>> greedy_next_index(q_loc)                                    # 0·3 + 1 and 1·3 + 0
+        tensor([1, 3])
+    """
     num_states, num_actions = q_loc.shape
     arange = torch.arange(num_states, device=q_loc.device)
     return arange * num_actions + q_loc.argmax(-1)
@@ -204,6 +232,21 @@ def tabular_reward_moments(
             symmetric; a ``transition`` with negative entries or rows not summing to 1 (up to
             TRANSITION_TOLERANCE); a ``terminal`` value other than 0/1.
         NonFiniteValueError: (a ``ValueError``) when the bad value is a NaN or ±inf.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_qvirl.functional import tabular_reward_moments
+        >>> transition = torch.zeros(2, 2, 2)
+        >>> transition[:, :, 1] = 1.0                  # both actions lead to state 1, which is terminal
+        >>> r_loc, r_scale, r_cov = tabular_reward_moments(
+        ...     torch.tensor([[1.0, 0.0], [2.0, 3.0]]), torch.ones(2, 2), torch.eye(4), transition, gamma=0.5,
+        ...     terminal=torch.tensor([False, True]), return_cov=True)
+        >>> r_loc.tolist()                             # R(0, a) = Q(0, a) - 0.5·max_a' Q(1, a'); R(1, a) = Q(1, a)
+        [[-0.5, -1.5], [2.0, 3.0]]
+        >>> (r_scale**2).tolist()                      # 1 + 0.5² at state 0
+        [[1.25, 1.25], [1.0, 1.0]]
+        >>> r_cov.shape, r_cov[0, 1].item()            # both rewards of state 0 share -0.5·Q(1, 1)
+        (torch.Size([4, 4]), 0.25)
     """
     num_states, num_actions = q_loc.shape
     n = num_states * num_actions

@@ -210,7 +210,11 @@ def nuts_reward_posterior(
             disable_progbar=True,
             hook_fn=accept_stat,
         )
-        mcmc.run()
+        validate_before = torch.distributions.Distribution._validate_args
+        try:
+            mcmc.run()
+        finally:  # pyro's validation context restores pyro's own flag (True since its import), not torch's
+            torch.distributions.Distribution.set_default_validate_args(validate_before)
         runtime = time.perf_counter() - chain_start
         diag = mcmc.diagnostics()
         reward = loc + scale * mcmc.get_samples()["z"].detach()
