@@ -54,7 +54,7 @@ NOLOG := progress=false logger.backend=none
 
 .PHONY: reproduce-gridworld reproduce-classic-control reproduce-mujoco-datasets reproduce-mujoco-table \
 	reproduce-mujoco-iql reproduce-safety reproduce-safety-paper-tasks reproduce-safety-reward-sac \
-	reproduce-reward-transfer reproduce-inferred-alpha
+	reproduce-reward-transfer reproduce-inferred-alpha reproduce-risk-ladder
 
 reproduce-gridworld: $(STAMP)  ## App. D: D.1 and D.2 beside the NUTS reference (results/gridworld_reference_*.json)
 	$(PY) recipes/gridworld.py experiment=d1 kl=meanfield results_path=results/gridworld_d1_meanfield.json
@@ -117,3 +117,9 @@ reproduce-reward-transfer: $(STAMP)  ## DQN on the learned reward (CartPole, Acr
 
 reproduce-inferred-alpha: $(STAMP)  ## alpha inferred with the reward (Sec. 5.1)
 	$(PY) scripts/inferred_alpha.py
+
+reproduce-risk-ladder: $(STAMP)  ## the risk ladder on the 7x7 hazard gridworld: known dynamics (NUTS + QVIRL), then Eq. 15
+	OMP_NUM_THREADS=1 $(PY) recipes/risk_ladder.py rung=exact "seeds=[$(shell echo $(SEEDS) | tr ' ' ',')]" \
+		results_dir=results/risk_ladder
+	OMP_NUM_THREADS=1 $(PY) recipes/risk_ladder.py rung=unknown_dynamics "seeds=[$(shell echo $(SEEDS) | tr ' ' ',')]" \
+		results_dir=results/risk_ladder

@@ -13,7 +13,7 @@ hazard-visit rate and return. Writes ``<results_dir>/risk_ladder_<rung>.json`` a
 """
 from __future__ import annotations
 
-import math
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -24,6 +24,7 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict
 
 from torchrl_qvirl import QVIRLEncoder, QVIRLLoss, risk_coefficient
+from torchrl_qvirl.data import QVIRLReplay
 from torchrl_qvirl.envs.hazard_gridworld import hazard_gridworld, perturbed_transitions
 from torchrl_qvirl.record.atomic import atomic_write_json
 from torchrl_qvirl.record.provenance import provenance
@@ -36,10 +37,12 @@ from risk_ladder_utils import (  # noqa: E402
     apprentice_policies,
     check_config,
     evaluate_policy,
+    load_tables,
     markdown_table,
     nuts_tables,
     plot_maps,
     summarise_seeds,
+    tables_to_json,
     uncertainty_diagnostics,
     visited_kl_rows,
 )
@@ -53,7 +56,7 @@ def fit_exact(method: str, exp, cfg: DictConfig, seed: int) -> PosteriorTables:
         samples = nuts_reward_posterior(
             mdp.transition, mdp.terminal, mdp.gamma, exp.states, exp.actions, exp.prior_loc, exp.prior_scale,
             alpha=exp.alpha, reward_parameterization=parameterization, num_samples=cfg.nuts.num_samples,
-            warmup_steps=cfg.nuts.warmup_steps, seed=seed, max_tree_depth=cfg.nuts.max_tree_depth)
+            warmup_steps=cfg.nuts.warmup_steps, num_chains=cfg.nuts.num_chains, seed=seed, max_tree_depth=cfg.nuts.max_tree_depth)
         return nuts_tables(samples)
     fit = fit_tabular_qvirl(
         mdp.transition, mdp.terminal, mdp.gamma, exp.demonstrations, exp.prior_loc, exp.prior_scale,
@@ -71,44 +74,77 @@ def q_table(loss: QVIRLLoss) -> tuple[torch.Tensor, torch.Tensor]:
     return q_loc.detach().clone(), q_scale.detach().clone()
 
 
+def _collect(loss: QVIRLLoss, exp, cfg: DictConfig, generator: torch.Generator, keys) -> TensorDict:
+    """Transitions of the ε-perturbed mean apprentice (argmax μ_Q of the current table) from ``online.starts``."""
+    mdp = exp.mdp
+    starts = exp.expert_starts if cfg.online.starts == "expert" else tuple(int(s) for s in (~mdp.terminal).nonzero().reshape(-1))
+    policy = q_table(loss)[0].argmax(-1)
+    online = perturbed_transitions(mdp, policy, starts, cfg.online.episodes_per_start, epsilon=cfg.online.epsilon,
+                                   max_steps=cfg.eval.max_steps, generator=generator)
+    return online.select(*keys)
+
+
+def _pairs(transitions: TensorDict, num_actions: int) -> int:
+    """Distinct (s, a) of ``transitions``."""
+    return int(torch.unique(transitions.get("observation").argmax(-1) * num_actions + transitions.get("action")).numel())
+
+
 def fit_unknown_dynamics(method: str, exp, cfg: DictConfig, seed: int) -> PosteriorTables:
-    """Tabular QVIRL without the dynamics (App. B.2): Eq. 15 on the expert's transitions and on those of the
-    ε-perturbed mean apprentice, collected every ``online.collect_every`` steps; the KL runs on the visited
-    (s, a) only (:func:`visited_kl_rows`)."""
+    """Tabular QVIRL without the dynamics (App. B.2): Eq. 15 on sampled transitions, the KL on the expert's
+    transitions and on those of the ε-perturbed mean apprentice, collected every ``online.collect_every``
+    steps. ``online.kl_set`` picks the KL set's weighting:
+
+    * ``replay``: the Safety recipe's mix (``recipes/safety_utils.py``): a :class:`QVIRLReplay` with expert and
+      online storages, minibatches of ``online.batch_size`` expert rows and as many KL rows, a share
+      ``online.expert_kl_proportion`` of them expert rows, each weighted ``N_i / B_i`` (the KL summed over
+      every stored transition, so a pair visited n times carries n units of KL);
+    * ``visited_pairs``: full batches; the KL on the distinct visited (s, a, s') rows, one unit per visited
+      (s, a) (:func:`visited_kl_rows`).
+    """
     kl = method.split("_", 1)[0]
-    mdp, q = exp.mdp, cfg.qvirl
+    mdp, q, o = exp.mdp, cfg.qvirl, cfg.online
     generator = torch.Generator().manual_seed(seed)
+    torch.manual_seed(seed)
     encoder = QVIRLEncoder.tabular(mdp.num_states, mdp.num_actions, embedding_dim=q.embedding_dim,
                                    init_scale=cfg.env.prior_scale, generator=generator)
-    loss = QVIRLLoss(encoder, alpha=exp.alpha, gamma=mdp.gamma, prior_loc=0.0, prior_scale=cfg.env.prior_scale, kl=kl)
+    expert = exp.demonstrations.select("observation", "action", ("next", "observation"), ("next", "terminated"))
+    keys = list(expert.keys(include_nested=True, leaves_only=True))
+    replay_mix = o.kl_set == "replay"
+    loss = QVIRLLoss(encoder, alpha=exp.alpha, gamma=mdp.gamma, prior_loc=0.0, prior_scale=cfg.env.prior_scale, kl=kl,
+                     num_expert=expert.shape[0] if replay_mix else None)
     optimizer = torch.optim.Adam(loss.parameters(), lr=q.lr)
     scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, q.iterations, eta_min=q.lr * 0.01)
-    starts = exp.expert_starts if cfg.online.starts == "expert" else tuple(int(s) for s in (~mdp.terminal).nonzero().reshape(-1))
-    expert = exp.demonstrations.select("observation", "action", ("next", "observation"), ("next", "terminated"))
-    transitions = expert
-    kl_rows = visited_kl_rows(transitions)
+    if replay_mix:
+        p = o.expert_kl_proportion
+        replay = QVIRLReplay(expert, online_capacity=o.online_capacity, batch_size=o.batch_size, kl_batch_size=o.batch_size,
+                             proportions={"expert": p, "online": 1.0 - p}, seed=seed)
+    transitions, kl_rows = expert, visited_kl_rows(expert)
     history, start = [], time.perf_counter()
     for it in range(q.iterations):
-        if it > 0 and it % cfg.online.collect_every == 0:  # the perturbed apprentice's rows join the KL set
-            policy = q_table(loss)[0].argmax(-1)
-            online = perturbed_transitions(mdp, policy, starts, cfg.online.episodes_per_start,
-                                           epsilon=cfg.online.epsilon, max_steps=cfg.eval.max_steps, generator=generator)
-            transitions = torch.cat([transitions, online.select(*expert.keys(include_nested=True, leaves_only=True))])
-            kl_rows = visited_kl_rows(transitions)
-        out = loss(TensorDict(expert=exp.demonstrations, kl=kl_rows))
+        if it > 0 and it % o.collect_every == 0:  # the perturbed apprentice's rows join the KL set
+            online = _collect(loss, exp, cfg, generator, keys)
+            transitions = torch.cat([transitions, online])
+            if replay_mix:
+                replay.extend_online(online)
+            else:
+                kl_rows = visited_kl_rows(transitions)
+        batch = replay.sample() if replay_mix else TensorDict(expert=exp.demonstrations, kl=kl_rows)
+        out = loss(batch)
         total = out["loss_likelihood"] + out["loss_kl"]
         optimizer.zero_grad(set_to_none=True)
         total.backward()
         optimizer.step()
         scheduler.step()
         if it % max(1, q.iterations // 10) == 0 or it == q.iterations - 1:
-            history.append({"iteration": it, "loss": total.item(), "expert_accuracy": out["expert_accuracy"].item(),
-                            "kl_rows": kl_rows.shape[0]})
+            history.append({"iteration": it, "loss": total.item(), "loss_kl": out["loss_kl"].item(),
+                            "expert_accuracy": out["expert_accuracy"].item()})
     q_loc, q_scale = q_table(loss)
-    visited_pairs = int(torch.unique(kl_rows.get("observation").argmax(-1) * mdp.num_actions + kl_rows.get("action")).numel())
+    online_rows = transitions.shape[0] - expert.shape[0]
     return PosteriorTables(q_loc, q_scale, seconds=time.perf_counter() - start,
-                           diagnostics={"final": history[-1], "online_transitions": transitions.shape[0] - expert.shape[0],
-                                        "visited_state_actions": visited_pairs})
+                           diagnostics={"final": history[-1], "kl_set": o.kl_set, "online_transitions": online_rows,
+                                        "kl_set_transitions": transitions.shape[0],
+                                        "visited_state_actions": _pairs(transitions, mdp.num_actions),
+                                        "expert_state_actions": _pairs(expert, mdp.num_actions)})
 
 
 @hydra.main(config_path="config", config_name="risk_ladder", version_base="1.3")
@@ -119,6 +155,10 @@ def main(cfg: DictConfig) -> dict:
     fit = fit_exact if cfg.rung == "exact" else fit_unknown_dynamics
     results_dir = Path(cfg.results_dir)
     per_seed, exp = [], None
+    below = None
+    if cfg.rung != "exact" and cfg.compare_with != "none":
+        below_path = results_dir / "risk_ladder_exact.json" if cfg.compare_with == "auto" else Path(cfg.compare_with)
+        below = load_tables(below_path, q_only=True)
     for seed in cfg.seeds:
         exp = hazard_gridworld(seed, alpha=cfg.env.alpha, prior_scale=cfg.env.prior_scale,
                                runs_per_start=cfg.env.runs_per_start)
@@ -135,12 +175,20 @@ def main(cfg: DictConfig) -> dict:
             print(f"seed {seed} {method} ({tables[method].seconds:.0f} s): " + ", ".join(
                 f"{name} hazard {s['hazard_rate']:.3f} return {s['return']:.3f}" for name, s in apprentices[method].items()))
         plot = results_dir / f"risk_ladder_{cfg.rung}_seed{seed}.png"
-        plot_maps(plot, exp, tables, kappa, f"{cfg.rung}, seed {seed}: risk-averse apprentices act on μ − {kappa:.2f}σ")
+        drawn = tables
+        if below is not None:  # each method's maps beside the same method's at the rung below (same seed)
+            drawn = {}
+            for method, t in tables.items():
+                if method in below.get(seed, {}):
+                    drawn[f"{method} (exact)"] = below[seed][method]
+                drawn[f"{method} ({cfg.rung})"] = t
+        plot_maps(plot, exp, drawn, kappa, f"{cfg.rung}, seed {seed}: risk-averse apprentices act on μ − {kappa:.2f}σ")
         per_seed.append({"seed": seed, "demonstration_transitions": exp.demonstrations.shape[0],
-                         "apprentices": apprentices, "diagnostics": diagnostics, "plot": str(plot)})
+                         "apprentices": apprentices, "diagnostics": diagnostics, "plot": str(plot),
+                         "tables": {method: tables_to_json(t) for method, t in tables.items()}})
     summary = summarise_seeds(per_seed)
     table = markdown_table(cfg.rung, summary)
-    out = {"rung": cfg.rung, "description": exp.description, "kappa": kappa, "summary": summary, "table": table,
+    out = {"command": "python " + " ".join(shlex.quote(a) for a in sys.argv), "rung": cfg.rung, "description": exp.description, "kappa": kappa, "summary": summary, "table": table,
            "per_seed": per_seed, "config": OmegaConf.to_container(cfg, resolve=True), "provenance": provenance()}
     results_path = results_dir / f"risk_ladder_{cfg.rung}.json"
     atomic_write_json(results_path, out)

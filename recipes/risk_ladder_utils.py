@@ -35,7 +35,7 @@ def check_config(cfg) -> None:
     c.number("quantile", 0, 0.5, open_min=True, open_max=True)
     for rung, methods in (("exact", EXACT_METHODS), ("unknown_dynamics", UNKNOWN_DYNAMICS_METHODS)):
         c.entries(f"methods.{rung}", lambda m, methods=methods: None if m in methods else f"must be one of {list(methods)}")
-    for key in ("nuts.num_samples", "nuts.max_tree_depth", "qvirl.iterations", "qvirl.embedding_dim",
+    for key in ("nuts.num_samples", "nuts.num_chains", "nuts.max_tree_depth", "qvirl.iterations", "qvirl.embedding_dim",
                 "online.collect_every", "online.episodes_per_start", "eval.episodes_per_start", "eval.max_steps"):
         c.integer(key, 1)
     c.integer("nuts.warmup_steps", 0)
@@ -43,9 +43,19 @@ def check_config(cfg) -> None:
     c.number("qvirl.tie_scale", 0, open_min=True)
     c.number("online.epsilon", 0, 1)
     c.choice("online.starts", ["expert", "all"])
+    c.valid("compare_with", _check_compare_with)
+    c.choice("online.kl_set", ["replay", "visited_pairs"])
+    c.integer("online.batch_size", 1)
+    c.integer("online.online_capacity", 1)
+    c.number("online.expert_kl_proportion", 0, 1, open_min=True)
     c.seed("eval.seed")
     c.output_dir("results_dir")
     c.raise_if_any()
+
+
+def _check_compare_with(value) -> None:
+    if value not in ("auto", "none") and not Path(str(value)).is_file():
+        raise ValueError("must be auto, none or an existing result JSON of the exact rung")
 
 
 @dataclass
@@ -58,6 +68,32 @@ class PosteriorTables:
     r_scale: torch.Tensor | None = None
     seconds: float = 0.0
     diagnostics: dict | None = None
+
+
+def tables_to_json(tables: PosteriorTables) -> dict:
+    """The ``[S, A]`` moments as nested lists (4 decimals), for the result JSON and the rung above's maps."""
+    out = {}
+    for key in ("q_loc", "q_scale", "r_loc", "r_scale"):
+        value = getattr(tables, key)
+        if value is not None:
+            out[key] = [[round(float(x), 4) for x in row] for row in value]
+    return out
+
+
+def load_tables(path: str | Path, *, q_only: bool = False) -> dict | None:
+    """``seed -> method -> PosteriorTables`` from a result JSON of this recipe (None when there is none);
+    ``q_only`` drops the reward moments (the rung above has none to draw beside them)."""
+    import json
+
+    path = Path(path)
+    if not path.is_file():
+        return None
+    out: dict = {}
+    for entry in json.loads(path.read_text()).get("per_seed", []):
+        for method, t in entry.get("tables", {}).items():
+            moments = {k: torch.tensor(v) for k, v in t.items() if not (q_only and k.startswith("r_"))}
+            out.setdefault(int(entry["seed"]), {})[method] = PosteriorTables(**moments)
+    return out
 
 
 def nuts_tables(samples: dict) -> PosteriorTables:
@@ -123,7 +159,7 @@ def _cell_groups(exp: HazardGridworldExperiment) -> dict:
 
 
 def uncertainty_diagnostics(exp: HazardGridworldExperiment, tables: PosteriorTables) -> dict:
-    """Where σ is large: the mean σ_Q and σ_R (at the μ_Q-greedy action) over the hazard, the demonstrated
+    """Where σ is large: the mean σ_Q, σ_R and μ_R (at the μ_Q-greedy action) over the hazard, the demonstrated
     and the other unvisited cells; and how much σ_Q varies across a state's actions relative to μ_Q (the
     Safety study's diagnostic): the median over non-terminal states of range_a σ_Q / range_a μ_Q."""
     greedy = tables.q_loc.argmax(-1, keepdim=True)
@@ -132,6 +168,7 @@ def uncertainty_diagnostics(exp: HazardGridworldExperiment, tables: PosteriorTab
         entry = {"cells": int(mask.sum()), "sigma_q": round(float(tables.q_scale.gather(-1, greedy).squeeze(-1)[mask].mean()), 4)}
         if tables.r_scale is not None:
             entry["sigma_r"] = round(float(tables.r_scale.gather(-1, greedy).squeeze(-1)[mask].mean()), 4)
+            entry["mu_r"] = round(float(tables.r_loc.gather(-1, greedy).squeeze(-1)[mask].mean()), 4)
         out[name] = entry
     live = ~exp.mdp.terminal
     spread = lambda t: (t.amax(-1) - t.amin(-1))[live]  # noqa: E731
@@ -224,7 +261,7 @@ def plot_maps(path: str | Path, exp: HazardGridworldExperiment, tables: dict[str
     reward posterior, σ_R(s, â) and μ_R − κσ_R at â with the risk-averse plan's arrows (â = argmax μ_Q).
     Red squares: hazard; small white squares: demonstrated states; T: test starts."""
     cols = 4 if any(t.r_loc is not None for t in tables.values()) else 2
-    fig = Figure(figsize=(3.3 * cols, 2.9 * len(tables)))
+    fig = Figure(figsize=((3.3 if cols == 4 else 4.6) * cols, 2.9 * len(tables)))
     axes = np.asarray(fig.subplots(len(tables), cols, squeeze=False))
     for row, (method, t) in enumerate(tables.items()):
         greedy = t.q_loc.argmax(-1, keepdim=True)

@@ -27,6 +27,23 @@ def experiment():
     return hazard_gridworld(seed=0)
 
 
+def test_the_layout(experiment):
+    """The 3x3 hazard block in the middle, the goal on the right edge, expert and test starts on the left edge."""
+    exp = experiment
+    cells = lambda mask: {divmod(int(s), SIZE) for s in torch.nonzero(mask).reshape(-1)}  # noqa: E731
+    assert cells(exp.hazard) == {(r, c) for r in (2, 3, 4) for c in (2, 3, 4)}
+    assert exp.cell(exp.goal) == (3, 6) and cells(exp.mdp.terminal) == {(3, 6)}
+    assert [exp.cell(s) for s in exp.expert_starts] == [(0, 0), (1, 0), (5, 0), (6, 0)]
+    assert [exp.cell(s) for s in exp.test_starts] == [(2, 0), (3, 0), (4, 0)]
+    reward = exp.mdp.reward
+    assert reward[exp.goal].item() == 1.0 and (reward[exp.hazard] == -1.0).all()
+    others = ~exp.hazard & ~exp.mdp.terminal
+    assert torch.allclose(reward[others], torch.tensor(-0.05)) and int(others.sum()) == NUM_STATES - 10
+    torch.testing.assert_close(exp.prior_loc, torch.zeros(NUM_STATES))
+    torch.testing.assert_close(exp.prior_scale, torch.ones(NUM_STATES))  # vague: N(0, 1) on every reward
+    assert exp.mdp.gamma == pytest.approx(0.9) and exp.alpha == pytest.approx(10.0)
+
+
 def test_dynamics_rows_sum_to_one_with_slip():
     transition = grid_transition(SIZE, 0.1)
     assert transition.shape == (NUM_STATES, 4, NUM_STATES)

@@ -19,7 +19,9 @@ from risk_ladder_utils import (  # noqa: E402
     PosteriorTables,
     apprentice_policies,
     evaluate_policy,
+    load_tables,
     summarise_seeds,
+    tables_to_json,
     uncertainty_diagnostics,
     visited_kl_rows,
 )
@@ -111,18 +113,49 @@ def test_uncertainty_diagnostics_and_seed_summary(experiment):
     assert summary["hazard_rate"]["mean"] == pytest.approx(0.2) and summary["return"]["std"] == pytest.approx(1.4142, rel=1e-3)
 
 
+def test_tables_round_trip_through_the_result_json(tmp_path):
+    g = torch.Generator().manual_seed(0)
+    t = PosteriorTables(torch.randn(5, 4, generator=g), torch.rand(5, 4, generator=g), torch.randn(5, 4, generator=g),
+                        torch.rand(5, 4, generator=g))
+    path = tmp_path / "risk_ladder_exact.json"
+    path.write_text(json.dumps({"per_seed": [{"seed": 3, "tables": {"full_state_action": tables_to_json(t)}}]}))
+    back = load_tables(path)[3]["full_state_action"]
+    for key in ("q_loc", "q_scale", "r_loc", "r_scale"):
+        torch.testing.assert_close(getattr(back, key), getattr(t, key), atol=5e-5, rtol=0)
+    q_only = load_tables(path, q_only=True)[3]["full_state_action"]
+    assert q_only.r_loc is None and q_only.r_scale is None and q_only.q_loc.shape == (5, 4)
+    assert load_tables(tmp_path / "missing.json") is None
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("rung", ["exact", "unknown_dynamics"])
 def test_risk_ladder_recipe_tiny(rung, tmp_path):
     python = str(VENV_PYTHON) if VENV_PYTHON.exists() else sys.executable
     methods = "[nuts_state,full_state,meanfield_state_action]" if rung == "exact" else "[meanfield_state_action]"
-    cmd = [python, "recipes/risk_ladder.py", f"rung={rung}", "seeds=[0,1]", f"methods.{rung}={methods}",
-           "nuts.num_samples=10", "nuts.warmup_steps=10", "nuts.max_tree_depth=3", "qvirl.iterations=30",
-           "online.collect_every=10", "eval.episodes_per_start=10", f"results_dir={tmp_path}"]
-    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=1200,
-                          env={**os.environ, "OMP_NUM_THREADS": "1"})
+    common = ["seeds=[0,1]", "nuts.num_samples=10", "nuts.num_chains=1", "nuts.warmup_steps=10", "nuts.max_tree_depth=3",
+              "qvirl.iterations=30", "online.collect_every=10", "eval.episodes_per_start=10", f"results_dir={tmp_path}"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    if rung == "unknown_dynamics":  # the exact rung's tables first: the maps are drawn beside them
+        below = subprocess.run([python, "recipes/risk_ladder.py", "rung=exact", "methods.exact=[meanfield_state_action]",
+                                *common], cwd=ROOT, capture_output=True, text=True, timeout=1200, env=env)
+        assert below.returncode == 0, below.stdout[-3000:] + below.stderr[-3000:]
+        visited = subprocess.run([python, "recipes/risk_ladder.py", f"rung={rung}", f"methods.{rung}={methods}",
+                                  "online.kl_set=visited_pairs", *common[:-1], f"results_dir={tmp_path / 'visited'}"],
+                                 cwd=ROOT, capture_output=True, text=True, timeout=1200, env=env)
+        assert visited.returncode == 0, visited.stdout[-3000:] + visited.stderr[-3000:]
+        diag = json.loads((tmp_path / "visited" / f"risk_ladder_{rung}.json").read_text())["per_seed"][0]["diagnostics"]
+        assert diag["meanfield_state_action"]["kl_set"] == "visited_pairs"
+    cmd = [python, "recipes/risk_ladder.py", f"rung={rung}", f"methods.{rung}={methods}", *common]
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=1200, env=env)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     out = json.loads((tmp_path / f"risk_ladder_{rung}.json").read_text())
+    for entry in out["per_seed"]:
+        assert set(entry["tables"]) == set(out["config"]["methods"][rung])
+        assert len(entry["tables"]["meanfield_state_action"]["q_scale"]) == 49
+    if rung == "unknown_dynamics":
+        d = out["per_seed"][0]["diagnostics"]["meanfield_state_action"]
+        assert d["kl_set"] == "replay" and d["online_transitions"] > 0
+        assert d["visited_state_actions"] > d["expert_state_actions"]  # the perturbed apprentice's rows joined
     assert out["rung"] == rung and out["kappa"] == pytest.approx(1.2816, abs=1e-4)
     assert {"commit", "date", "torch"} <= set(out["provenance"])
     assert [e["seed"] for e in out["per_seed"]] == [0, 1]
@@ -135,3 +168,97 @@ def test_risk_ladder_recipe_tiny(rung, tmp_path):
     for seed in (0, 1):
         assert (tmp_path / f"risk_ladder_{rung}_seed{seed}.png").stat().st_size > 10_000
     assert "| rung | method | apprentice |" in proc.stdout
+
+
+def _config(*overrides):
+    from omegaconf import OmegaConf
+
+    cfg = OmegaConf.load(ROOT / "recipes" / "config" / "risk_ladder.yaml")
+    cfg.pop("defaults", None)
+    cfg.pop("hydra", None)
+    return OmegaConf.merge(cfg, OmegaConf.from_dotlist(list(overrides)))
+
+
+def test_the_committed_config_passes(monkeypatch):
+    from risk_ladder_utils import check_config
+
+    monkeypatch.chdir(ROOT)
+    check_config(_config())
+    check_config(_config("rung=unknown_dynamics", "online.kl_set=visited_pairs"))
+
+
+def test_a_bad_config_is_refused_with_every_problem_at_once(tmp_path, monkeypatch):
+    from risk_ladder_utils import check_config
+    from torchrl_qvirl.trainers.config_check import ConfigError
+
+    monkeypatch.chdir(ROOT)
+    a_file = tmp_path / "a_file"
+    a_file.write_text("x")
+    bad = {
+        "rung=tabular": "rung='tabular': must be one of ['exact', 'unknown_dynamics']",
+        "quantile=0.9": "quantile=0.9: must be in (0, 0.5)",
+        "methods.exact=[nuts_state,bogus]": "methods.exact[1]='bogus': must be one of",
+        "methods.unknown_dynamics=[nuts_state]": "methods.unknown_dynamics[0]='nuts_state': must be one of",
+        "seeds=[0,-1]": "seeds[1]=-1",
+        "env.prior_scale=0": "env.prior_scale=0: must be in (0, inf]",
+        "online.kl_set=everything": "online.kl_set='everything': must be one of ['replay', 'visited_pairs']",
+        "online.expert_kl_proportion=0": "online.expert_kl_proportion=0: must be in (0, 1]",
+        "online.epsilon=1.5": "online.epsilon=1.5",
+        "eval.episodes_per_start=0": "eval.episodes_per_start=0",
+        f"results_dir={a_file}": "results_dir=",
+        f"compare_with={tmp_path}/nothing.json": "compare_with=",
+    }
+    with pytest.raises(ConfigError) as err:
+        check_config(_config(*bad))
+    text = str(err.value)
+    assert f"{len(bad)} config problem(s), nothing was run" in text
+    for message in bad.values():
+        assert message in text, message
+
+
+def test_the_recipe_refuses_a_bad_config_before_any_work(tmp_path):
+    python = str(VENV_PYTHON) if VENV_PYTHON.exists() else sys.executable
+    proc = subprocess.run([python, "recipes/risk_ladder.py", "rung=exact", "quantile=0.9", f"results_dir={tmp_path}"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode != 0
+    assert "quantile=0.9: must be in (0, 0.5)" in proc.stdout + proc.stderr
+    assert not list(tmp_path.iterdir())  # nothing was written
+
+
+def test_exact_qvirl_mean_matches_nuts_within_monte_carlo_error():
+    """A tiny known-dynamics case where the posterior is near Gaussian: state 0 stays (action 0) or moves to the
+    terminal goal 1 (action 1); the goal's prior N(6, 1) makes 'move' optimal almost surely, so Q is linear in R
+    there, and a weak likelihood (α = 0.5, three demonstrated moves) shifts the posterior off the prior. Tabular
+    QVIRL (full KL, R(s, a) tied to R(s) with the recipe's tie_scale 0.1) must land on the NUTS mean within 4
+    Monte-Carlo standard errors, and that shift must itself be larger than that error (else the check could not
+    fail)."""
+    from torchrl_qvirl.envs.gridworld import demonstrations_from_runs
+    from torchrl_qvirl.envs.tabular import TabularMDP
+    from torchrl_qvirl.reference import nuts_reward_posterior
+    from torchrl_qvirl.trainers import fit_tabular_qvirl
+
+    transition = torch.zeros(2, 2, 2)
+    transition[0, 0, 0] = transition[0, 1, 1] = transition[1, :, 1] = 1.0
+    terminal = torch.tensor([False, True])
+    gamma, alpha = 0.5, 0.5
+    mdp = TabularMDP(transition, reward=torch.zeros(2), terminal=terminal, gamma=gamma)
+    demos = demonstrations_from_runs(mdp, [[(0, 1, 1), (1, 0, 1)]] * 3)
+    prior_loc, prior_scale = torch.tensor([0.0, 6.0]), torch.ones(2)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        samples = nuts_reward_posterior(transition, terminal, gamma, demos.get("observation").argmax(-1),
+                                        demos.get("action"), prior_loc, prior_scale, alpha=alpha, num_samples=1500,
+                                        warmup_steps=300, seed=0)
+        fit = fit_tabular_qvirl(transition, terminal, gamma, demos, prior_loc, prior_scale, alpha=alpha, kl="full",
+                                reward_parameterization="state", tie_scale=0.1, iterations=1500, lr=0.05, seed=0,
+                                log_every=1500)
+    finally:
+        torch.set_num_threads(threads)
+    reward = samples["reward"]                                     # [K, 2]
+    nuts_mean = reward.mean(0)
+    standard_error = reward.std(0) / samples["ess"].sqrt()
+    assert float(samples["r_hat"].max()) < 1.05 and int(samples["divergences"]) == 0
+    assert (((nuts_mean - prior_loc.double()).abs()) > 4 * standard_error).any()   # the likelihood moved it
+    qvirl_mean = fit.reward_sa_loc[:, 1].double()                  # R(s, move) = R(s) + tie noise
+    assert ((qvirl_mean - nuts_mean).abs() < 4 * standard_error).all(), (qvirl_mean, nuts_mean, standard_error)

@@ -17,8 +17,9 @@ env:
   prior_scale: 1.0                 # N(0, prior_scale^2) on every reward
   runs_per_start: 2                # demonstration runs from each of the 4 expert starts
 nuts:                              # the reference posterior (torchrl_qvirl.reference.nuts_reward_posterior)
-  num_samples: 250
-  warmup_steps: 150
+  num_samples: 500                 # per chain
+  num_chains: 2                    # one after another (seeds seed, seed + 1); R-hat across them
+  warmup_steps: 500                # per chain: the dense mass matrix adapts in 49 (or 196) dimensions
   max_tree_depth: 6                # at most 64 leapfrog steps per sample
 qvirl:
   iterations: 1500
@@ -30,10 +31,17 @@ online:                            # unknown_dynamics only
   episodes_per_start: 4
   epsilon: 0.3                     # each step a uniform action with this probability
   starts: expert                   # expert (the demonstrations' starts) | all (every non-terminal state)
+  kl_set: replay                   # replay: the Safety recipe's QVIRLReplay mix (minibatches, KL summed over every stored
+                                   #   transition) | visited_pairs: full batches, one unit of KL per distinct visited (s, a)
+  batch_size: 64                   # replay: expert rows per minibatch, and as many KL rows
+  expert_kl_proportion: 0.5        # replay: share of expert rows in the KL batch (the rest online), in (0, 1], as in safety_online
+  online_capacity: 100000          # replay: online storage
 eval:
   episodes_per_start: 500          # test episodes from each test start
   max_steps: 50
   seed: 1000
+compare_with: auto                 # unknown_dynamics: draw each method's maps beside the exact rung's, same seed: auto
+                                   #   (<results_dir>/risk_ladder_exact.json, when there) | none | a path to that JSON
 results_dir: outputs/risk_ladder
 
 hydra:
