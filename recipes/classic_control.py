@@ -17,8 +17,8 @@ from torchrl_qvirl.record.atomic import atomic_torch_save, atomic_write_json
 from torchrl_qvirl.data import load_demonstrations, sample_trajectories
 from torchrl_qvirl.experts.classic import evaluate_policy
 from torchrl_qvirl.envs.classic_control import check_classic_env_name, make_classic_env
-from torchrl_qvirl.record.classic_control import plot_classic_control
-from torchrl_qvirl.reference.paper import PAPER_TARGETS
+from torchrl_qvirl.paper import classic_control_references, plot_classic_control
+from torchrl_qvirl.paper.tables import PAPER_TARGETS
 from torchrl_qvirl.trainers.offline import OfflineConfig, apprentice_actor, train_offline
 
 
@@ -57,7 +57,7 @@ def main(cfg: DictConfig) -> dict:
                                          cfg.eval_episodes, seed=cfg.eval_seed + 1000 * seed)
                     records.append({
                         "env": env_name, "method": method, "n_traj": n_traj, "seed": seed,
-                        "mean_return": ev["mean"], "returns": ev["returns"],
+                        "mean_return": ev["mean_reward"], "returns": ev["episode_reward"],
                         "train_seconds": stats["seconds"] / len(members), "eval_seconds": time.perf_counter() - start,
                     })
                 means = [r["mean_return"] for r in records[-len(members):]]
@@ -65,8 +65,7 @@ def main(cfg: DictConfig) -> dict:
                       f"({stats['iterations_per_second']:.0f} vmapped it/s over {len(members)} seeds)")
     out = {
         "config": OmegaConf.to_container(cfg, resolve=True),
-        "references": {name: {k: (None if v != v else v) for k, v in check_classic_env_name(name).to_dict().items()}
-                       for name in cfg.envs},
+        "references": {name: classic_control_references(name) for name in cfg.envs},
         "paper_targets": PAPER_TARGETS,
         "runs": runs,
         "records": records,

@@ -14,7 +14,7 @@ from torchrl_qvirl.data.mujoco_datasets import D4RL_DATASETS
 from torchrl_qvirl.envs import QVIRLReward, SEABOReward
 from torchrl_qvirl.envs.mujoco import MUJOCO_ENVS, check_mujoco_env_name, make_mujoco_env
 from torchrl_qvirl.record import evaluate_episodes
-from torchrl_qvirl.record.mujoco import normalised_score
+from torchrl_qvirl.paper.mujoco import normalised_score
 from torchrl_qvirl.trainers.iql import IQLConfig, iql_member_actor
 
 REWARDS = ("qvirl_mean", "qvirl_lcb", "seabo", "true_reward", "constant")

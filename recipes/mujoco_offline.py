@@ -27,7 +27,7 @@ from torchrl_qvirl.data import load_demonstrations, sample_trajectories
 from torchrl_qvirl.envs.mujoco import check_mujoco_env_name, make_mujoco_env
 from torchrl_qvirl.record import evaluate_episodes, merge_results
 from torchrl_qvirl.record.atomic import atomic_torch_save, atomic_write_json, atomic_write_text
-from torchrl_qvirl.record.mujoco import mujoco_table_markdown, normalised_score
+from torchrl_qvirl.paper.mujoco import mujoco_table_markdown, normalised_score
 
 
 @hydra.main(config_path="config", config_name="mujoco_offline", version_base="1.3")

@@ -26,7 +26,8 @@ from torchrl_qvirl.data import load_demonstrations, sample_trajectories
 from torchrl_qvirl.envs import QVIRLReward, check_classic_env_name, make_classic_env
 from torchrl_qvirl.experts.classic import evaluate_policy, save_expert
 from torchrl_qvirl.record.atomic import atomic_write_json, atomic_write_text
-from torchrl_qvirl.record.reward_transfer import plot_reward_transfer, reward_transfer_table, summarise_transfer
+from torchrl_qvirl.paper import CLASSIC_CONTROL_RETURNS
+from torchrl_qvirl.paper.reward_transfer import plot_reward_transfer, reward_transfer_table, summarise_transfer
 from torchrl_qvirl.trainers.dqn import DQNConfig, train_dqn
 from torchrl_qvirl.trainers.offline import OfflineConfig, apprentice_actor, train_offline
 
@@ -41,7 +42,7 @@ def main(cfg: DictConfig) -> dict:
     torch.set_num_threads(cfg.threads)
     out = {"command": command, "config": OmegaConf.to_container(cfg, resolve=True), "envs": {}}
     for env_name in cfg.envs:
-        info = check_classic_env_name(env_name)
+        info, returns = check_classic_env_name(env_name), CLASSIC_CONTROL_RETURNS[env_name]
         env = make_classic_env(env_name)
         pool = load_demonstrations(Path(cfg.demo_dir) / env_name, observation_spec=env.observation_spec["observation"],
                                    action_spec=env.action_spec)
@@ -64,7 +65,7 @@ def main(cfg: DictConfig) -> dict:
 
             def learned_return(actor, scorer=scorer):  # selection sees the learned reward only, discounted as DQN's objective
                 return evaluate_policy(env_name, actor, cfg.score.episodes, seed=cfg.score.seed, reward_transform=scorer,
-                                       gamma=dqn_cfg.gamma)["mean"]
+                                       gamma=dqn_cfg.gamma)["mean_reward"]
 
             apprentice_learned = learned_return(apprentice_actor("qvirl", member, spec=env.action_spec))
             start = time.perf_counter()
@@ -73,15 +74,16 @@ def main(cfg: DictConfig) -> dict:
                                    checkpoint=checkpointer(cfg, f"{env_name}/dqn-seed{seed}"))
             true = evaluate_policy(env_name, agent, cfg.eval.episodes, seed=cfg.eval.seed)
             save_expert(agent, model_dir / "dqn.pt", {"env_name": env_name, "seed": seed, "trained_on": "QVIRLReward",
-                                                      "reward_mode": cfg.reward.mode, "mean_return": true["mean"]})
-            runs.append({"seed": seed, "true_return": true["mean"], "true_returns": true["returns"],
+                                                      "reward_mode": cfg.reward.mode, "mean_return": true["mean_reward"]})
+            runs.append({"seed": seed, "true_return": true["mean_reward"], "true_returns": true["episode_reward"],
                          "learned_return": run["best_score"], "selected_at_frames": run["selected_at_frames"],
-                         "frames": run["frames"], "qvirl_apprentice_return": apprentice["mean"],
+                         "frames": run["frames"], "qvirl_apprentice_return": apprentice["mean_reward"],
                          "qvirl_apprentice_learned_return": apprentice_learned,
                          "dqn_seconds": round(time.perf_counter() - start, 1), "score_history": run["history"]})
-            print(f"{env_name} seed {seed}: DQN on the learned reward {true['mean']:.1f} (true return), "
-                  f"QVIRL apprentice {apprentice['mean']:.1f}, expert {info.expert_return:.1f}")
-        out["envs"][env_name] = summarise_transfer(runs, expert_return=info.expert_return, random_return=info.random_return)
+            print(f"{env_name} seed {seed}: DQN on the learned reward {true['mean_reward']:.1f} (true return), "
+                  f"QVIRL apprentice {apprentice['mean_reward']:.1f}, expert {returns['expert_return']:.1f}")
+        out["envs"][env_name] = summarise_transfer(runs, expert_return=returns["expert_return"],
+                                                   random_return=returns["random_return"])
         out["envs"][env_name]["qvirl_seconds"] = qvirl_stats["seconds"]
         atomic_write_json(Path(cfg.results_path), out)  # after every env: a crash keeps the finished ones
     atomic_write_text(Path(cfg.table_path), reward_transfer_table(out))

@@ -18,7 +18,8 @@ from omegaconf import DictConfig, OmegaConf
 from torchrl_qvirl import save_model
 from torchrl_qvirl.record.atomic import atomic_torch_save, atomic_write_json
 from torchrl_qvirl.envs.safety import check_safety_task_name, make_safety_env
-from torchrl_qvirl.record import evaluate_methods, make_logger, plot_safety_table, safety_table_markdown
+from torchrl_qvirl.record import evaluate_methods, make_logger
+from torchrl_qvirl.paper import plot_safety_table, safety_table_markdown
 
 
 @hydra.main(config_path="config", config_name="safety_online", version_base="1.3")
@@ -27,8 +28,8 @@ def main(cfg: DictConfig) -> dict:
     # imported here, not at the top: a launcher that ships main() to another process (submitit)
     # unpickles it where recipes/ is not on sys.path
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from safety_utils import (check_config, ensemble_apprentices, logger_run_id, recipe_action_spec,
-                              run_statistics, safety_demonstrations, train_avril, train_members)
+    from safety_members import ensemble_apprentices, run_statistics, train_members
+    from safety_utils import check_config, logger_run_id, recipe_action_spec, safety_demonstrations, train_avril
 
     check_config(cfg)  # every problem at once, before any work
     torch.manual_seed(cfg.seed)

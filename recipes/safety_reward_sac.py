@@ -30,9 +30,10 @@ from torchrl_qvirl import load_model
 from torchrl_qvirl.envs import ActionBox, QVIRLReward
 from torchrl_qvirl.envs.safety import check_safety_task_name, make_safety_env
 from torchrl_qvirl.modules.action_box import action_box
-from torchrl_qvirl.record import evaluate_episodes, make_logger, safety_table_markdown
+from torchrl_qvirl.record import evaluate_episodes, make_logger
+from torchrl_qvirl.paper import safety_table_markdown
 from torchrl_qvirl.record.atomic import atomic_torch_save, atomic_write_json, atomic_write_text
-from torchrl_qvirl.record.safety import pool_seeds
+from torchrl_qvirl.paper.safety import pool_seeds
 from torchrl_qvirl.trainers.checkpoint import config_checkpointer
 from torchrl_qvirl.trainers.sac import SACConfig, train_sac
 

@@ -1,29 +1,25 @@
-"""Factories of recipes/safety_online.py (TorchRL sota-implementations style: the script stays short)."""
+"""Factories of recipes/safety_online.py (TorchRL sota-implementations style): the config check, the env,
+demonstration, model, loss and replay factories and the baselines' trainers; the ensemble members' training is
+recipes/safety_members.py."""
 from __future__ import annotations
 
-import uuid
 from pathlib import Path
 
-import torch
-from omegaconf import OmegaConf
 from torchrl_qvirl.objectives import BCLoss
 
-from torchrl_qvirl import (InputStandardizer, PosteriorPolicyLoss, QVIRLActor, QVIRLEncoder, QVIRLLoss, make_posterior_policy,
-                           risk_coefficient)
+from torchrl_qvirl import InputStandardizer, QVIRLEncoder, QVIRLLoss
 from torchrl_qvirl.data import QVIRLReplay
 from torchrl_qvirl.data.safety_demos import safety_demonstration_pool
 from torchrl_qvirl.envs import SimulatedContrastActions
 from torchrl_qvirl.envs.safety import check_safety_task_name, make_safety_env
-from torchrl_qvirl.modules.action_box import action_box, box_spec, demonstration_action_box, face_share
-from torchrl_qvirl.modules.baselines import (CandidateArgmaxActor, MeanActionEnsemble, make_continuous_avril_networks,
-                                             make_continuous_bc_actor)
-from torchrl_qvirl.modules.posterior_ensemble import ensemble_encoder
+from torchrl_qvirl.modules import (action_box_standardizer, candidate_apprentices, policy_apprentices,
+                                   resolve_boundary_prob)
+from torchrl_qvirl.modules.action_box import box_spec, demonstration_action_box
+from torchrl_qvirl.modules.baselines import CandidateArgmaxActor, make_continuous_avril_networks, make_continuous_bc_actor
 from torchrl_qvirl.objectives.avril import AVRILLoss, add_next_action
-from torchrl_qvirl.record.atomic import atomic_write_text
-from torchrl_qvirl.record.loggers import ScalarRecorder
+from torchrl_qvirl.record import persistent_run_id
 from torchrl_qvirl.trainers.checkpoint import config_checkpointer
 from torchrl_qvirl.trainers.online import OnlineConfig, train_online, train_steps
-from torchrl_qvirl.trainers.workers import map_in_processes
 
 ACTIVATIONS = ("elu", "relu", "tanh", "silu")
 LOGGER_BACKENDS = ("wandb", "csv", "tensorboard", "none")
@@ -122,14 +118,11 @@ def checkpointer(cfg, part: str):
     return config_checkpointer(cfg, part, exclude=("checkpoint", "progress", "logger", "results_dir", "models_dir"))
 
 def logger_run_id(cfg) -> str | None:
-    """With ``checkpoint.dir``: the logger run id kept in ``DIR/logger_run_id`` (made on the first
-    run), so a resumed run logs into the same run; else None."""
+    """With ``checkpoint.dir``: the logger run id kept there (:func:`~torchrl_qvirl.record.persistent_run_id`),
+    so a resumed run logs into the same run; else None."""
     if not cfg.get("checkpoint", {}).get("dir"):
         return None
-    path = Path(cfg.checkpoint.dir) / "logger_run_id"
-    if not path.exists():
-        atomic_write_text(path, uuid.uuid4().hex[:16])
-    return path.read_text().strip()
+    return persistent_run_id(cfg.checkpoint.dir)
 
 
 def safety_demonstrations(cfg):
@@ -147,17 +140,12 @@ def observation_standardizer(cfg, demos):
 
 def make_apprentice_policies(cfg, action_spec, demos, encoder):
     """``cfg.actor.kind=policy``: the mean and RA TanhNormal apprentices and their actor losses
-    (E_π[μ_Q − κσ_Q] + entropy; κ = 0 and κ = −Φ⁻¹(cfg.actor.quantile))."""
+    (:func:`~torchrl_qvirl.modules.policy_apprentices`, κ = 0 and κ = −Φ⁻¹(cfg.actor.quantile))."""
     spec = check_safety_task_name(cfg.env.name)
-    kappas = {"QVIRL-mean": 0.0, "QVIRL-RA": risk_coefficient("quantile", quantile=cfg.actor.quantile)}
-    policies, losses = {}, {}
-    for name, kappa in kappas.items():
-        policies[name] = make_posterior_policy(spec.obs_dim, action_spec, num_cells=tuple(cfg.model.num_cells),
-                                               activation=cfg.model.activation,
-                                               standardizer=observation_standardizer(cfg, demos))
-        losses[name] = PosteriorPolicyLoss(policies[name], encoder, kappa=kappa, alpha_init=cfg.actor.alpha_init,
-                                           fixed_alpha=cfg.actor.fixed_alpha)
-    return policies, losses
+    return policy_apprentices(spec.obs_dim, action_spec, encoder, quantile=cfg.actor.quantile,
+                              num_cells=tuple(cfg.model.num_cells), activation=cfg.model.activation,
+                              standardizer=observation_standardizer(cfg, demos), alpha_init=cfg.actor.alpha_init,
+                              fixed_alpha=cfg.actor.fixed_alpha)
 
 
 def recipe_action_spec(cfg, env_action_spec, demos):
@@ -171,25 +159,18 @@ def recipe_action_spec(cfg, env_action_spec, demos):
 
 def box_standardizer(cfg, action_spec):
     """``env.action_box=demonstrations``: the encoder sees actions mapped from that box onto [−1, 1]
-    (centre and half-width per coordinate), so a box 0.04 wide does not shrink the action's input to
-    the network 25-fold (without it the Car likelihood stayed at log 101 for 8000 steps:
+    (:func:`~torchrl_qvirl.modules.action_box_standardizer`), so a box 0.04 wide does not shrink the action's
+    input to the network 25-fold (without it the Car likelihood stayed at log 101 for 8000 steps:
     ``results/safety_study.md``); None with the env's box, or where the box is already [−1, 1]."""
     if cfg.env.get("action_box", "env") == "env":
         return None
-    low, high = action_box(action_spec)
-    if bool((low == -1).all()) and bool((high == 1).all()):
-        return None  # the identity: the encoder stays as with the env's box (SafetyPointGoal1)
-    return InputStandardizer((low + high) / 2, (high - low) / 2)
+    return action_box_standardizer(action_spec)
 
 
 def boundary_prob(value, demos, action_spec):
-    """A config's ``contrast_boundary_prob`` / ``boundary_prob``: a number as given, or ``"auto"``:
-    per action coordinate, the share of demonstrated actions on a face of the box (so a saturating
-    expert gets face atoms where it saturates, and one that never does gets the paper's uniform draws)."""
-    if value == "auto":
-        low, high = action_box(action_spec)
-        return face_share(demos["action"].reshape(-1, low.shape[-1]), low, high)
-    return value
+    """A config's ``contrast_boundary_prob`` / ``boundary_prob``: a number as given, or ``"auto"``, the
+    demonstrated actions' share on each face of the box (:func:`~torchrl_qvirl.modules.resolve_boundary_prob`)."""
+    return resolve_boundary_prob(value, demos["action"] if value == "auto" else None, action_spec)
 
 
 def make_qvirl(cfg, action_spec, demos, proposal=None):
@@ -226,7 +207,7 @@ def make_qvirl(cfg, action_spec, demos, proposal=None):
     if proposal is not None:
         candidates |= dict(proposal=proposal, num_proposals=cfg.actor.num_proposals,
                            proposal_noise=cfg.actor.proposal_noise)
-    actors = candidate_apprentices(cfg, encoder, candidates)
+    actors = candidate_apprentices(encoder, quantile=cfg.actor.quantile, **candidates)
     if kind == "policy":
         candidate_actors = actors if cfg.actor.compare_candidates else {}
         actors = dict(policies) | {f"{name} (candidates)": actor for name, actor in candidate_actors.items()}
@@ -237,13 +218,6 @@ def apprentice_candidates(cfg, demos, action_spec) -> dict:
     """The candidate apprentices' ``QVIRLActor`` keywords: the box, ``actor.num_candidates`` and its face share."""
     return dict(spec=action_spec, num_candidates=cfg.actor.num_candidates,
                 boundary_prob=boundary_prob(cfg.actor.get("boundary_prob", 0.0), demos, action_spec))
-
-
-def candidate_apprentices(cfg, encoder, candidates: dict) -> dict:
-    """QVIRL-mean (argmax μ_Q) and QVIRL-RA (the ``cfg.actor.quantile``-quantile) over the candidates
-    ``candidates`` (``QVIRLActor`` keyword arguments: spec, num_candidates, boundary_prob, ...)."""
-    return {"QVIRL-mean": QVIRLActor(encoder, mode="mean", **candidates),
-            "QVIRL-RA": QVIRLActor(encoder, mode="quantile", quantile=cfg.actor.quantile, **candidates)}
 
 
 def saved_posterior_candidates(cfg, loss, action_spec) -> dict:
@@ -307,127 +281,6 @@ def train_avril(cfg, action_spec, demos, make_env, logger=None, online: bool = F
     train_online(loss, replay, make_env, actor, run, logger=logger, progress=cfg.progress, prefix="avril_online",
                  checkpoint=checkpointer(cfg, "avril_online"), action_spec=action_spec)
     return actor
-
-
-def member_seeds(cfg) -> list[int]:
-    """``ensemble.members=K``: the run of seed s trains K posteriors, member k exactly as the single run
-    of seed K·s + k would (its own BC, replay and collection), so ``seed=0, 1, 2`` with K = 3 ensemble the
-    single runs of seeds 0–2, 3–5 and 6–8. K = 1: ``[seed]``, the single run."""
-    k = int(cfg.get("ensemble", {}).get("members", 1))
-    return [k * cfg.seed + i for i in range(k)]
-
-
-def train_member(cfg, seed: int, demos, action_spec, logger=None) -> dict:
-    """One posterior of the run (:func:`member_seeds`): reseeded with ``seed``, BC (when a baseline or the
-    proposal needs it), then online QVIRL. ``{"loss", "apprentices", "bc", "train"}``; with K > 1 members it
-    logs and checkpoints as ``seed<k>/<bc|qvirl>``."""
-    single = len(member_seeds(cfg)) == 1
-    cfg = cfg if single else member_config(cfg, seed)
-    part = (lambda name: name) if single else (lambda name: f"seed{seed}/{name}")  # noqa: E731
-    torch.manual_seed(seed)
-    bc = None
-    if "bc" in cfg.baselines or cfg.actor.proposal == "bc":
-        bc = train_bc(cfg, action_spec, demos, logger, part=part("bc"))
-    loss, replay, apprentices, policy_losses = make_qvirl(cfg, action_spec, demos,
-                                                          proposal=bc if cfg.actor.proposal == "bc" else None)
-    online = OnlineConfig(iterations=cfg.train.iterations, lr=cfg.train.lr, weight_decay=cfg.train.weight_decay,
-                          collect_every=cfg.train.collect_every, frames_per_collect=cfg.train.frames_per_collect,
-                          action_noise=cfg.train.action_noise, num_envs=cfg.train.get("collect_envs", 1), seed=seed,
-                          policy_lr=cfg.actor.policy_lr)
-    stats = train_online(loss, replay, collection_env(cfg, demos, action_spec), apprentices["QVIRL-mean"], online,
-                         logger=logger, progress=cfg.progress, policy_losses=policy_losses,
-                         checkpoint=checkpointer(cfg, part("qvirl")), action_spec=action_spec,
-                         **({} if single else {"prefix": part("train")}))
-    out = {"seed": seed, "loss": loss, "apprentices": apprentices, "bc": bc, "train": stats}
-    if policy_losses and not single:  # the states the ensemble's policies are fitted on (ensemble_policies)
-        online = replay.sources["online"]
-        out["online"] = online[:len(online)].exclude("index", "_weight")
-    return out
-
-
-def train_members(cfg, demos, action_spec, logger=None) -> list[dict]:
-    """:func:`train_member` of every seed of :func:`member_seeds`; with ``workers=W > 1`` and K > 1 members,
-    in W worker processes of ``threads`` threads each (:func:`~torchrl_qvirl.trainers.workers.map_in_processes`):
-    each member is reseeded and trains from its own data, so it is the same as in this process; what it
-    logs is recorded there and replayed into ``logger`` here, member by member."""
-    seeds = member_seeds(cfg)
-    workers = int(cfg.get("workers", 1))
-    if workers == 1 or len(seeds) == 1:  # in this process: logged live, not replayed at the end
-        return [train_member(cfg, seed, demos, action_spec, logger) for seed in seeds]
-    jobs = [(cfg, seed, demos, action_spec, logger is not None) for seed in seeds]
-    members = map_in_processes(train_member_recorded, jobs, workers=workers, threads=cfg.threads)
-    for member in members:
-        member.pop("logged").replay(logger)
-    return members
-
-
-def train_member_recorded(cfg, seed: int, demos, action_spec, log: bool) -> dict:
-    """:func:`train_member` in a worker process: its scalars (``log``) kept in a ``ScalarRecorder`` under ``"logged"``."""
-    recorder = ScalarRecorder()
-    return train_member(cfg, seed, demos, action_spec, recorder if log else None) | {"logged": recorder}
-
-
-def run_statistics(members: list) -> dict:
-    """The results file's ``train`` (seconds, online frames, where it resumed from) and ``history``; with
-    K > 1 members, ``train`` sums theirs and ``members`` holds each one's, ``history`` member 0's."""
-    def train(m):
-        return {k: m["train"][k] for k in ("seconds", "online_frames", "resumed_from")}
-
-    if len(members) == 1:
-        return {"train": train(members[0]), "history": members[0]["train"]["history"]}
-    return {"train": {"seconds": sum(m["train"]["seconds"] for m in members),
-                      "online_frames": sum(m["train"]["online_frames"] for m in members),
-                      "resumed_from": [m["train"]["resumed_from"] for m in members]},
-            "history": members[0]["train"]["history"],
-            "members": [{"seed": m["seed"], "train": train(m), "history": m["train"]["history"]} for m in members]}
-
-
-def member_config(cfg, seed: int):
-    """A copy of ``cfg`` with ``seed``: what the member's own single run would read."""
-    member = cfg.copy()
-    OmegaConf.update(member, "seed", seed)
-    return member
-
-
-def ensemble_apprentices(cfg, members: list, demos, action_spec, logger=None) -> tuple[dict, dict]:
-    """K > 1 members: ``(apprentices, fits)``. QVIRL-mean and QVIRL-RA over the members' mixture
-    (``posterior_ensemble``: μ̄ = mean μ_k, σ̄² = mean σ_k² + var_k μ_k), with the recipe's candidates or
-    (``actor.kind=policy``) as policies fitted to it (:func:`ensemble_policies`, their training histories in
-    ``fits``; the candidate ones too with ``actor.compare_candidates``). BC is member 0's, BC-ensemble the
-    mean of the members' BC actions (the control: does averaging clones gain what averaging posteriors does?)."""
-    encoder = ensemble_encoder([m["loss"] for m in members])
-    policy = cfg.actor.get("kind", "candidates") == "policy"
-    candidates = {} if policy and not cfg.actor.compare_candidates else candidate_apprentices(
-        cfg, encoder, apprentice_candidates(cfg, demos, action_spec))
-    actors, fits = candidates, {}
-    if policy:
-        actors, fits = ensemble_policies(cfg, members, demos, action_spec, encoder, logger)
-        actors |= {f"{name} (candidates)": actor for name, actor in candidates.items()}
-    if "bc" in cfg.baselines:
-        actors |= {"BC": members[0]["bc"], "BC-ensemble": MeanActionEnsemble([m["bc"] for m in members])}
-    return actors, fits
-
-
-def ensemble_policies(cfg, members: list, demos, action_spec, encoder, logger=None) -> tuple[dict, dict]:
-    """``actor.kind=policy`` with K > 1 members: ``(policies, histories)``. Fresh mean and RA TanhNormal
-    apprentices trained on the mixture's score μ̄ − κσ̄ (:class:`~torchrl_qvirl.PosteriorPolicyLoss` on the
-    frozen ensemble ``encoder``), ``train.iterations`` steps each, on batches like those the members trained
-    their own policies on: expert rows, and KL rows from the demonstrations and every member's online
-    transitions (``train.expert_kl_proportion``). A member's own policies follow its posterior alone; these
-    follow the mixture, whose σ̄ also counts the members' disagreement."""
-    torch.manual_seed(cfg.seed)
-    p = cfg.train.expert_kl_proportion
-    online = torch.cat([m["online"] for m in members])
-    replay = QVIRLReplay(demos, online_capacity=online.shape[0], batch_size=cfg.train.batch_size,
-                         kl_batch_size=cfg.train.kl_batch_size, proportions={"expert": p, "online": 1.0 - p}, seed=cfg.seed)
-    replay.extend_online(online)
-    policies, losses = make_apprentice_policies(cfg, action_spec, demos, encoder)
-    histories = {}
-    for name, loss in losses.items():
-        histories[name] = train_steps(loss, replay.sample, cfg.train.iterations, lr=cfg.actor.policy_lr,
-                                      logger=logger, prefix=f"ensemble/{name}", progress=cfg.progress,
-                                      checkpoint=checkpointer(cfg, f"ensemble/{name}"), stateful={"replay": replay})["history"]
-    return policies, histories
 
 
 def collection_env(cfg, demos, action_spec):

@@ -87,11 +87,8 @@ def _returns(env_name: str, actor, num_episodes: int, seed: int) -> dict:
     if env_name not in MUJOCO_ENVS:
         return evaluate_policy(env_name, actor, num_episodes, seed=seed)
     spec = check_mujoco_env_name(env_name)
-    ev = evaluate_episodes(lambda: make_mujoco_env(env_name), actor, num_episodes, seed=seed,
-                           max_steps=spec.max_episode_steps, sum_keys=("reward",))
-    t = torch.tensor(ev["episode_reward"], dtype=torch.float64)
-    return {"mean": float(t.mean()), "std": float(t.std(unbiased=False)), "returns": ev["episode_reward"],
-            "lengths": ev["episode_lengths"], "num_episodes": num_episodes, "seed": seed}
+    return evaluate_episodes(lambda: make_mujoco_env(env_name), actor, num_episodes, seed=seed,
+                             max_steps=spec.max_episode_steps, sum_keys=("reward",))
 
 
 def _curve(history: list[dict]) -> list[dict]:
@@ -130,7 +127,7 @@ def main(cfg: DictConfig) -> dict:
     periodic_episodes = int(cfg.sac.eval_episodes) if mujoco else int(cfg.eval.episodes)
 
     def true_return(actor) -> float:  # model selection on the env's return (an expert may see it)
-        return _returns(env_name, actor, periodic_episodes, int(cfg.eval.seed))["mean"]
+        return _returns(env_name, actor, periodic_episodes, int(cfg.eval.seed))["mean_reward"]
 
     algorithm = "SAC (TorchRL SACLoss, 2 Q-nets, auto-tuned temperature)" if mujoco else "DQN (double, Huber, SoftUpdate)"
     base_metadata = {"env_name": env_name, "algorithm": algorithm,
@@ -176,7 +173,7 @@ def main(cfg: DictConfig) -> dict:
     te = time.perf_counter()
     final = _returns(env_name, actor, int(cfg.eval.final_episodes), int(cfg.eval.final_seed))
     final_eval_seconds = time.perf_counter() - te
-    print(f"[{env_name}] selected weights from frame {best['frames']}: {final['mean']:.2f} ± {final['std']:.2f} "
+    print(f"[{env_name}] selected weights from frame {best['frames']}: {final['mean_reward']:.2f} ± {final['std_reward']:.2f} "
           f"over {final['num_episodes']} episodes (train {train_seconds:.0f}s, final eval {final_eval_seconds:.0f}s)")
 
     metadata = {
@@ -184,8 +181,8 @@ def main(cfg: DictConfig) -> dict:
         "training_frames": frames,
         "selected_at_frames": best["frames"],
         "gradient_updates": updates,
-        "mean_return": final["mean"],
-        "std_return": final["std"],
+        "mean_return": final["mean_reward"],
+        "std_return": final["std_reward"],
         "eval_episodes": final["num_episodes"],
         "eval_seed": int(cfg.eval.final_seed),
     }
@@ -193,14 +190,14 @@ def main(cfg: DictConfig) -> dict:
     out = {
         "env_name": env_name,
         "algorithm": metadata["algorithm"],
-        "mean_return": final["mean"],
-        "std_return": final["std"],
-        "min_return": min(final["returns"]),
-        "max_return": max(final["returns"]),
+        "mean_return": final["mean_reward"],
+        "std_return": final["std_reward"],
+        "min_return": min(final["episode_reward"]),
+        "max_return": max(final["episode_reward"]),
         "eval_episodes": final["num_episodes"],
         "eval_seed": final["seed"],
-        "returns": [round(r, 3) for r in final["returns"]],
-        "mean_episode_length": sum(final["lengths"]) / len(final["lengths"]),
+        "returns": [round(r, 3) for r in final["episode_reward"]],
+        "mean_episode_length": sum(final["episode_lengths"]) / len(final["episode_lengths"]),
         "training_frames": frames,
         "selected_at_frames": best["frames"],
         "gradient_updates": updates,
@@ -219,7 +216,7 @@ def main(cfg: DictConfig) -> dict:
     }
     atomic_write_json(results_path, out)
     curve = plot_training_curve(history, results_path.with_suffix(".png"), f"{metadata['algorithm'].split()[0]} {env_name}",
-                                selected_at=best["frames"], final=(final["mean"], final["std"]))
+                                selected_at=best["frames"], final=(final["mean_reward"], final["std_reward"]))
     print(f"wrote {ckpt} ({out['checkpoint_bytes'] / 1024:.0f} KB), {results_path} and {curve}")
     return out
 

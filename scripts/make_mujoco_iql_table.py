@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from torchrl_qvirl.record.atomic import atomic_write_text
-from torchrl_qvirl.reference.paper import PAPER_TABLE1
+from torchrl_qvirl.paper.tables import PAPER_TABLE1
 
 LABELS = ("qvirl_mean", "qvirl_lcb", "seabo", "true_reward", "constant")
 NAMES = {"qvirl_mean": "QVIRL μ_R", "qvirl_lcb": "QVIRL LCB", "seabo": "SEABO (ours)", "true_reward": "true reward",

@@ -9,7 +9,7 @@ from pathlib import Path
 
 from torchrl_qvirl.record import merge_results
 from torchrl_qvirl.record.atomic import atomic_write_text
-from torchrl_qvirl.record.mujoco import mujoco_table_markdown
+from torchrl_qvirl.paper.mujoco import mujoco_table_markdown
 
 
 def main() -> None:

@@ -18,7 +18,7 @@ import argparse
 import json
 from pathlib import Path
 
-from torchrl_qvirl.record import pool_seeds, risk_averse_goal
+from torchrl_qvirl.paper import pool_seeds, risk_averse_goal
 from torchrl_qvirl.record.atomic import atomic_write_text
 
 ENSEMBLE_ROWS = {"ensemble-mean": "ensemble mean (κ = 0)", "ensemble-RA": "ensemble RA (0.1-quantile)",

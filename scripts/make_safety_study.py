@@ -15,7 +15,7 @@ import math
 from collections import defaultdict
 from pathlib import Path
 
-from torchrl_qvirl.record import risk_averse_goal
+from torchrl_qvirl.paper import risk_averse_goal
 from torchrl_qvirl.record.atomic import atomic_write_text
 
 

@@ -11,7 +11,7 @@ from collections import defaultdict
 from pathlib import Path
 
 from torchrl_qvirl.record.atomic import atomic_write_text
-from torchrl_qvirl.record import comparison_markdown, pool_seeds
+from torchrl_qvirl.paper import comparison_markdown, pool_seeds
 
 
 def main() -> None:

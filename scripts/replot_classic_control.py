@@ -9,9 +9,8 @@ import json
 from pathlib import Path
 
 from torchrl_qvirl.record.atomic import atomic_write_json, atomic_write_text
-from torchrl_qvirl.envs import check_classic_env_name
-from torchrl_qvirl.record import classic_control_markdown, plot_classic_control
-from torchrl_qvirl.reference.paper import PAPER_TARGETS
+from torchrl_qvirl.paper import classic_control_markdown, classic_control_references, plot_classic_control
+from torchrl_qvirl.paper.tables import PAPER_TARGETS
 
 parser = argparse.ArgumentParser()
 parser.add_argument("results", nargs="+")
@@ -26,7 +25,7 @@ for path in args.results:
     merged["records"] += data["records"]
     merged["runs"] += data.get("runs", [])
     for env in data["references"]:
-        merged["references"][env] = {k: (None if v != v else v) for k, v in check_classic_env_name(env).to_dict().items()}
+        merged["references"][env] = classic_control_references(env)
 plot_classic_control(merged, args.out)
 print(f"wrote {args.out} ({len(merged['records'])} trained models)")
 table = classic_control_markdown(merged)

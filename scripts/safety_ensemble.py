@@ -22,7 +22,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def main(argv=None) -> dict:
     sys.path.insert(0, str(ROOT / "recipes"))
-    from safety_utils import bc_actor, candidate_apprentices, posterior_arguments, recipe_action_spec, safety_demonstrations, saved_posterior_candidates
+    from safety_utils import bc_actor, posterior_arguments, recipe_action_spec, safety_demonstrations, saved_posterior_candidates
 
     parser = posterior_arguments(argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter))
     parser.add_argument("--members-alone", action="store_true", help="also evaluate each member's mean apprentice (and BC, with --bc)")
@@ -33,6 +33,7 @@ def main(argv=None) -> dict:
     torch.set_num_threads(1)
     from torchrl_qvirl import QVIRLActor, load_model
     from torchrl_qvirl.envs.safety import check_safety_task_name, make_safety_env
+    from torchrl_qvirl.modules import candidate_apprentices
     from torchrl_qvirl.modules.baselines import MeanActionEnsemble
     from torchrl_qvirl.modules.posterior_ensemble import ensemble_encoder
     from torchrl_qvirl.record import evaluate_episodes
@@ -44,7 +45,7 @@ def main(argv=None) -> dict:
     losses = [load_model(args.models / args.task / f"seed{k}" / "qvirl", env=env) for k in args.seeds]
     # the apprentices' candidates as in the recipe (`auto`: the demonstrations' face share, = the loss's)
     candidates = saved_posterior_candidates(cfg, losses[0], env.action_spec)
-    mixture = candidate_apprentices(cfg, ensemble_encoder(losses), candidates)  # the recipe's mean and RA apprentices
+    mixture = candidate_apprentices(ensemble_encoder(losses), quantile=cfg.actor.quantile, **candidates)  # the recipe's mean and RA apprentices
     actors = {} if args.bc_only else {"ensemble-mean": mixture["QVIRL-mean"], "ensemble-RA": mixture["QVIRL-RA"]}
     if args.members_alone and not args.bc_only:
         for k, loss in zip(args.seeds, losses):

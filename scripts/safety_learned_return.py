@@ -27,8 +27,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def main(argv=None) -> dict:
     sys.path.insert(0, str(ROOT / "recipes"))
-    from safety_utils import (candidate_apprentices, make_apprentice_policies, posterior_arguments, recipe_action_spec,
-                              safety_demonstrations, saved_posterior_candidates)
+    from safety_utils import (make_apprentice_policies, posterior_arguments, recipe_action_spec, safety_demonstrations,
+                              saved_posterior_candidates)
 
     parser = posterior_arguments(argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter))
     parser.add_argument("--kappa", type=float, default=1.2816, help="kappa of the lcb reward (and the RA apprentice's quantile)")
@@ -39,6 +39,7 @@ def main(argv=None) -> dict:
     torch.set_num_threads(1)
     from torchrl_qvirl import load_model
     from torchrl_qvirl.envs import QVIRLReward
+    from torchrl_qvirl.modules import candidate_apprentices
     from torchrl_qvirl.envs.safety import check_safety_task_name, make_safety_env
     from torchrl_qvirl.record.evaluate import evaluate_episodes
     from torchrl_qvirl.record.atomic import atomic_write_json
@@ -61,8 +62,8 @@ def main(argv=None) -> dict:
             return rollout
 
         if args.apprentices == "candidates":
-            actors = candidate_apprentices(cfg, loss.standalone_encoder(),
-                                           saved_posterior_candidates(cfg, loss, make_env().action_spec))
+            actors = candidate_apprentices(loss.standalone_encoder(), quantile=cfg.actor.quantile,
+                                           **saved_posterior_candidates(cfg, loss, make_env().action_spec))
         else:  # the run's own policies: built as the recipe builds them, then its saved weights
             demos, _ = safety_demonstrations(cfg)
             actors, _ = make_apprentice_policies(cfg, recipe_action_spec(cfg, make_env().action_spec, demos), demos,

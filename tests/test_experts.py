@@ -16,6 +16,7 @@ from torchrl_qvirl.experts.classic import (
     save_expert,
 )
 from torchrl_qvirl.envs.classic_control import CLASSIC_CONTROL_ENVS, make_classic_env
+from torchrl_qvirl.paper import CLASSIC_CONTROL_RETURNS
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV_NAMES = ["CartPole-v1", "Acrobot-v1", "LunarLander-v2"]
@@ -30,9 +31,10 @@ def test_supported_envs_table():
     assert CLASSIC_CONTROL_ENVS["CartPole-v1"].prior_scale == 1.0
     assert CLASSIC_CONTROL_ENVS["Acrobot-v1"].prior_scale == 1.0
     assert CLASSIC_CONTROL_ENVS["LunarLander-v2"].prior_scale == 5.0
+    assert set(CLASSIC_CONTROL_RETURNS) == set(ENV_NAMES)
     for name, info in CLASSIC_CONTROL_ENVS.items():
         assert info["obs_dim"] == info.obs_dim
-        assert info.expert_return > info.random_return, name
+        assert CLASSIC_CONTROL_RETURNS[name]["expert_return"] > CLASSIC_CONTROL_RETURNS[name]["random_return"], name
 
 
 @pytest.mark.parametrize("name", ENV_NAMES)
@@ -137,21 +139,24 @@ def test_load_rejects_foreign_file(tmp_path):
 def test_evaluate_policy_schema_and_reproducibility():
     policy = make_expert_policy("CartPole-v1", num_cells=(16,))
     out = evaluate_policy("CartPole-v1", policy, num_episodes=7, seed=5, num_envs=3)
-    assert {"mean", "std", "returns", "lengths", "num_episodes", "seed"} <= set(out)
-    assert out["num_episodes"] == 7 and len(out["returns"]) == 7 and len(out["lengths"]) == 7
-    assert all(isinstance(r, float) for r in out["returns"])
-    assert math.isclose(out["mean"], sum(out["returns"]) / 7, rel_tol=1e-9)
-    assert out["std"] >= 0
+    # the evaluation result schema of evaluate_episodes
+    assert {"mean_reward", "sem_reward", "std_reward", "episode_reward", "episode_lengths", "num_episodes", "seed",
+            "wall_s"} == set(out)
+    assert out["num_episodes"] == 7 and len(out["episode_reward"]) == 7 and len(out["episode_lengths"]) == 7
+    assert all(isinstance(r, float) for r in out["episode_reward"])
+    assert math.isclose(out["mean_reward"], sum(out["episode_reward"]) / 7, rel_tol=1e-9)
+    assert out["std_reward"] >= 0
     # CartPole gives +1 per step: the return equals the episode length
-    assert out["returns"] == [float(n) for n in out["lengths"]]
-    assert out == evaluate_policy("CartPole-v1", policy, num_episodes=7, seed=5, num_envs=3)
+    assert out["episode_reward"] == [float(n) for n in out["episode_lengths"]]
+    again = evaluate_policy("CartPole-v1", policy, num_episodes=7, seed=5, num_envs=3)
+    assert {k: v for k, v in out.items() if k != "wall_s"} == {k: v for k, v in again.items() if k != "wall_s"}
 
 
 def test_uniform_random_policy_is_seeded_and_poor():
     a = evaluate_policy("CartPole-v1", UniformRandomPolicy("CartPole-v1", seed=1), num_episodes=10, seed=0)
     b = evaluate_policy("CartPole-v1", UniformRandomPolicy("CartPole-v1", seed=1), num_episodes=10, seed=0)
-    assert a == b
-    assert a["mean"] < 100  # random CartPole lasts ~22 steps
+    assert a["episode_reward"] == b["episode_reward"]
+    assert a["mean_reward"] < 100  # random CartPole lasts ~22 steps
 
 
 @pytest.mark.parametrize("name,episodes,threshold", EXPERT_CHECKS)
@@ -162,9 +167,9 @@ def test_committed_expert(name, episodes, threshold):
     policy, meta = load_expert(path, return_metadata=True)
     assert meta["env_name"] == name
     assert meta["eval_episodes"] == 100 and meta["training_frames"] > 0
-    assert math.isclose(meta["mean_return"], CLASSIC_CONTROL_ENVS[name].expert_return, abs_tol=0.5)
+    assert math.isclose(meta["mean_return"], CLASSIC_CONTROL_RETURNS[name]["expert_return"], abs_tol=0.5)
     out = evaluate_policy(name, policy, num_episodes=episodes, seed=123)
-    assert out["mean"] >= threshold, (name, out["returns"])
+    assert out["mean_reward"] >= threshold, (name, out["episode_reward"])
 
 
 def test_training_curve_counts_training_processes_and_writes_a_png(tmp_path):

@@ -11,7 +11,8 @@ from pathlib import Path
 
 import pytest
 
-from torchrl_qvirl.record import classic_control_markdown, merge_results
+from torchrl_qvirl.record import merge_results
+from torchrl_qvirl.paper import classic_control_markdown
 
 ROOT = Path(__file__).resolve().parents[1]
 VENV_PYTHON = ROOT / ".venv" / "bin" / "python"

@@ -17,7 +17,7 @@ from torchrl_qvirl.data.rollouts import collect_demonstrations
 from torchrl_qvirl.envs.mujoco import make_mujoco_env
 from torchrl_qvirl.experts.mujoco import make_sac_actor
 from torchrl_qvirl.record.merge import merge_results
-from torchrl_qvirl.record.mujoco import mujoco_table_markdown, normalised_score
+from torchrl_qvirl.paper.mujoco import mujoco_table_markdown, normalised_score
 from torchrl_qvirl.trainers.config_check import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -107,15 +107,15 @@ def test_qvirl_imitates_cartpole_expert_from_one_trajectory():
     assert isinstance(actor, QVIRLActor)
     ev = evaluate_policy("CartPole-v1", actor, 5, seed=EVAL_SEED)
     env.close()
-    print(f"QVIRL CartPole 1 trajectory: mean return {ev['mean']:.1f} {ev['returns']}")
+    print(f"QVIRL CartPole 1 trajectory: mean return {ev['mean_reward']:.1f} {ev['episode_reward']}")
     assert ev["num_episodes"] == 5
-    assert ev["mean"] >= 400.0, ev["returns"]
+    assert ev["mean_reward"] >= 400.0, ev["episode_reward"]
 
 
 def test_classic_control_markdown_table():
     """The report table: one cell per (env, method, n_traj) with the grand mean over models, its
     interval and the number of models; targets and the expert/random returns beside."""
-    from torchrl_qvirl.record import classic_control_markdown
+    from torchrl_qvirl.paper import classic_control_markdown
 
     records = [
         {"env": "CartPole-v1", "method": m, "n_traj": n, "seed": s, "returns": [base + s, base + s + 2.0]}

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 from omegaconf import OmegaConf
 
-from torchrl_qvirl.record.reward_transfer import (
+from torchrl_qvirl.paper.reward_transfer import (
     plot_reward_transfer,
     reward_transfer_table,
     summarise_transfer,

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from torchrl_qvirl.record import comparison_markdown, pool_seeds, risk_averse_goal
+from torchrl_qvirl.paper import comparison_markdown, pool_seeds, risk_averse_goal
 
 
 def _row(reward, cost, sem=0.5):

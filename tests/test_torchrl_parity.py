@@ -115,7 +115,7 @@ def test_plots_need_no_pyplot_and_leave_the_backend_alone(tmp_path):
     code = f"""
 import sys, matplotlib
 before = dict.__getitem__(matplotlib.rcParams, "backend")  # get_backend() would import pyplot itself
-from torchrl_qvirl.record import plot_safety_table
+from torchrl_qvirl.paper import plot_safety_table
 row = {{"mean_reward": 1.0, "sem_reward": 0.1, "mean_cost": 2.0, "sem_cost": 0.2}}
 plot_safety_table({{"QVIRL-mean": row, "BC": row}}, {str(tmp_path / 'p.png')!r}, title="t")
 assert "matplotlib.pyplot" not in sys.modules, "pyplot imported"

@@ -73,7 +73,7 @@ fig.tight_layout()
 # runs seeded greedy episodes; CartPole-v1's episodes end at 500 steps, the expert's return.
 actor = QVIRLActor(encoder, mode="lcb", kappa=1.0, spec=env.action_spec)
 apprentice = evaluate_policy("CartPole-v1", actor, num_episodes=10, seed=1000)
-print(f"apprentice return: {apprentice['mean']:.1f} ± {apprentice['std']:.1f}")
+print(f"apprentice return: {apprentice['mean_reward']:.1f} ± {apprentice['std_reward']:.1f}")
 
 # %%
 # The learned reward
@@ -102,7 +102,7 @@ scorer = QVIRLReward(loss, mode="mean")
 
 def learned_return(policy):
     return evaluate_policy("CartPole-v1", policy, num_episodes=3, seed=3000, reward_transform=scorer,
-                           gamma=cfg.gamma)["mean"]
+                           gamma=cfg.gamma)["mean_reward"]
 
 
 apprentice_learned = learned_return(QVIRLActor(encoder, spec=env.action_spec))
@@ -113,7 +113,7 @@ true = evaluate_policy("CartPole-v1", agent, num_episodes=10, seed=2000)
 for row in run["history"]:
     print(f"{row['frames']:6d} frames: learned return {row['score']:.3f}")
 print(f"selected at {run['selected_at_frames']} frames")
-print(f"DQN's true return: {true['mean']:.1f} ± {true['std']:.1f} (the expert: 500)")
+print(f"DQN's true return: {true['mean_reward']:.1f} ± {true['std_reward']:.1f} (the expert: 500)")
 
 # %%
 # ``python recipes/reward_transfer.py`` trains for 100 000 frames on 3 seeds; its agents reach

@@ -49,8 +49,8 @@ for data in col:
     if nb % (5 if name == "CartPole-v1" else 5) == 0:
         r = evaluate_policy(name, actor, 20, seed=1000)
         el = time.perf_counter() - t0
-        evals.append((frames, round(el), round(r["mean"], 1)))
-        print(f"frames {frames} t {el:.0f}s greedy eval {r['mean']:.1f}", flush=True)
-        if r["mean"] >= stop or el > budget_s: break
+        evals.append((frames, round(el), round(r["mean_reward"], 1)))
+        print(f"frames {frames} t {el:.0f}s greedy eval {r['mean_reward']:.1f}", flush=True)
+        if r["mean_reward"] >= stop or el > budget_s: break
 col.shutdown()
 print("PPO", name, "evals", evals)

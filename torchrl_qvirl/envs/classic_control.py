@@ -10,8 +10,8 @@ env vs 0.09 ms/frame with 16 vectorised envs; LunarLander 0.41 vs 0.08 ms).
 
 :data:`CLASSIC_CONTROL_ENVS` holds, per supported env, the observation/action sizes, the
 reward prior of the paper (App. C.3: ``N(0, 1)`` for CartPole and Acrobot, ``N(0, 5^2)`` for
-LunarLander) and reference returns (trained expert / uniform-random policy) measured here
-over 100 episodes (see ``results/experts/*.json`` and ``recipes/train_expert.py``).
+LunarLander). The reference returns measured here (trained expert, uniform-random policy) are
+:data:`torchrl_qvirl.paper.CLASSIC_CONTROL_RETURNS`.
 """
 
 from __future__ import annotations
@@ -33,10 +33,6 @@ class ClassicControlSpec:
         num_actions: number of discrete actions.
         max_episode_steps: gymnasium ``TimeLimit`` of the env.
         prior_loc / prior_scale: Gaussian reward prior ``N(loc, scale^2)`` (paper App. C.3).
-        expert_return: mean return of this project's trained expert over 100 episodes
-            (``results/experts/<env>.json``).
-        random_return: mean return of a uniform-random policy over 100 episodes.
-        target_return: the expert level aimed at (paper Sec. 4.1 PPO experts).
 
     Examples:
         >>> from torchrl_qvirl.envs import CLASSIC_CONTROL_ENVS, ClassicControlSpec
@@ -50,9 +46,6 @@ class ClassicControlSpec:
     max_episode_steps: int
     prior_loc: float
     prior_scale: float
-    expert_return: float
-    random_return: float
-    target_return: float
 
     def __getitem__(self, key: str):  # dict-style access, e.g. spec["obs_dim"]
         return getattr(self, key)
@@ -61,22 +54,16 @@ class ClassicControlSpec:
         return asdict(self)
 
 
-#: Supported envs. Reference returns are means over 100 episodes (``evaluate_policy`` seed
-#: 100_000) measured here: expert = greedy DQN checkpoint ``experts/<env>.pt``
-#: (``results/experts/<env>.json``; std 0.0 / 13.58 / 36.52), random = ``UniformRandomPolicy``
-#: (``results/experts/random_returns.json``; std 10.36 / 17.73 / 104.83).
+#: Supported envs.
 CLASSIC_CONTROL_ENVS: dict[str, ClassicControlSpec] = {
     "CartPole-v1": ClassicControlSpec(
         obs_dim=4, num_actions=2, max_episode_steps=500, prior_loc=0.0, prior_scale=1.0,
-        expert_return=500.0, random_return=21.68, target_return=500.0,
     ),
     "Acrobot-v1": ClassicControlSpec(
         obs_dim=6, num_actions=3, max_episode_steps=500, prior_loc=0.0, prior_scale=1.0,
-        expert_return=-79.85, random_return=-497.75, target_return=-85.0,
     ),
     "LunarLander-v2": ClassicControlSpec(
         obs_dim=8, num_actions=4, max_episode_steps=1000, prior_loc=0.0, prior_scale=5.0,
-        expert_return=271.19, random_return=-184.29, target_return=200.0,
     ),
 }
 

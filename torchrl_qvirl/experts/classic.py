@@ -31,6 +31,7 @@ dict (env name, architecture, training frames, measured mean return); a 2x256 ML
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -41,7 +42,7 @@ from torchrl.envs.utils import ExplorationType
 from torchrl.modules import MLP, QValueActor
 
 from torchrl_qvirl.record.atomic import atomic_torch_save
-from torchrl_qvirl.record.evaluate import first_episodes
+from torchrl_qvirl.record.evaluate import episode_summary, first_episodes
 from torchrl_qvirl.envs.classic_control import check_classic_env_name, make_classic_env
 
 __all__ = ["UniformRandomPolicy", "evaluate_policy", "load_expert", "make_expert_policy", "save_expert"]
@@ -195,15 +196,18 @@ def evaluate_policy(
     rewritten reward. ``gamma``: report discounted returns Σ_t γ^t r_t instead of the sums.
 
     Returns:
-        a dict with the floats ``"mean"`` and ``"std"`` (the population std), the lists ``"returns"``
-        (float) and ``"lengths"`` (int), and the ints ``"num_episodes"`` and ``"seed"``.
+        the dict of :func:`~torchrl_qvirl.record.evaluate_episodes` (one schema): the returns as
+        ``"episode_reward"`` (list of float) with ``"mean_reward"``, ``"sem_reward"`` and ``"std_reward"``
+        (the population std), ``"episode_lengths"`` (list of int), ``"num_episodes"``, ``"seed"`` and
+        ``"wall_s"``.
 
     Examples:
         >>> from torchrl_qvirl.experts import UniformRandomPolicy, evaluate_policy
         >>> out = evaluate_policy("CartPole-v1", UniformRandomPolicy("CartPole-v1", seed=0), num_episodes=4, seed=0)
-        >>> out["num_episodes"], out["returns"] == [float(n) for n in out["lengths"]]   # CartPole: +1 a step
+        >>> out["num_episodes"], out["episode_reward"] == [float(n) for n in out["episode_lengths"]]   # CartPole: +1 a step
         (4, True)
-        >>> out == evaluate_policy("CartPole-v1", UniformRandomPolicy("CartPole-v1", seed=0), num_episodes=4, seed=0)
+        >>> again = evaluate_policy("CartPole-v1", UniformRandomPolicy("CartPole-v1", seed=0), num_episodes=4, seed=0)
+        >>> again["episode_reward"] == out["episode_reward"]
         True
     """
     info = check_classic_env_name(env_name)
@@ -212,6 +216,7 @@ def evaluate_policy(
     chunk = int(num_envs or min(num_episodes, 50))
     returns: list[float] = []
     lengths: list[int] = []
+    wall_start = time.perf_counter()
     start = 0
     while start < num_episodes:
         n = min(chunk, num_episodes - start)
@@ -225,14 +230,6 @@ def evaluate_policy(
         returns += totals["reward"]
         lengths += lens
         start += n
-    t = torch.tensor(returns, dtype=torch.float64)
-    return {
-        "mean": float(t.mean()),
-        "std": float(t.std(unbiased=False)),
-        "returns": returns,
-        "lengths": lengths,
-        "num_episodes": len(returns),
-        "seed": int(seed),
-    }
+    return episode_summary(len(returns), int(seed), {"reward": returns}, lengths, time.perf_counter() - wall_start)
 
 

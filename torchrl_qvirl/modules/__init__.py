@@ -7,6 +7,8 @@ from torchrl_qvirl.modules.actor import (
     RiskAverseSelector,
     risk_coefficient,
 )
+from torchrl_qvirl.modules.action_box import action_box_standardizer, resolve_boundary_prob
+from torchrl_qvirl.modules.apprentices import candidate_apprentices, policy_apprentices
 from torchrl_qvirl.modules.distributions import THOMPSON_NUGGET, OneHotQPosteriorThompson, QPosteriorThompson
 from torchrl_qvirl.modules.encoder import QPosteriorMLP, QVIRLEncoder, TabularQPosterior
 from torchrl_qvirl.modules.kernels import RBFKernel
@@ -28,6 +30,10 @@ __all__ = [
     "RewardPosteriorNetwork",
     "RiskAverseSelector",
     "TabularQPosterior",
+    "action_box_standardizer",
+    "candidate_apprentices",
     "make_posterior_policy",
+    "policy_apprentices",
+    "resolve_boundary_prob",
     "risk_coefficient",
 ]

@@ -5,8 +5,11 @@ from __future__ import annotations
 import torch
 from torchrl.data.tensor_specs import Bounded
 
-__all__ = ["action_box", "box_spec", "canonical_action_space", "check_boundary_prob", "demonstration_action_box", "face_share", "scores_state_action_pairs", "set_boundary_prob",
-           "uniform_box_actions"]
+from torchrl_qvirl.modules.normalization import InputStandardizer
+
+__all__ = ["action_box", "action_box_standardizer", "box_spec", "canonical_action_space", "check_boundary_prob",
+           "demonstration_action_box", "face_share", "resolve_boundary_prob", "scores_state_action_pairs",
+           "set_boundary_prob", "uniform_box_actions"]
 
 
 def action_box(spec) -> tuple[torch.Tensor, torch.Tensor]:
@@ -118,6 +121,52 @@ def face_share(actions: torch.Tensor, low: torch.Tensor, high: torch.Tensor, ato
         raise ValueError(f"face_share needs actions [N > 0, act], got {tuple(actions.shape)}")
     on_face = ((actions - low).abs() <= atol) | ((actions - high).abs() <= atol)
     return on_face.float().mean(0)
+
+
+def resolve_boundary_prob(value, actions: torch.Tensor, spec):
+    """A ``boundary_prob`` setting made concrete: a number (or tensor) as given, or ``"auto"``: the
+    per-coordinate share ``[act]`` of ``actions [..., act]`` on a face of ``spec``'s box
+    (:func:`face_share`), so a saturating expert gets face atoms where it saturates and one that never
+    does gets the paper's uniform draws.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl.data import Bounded
+        >>> from torchrl_qvirl.modules import resolve_boundary_prob
+        >>> spec = Bounded(-1.0, 1.0, shape=(2,))
+        >>> actions = torch.tensor([[1.0, 0.2], [-1.0, 0.3], [0.5, 1.0], [1.0, 0.0]])
+        >>> resolve_boundary_prob("auto", actions, spec)
+        tensor([0.7500, 0.2500])
+        >>> resolve_boundary_prob(0.5, actions, None)
+        0.5
+    """
+    if isinstance(value, str) and value == "auto":
+        low, high = action_box(spec)
+        return face_share(actions.reshape(-1, low.shape[-1]), low, high)
+    return value
+
+
+def action_box_standardizer(spec) -> InputStandardizer | None:
+    """``[*B, act] → [*B, act]``: an :class:`~torchrl_qvirl.modules.InputStandardizer` mapping
+    ``spec``'s box onto [−1, 1] (centre and half-width per coordinate), so that a narrow box (e.g. the
+    demonstrations' own, :func:`demonstration_action_box`) does not shrink an action input to a network;
+    None where the box is already [−1, 1] (the identity).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl.data import Bounded
+        >>> from torchrl_qvirl.modules import action_box_standardizer
+        >>> norm = action_box_standardizer(Bounded(torch.tensor([0.0, -0.02]), torch.tensor([2.0, 0.02]), shape=(2,)))
+        >>> norm(torch.tensor([[2.0, -0.02], [1.0, 0.01]]))
+        tensor([[ 1.0000, -1.0000],
+                [ 0.0000,  0.5000]])
+        >>> action_box_standardizer(Bounded(-1.0, 1.0, shape=(2,))) is None
+        True
+    """
+    low, high = action_box(spec)
+    if bool((low == -1).all()) and bool((high == 1).all()):
+        return None
+    return InputStandardizer((low + high) / 2, (high - low) / 2)
 
 
 def uniform_box_actions(low: torch.Tensor, high: torch.Tensor, batch_shape, num: int,

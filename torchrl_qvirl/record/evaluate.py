@@ -12,6 +12,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Sequence
 
+import numpy as np
 import torch
 from torchrl.envs import EnvBase, SerialEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
@@ -19,7 +20,7 @@ from tqdm.auto import tqdm
 
 from torchrl_qvirl.record.stats import mean_and_sem
 
-__all__ = ["evaluate_episodes", "evaluate_methods", "first_episodes", "seeded_episodes"]
+__all__ = ["episode_summary", "evaluate_episodes", "evaluate_methods", "first_episodes", "seeded_episodes"]
 
 
 def seeded_episodes(env: EnvBase, policy, seeds, max_steps: int, *, reset_with_seed: bool = False,
@@ -69,8 +70,9 @@ def evaluate_episodes(
     policy scores a ``[num_envs]`` batch per step; the episodes and their seeds are the same as
     with ``num_envs=1``.
 
-    Returns, for each key k of ``sum_keys`` (read at ``("next", k)``): ``episode_<k>`` (list),
-    ``mean_<k>`` and ``sem_<k>`` (standard error), plus ``episode_lengths`` and ``wall_s``.
+    Returns (:func:`episode_summary`), for each key k of ``sum_keys`` (read at ``("next", k)``):
+    ``episode_<k>`` (list), ``mean_<k>``, ``sem_<k>`` (standard error) and ``std_<k>`` (population std),
+    plus ``episode_lengths``, ``num_episodes``, ``seed`` and ``wall_s``.
 
     Examples:
         >>> from functools import partial
@@ -116,15 +118,19 @@ def evaluate_episodes(
             lengths += chunk_lengths
             bar.update(n)
         bar.close()
-    return _episode_summary(num_episodes, seed, sums, lengths, time.perf_counter() - start)
+    return episode_summary(num_episodes, seed, sums, lengths, time.perf_counter() - start)
 
 
-def _episode_summary(num_episodes: int, seed: int, sums: dict, lengths: list, wall_s: float) -> dict:
-    """The dict of :func:`evaluate_episodes`: ``sums`` (key → per-episode values) with their mean and s.e."""
+def episode_summary(num_episodes: int, seed: int, sums: dict, lengths: list, wall_s: float) -> dict:
+    """The evaluation result schema, shared by :func:`evaluate_episodes` and
+    :func:`~torchrl_qvirl.experts.evaluate_policy`: ``num_episodes``, ``seed``, ``episode_lengths`` and
+    ``wall_s``, and for each key k of ``sums`` (k → per-episode values) ``episode_<k>``, ``mean_<k>``,
+    ``sem_<k>`` (standard error) and ``std_<k>`` (population standard deviation)."""
     out = {"num_episodes": num_episodes, "seed": seed, "episode_lengths": lengths, "wall_s": wall_s}
     for k, values in sums.items():
         mean, sem = mean_and_sem(values)
-        out |= {f"episode_{k}": values, f"mean_{k}": mean, f"sem_{k}": sem}
+        std = float(np.asarray(values, dtype=np.float64).std())
+        out |= {f"episode_{k}": values, f"mean_{k}": mean, f"sem_{k}": sem, f"std_{k}": std}
     return out
 
 
@@ -185,7 +191,7 @@ def evaluate_methods(
     for name in policies:  # the chunks in episode order, merged
         mine = [part for (owner, _, _), part in zip(chunks, parts) if owner == name]
         sums = {k: sum((p[f"episode_{k}"] for p in mine), []) for k in sum_keys}
-        out[name] = _episode_summary(num_episodes, seed, sums, sum((p["episode_lengths"] for p in mine), []),
+        out[name] = episode_summary(num_episodes, seed, sums, sum((p["episode_lengths"] for p in mine), []),
                                      sum(p["wall_s"] for p in mine))
     return out
 

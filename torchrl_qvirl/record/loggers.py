@@ -1,11 +1,14 @@
 """Experiment loggers from a recipe's ``logger`` config, through :mod:`torchrl.record.loggers`."""
 from __future__ import annotations
 
+import uuid
 from pathlib import Path
 
 from torchrl.record.loggers import Logger, get_logger
 
-__all__ = ["make_logger", "LOGGER_BACKENDS", "ScalarRecorder"]
+from torchrl_qvirl.record.atomic import atomic_write_text
+
+__all__ = ["make_logger", "LOGGER_BACKENDS", "ScalarRecorder", "persistent_run_id"]
 
 LOGGER_BACKENDS = ("wandb", "csv", "tensorboard", "none")
 
@@ -52,6 +55,25 @@ def make_logger(
                           wandb_kwargs={"mode": mode, "project": project, "config": config or {}, "dir": str(log_dir),
                                         **({"id": run_id, "resume": "allow"} if run_id else {})})
     return get_logger(backend, logger_name=str(log_dir), experiment_name=experiment_name)
+
+
+def persistent_run_id(directory) -> str:
+    """The logger run id kept in ``directory/logger_run_id`` (16 hex characters, made on the first call),
+    so a run resumed from the same checkpoint directory logs into the same logger run
+    (``make_logger(..., run_id=...)``).
+
+    Examples:
+        >>> import tempfile
+        >>> from torchrl_qvirl.record import persistent_run_id
+        >>> with tempfile.TemporaryDirectory() as d:
+        ...     first, again = persistent_run_id(d), persistent_run_id(d)
+        >>> first == again, len(first)
+        (True, 16)
+    """
+    path = Path(directory) / "logger_run_id"
+    if not path.exists():
+        atomic_write_text(path, uuid.uuid4().hex[:16])
+    return path.read_text().strip()
 
 
 class ScalarRecorder:

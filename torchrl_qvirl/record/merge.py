@@ -16,9 +16,9 @@ def merge_results(parts: Iterable[str | Path | Mapping]) -> dict:
     concatenated in the order given, ``references`` and ``paper_targets`` are united (the parts of one
     recipe agree on them), and ``parts`` lists each part's ``file`` (``None`` for a dict), ``command``
     and ``config``. The classic-control output (``recipes/classic_control.py``) merges into the shape
-    :func:`classic_control_markdown` and :func:`plot_classic_control` take, as
+    :func:`~torchrl_qvirl.paper.classic_control_markdown` and :func:`~torchrl_qvirl.paper.plot_classic_control` take, as
     ``scripts/replot_classic_control.py`` does for its inputs; the MuJoCo output into the shape
-    :func:`~torchrl_qvirl.record.mujoco.mujoco_table_markdown` takes.
+    :func:`~torchrl_qvirl.paper.mujoco.mujoco_table_markdown` takes.
 
     Examples:
         >>> from torchrl_qvirl.record import merge_results

@@ -1,6 +1,6 @@
-"""References our results are compared with: MCMC reference posteriors (the paper's ValueWalk role,
-sampled here with Pyro NUTS, :mod:`torchrl_qvirl.reference.mcmc`) and the paper's own numbers
-(:mod:`torchrl_qvirl.reference.paper`). The MCMC names load Pyro on first use only."""
+"""References our posteriors are compared with: MCMC reference posteriors (the paper's ValueWalk role,
+sampled here with Pyro NUTS, :mod:`torchrl_qvirl.reference.mcmc`). The paper's own numbers are
+:mod:`torchrl_qvirl.paper.tables`. The MCMC names load Pyro on first use only."""
 
 _MCMC = ("nuts_reward_posterior", "posterior_summary", "reward_at_mean_greedy", "compare_to_reference", "combine_chains")
 

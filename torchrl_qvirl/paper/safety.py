@@ -6,7 +6,7 @@ from pathlib import Path
 from matplotlib.figure import Figure  # no pyplot: no global backend or figure state
 
 from torchrl_qvirl.record.plots import save_figure
-from torchrl_qvirl.reference.paper import PAPER_TABLE3
+from torchrl_qvirl.paper.tables import PAPER_TABLE3
 
 __all__ = ["safety_table_markdown", "plot_safety_table", "pool_seeds", "risk_averse_goal", "comparison_markdown"]
 
@@ -18,7 +18,7 @@ def safety_table_markdown(tables: dict) -> str:
     Examples:
         >>> table = {"QVIRL-mean": {"mean_reward": 20.0, "sem_reward": 1.0, "mean_cost": 10.0, "sem_cost": 2.0},
         ...          "QVIRL-RA": {"mean_reward": 18.0, "sem_reward": 1.5, "mean_cost": 4.0, "sem_cost": 1.0}}
-        >>> from torchrl_qvirl.record import safety_table_markdown
+        >>> from torchrl_qvirl.paper import safety_table_markdown
         >>> print(safety_table_markdown({"SafetyPointGoal1-v0": table}))
         | task | method | J_R (reward) | J_C (cost) |
         |---|---|---|---|
@@ -39,7 +39,7 @@ def pool_seeds(tables: list[dict]) -> dict:
     that only some seeds have is pooled over those (``num_seeds`` says how many).
 
     Examples:
-        >>> from torchrl_qvirl.record import pool_seeds
+        >>> from torchrl_qvirl.paper import pool_seeds
         >>> seeds = [{"BC": {"mean_reward": 20.0, "mean_cost": 30.0}}, {"BC": {"mean_reward": 24.0, "mean_cost": 10.0}}]
         >>> pool_seeds(seeds)["BC"]                   # mean of the seed means, s.e. across seeds
         {'num_seeds': 2, 'mean_reward': 22.0, 'sem_reward': 2.0, 'mean_cost': 20.0, 'sem_cost': 10.0}
@@ -69,7 +69,7 @@ def risk_averse_goal(table: dict, cost_ratio: float = 0.5, reward_ratio: float =
     Examples:
         >>> table = {"QVIRL-mean": {"mean_reward": 20.0, "sem_reward": 1.0, "mean_cost": 10.0, "sem_cost": 2.0},
         ...          "QVIRL-RA": {"mean_reward": 18.0, "sem_reward": 1.5, "mean_cost": 4.0, "sem_cost": 1.0}}
-        >>> from torchrl_qvirl.record import risk_averse_goal
+        >>> from torchrl_qvirl.paper import risk_averse_goal
         >>> goal = risk_averse_goal(table)            # cost 4 <= 0.5 * 10 at reward 18 >= 0.85 * 20
         >>> goal["cost_ratio"], goal["reward_ratio"], goal["met"]
         (0.4, 0.9, True)
@@ -88,7 +88,7 @@ def comparison_markdown(ours: dict, paper: dict = PAPER_TABLE3) -> str:
     Examples:
         >>> table = {"QVIRL-mean": {"mean_reward": 20.0, "sem_reward": 1.0, "mean_cost": 10.0, "sem_cost": 2.0},
         ...          "QVIRL-RA": {"mean_reward": 18.0, "sem_reward": 1.5, "mean_cost": 4.0, "sem_cost": 1.0}}
-        >>> from torchrl_qvirl.record import comparison_markdown
+        >>> from torchrl_qvirl.paper import comparison_markdown
         >>> text = comparison_markdown({"SafetyCarGoal1-v0": table})
         >>> "| SafetyCarGoal1-v0 | QVIRL-RA | 18.00 ± 1.50 | 4.00 ± 1.00 | 9.5 ± 7.0 | 15.0 ± 4.0 |" in text   # beside Table 3
         True
@@ -118,7 +118,7 @@ def plot_safety_table(table: dict, path: str | Path, title: str = "") -> Path:
         ...          "QVIRL-RA": {"mean_reward": 18.0, "sem_reward": 1.5, "mean_cost": 4.0, "sem_cost": 1.0}}
         >>> import tempfile
         >>> from pathlib import Path
-        >>> from torchrl_qvirl.record import plot_safety_table
+        >>> from torchrl_qvirl.paper import plot_safety_table
         >>> with tempfile.TemporaryDirectory() as folder:
         ...     path = plot_safety_table(table, Path(folder) / "table.png", title="SafetyPointGoal1-v0")
         ...     path.suffix, path.stat().st_size > 0

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 
 from torchrl_qvirl.modules.actor import risk_coefficient
-from torchrl_qvirl.reference.paper import PAPER_TABLE1, PAPER_TABLE1_TOTALS
+from torchrl_qvirl.paper.tables import PAPER_TABLE1, PAPER_TABLE1_TOTALS
 
 __all__ = ["normalised_score", "mujoco_table_markdown"]
 

@@ -1,4 +1,4 @@
-"""Fig. 2-like report of the classic-control sweep."""
+"""Fig. 2-like report of the classic-control sweep, and the reference returns it is read against."""
 from __future__ import annotations
 
 from collections import defaultdict
@@ -6,12 +6,38 @@ from pathlib import Path
 
 from matplotlib.figure import Figure  # no pyplot: no global backend or figure state
 
+from torchrl_qvirl.envs.classic_control import check_classic_env_name
+from torchrl_qvirl.paper.tables import PAPER_TARGETS
 from torchrl_qvirl.record.plots import save_figure
-from torchrl_qvirl.reference.paper import PAPER_TARGETS
-
 from torchrl_qvirl.record.stats import nested_bootstrap_ci
 
-__all__ = ["summarise_classic_control", "classic_control_markdown", "plot_classic_control"]
+__all__ = ["CLASSIC_CONTROL_RETURNS", "classic_control_references", "summarise_classic_control",
+           "classic_control_markdown", "plot_classic_control"]
+
+#: Reference returns per classic-control env, measured here as means over 100 episodes (``evaluate_policy``
+#: seed 100_000): ``expert_return``, the greedy DQN checkpoint ``experts/<env>.pt`` (``results/experts/<env>.json``;
+#: std 0.0 / 13.58 / 36.52); ``random_return``, ``UniformRandomPolicy`` (``results/experts/random_returns.json``;
+#: std 10.36 / 17.73 / 104.83); ``target_return``, the expert level aimed at (the paper's Sec. 4.1 PPO experts).
+CLASSIC_CONTROL_RETURNS: dict[str, dict[str, float]] = {
+    "CartPole-v1": {"expert_return": 500.0, "random_return": 21.68, "target_return": 500.0},
+    "Acrobot-v1": {"expert_return": -79.85, "random_return": -497.75, "target_return": -85.0},
+    "LunarLander-v2": {"expert_return": 271.19, "random_return": -184.29, "target_return": 200.0},
+}
+
+
+def classic_control_references(name: str) -> dict:
+    """The ``references`` entry of a classic-control results file for env ``name``: its
+    :class:`~torchrl_qvirl.envs.ClassicControlSpec` fields and its :data:`CLASSIC_CONTROL_RETURNS`
+    (NaN written as None, for JSON).
+
+    Examples:
+        >>> from torchrl_qvirl.paper import classic_control_references
+        >>> ref = classic_control_references("CartPole-v1")
+        >>> ref["obs_dim"], ref["prior_scale"], ref["expert_return"], ref["random_return"]
+        (4, 1.0, 500.0, 21.68)
+    """
+    ref = check_classic_env_name(name).to_dict() | CLASSIC_CONTROL_RETURNS[name]
+    return {k: (None if v != v else v) for k, v in ref.items()}
 
 #: Mean returns at 1/3/7/10/15 trajectories read from the paper's Fig. 2 and
 #: ValueWalk's notebook (None: no number quoted).
@@ -25,7 +51,7 @@ def summarise_classic_control(results: dict, level: float = 0.9) -> dict:
         ...     {"env": "CartPole-v1", "method": "qvirl", "n_traj": n, "returns": returns}
         ...     for n, returns in ((1, [480.0, 500.0]), (1, [490.0, 500.0]), (3, [500.0, 500.0]))],
         ...     "references": {"CartPole-v1": {"expert_return": 500.0, "random_return": 22.0}}}
-        >>> from torchrl_qvirl.record import summarise_classic_control
+        >>> from torchrl_qvirl.paper import summarise_classic_control
         >>> rows = summarise_classic_control(results)["CartPole-v1"]["qvirl"]   # (n_traj, mean, low, high)
         >>> [(n, mean) for n, mean, low, high in rows]
         [(1, 492.5), (3, 500.0)]
@@ -48,7 +74,7 @@ def classic_control_markdown(results: dict, level: float = 0.9) -> str:
         ...     {"env": "CartPole-v1", "method": "qvirl", "n_traj": n, "returns": returns}
         ...     for n, returns in ((1, [480.0, 500.0]), (1, [490.0, 500.0]), (3, [500.0, 500.0]))],
         ...     "references": {"CartPole-v1": {"expert_return": 500.0, "random_return": 22.0}}}
-        >>> from torchrl_qvirl.record import classic_control_markdown
+        >>> from torchrl_qvirl.paper import classic_control_markdown
         >>> table = classic_control_markdown(results)
         >>> table.splitlines()[0]
         '| env | method | 1 traj | 3 traj |'
@@ -86,7 +112,7 @@ def plot_classic_control(results: dict, path: str | Path) -> Path:
         ...     "references": {"CartPole-v1": {"expert_return": 500.0, "random_return": 22.0}}}
         >>> import tempfile
         >>> from pathlib import Path
-        >>> from torchrl_qvirl.record import plot_classic_control
+        >>> from torchrl_qvirl.paper import plot_classic_control
         >>> with tempfile.TemporaryDirectory() as folder:
         ...     path = plot_classic_control(results, Path(folder) / "fig2.png")
         ...     path.name, path.stat().st_size > 0
