@@ -123,3 +123,6 @@ reproduce-risk-ladder: $(STAMP)  ## the risk ladder on the 7x7 hazard gridworld:
 		results_dir=results/risk_ladder
 	OMP_NUM_THREADS=1 $(PY) recipes/risk_ladder.py rung=unknown_dynamics "seeds=[$(shell echo $(SEEDS) | tr ' ' ',')]" \
 		results_dir=results/risk_ladder
+	OMP_NUM_THREADS=1 $(PY) recipes/risk_ladder.py rung=unknown_dynamics "seeds=[$(shell echo $(SEEDS) | tr ' ' ',')]" \
+		online.kl_set=visited_pairs results_dir=results/risk_ladder/variants/unknown_dynamics_visited_pairs \
+		compare_with=results/risk_ladder/risk_ladder_exact.json

@@ -5,14 +5,12 @@ keyword/positional call of :func:`tensordict.nn.dispatch` (a tuple in ``out_keys
 ``reset_parameters_recursive``, and the dataset sizes in the ``state_dict``."""
 from __future__ import annotations
 
-import copy
 import math
 import warnings
 
 import pytest
 import torch
 from tensordict import TensorDict
-from tensordict.nn import TensorDictModule
 from tensordict.utils import unravel_key
 from torch import nn
 from torchrl.data import Bounded
