@@ -241,3 +241,16 @@ def test_saving_refuses_a_target_that_is_not_a_model_and_keeps_siblings(tmp_path
     pool = atomic_directory(tmp_path / "pool", lambda d: (d / "meta.json").write_text("{}"), kind="demonstrations")
     with pytest.raises(FileExistsError, match=r"pool: holds files that are not a model .*names a demonstrations"):
         save_model(pool, loss)
+
+
+@pytest.mark.parametrize("kind", ["unbounded", "bounded"])
+def test_saved_spec_summaries_come_back_as_the_same_kind_of_spec(kind):
+    """An Unbounded spec's summary carries its ±finfo.max box; it must come back Unbounded, not as a Bounded box."""
+    from torchrl.data import Bounded, Unbounded
+
+    from torchrl_qvirl.serialization import _spec_from_summary, spec_summary
+
+    spec = Unbounded(shape=(3,)) if kind == "unbounded" else Bounded(-torch.ones(3), 2 * torch.ones(3), shape=(3,))
+    back = _spec_from_summary(spec_summary(spec))
+    assert type(back) is type(spec)
+    assert spec_summary(back) == spec_summary(spec)

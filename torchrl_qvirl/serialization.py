@@ -107,7 +107,7 @@ def _spec_from_summary(summary: dict | None) -> TensorSpec | None:
     if summary["kind"] in ("Categorical", "OneHot"):
         cls = Categorical if summary["kind"] == "Categorical" else OneHot
         return cls(summary["n"], shape=summary["shape"], dtype=dtype)
-    if "low" in summary:
+    if "low" in summary and not summary["kind"].startswith("Unbounded"):  # an Unbounded spec's box is ±finfo.max
         return Bounded(torch.tensor(summary["low"], dtype=dtype), torch.tensor(summary["high"], dtype=dtype),
                        shape=summary["shape"][-1:], dtype=dtype)
     from torchrl.data import Unbounded
