@@ -113,6 +113,7 @@ def test_dotted_names_in_readme_and_docs_import():
     assert {"guide.md", "index.md", "reproducing.md", "conf.py", "gridworld_posterior.py"} <= {p.name for p in files}
     names = {(path.relative_to(ROOT).as_posix(), name) for path in files for name in DOTTED.findall(path.read_text())}
     assert len(names) > 50, len(names)
+    assert any(file == "README.md" for file, _ in names), "README.md names no torchrl_qvirl component"
     broken = sorted(f"{file}: {name}" for file, name in names if not resolves(name))
     assert not broken, "dotted names that do not import:\n" + "\n".join(broken)
 

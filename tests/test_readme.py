@@ -1,7 +1,6 @@
 """The README is a short manual whose examples run as documented: its quick start, the guide's first run on
 CartPole, every dotted ``torchrl_qvirl`` name it mentions, at most 1,500 words and one reproduction-status
 table."""
-import importlib
 import re
 from pathlib import Path
 
@@ -102,26 +101,3 @@ def test_readme_links_resolve():
             if anchor not in slugs:
                 broken.append(target)
     assert not broken, f"README.md links to what is not there: {broken}"
-
-
-def _resolves(name: str) -> bool:
-    parts = name.split(".")
-    for cut in range(len(parts), 0, -1):
-        try:
-            obj = importlib.import_module(".".join(parts[:cut]))
-        except ImportError:
-            continue
-        try:
-            for attr in parts[cut:]:
-                obj = getattr(obj, attr)
-        except AttributeError:
-            return False
-        return True
-    return False
-
-
-def test_readme_dotted_names_import():
-    names = set(re.findall(r"`(torchrl_qvirl(?:\.\w+)+)", README.read_text()))
-    assert names, "README.md names no torchrl_qvirl component"
-    missing = sorted(name for name in names if not _resolves(name))
-    assert not missing, f"README.md names what does not import: {missing}"

@@ -18,20 +18,29 @@ very different scales (appendix D.1's 0.1 and 10) are equally well conditioned.
 from __future__ import annotations
 
 import time
+from contextlib import contextmanager
 from typing import Literal
 
 import torch
+from torch import Tensor
 
-# Importing pyro sets torch's process-wide default ``Distribution.set_default_validate_args(__debug__)``,
-# which undoes TorchRL's ``False`` and makes TorchRL's TanhNormal fail its support check inside IQL's
-# actor loss. Our NUTS sampler validates nothing through that default, so the caller's setting is kept.
-_VALIDATE_ARGS_BEFORE_PYRO = torch.distributions.Distribution._validate_args
-import pyro  # noqa: E402
-from pyro.infer import MCMC, NUTS  # noqa: E402
-from pyro.ops.stats import effective_sample_size, split_gelman_rubin  # noqa: E402
 
-torch.distributions.Distribution.set_default_validate_args(_VALIDATE_ARGS_BEFORE_PYRO)
-from torch import Tensor  # noqa: E402
+@contextmanager
+def _torch_validation_kept():
+    """Keep torch's process-wide ``Distribution`` validation default as the caller set it. pyro sets it to
+    ``__debug__`` when imported and, leaving its own validation contexts (``MCMC.run``), to pyro's flag: either
+    undoes TorchRL's ``False``, and TorchRL's TanhNormal then fails its support check inside IQL's actor loss."""
+    before = torch.distributions.Distribution._validate_args
+    try:
+        yield
+    finally:
+        torch.distributions.Distribution.set_default_validate_args(before)
+
+
+with _torch_validation_kept():
+    import pyro
+    from pyro.infer import MCMC, NUTS
+    from pyro.ops.stats import effective_sample_size, split_gelman_rubin
 
 from torchrl_qvirl.planning.tabular import boltzmann_log_likelihood, optimal_q
 
@@ -210,11 +219,8 @@ def nuts_reward_posterior(
             disable_progbar=True,
             hook_fn=accept_stat,
         )
-        validate_before = torch.distributions.Distribution._validate_args
-        try:
+        with _torch_validation_kept():
             mcmc.run()
-        finally:  # pyro's validation context restores pyro's own flag (True since its import), not torch's
-            torch.distributions.Distribution.set_default_validate_args(validate_before)
         runtime = time.perf_counter() - chain_start
         diag = mcmc.diagnostics()
         reward = loc + scale * mcmc.get_samples()["z"].detach()
