@@ -1,18 +1,18 @@
-"""The ensemble of recipes/safety_online.py (``ensemble.members=K``): K posteriors, member k trained as the
-single run of seed K·seed + k would be (in ``workers`` processes side by side), and the apprentices of their
-mixture."""
+"""The ensemble of recipes/safety_online.py (``ensemble.members=K``): K posteriors, member k trained (by the
+recipe's ``train_member``) as the single run of seed K·seed + k would be, in ``workers`` processes side by
+side, and the apprentices of their mixture."""
 from __future__ import annotations
 
 import torch
 from omegaconf import OmegaConf
-from safety_utils import apprentice_candidates, checkpointer, collection_env, make_apprentice_policies, make_qvirl, train_bc
+from safety_utils import apprentice_candidates, checkpointer, make_apprentice_policies
 
 from torchrl_qvirl.data import QVIRLReplay
 from torchrl_qvirl.modules import candidate_apprentices
 from torchrl_qvirl.modules.baselines import MeanActionEnsemble
 from torchrl_qvirl.modules.posterior_ensemble import ensemble_encoder
 from torchrl_qvirl.record.loggers import ScalarRecorder
-from torchrl_qvirl.trainers.online import OnlineConfig, train_online, train_steps
+from torchrl_qvirl.trainers.online import train_steps
 from torchrl_qvirl.trainers.workers import map_in_processes
 
 
@@ -24,36 +24,9 @@ def member_seeds(cfg) -> list[int]:
     return [k * cfg.seed + i for i in range(k)]
 
 
-def train_member(cfg, seed: int, demos, action_spec, logger=None) -> dict:
-    """One posterior of the run (:func:`member_seeds`): reseeded with ``seed``, BC (when a baseline or the
-    proposal needs it), then online QVIRL. ``{"loss", "apprentices", "bc", "train"}``; with K > 1 members it
-    logs and checkpoints as ``seed<k>/<bc|qvirl>``."""
-    single = len(member_seeds(cfg)) == 1
-    cfg = cfg if single else member_config(cfg, seed)
-    part = (lambda name: name) if single else (lambda name: f"seed{seed}/{name}")  # noqa: E731
-    torch.manual_seed(seed)
-    bc = None
-    if "bc" in cfg.baselines or cfg.actor.proposal == "bc":
-        bc = train_bc(cfg, action_spec, demos, logger, part=part("bc"))
-    loss, replay, apprentices, policy_losses = make_qvirl(cfg, action_spec, demos,
-                                                          proposal=bc if cfg.actor.proposal == "bc" else None)
-    online = OnlineConfig(iterations=cfg.train.iterations, lr=cfg.train.lr, weight_decay=cfg.train.weight_decay,
-                          collect_every=cfg.train.collect_every, frames_per_collect=cfg.train.frames_per_collect,
-                          action_noise=cfg.train.action_noise, num_envs=cfg.train.get("collect_envs", 1), seed=seed,
-                          policy_lr=cfg.actor.policy_lr)
-    stats = train_online(loss, replay, collection_env(cfg, demos, action_spec), apprentices["QVIRL-mean"], online,
-                         logger=logger, progress=cfg.progress, policy_losses=policy_losses,
-                         checkpoint=checkpointer(cfg, part("qvirl")), action_spec=action_spec,
-                         **({} if single else {"prefix": part("train")}))
-    out = {"seed": seed, "loss": loss, "apprentices": apprentices, "bc": bc, "train": stats}
-    if policy_losses and not single:  # the states the ensemble's policies are fitted on (ensemble_policies)
-        online = replay.sources["online"]
-        out["online"] = online[:len(online)].exclude("index", "_weight")
-    return out
-
-
-def train_members(cfg, demos, action_spec, logger=None) -> list[dict]:
-    """:func:`train_member` of every seed of :func:`member_seeds`; with ``workers=W > 1`` and K > 1 members,
+def train_members(train_member, cfg, demos, action_spec, logger=None) -> list[dict]:
+    """``train_member(cfg, seed, demos, action_spec, logger)`` (the recipe's training of one posterior) of
+    every seed of :func:`member_seeds`; with ``workers=W > 1`` and K > 1 members,
     in W worker processes of ``threads`` threads each (:func:`~torchrl_qvirl.trainers.workers.map_in_processes`):
     each member is reseeded and trains from its own data, so it is the same as in this process; what it
     logs is recorded there and replayed into ``logger`` here, member by member."""
@@ -61,15 +34,16 @@ def train_members(cfg, demos, action_spec, logger=None) -> list[dict]:
     workers = int(cfg.get("workers", 1))
     if workers == 1 or len(seeds) == 1:  # in this process: logged live, not replayed at the end
         return [train_member(cfg, seed, demos, action_spec, logger) for seed in seeds]
-    jobs = [(cfg, seed, demos, action_spec, logger is not None) for seed in seeds]
+    jobs = [(train_member, cfg, seed, demos, action_spec, logger is not None) for seed in seeds]
     members = map_in_processes(train_member_recorded, jobs, workers=workers, threads=cfg.threads)
     for member in members:
         member.pop("logged").replay(logger)
     return members
 
 
-def train_member_recorded(cfg, seed: int, demos, action_spec, log: bool) -> dict:
-    """:func:`train_member` in a worker process: its scalars (``log``) kept in a ``ScalarRecorder`` under ``"logged"``."""
+def train_member_recorded(train_member, cfg, seed: int, demos, action_spec, log: bool) -> dict:
+    """``train_member`` in a worker process (pickled by name: the recipe's module-level function): its
+    scalars (``log``) kept in a ``ScalarRecorder`` under ``"logged"``."""
     recorder = ScalarRecorder()
     return train_member(cfg, seed, demos, action_spec, recorder if log else None) | {"logged": recorder}
 

@@ -16,10 +16,53 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from torchrl_qvirl import save_model
-from torchrl_qvirl.record.atomic import atomic_torch_save, atomic_write_json
 from torchrl_qvirl.envs.safety import check_safety_task_name, make_safety_env
-from torchrl_qvirl.record import evaluate_methods, make_logger
 from torchrl_qvirl.paper import plot_safety_table, safety_table_markdown
+from torchrl_qvirl.record import evaluate_methods, make_logger
+from torchrl_qvirl.record.atomic import atomic_torch_save, atomic_write_json
+from torchrl_qvirl.trainers import TrainingLoop, make_optimizer, make_update
+
+
+def train_member(cfg, seed: int, demos, action_spec, logger=None) -> dict:
+    """One posterior of the run (``safety_members.member_seeds``), reseeded with ``seed``: BC when a baseline
+    or the proposal needs it, then online QVIRL (App. B.2). Each step: every ``train.collect_every`` steps the
+    perturbed apprentice collects ``train.frames_per_collect`` frames (KL rows only); a batch of expert rows
+    and KL rows is sampled; one Adam step updates the posterior and the apprentice policies together.
+    With K > 1 members it logs and checkpoints as ``seed<k>/<bc|qvirl>``.
+    Returns ``{"seed", "loss", "apprentices", "bc", "train"}`` (and ``"online"`` for the ensemble's policies)."""
+    from safety_members import member_config, member_seeds
+    from safety_utils import checkpointer, make_collector, make_qvirl, train_bc
+
+    single = len(member_seeds(cfg)) == 1
+    cfg = cfg if single else member_config(cfg, seed)
+    part = (lambda name: name) if single else (lambda name: f"seed{seed}/{name}")  # noqa: E731
+    torch.manual_seed(seed)
+    bc = None
+    if "bc" in cfg.baselines or cfg.actor.proposal == "bc":
+        bc = train_bc(cfg, action_spec, demos, logger, part=part("bc"))
+    loss, replay, apprentices, policy_losses = make_qvirl(cfg, action_spec, demos,
+                                                          proposal=bc if cfg.actor.proposal == "bc" else None)
+    collector = make_collector(cfg, seed, demos, action_spec, apprentices["QVIRL-mean"], replay)
+    optimizer = make_optimizer(loss, policy_losses, lr=cfg.train.lr, weight_decay=cfg.train.weight_decay,
+                               policy_lr=cfg.actor.policy_lr)
+    update = make_update(loss, optimizer, extra_losses=policy_losses)  # Σ loss_* terms, one backward, one step
+    stateful = {"loss": loss, "optimizer": optimizer, "replay": replay, **{f"policy/{k}": p for k, p in policy_losses.items()}}
+    try:
+        with TrainingLoop(cfg.train.iterations, stateful=stateful, checkpoint=checkpointer(cfg, part("qvirl")),
+                          resume_collect=collector.resume, logger=logger, prefix=part("train"),
+                          progress=cfg.progress, desc=f"{part('train')} (online)") as loop:
+            for step in loop:
+                if step % cfg.train.collect_every == 0:
+                    loop.frames += collector.collect()  # the perturbed apprentice's frames, into the KL rows
+                batch = replay.sample()                 # expert rows (likelihood + KL) and KL rows (online)
+                loop.record(*update(batch))             # then: log, checkpoint, divergence checks
+    finally:
+        collector.shutdown()
+    out = {"seed": seed, "loss": loss, "apprentices": apprentices, "bc": bc, "train": loop.result()}
+    if policy_losses and not single:  # the states the ensemble's policies are fitted on (ensemble_policies)
+        online = replay.sources["online"]
+        out["online"] = online[:len(online)].exclude("index", "_weight")
+    return out
 
 
 @hydra.main(config_path="config", config_name="safety_online", version_base="1.3")
@@ -48,7 +91,7 @@ def main(cfg: DictConfig) -> dict:
 
     # ensemble.members=K: K posteriors, member k trained as the single run of seed K*seed + k;
     # workers=W: the members train side by side in W processes, and the test episodes are split among W
-    members = train_members(cfg, demos, action_spec, logger)
+    members = train_members(train_member, cfg, demos, action_spec, logger)
     models = Path(cfg.models_dir) / name
     for member in members:  # the env's spec (what load_model(env=...) checks); the loss keeps its own box
         save_model(models / f"seed{member['seed']}" / "qvirl", member["loss"], action_spec=env_action_spec,

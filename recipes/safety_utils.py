@@ -19,7 +19,7 @@ from torchrl_qvirl.modules.baselines import CandidateArgmaxActor, make_continuou
 from torchrl_qvirl.objectives.avril import AVRILLoss, add_next_action
 from torchrl_qvirl.record import persistent_run_id
 from torchrl_qvirl.trainers.checkpoint import config_checkpointer
-from torchrl_qvirl.trainers.online import OnlineConfig, train_online, train_steps
+from torchrl_qvirl.trainers.online import ApprenticeCollector, OnlineConfig, train_online, train_steps
 
 ACTIVATIONS = ("elu", "relu", "tanh", "silu")
 LOGGER_BACKENDS = ("wandb", "csv", "tensorboard", "none")
@@ -298,3 +298,12 @@ def collection_env(cfg, demos, action_spec):
         return env
 
     return make
+
+
+def make_collector(cfg, seed: int, demos, action_spec, actor, replay) -> ApprenticeCollector:
+    """The online collection of the posterior's training: ``actor`` perturbed by ``train.action_noise``
+    (within ``action_spec``), ``train.frames_per_collect`` frames from ``train.collect_envs`` envs of
+    :func:`collection_env` seeded with ``seed``, into ``replay``'s online storage."""
+    return ApprenticeCollector(collection_env(cfg, demos, action_spec), actor, replay,
+                               frames_per_collect=cfg.train.frames_per_collect, action_noise=cfg.train.action_noise,
+                               num_envs=cfg.train.get("collect_envs", 1), seed=seed, action_spec=action_spec)

@@ -9,6 +9,13 @@ from torchrl_qvirl.paper.classic_control import (
     plot_classic_control,
     summarise_classic_control,
 )
+from torchrl_qvirl.paper.mujoco import mujoco_table_markdown, normalised_score
+from torchrl_qvirl.paper.reward_transfer import (
+    plot_reward_transfer,
+    reward_transfer_table,
+    summarise_transfer,
+    transfer_goal_met,
+)
 from torchrl_qvirl.paper.safety import (
     comparison_markdown,
     plot_safety_table,
@@ -27,10 +34,16 @@ __all__ = [
     "classic_control_markdown",
     "classic_control_references",
     "comparison_markdown",
+    "mujoco_table_markdown",
+    "normalised_score",
     "plot_classic_control",
+    "plot_reward_transfer",
     "plot_safety_table",
     "pool_seeds",
+    "reward_transfer_table",
     "risk_averse_goal",
     "safety_table_markdown",
     "summarise_classic_control",
+    "summarise_transfer",
+    "transfer_goal_met",
 ]

@@ -14,7 +14,13 @@ DATASETS_NOTE = ("Our datasets are not D4RL's: D4RL cannot be downloaded here, s
 
 
 def normalised_score(ret: float, random_return: float, expert_return: float) -> float:
-    """100 · (return − random) / (expert − random) (D4RL's normalisation)."""
+    """100 · (return − random) / (expert − random) (D4RL's normalisation).
+
+    Examples:
+        >>> from torchrl_qvirl.paper import normalised_score
+        >>> normalised_score(1500.0, 0.0, 3000.0)
+        50.0
+    """
     return 100.0 * (ret - random_return) / (expert_return - random_return)
 
 
@@ -42,7 +48,17 @@ def mujoco_table_markdown(results: dict) -> str:
     A row whose QVIRL apprentice was the policy (``row["apprentice"] == "policy"``) says so beside its
     dataset; the others are the paper's candidate apprentice.
     ``results``: the recipe's outputs (one run or several) merged by
-    :func:`~torchrl_qvirl.record.merge.merge_results`."""
+    :func:`~torchrl_qvirl.record.merge.merge_results`.
+
+    Examples:
+        >>> from torchrl_qvirl.paper import mujoco_table_markdown
+        >>> from torchrl_qvirl.record.merge import merge_results
+        >>> rows = [{"task": "Hopper-v4", "dataset": "medium", "QVIRL": {"normalised_d4rl": [50.0, 70.0]},
+        ...          "BC": {"normalised_d4rl": [40.0, 40.0]}}]
+        >>> table = mujoco_table_markdown(merge_results([{"command": "python recipes/mujoco_offline.py", "rows": rows}]))
+        >>> print(table.splitlines()[-2])
+        | Hopper-v4 | medium | 60.0 ± 10.0 | 40.0 ± 0.0 | – | – | 79.8 ± 2.3 | 80.9 ± 3.2 |
+    """
     parts = results["parts"]
     protocols = sorted({f"QVIRL {c['qvirl']['iterations']} iterations ({_apprentice(c)}), BC {c['bc']['iterations']} "
                         f"iterations, {c['seeds']} seeds, {c['eval']['episodes']} evaluation episodes per seed"

@@ -17,7 +17,15 @@ TRANSFER_GOALS = {"CartPole-v1": ("fraction", 0.95), "Acrobot-v1": ("within", 0.
 
 
 def transfer_goal_met(env_name: str, true_return: float, expert_return: float) -> bool | None:
-    """Whether ``true_return`` meets the env's goal (:data:`TRANSFER_GOALS`); None where none is set."""
+    """Whether ``true_return`` meets the env's goal (:data:`TRANSFER_GOALS`); None where none is set.
+
+    Examples:
+        >>> from torchrl_qvirl.paper import transfer_goal_met
+        >>> transfer_goal_met("CartPole-v1", 480.0, 500.0), transfer_goal_met("Acrobot-v1", -120.0, -80.0)
+        (True, False)
+        >>> transfer_goal_met("Pendulum-v1", -150.0, -140.0) is None
+        True
+    """
     kind, value = TRANSFER_GOALS.get(env_name, (None, None))
     if kind == "fraction":
         return true_return >= value * expert_return
@@ -28,7 +36,15 @@ def transfer_goal_met(env_name: str, true_return: float, expert_return: float) -
 
 def summarise_transfer(runs: Sequence[dict], *, expert_return: float, random_return: float) -> dict:
     """Mean ± s.e. over seeds of the agents' true return (and of the QVIRL apprentice's), the
-    normalised score 100·(return − random)/(expert − random), with the per-seed runs."""
+    normalised score 100·(return − random)/(expert − random), with the per-seed runs.
+
+    Examples:
+        >>> from torchrl_qvirl.paper import summarise_transfer
+        >>> runs = [{"seed": s, "true_return": r, "qvirl_apprentice_return": 500.0} for s, r in ((0, 480.0), (1, 500.0))]
+        >>> summary = summarise_transfer(runs, expert_return=500.0, random_return=20.0)
+        >>> summary["true_return"]["mean"], round(summary["normalised_score"], 2)
+        (490.0, 97.92)
+    """
     if not runs:
         raise ValueError("summarise_transfer needs at least one run")
     true_mean, true_sem = mean_and_sem([r["true_return"] for r in runs])
@@ -46,7 +62,17 @@ def summarise_transfer(runs: Sequence[dict], *, expert_return: float, random_ret
 
 def reward_transfer_table(results: dict) -> str:
     """Markdown: per env, the DQN agent trained on the learned reward (true return, mean ± s.e. over
-    seeds), the QVIRL apprentice, the expert, and whether the goal is met."""
+    seeds), the QVIRL apprentice, the expert, and whether the goal is met.
+
+    Examples:
+        >>> from torchrl_qvirl.paper import reward_transfer_table, summarise_transfer
+        >>> runs = [{"seed": 0, "true_return": 490.0, "qvirl_apprentice_return": 500.0, "learned_return": 12.5,
+        ...          "selected_at_frames": 20000}]
+        >>> results = {"command": "python recipes/reward_transfer.py",
+        ...            "envs": {"CartPole-v1": summarise_transfer(runs, expert_return=500.0, random_return=20.0)}}
+        >>> print(reward_transfer_table(results).splitlines()[4])
+        | CartPole-v1 | 490.0 ± 0.0 (1 seeds) | 97.9 | 500.0 ± 0.0 | 500.0 | 20.0 | ≥ 95% of expert | yes |
+    """
     lines = [f"Command: `{results.get('command', '')}`", "",
              "| env | DQN on learned reward (true return) | normalised | QVIRL apprentice | expert | random | goal | met |",
              "|---|---|---|---|---|---|---|---|"]
@@ -71,7 +97,20 @@ def reward_transfer_table(results: dict) -> str:
 def plot_reward_transfer(results: dict, path: str | Path) -> Path:
     """Per env: the true return of the DQN agents trained on the learned reward (per seed and mean ±
     s.e.), beside the QVIRL apprentice, the expert and the random policy; and each agent's learned
-    (discounted) score over training, the only signal its weights were selected by."""
+    (discounted) score over training, the only signal its weights were selected by.
+
+    Examples:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> from torchrl_qvirl.paper import plot_reward_transfer, summarise_transfer
+        >>> runs = [{"seed": 0, "true_return": 490.0, "qvirl_apprentice_return": 500.0,
+        ...          "score_history": [{"frames": 1000, "score": 3.0}, {"frames": 2000, "score": 9.5}]}]
+        >>> results = {"envs": {"CartPole-v1": summarise_transfer(runs, expert_return=500.0, random_return=20.0)}}
+        >>> with tempfile.TemporaryDirectory() as tmp:
+        ...     path = plot_reward_transfer(results, Path(tmp) / "transfer.png")
+        ...     print(path.name, path.stat().st_size > 0)
+        transfer.png True
+    """
     envs = list(results["envs"])
     fig = Figure(figsize=(4.5 * len(envs), 6.5))
     axes = fig.subplots(2, len(envs), squeeze=False)

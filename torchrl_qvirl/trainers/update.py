@@ -8,7 +8,7 @@ from collections.abc import Callable, Mapping
 import torch
 from tensordict import TensorDictBase
 
-__all__ = ["sum_losses", "make_update"]
+__all__ = ["sum_losses", "make_optimizer", "make_update"]
 
 
 def sum_losses(out) -> torch.Tensor:
@@ -18,6 +18,23 @@ def sum_losses(out) -> torch.Tensor:
     if not terms:
         raise KeyError(f"the loss output has no 'loss_*' entries: {list(out.keys())}")
     return sum(t.sum() for t in terms)
+
+
+def make_optimizer(loss: torch.nn.Module, extra_losses: Mapping[str, torch.nn.Module] | None = None, *,
+                   lr: float = 1e-3, weight_decay: float = 0.0, policy_lr: float = 3e-4) -> torch.optim.Adam:
+    """One Adam for :func:`make_update`: ``loss``'s parameters at ``lr`` with ``weight_decay``, each of
+    ``extra_losses``' (the apprentice policies' losses) at ``policy_lr`` without weight decay.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_qvirl.trainers.update import make_optimizer
+        >>> optimizer = make_optimizer(torch.nn.Linear(2, 1), {"policy": torch.nn.Linear(2, 2)}, lr=1e-3, weight_decay=1e-3)
+        >>> [(g["lr"], g["weight_decay"], len(g["params"])) for g in optimizer.param_groups]
+        [(0.001, 0.001, 2), (0.0003, 0.0, 2)]
+    """
+    groups = [{"params": list(loss.parameters()), "lr": lr, "weight_decay": weight_decay}]
+    groups += [{"params": list(p.parameters()), "lr": policy_lr, "weight_decay": 0.0} for p in (extra_losses or {}).values()]
+    return torch.optim.Adam(groups)
 
 
 def make_update(
@@ -34,6 +51,22 @@ def make_update(
     ``compile=True`` wraps the whole update in :func:`torch.compile` (``compile_mode`` as TorchRL's
     sota configs: ``None``/``"default"``, ``"reduce-overhead"``, ``"max-autotune"``); the first call
     compiles (tens of seconds on CPU), later calls reuse the graph while shapes stay fixed.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_qvirl.trainers import make_optimizer, make_update
+        >>> class Quadratic(torch.nn.Module):
+        ...     def __init__(self):
+        ...         super().__init__()
+        ...         self.w = torch.nn.Parameter(torch.tensor(2.0))
+        ...     def forward(self, batch):
+        ...         return TensorDict({"loss_sq": self.w ** 2})
+        >>> loss = Quadratic()
+        >>> update = make_update(loss, make_optimizer(loss, lr=0.1))
+        >>> out, extra = update(TensorDict({}))
+        >>> out["loss_sq"].item(), round(loss.w.item(), 2), extra   # the loss before the step, the step taken
+        (4.0, 1.9, {})
     """
     extra_losses = dict(extra_losses or {})
 
