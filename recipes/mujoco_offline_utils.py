@@ -6,7 +6,7 @@ from pathlib import Path
 import torch
 from torchrl_qvirl.objectives import BCLoss
 
-from torchrl_qvirl import (InputStandardizer, PosteriorPolicyLoss, QVIRLActor, QVIRLEncoder, QVIRLLoss, make_posterior_policy,
+from torchrl_qvirl import (ContrastActions, InputStandardizer, PosteriorPolicyLoss, QVIRLActor, QVIRLEncoder, QVIRLLoss, make_posterior_policy,
                            risk_coefficient)
 from torchrl_qvirl.data import QVIRLReplay
 from torchrl_qvirl.envs.mujoco import MUJOCO_ENVS, check_mujoco_env_name
@@ -143,8 +143,9 @@ def train_qvirl(cfg, task: str, action_spec, demos, unlabelled, seed: int, part:
         policy, policy_losses["mean"] = _policy_loss(cfg, task, action_spec, demos, unlabelled, encoder, apprentice_kappa(cfg))
         proposals = dict(proposal=policy, num_proposed_contrast=int(q.get("num_proposed_contrast") or 0))
         part, keys = part.replace("qvirl-", "qvirl-proposed-"), keys + ("actor",)
-    loss = QVIRLLoss(encoder, alpha=q.alpha, gamma=q.gamma, prior_loc=0.0, prior_scale=q.prior_scale, **proposals,
-                     num_expert=demos.batch_size[0], action_spec=action_spec, num_contrast_actions=q.num_contrast_actions)
+    contrast = ContrastActions(action_spec=action_spec, num_contrast_actions=q.num_contrast_actions, **proposals)
+    loss = QVIRLLoss(encoder, alpha=q.alpha, gamma=q.gamma, prior_loc=0.0, prior_scale=q.prior_scale,
+                     num_expert=demos.batch_size[0], contrast=contrast)
     size = q.get("kl_size_factor")
     replay = mixed_replay(cfg, demos, unlabelled, seed, kl_effective_size=None if size is None else size * demos.batch_size[0])
     stats = train_steps(loss, replay.sample, q.iterations, lr=q.lr, weight_decay=q.weight_decay, prefix="qvirl",

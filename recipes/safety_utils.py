@@ -7,7 +7,7 @@ from pathlib import Path
 
 from torchrl_qvirl.objectives import BCLoss
 
-from torchrl_qvirl import InputStandardizer, QVIRLEncoder, QVIRLLoss
+from torchrl_qvirl import ContrastActions, InputStandardizer, QVIRLEncoder, QVIRLLoss
 from torchrl_qvirl.data import QVIRLReplay
 from torchrl_qvirl.data.safety_demos import safety_demonstration_pool
 from torchrl_qvirl.envs import SimulatedContrastActions
@@ -173,6 +173,24 @@ def boundary_prob(value, demos, action_spec):
     return resolve_boundary_prob(value, demos["action"] if value == "auto" else None, action_spec)
 
 
+def contrast_actions(cfg, action_spec, demos, mean_policy=None) -> ContrastActions:
+    """The loss's sampled action sets (App. B.3) from the ``loss.*`` config keys, in ``action_spec``'s box:
+    ``loss.num_contrast_actions``, the KL contrasts (``loss.kl_contrast_*``), the face share
+    (``loss.contrast_boundary_prob``, a number or ``auto``) and, with ``actor.kind=policy actor.propose=true``,
+    ``mean_policy`` proposing ``loss.num_proposed_contrast`` contrasts and Eq. 6's next action among
+    ``loss.num_next_candidates``."""
+    proposals = {}
+    if cfg.actor.get("kind", "candidates") == "policy" and cfg.actor.propose:
+        proposals = dict(proposal=mean_policy, num_proposed_contrast=cfg.loss.num_proposed_contrast,
+                         num_next_candidates=cfg.loss.num_next_candidates)
+    return ContrastActions(action_spec=action_spec, num_contrast_actions=cfg.loss.num_contrast_actions,
+                           kl_contrast_actions=cfg.loss.get("kl_contrast_actions", 0),
+                           kl_contrast_weight=cfg.loss.get("kl_contrast_weight", 1.0),
+                           kl_contrast_next=cfg.loss.get("kl_contrast_next", "recorded"),
+                           contrast_boundary_prob=boundary_prob(cfg.loss.get("contrast_boundary_prob", 0.0), demos, action_spec),
+                           **proposals)
+
+
 def make_qvirl(cfg, action_spec, demos, proposal=None):
     """Encoder, loss, replay (expert + online storage), the two apprentices (mean, RA) and their
     policy losses (``{}`` for candidate apprentices). ``cfg.actor.kind=candidates``: argmax over
@@ -187,17 +205,9 @@ def make_qvirl(cfg, action_spec, demos, proposal=None):
                                matmul_dtype=cfg.model.get("matmul_dtype", None))
     kind = cfg.actor.get("kind", "candidates")
     policies, policy_losses = make_apprentice_policies(cfg, action_spec, demos, encoder) if kind == "policy" else ({}, {})
-    proposals = {}
-    if kind == "policy" and cfg.actor.propose:
-        proposals = dict(proposal=policies["QVIRL-mean"], num_proposed_contrast=cfg.loss.num_proposed_contrast,
-                         num_next_candidates=cfg.loss.num_next_candidates)
-    loss = QVIRLLoss(encoder, **proposals, alpha=cfg.loss.alpha, gamma=cfg.loss.gamma, prior_loc=0.0, prior_scale=cfg.loss.prior_scale,
-                     num_expert=demos.batch_size[0], action_spec=action_spec,
-                     num_contrast_actions=cfg.loss.num_contrast_actions, kl=cfg.loss.get("kl", "meanfield"),
-                     kl_contrast_actions=cfg.loss.get("kl_contrast_actions", 0),
-                     kl_contrast_weight=cfg.loss.get("kl_contrast_weight", 1.0),
-                     kl_contrast_next=cfg.loss.get("kl_contrast_next", "recorded"),
-                     contrast_boundary_prob=boundary_prob(cfg.loss.get("contrast_boundary_prob", 0.0), demos, action_spec))
+    loss = QVIRLLoss(encoder, alpha=cfg.loss.alpha, gamma=cfg.loss.gamma, prior_loc=0.0, prior_scale=cfg.loss.prior_scale,
+                     num_expert=demos.batch_size[0], kl=cfg.loss.get("kl", "meanfield"),
+                     contrast=contrast_actions(cfg, action_spec, demos, policies.get("QVIRL-mean")))
     p = cfg.train.expert_kl_proportion
     replay = QVIRLReplay(demos, online_capacity=cfg.train.online_capacity, batch_size=cfg.train.batch_size,
                          kl_batch_size=cfg.train.kl_batch_size, proportions={"expert": p, "online": 1.0 - p},
@@ -262,7 +272,7 @@ def train_avril(cfg, action_spec, demos, make_env, logger=None, online: bool = F
                                                   activation=cfg.model.activation,
                                                   standardizer=observation_standardizer(cfg, demos))
     loss = AVRILLoss(q_net, r_net, gamma=cfg.avril.gamma, lambda_td=cfg.avril.lambda_td, prior_scale=cfg.loss.prior_scale,
-                     action_spec=action_spec, num_contrast_actions=cfg.loss.num_contrast_actions)
+                     contrast=ContrastActions(action_spec=action_spec, num_contrast_actions=cfg.loss.num_contrast_actions))
     actor = CandidateArgmaxActor(q_net, action_spec, num_candidates=cfg.actor.num_candidates)
     demos = add_next_action(demos.clone())
     if not online:

@@ -90,17 +90,17 @@ def test_per_coordinate_boundary_prob_and_face_share():
 
 
 def test_tensor_boundary_prob_in_the_loss_and_the_actor():
-    from torchrl_qvirl import QVIRLLoss
+    from torchrl_qvirl import ContrastActions, QVIRLLoss
 
     enc = QVIRLEncoder.mlp(2, None, action_dim=3, num_cells=(8,))
     spec = Bounded(LOW, HIGH, shape=(3,))
     prob = torch.tensor([1.0, 0.0, 0.0])
-    loss = QVIRLLoss(enc, action_spec=spec, contrast_boundary_prob=prob)
+    loss = QVIRLLoss(enc, contrast=ContrastActions(action_spec=spec, contrast_boundary_prob=prob))
     assert "contrast_boundary_prob" in dict(loss.named_buffers())
     drawn = loss._uniform_actions((4,), 30)
     assert bool(_on_face(drawn)[..., 0].all()) and not bool(_on_face(drawn)[..., 1:].any())
     with pytest.raises(ValueError, match="entries, the action box"):
-        QVIRLLoss(enc, action_spec=spec, contrast_boundary_prob=torch.tensor([0.5, 0.5]))
+        QVIRLLoss(enc, contrast=ContrastActions(action_spec=spec, contrast_boundary_prob=torch.tensor([0.5, 0.5])))
     actor = ContinuousQVIRLActor(enc, spec=spec, num_candidates=50, boundary_prob=prob)
     fixed = actor.module[0].fixed_candidates
     assert bool(_on_face(fixed)[:, 0].all()) and not bool(_on_face(fixed)[:, 1:].any())

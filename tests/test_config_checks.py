@@ -120,12 +120,12 @@ def test_boundary_prob_auto_is_the_demonstrations_face_share(monkeypatch):
     torch.testing.assert_close(prob, torch.tensor([0.75, 0.25]))
     assert safety_utils.boundary_prob(0.5, demos, None) == 0.5
     inside = TensorDict(action=torch.tensor([[0.01, -0.02], [0.0, 0.03]]), batch_size=[2])
-    from torchrl_qvirl import QVIRLEncoder, QVIRLLoss
+    from torchrl_qvirl import ContrastActions, QVIRLEncoder, QVIRLLoss
 
     zero = safety_utils.boundary_prob("auto", inside, Bounded(-1.0, 1.0, shape=(2,)))
     torch.testing.assert_close(zero, torch.zeros(2))
-    loss = QVIRLLoss(QVIRLEncoder.mlp(3, None, action_dim=2, num_cells=(8,)), action_spec=Bounded(-1.0, 1.0, shape=(2,)),
-                     contrast_boundary_prob=zero)
+    loss = QVIRLLoss(QVIRLEncoder.mlp(3, None, action_dim=2, num_cells=(8,)),
+                     contrast=ContrastActions(action_spec=Bounded(-1.0, 1.0, shape=(2,)), contrast_boundary_prob=zero))
     assert loss.contrast_boundary_prob == 0.0  # never on a face: exactly the uniform draws, no extra RNG draws
 
 

@@ -9,7 +9,7 @@ import torch
 from tensordict.nn import TensorDictModule
 from torchrl.envs import GymEnv
 
-from torchrl_qvirl import QVIRLActor, QVIRLEncoder, QVIRLLoss
+from torchrl_qvirl import ContrastActions, QVIRLActor, QVIRLEncoder, QVIRLLoss
 from torchrl_qvirl.data import QVIRLReplay
 from torchrl_qvirl.objectives import BCLoss
 from torchrl_qvirl.trainers.online import OnlineConfig, train_online
@@ -39,7 +39,8 @@ def test_online_collection_warns_nothing():
     demos = env.rollout(20).reshape(-1)
     demos["traj_id"] = torch.zeros(20, dtype=torch.long)
     encoder = QVIRLEncoder.mlp(3, None, action_dim=1, num_cells=(8,))
-    loss = QVIRLLoss(encoder, action_spec=env.action_spec, num_contrast_actions=4, num_expert=20)
+    loss = QVIRLLoss(encoder, contrast=ContrastActions(action_spec=env.action_spec, num_contrast_actions=4),
+                     num_expert=20)
     replay = QVIRLReplay(demos, online_capacity=100, batch_size=4, kl_batch_size=4, seed=0)
     actor = QVIRLActor(encoder, spec=env.action_spec, num_candidates=4)
     cfg = OnlineConfig(iterations=2, collect_every=1, frames_per_collect=10, log_every=1)

@@ -11,7 +11,7 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.data import Bounded, Categorical
 
-from torchrl_qvirl import InputStandardizer, QVIRLEncoder
+from torchrl_qvirl import ContrastActions, InputStandardizer, QVIRLEncoder
 from torchrl_qvirl.modules.baselines import CandidateArgmaxActor, make_continuous_avril_networks, make_continuous_bc_actor
 from torchrl_qvirl.objectives import AVRILLoss, add_next_action
 from torchrl_qvirl.trainers.online import sum_losses, train_steps
@@ -59,16 +59,16 @@ class _ConstReward(nn.Module):
         return torch.full(shape, self.loc), torch.full(shape, self.log_scale)
 
 
-def known_avril(**kwargs):
+def known_avril(**contrast):
     weight = torch.randn(ACT, OBS, generator=torch.Generator().manual_seed(3)) * 0.3
     q = TensorDictModule(_QuadraticQ(weight), in_keys=["observation", "action"], out_keys=["action_value"])
     r = TensorDictModule(_ConstReward(), in_keys=["observation"], out_keys=["reward_loc", "reward_log_scale"])
-    return AVRILLoss(q, r, action_spec=SPEC, **kwargs), weight
+    return AVRILLoss(q, r, contrast=ContrastActions(action_spec=SPEC, **contrast)), weight
 
 
 def test_continuous_avril_outputs_and_gradients():
     q, r = make_continuous_avril_networks(OBS, ACT, num_cells=(16, 16))
-    loss = AVRILLoss(q, r, action_spec=SPEC, num_contrast_actions=7)
+    loss = AVRILLoss(q, r, contrast=ContrastActions(action_spec=SPEC, num_contrast_actions=7))
     out = loss(batch())
     for key in ("loss_likelihood", "loss_kl", "loss_td"):
         assert out[key].shape == () and torch.isfinite(out[key])
@@ -113,13 +113,13 @@ def test_continuous_avril_likelihood_prefers_the_expert_action():
 def test_continuous_avril_rejects_bad_input():
     q, r = make_continuous_avril_networks(OBS, ACT, num_cells=(8,))
     with pytest.raises(TypeError, match="Bounded"):
-        AVRILLoss(q, r, action_spec=Categorical(3))
+        AVRILLoss(q, r, contrast=ContrastActions(action_spec=Categorical(3)))
     with pytest.raises(ValueError, match="num_contrast_actions"):
-        AVRILLoss(q, r, action_spec=SPEC, num_contrast_actions=0)
+        AVRILLoss(q, r, contrast=ContrastActions(action_spec=SPEC, num_contrast_actions=0))
     obs_only = TensorDictModule(nn.Linear(OBS, 1), in_keys=["observation"], out_keys=["action_value"])
     with pytest.raises(ValueError, match="over \\(s, a\\)"):
-        AVRILLoss(obs_only, r, action_spec=SPEC)
-    loss = AVRILLoss(q, r, action_spec=SPEC)
+        AVRILLoss(obs_only, r, contrast=ContrastActions(action_spec=SPEC))
+    loss = AVRILLoss(q, r, contrast=ContrastActions(action_spec=SPEC))
     bad = batch()
     bad["action"] = torch.zeros(12, 3)
     with pytest.raises(ValueError, match="continuous action"):
@@ -171,7 +171,7 @@ def test_standardizer_inside_encoder_and_bc_actor():
 
 def test_train_steps_reduces_the_loss_and_sum_losses_checks_keys():
     q, r = make_continuous_avril_networks(OBS, ACT, num_cells=(16, 16))
-    loss = AVRILLoss(q, r, action_spec=SPEC, num_contrast_actions=10)
+    loss = AVRILLoss(q, r, contrast=ContrastActions(action_spec=SPEC, num_contrast_actions=10))
     data = batch(n=32)
     data["action"] = (data["observation"] @ torch.full((OBS, ACT), 0.5)).clamp(-1, 1)
     torch.manual_seed(0)

@@ -12,7 +12,7 @@ from tensordict import TensorDict
 from torchrl.data import Bounded
 from torchrl.objectives import BCLoss
 
-from torchrl_qvirl import QVIRLEncoder, QVIRLLoss
+from torchrl_qvirl import ContrastActions, QVIRLEncoder, QVIRLLoss
 from torchrl_qvirl.data import QVIRLReplay
 from torchrl_qvirl.modules.baselines import make_avril_networks, make_bc_network, make_continuous_avril_networks
 from torchrl_qvirl.objectives import AVRILLoss, add_next_action
@@ -233,11 +233,11 @@ def make_continuous_loss(method, spec=CSPEC, num_expert=40, seed=0):
     torch.manual_seed(seed)
     if method.startswith("qvirl"):
         extra = dict(kl_contrast_actions=3) if method == "qvirl_kl_contrast" else {}
-        return QVIRLLoss(QVIRLEncoder.mlp(OBS, None, action_dim=ACT, num_cells=(16,)), action_spec=spec,
-                         num_contrast_actions=8, num_expert=num_expert, **extra)
+        return QVIRLLoss(QVIRLEncoder.mlp(OBS, None, action_dim=ACT, num_cells=(16,)), num_expert=num_expert,
+                         contrast=ContrastActions(action_spec=spec, num_contrast_actions=8, **extra))
     # next_action="max": "demonstrated" branches on the data (see test_data_dependent_branch_names_the_loss)
-    return AVRILLoss(*make_continuous_avril_networks(OBS, ACT, num_cells=(16,)), action_spec=spec,
-                     num_contrast_actions=8, next_action="max")
+    return AVRILLoss(*make_continuous_avril_networks(OBS, ACT, num_cells=(16,)),
+                     contrast=ContrastActions(action_spec=spec, num_contrast_actions=8), next_action="max")
 
 
 def continuous_batches(method, steps, n=40, terminated_every=10):
@@ -395,8 +395,8 @@ def test_data_dependent_branch_names_the_loss():
     losses = []
     for k in range(K):
         torch.manual_seed(k)
-        losses.append(AVRILLoss(*make_continuous_avril_networks(OBS, ACT, num_cells=(16,)), action_spec=CSPEC,
-                                num_contrast_actions=8))
+        losses.append(AVRILLoss(*make_continuous_avril_networks(OBS, ACT, num_cells=(16,)),
+                                contrast=ContrastActions(action_spec=CSPEC, num_contrast_actions=8)))
     batch = continuous_batches("avril", 1)[0]
     with pytest.raises(RuntimeError, match="AVRILLoss branches on per-member tensor values"):
         VmappedLoss(losses)(batch)

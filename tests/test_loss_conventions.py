@@ -16,7 +16,7 @@ from torch import nn
 from torchrl.data import Bounded
 from torchrl.envs.utils import ExplorationType, exploration_type
 
-from torchrl_qvirl import QVIRLEncoder, QVIRLLoss
+from torchrl_qvirl import ContrastActions, QVIRLEncoder, QVIRLLoss
 from torchrl_qvirl.modules.baselines import make_avril_networks, make_continuous_avril_networks
 from torchrl_qvirl.objectives.avril import AVRILLoss, add_next_action
 from torchrl_qvirl.trainers.ensemble import VmappedLoss
@@ -61,7 +61,8 @@ def _avril(continuous=False, next_action="demonstrated"):
     torch.manual_seed(0)
     if continuous:
         q_net, r_net = make_continuous_avril_networks(OBS, ACT, num_cells=(8,))
-        return AVRILLoss(q_net, r_net, next_action=next_action, action_spec=SPEC, num_contrast_actions=4)
+        return AVRILLoss(q_net, r_net, next_action=next_action,
+                         contrast=ContrastActions(action_spec=SPEC, num_contrast_actions=4))
     q_net, r_net = make_avril_networks(OBS, NUM_ACTIONS, num_cells=(8,))
     return AVRILLoss(q_net, r_net, next_action=next_action)
 
@@ -77,15 +78,15 @@ CASES = {
     "qvirl_tabular": (_tabular_qvirl, lambda: _expert(transitions(tabular=True))),
     "qvirl_alpha_learn": (lambda: QVIRLLoss(QVIRLEncoder.mlp(OBS, NUM_ACTIONS, num_cells=(8,)), alpha="learn"),
                           lambda: _expert(transitions())),
-    "qvirl_continuous": (lambda: QVIRLLoss(QVIRLEncoder.mlp(OBS, None, action_dim=ACT, num_cells=(8,)), action_spec=SPEC,
-                                           num_contrast_actions=4),
+    "qvirl_continuous": (lambda: QVIRLLoss(QVIRLEncoder.mlp(OBS, None, action_dim=ACT, num_cells=(8,)),
+                                           contrast=ContrastActions(action_spec=SPEC, num_contrast_actions=4)),
                          lambda: _expert(transitions(continuous=True))),
-    "qvirl_continuous_generic": (lambda: QVIRLLoss(_known_encoder(), action_spec=SPEC, num_contrast_actions=4,
-                                                   kl_contrast_actions=M),
+    "qvirl_continuous_generic": (lambda: QVIRLLoss(_known_encoder(), contrast=ContrastActions(
+                                     action_spec=SPEC, num_contrast_actions=4, kl_contrast_actions=M)),
                                  lambda: _expert(transitions(continuous=True))),
     "qvirl_continuous_simulated": (lambda: QVIRLLoss(QVIRLEncoder.mlp(OBS, None, action_dim=ACT, num_cells=(8,)),
-                                                     action_spec=SPEC, num_contrast_actions=4, kl_contrast_actions=M,
-                                                     kl_contrast_next="simulated"),
+                                                     contrast=ContrastActions(action_spec=SPEC, num_contrast_actions=4,
+                                                                              kl_contrast_actions=M, kl_contrast_next="simulated")),
                                    lambda: _expert(transitions(continuous=True))),
     "avril_demonstrated": (_avril, transitions),
     "avril_max": (lambda: _avril(next_action="max"), transitions),
@@ -165,7 +166,7 @@ def test_qvirl_nested_keys_give_the_default_keys_numbers(continuous):
     """Observation at ("agent", "obs") (the encoder's key) and action at ("agent", "act") (set_keys):
     flat in_keys, a TensorDict holding exactly them works, and the numbers are those of the default keys."""
     torch.manual_seed(0)
-    kw = dict(action_spec=SPEC, num_contrast_actions=4) if continuous else {}
+    kw = dict(contrast=ContrastActions(action_spec=SPEC, num_contrast_actions=4)) if continuous else {}
     base = QVIRLEncoder.mlp(OBS, None if continuous else NUM_ACTIONS, action_dim=ACT if continuous else None, num_cells=(8,))
     nested_enc = QVIRLEncoder.mlp(OBS, None if continuous else NUM_ACTIONS, action_dim=ACT if continuous else None,
                                   num_cells=(8,), observation_key=("agent", "obs"), action_key=("agent", "act"))
@@ -301,7 +302,7 @@ def test_continuous_networks_run_under_the_loss_sampling_mode(encoder):
     else:
         enc, seen = QVIRLEncoder.mlp(OBS, None, action_dim=ACT, num_cells=(8,)), []
         enc.module.module.body[1].register_forward_hook(_recording_hook(seen))  # the hidden activation
-    loss = QVIRLLoss(enc, action_spec=SPEC, num_contrast_actions=4)
+    loss = QVIRLLoss(enc, contrast=ContrastActions(action_spec=SPEC, num_contrast_actions=4))
     assert loss.deterministic_sampling_mode == ExplorationType.DETERMINISTIC
     for mode in (ExplorationType.MEAN, ExplorationType.RANDOM):
         loss.deterministic_sampling_mode = mode
@@ -382,7 +383,7 @@ def test_reset_parameters_recursive_reapplies_the_mlp_initialisation(continuous)
     init_scale = 0.3
     enc = QVIRLEncoder.mlp(OBS, None if continuous else NUM_ACTIONS, action_dim=ACT if continuous else None,
                            num_cells=(8, 8), init_scale=init_scale)
-    loss = QVIRLLoss(enc, **(dict(action_spec=SPEC, num_contrast_actions=4) if continuous else {}))
+    loss = QVIRLLoss(enc, contrast=ContrastActions(action_spec=SPEC, num_contrast_actions=4) if continuous else None)
     params = loss.encoder_network_params
     _perturb(params)
     before = params.clone()

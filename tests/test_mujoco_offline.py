@@ -11,7 +11,7 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 
-from torchrl_qvirl import QVIRLEncoder, QVIRLLoss
+from torchrl_qvirl import ContrastActions, QVIRLEncoder, QVIRLLoss
 from torchrl_qvirl.data import save_demonstrations
 from torchrl_qvirl.data.rollouts import collect_demonstrations
 from torchrl_qvirl.envs.mujoco import make_mujoco_env
@@ -100,7 +100,7 @@ def test_apprentice_scores_eq11_with_the_configured_kappa():
         c = OmegaConf.merge(cfg, OmegaConf.from_dotlist([f"actor.mode={mode}", *extra]))
         assert mujoco_offline_utils.apprentice_kappa(c) == pytest.approx(kappa, abs=1e-4)
         encoder = QVIRLEncoder.mlp(11, None, action_dim=3, num_cells=(8,))
-        loss = QVIRLLoss(encoder, num_expert=10, action_spec=spec, num_contrast_actions=4)
+        loss = QVIRLLoss(encoder, num_expert=10, contrast=ContrastActions(action_spec=spec, num_contrast_actions=4))
         actor, policy, _ = mujoco_offline_utils.make_apprentice(c, "Hopper-v4", spec, None, None, loss, None, 0, "p")
         assert policy is None
         assert actor.kappa == pytest.approx(kappa, abs=1e-4)

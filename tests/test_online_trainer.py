@@ -8,7 +8,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs import GymEnv
 
-from torchrl_qvirl import QVIRLActor, QVIRLEncoder, QVIRLLoss
+from torchrl_qvirl import ContrastActions, QVIRLActor, QVIRLEncoder, QVIRLLoss
 from torchrl_qvirl.data import QVIRLReplay
 from torchrl_qvirl.trainers.online import OnlineConfig, train_online
 
@@ -29,7 +29,8 @@ def test_train_online_fills_online_storage(num_envs):
     spec = make_env().action_spec
     demos = _pendulum_demos()
     encoder = QVIRLEncoder.mlp(3, None, action_dim=1, num_cells=(16,))
-    loss = QVIRLLoss(encoder, action_spec=spec, num_contrast_actions=8, num_expert=demos.batch_size[0])
+    loss = QVIRLLoss(encoder, contrast=ContrastActions(action_spec=spec, num_contrast_actions=8),
+                     num_expert=demos.batch_size[0])
     replay = QVIRLReplay(demos, online_capacity=1000, batch_size=8, kl_batch_size=8, seed=0)
     actor = QVIRLActor(encoder, spec=spec, num_candidates=8)
     before = [p.detach().clone() for p in loss.parameters()]
@@ -55,7 +56,7 @@ def test_train_online_rejects_frames_not_divisible_by_envs():
     spec = make_env().action_spec
     demos = _pendulum_demos()
     encoder = QVIRLEncoder.mlp(3, None, action_dim=1, num_cells=(16,))
-    loss = QVIRLLoss(encoder, action_spec=spec, num_contrast_actions=8)
+    loss = QVIRLLoss(encoder, contrast=ContrastActions(action_spec=spec, num_contrast_actions=8))
     replay = QVIRLReplay(demos, online_capacity=100, batch_size=8)
     with pytest.raises(ValueError, match="multiple of num_envs"):
         train_online(loss, replay, make_env, QVIRLActor(encoder, spec=spec, num_candidates=4),
@@ -68,7 +69,7 @@ def _online_frames(seed, num_envs=1):
     spec = make_env().action_spec
     demos = _pendulum_demos()
     encoder = QVIRLEncoder.mlp(3, None, action_dim=1, num_cells=(16,))
-    loss = QVIRLLoss(encoder, action_spec=spec, num_contrast_actions=8)
+    loss = QVIRLLoss(encoder, contrast=ContrastActions(action_spec=spec, num_contrast_actions=8))
     replay = QVIRLReplay(demos, online_capacity=100, batch_size=8, seed=0)
     train_online(loss, replay, make_env, QVIRLActor(encoder, spec=spec, num_candidates=4),
                  OnlineConfig(iterations=2, collect_every=2, frames_per_collect=10, seed=seed, num_envs=num_envs), progress=False)
@@ -99,8 +100,8 @@ def test_train_online_trains_policy_apprentices_that_explore_with_their_random_m
     demos = _pendulum_demos()
     encoder = QVIRLEncoder.mlp(3, None, action_dim=1, num_cells=(16,))
     mean, ra = (make_posterior_policy(3, spec, num_cells=(16,)) for _ in range(2))
-    loss = QVIRLLoss(encoder, action_spec=spec, num_contrast_actions=8, proposal=mean, num_proposed_contrast=4,
-                     num_next_candidates=4)
+    loss = QVIRLLoss(encoder, contrast=ContrastActions(action_spec=spec, num_contrast_actions=8, proposal=mean,
+                                                       num_proposed_contrast=4, num_next_candidates=4))
     policy_losses = {"mean": PosteriorPolicyLoss(mean, encoder), "ra": PosteriorPolicyLoss(ra, encoder, kappa=1.28)}
     replay = QVIRLReplay(demos, online_capacity=1000, batch_size=8, kl_batch_size=8, seed=0)
     before = {name: [p.detach().clone() for p in m.parameters()] for name, m in (("q", loss), ("mean", mean), ("ra", ra))}

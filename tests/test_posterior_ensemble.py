@@ -4,7 +4,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import Bounded
 
-from torchrl_qvirl import QVIRLActor, QVIRLEncoder, QVIRLLoss
+from torchrl_qvirl import ContrastActions, QVIRLActor, QVIRLEncoder, QVIRLLoss
 from torchrl_qvirl.modules.posterior_ensemble import QPosteriorEnsemble, ensemble_encoder
 
 
@@ -13,7 +13,8 @@ def _losses(k=3):
     out = []
     for seed in range(k):
         torch.manual_seed(seed)
-        out.append(QVIRLLoss(QVIRLEncoder.mlp(5, None, action_dim=2, num_cells=(16,)), action_spec=spec))
+        out.append(QVIRLLoss(QVIRLEncoder.mlp(5, None, action_dim=2, num_cells=(16,)),
+                             contrast=ContrastActions(action_spec=spec)))
     return out, spec
 
 

@@ -11,7 +11,7 @@ from torch import nn
 from torchrl.data import Bounded
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from torchrl_qvirl import QVIRLEncoder, QVIRLLoss
+from torchrl_qvirl import ContrastActions, QVIRLEncoder, QVIRLLoss
 from torchrl_qvirl.modules.policy import make_posterior_policy
 from torchrl_qvirl.objectives.posterior_policy import PosteriorPolicyLoss
 
@@ -142,8 +142,8 @@ def test_proposal_supplies_the_next_action_and_contrast_samples():
     torch.manual_seed(0)
     policy = make_posterior_policy(OBS, SPEC, num_cells=(8,))
     encoder = known_encoder()
-    loss = QVIRLLoss(encoder, action_spec=SPEC, num_contrast_actions=6, proposal=policy, num_proposed_contrast=4,
-                     num_next_candidates=1)
+    loss = QVIRLLoss(encoder, contrast=ContrastActions(action_spec=SPEC, num_contrast_actions=6, proposal=policy,
+                                                       num_proposed_contrast=4, num_next_candidates=1))
     data = TensorDict(expert=_transitions(5, 1), kl=_transitions(4, 2), batch_size=[])
     captured = {}
     original = loss._score_groups
@@ -171,10 +171,11 @@ def test_proposal_supplies_the_next_action_and_contrast_samples():
 def test_proposal_errors():
     policy = make_posterior_policy(OBS, SPEC, num_cells=(8,))
     with pytest.raises(ValueError, match="num_proposed_contrast"):
-        QVIRLLoss(known_encoder(), action_spec=SPEC, num_contrast_actions=3, proposal=policy, num_proposed_contrast=4)
+        QVIRLLoss(known_encoder(), contrast=ContrastActions(action_spec=SPEC, num_contrast_actions=3, proposal=policy,
+                                                            num_proposed_contrast=4))
     with pytest.raises(ValueError, match="needs a proposal"):
-        QVIRLLoss(known_encoder(), action_spec=SPEC, num_proposed_contrast=2)
+        QVIRLLoss(known_encoder(), contrast=ContrastActions(action_spec=SPEC, num_proposed_contrast=2))
     with pytest.raises(TypeError, match="get_dist"):
-        QVIRLLoss(known_encoder(), action_spec=SPEC, proposal=nn.Linear(2, 2))
+        QVIRLLoss(known_encoder(), contrast=ContrastActions(action_spec=SPEC, proposal=nn.Linear(2, 2)))
     with pytest.raises(ValueError, match="num_next_candidates"):
-        QVIRLLoss(known_encoder(), action_spec=SPEC, num_next_candidates=0)
+        QVIRLLoss(known_encoder(), contrast=ContrastActions(action_spec=SPEC, num_next_candidates=0))

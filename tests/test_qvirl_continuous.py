@@ -7,7 +7,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import Bounded
 
-from torchrl_qvirl import QVIRLEncoder, QVIRLLoss
+from torchrl_qvirl import ContrastActions, QVIRLEncoder, QVIRLLoss
 from torchrl_qvirl.functional import meanfield_log_prob
 
 from continuous_helpers import KnownPosterior, Opaque
@@ -36,7 +36,7 @@ def batch(n=10, seed=0, terminated=False):
 
 
 def test_continuous_likelihood_is_eq9_over_the_sampled_action_set():
-    loss = QVIRLLoss(known_encoder(), action_spec=SPEC, num_contrast_actions=15)
+    loss = QVIRLLoss(known_encoder(), contrast=ContrastActions(action_spec=SPEC, num_contrast_actions=15))
     data = batch()
     torch.manual_seed(0)
     out = loss(data)
@@ -54,7 +54,7 @@ def test_continuous_likelihood_is_eq9_over_the_sampled_action_set():
 
 
 def test_terminated_transitions_reward_is_q_of_the_taken_action():
-    loss = QVIRLLoss(known_encoder(), action_spec=SPEC, num_contrast_actions=8)
+    loss = QVIRLLoss(known_encoder(), contrast=ContrastActions(action_spec=SPEC, num_contrast_actions=8))
     data = batch(terminated=True)
     out = loss(data)
     mu, sigma, _ = _Known()(data["observation"], data["action"])
@@ -70,8 +70,8 @@ def test_next_state_argmax_uses_the_best_sampled_candidate():
     target = data["next", "observation"] @ _Known().weight.T
     best = target.clamp(SPEC.space.low, SPEC.space.high)
     max_next = -(best - target).pow(2).sum(-1)
-    few = QVIRLLoss(known_encoder(), action_spec=SPEC, num_contrast_actions=3, gamma=0.9)
-    many = QVIRLLoss(known_encoder(), action_spec=SPEC, num_contrast_actions=4000, gamma=0.9)
+    few = QVIRLLoss(known_encoder(), contrast=ContrastActions(action_spec=SPEC, num_contrast_actions=3), gamma=0.9)
+    many = QVIRLLoss(known_encoder(), contrast=ContrastActions(action_spec=SPEC, num_contrast_actions=4000), gamma=0.9)
     torch.manual_seed(1)
     r_few = few(data)["reward_loc_mean"]
     torch.manual_seed(1)
@@ -84,7 +84,7 @@ def test_next_state_argmax_uses_the_best_sampled_candidate():
 
 def test_gradients_reach_the_mlp_and_outputs_are_finite():
     enc = QVIRLEncoder.mlp(OBS, None, action_dim=ACT, num_cells=(16,))
-    loss = QVIRLLoss(enc, action_spec=SPEC, num_contrast_actions=12)
+    loss = QVIRLLoss(enc, contrast=ContrastActions(action_spec=SPEC, num_contrast_actions=12))
     out = loss(TensorDict(expert=batch(), kl=batch(seed=4), batch_size=[]))
     assert all(torch.isfinite(v) for v in out.values())
     (out["loss_likelihood"] + out["loss_kl"]).backward()
@@ -97,11 +97,11 @@ def test_contrast_action_kl_adds_eq10_at_sampled_actions_with_the_rows_next_stat
     greedy next action; the uniform draws come after the likelihood's and the next-state ones."""
     data, kl = batch(n=5), batch(n=7, seed=3)
     td = TensorDict(expert=data, kl=kl, batch_size=[])
-    base = QVIRLLoss(known_encoder(), action_spec=SPEC, num_contrast_actions=6, gamma=0.9)
-    with_c = QVIRLLoss(known_encoder(), action_spec=SPEC, num_contrast_actions=6, gamma=0.9,
-                       kl_contrast_actions=4, kl_contrast_weight=2.0)
-    zero_w = QVIRLLoss(known_encoder(), action_spec=SPEC, num_contrast_actions=6, gamma=0.9,
-                       kl_contrast_actions=4, kl_contrast_weight=0.0)
+    base = QVIRLLoss(known_encoder(), contrast=ContrastActions(action_spec=SPEC, num_contrast_actions=6), gamma=0.9)
+    with_c = QVIRLLoss(known_encoder(), gamma=0.9, contrast=ContrastActions(action_spec=SPEC, num_contrast_actions=6,
+                                                                            kl_contrast_actions=4, kl_contrast_weight=2.0))
+    zero_w = QVIRLLoss(known_encoder(), gamma=0.9, contrast=ContrastActions(action_spec=SPEC, num_contrast_actions=6,
+                                                                            kl_contrast_actions=4, kl_contrast_weight=0.0))
     outs = []
     for loss in (base, with_c, zero_w):
         torch.manual_seed(5)
@@ -129,20 +129,20 @@ def test_contrast_action_kl_adds_eq10_at_sampled_actions_with_the_rows_next_stat
     torch.testing.assert_close(outs[1]["loss_kl"], outs[0]["loss_kl"] + extra, rtol=1e-4, atol=1e-5)
 
 
-@pytest.mark.parametrize("kwargs, match", [
-    ({"num_contrast_actions": 0}, "num_contrast_actions"),
-    ({"kl_contrast_actions": -1}, "kl_contrast_actions"),
-    ({"kl_contrast_weight": -0.5}, "kl_contrast_weight"),
-    ({"kl_contrast_actions": 3, "prior_scale": lambda td: td["action"][..., 0].abs() + 1}, "constant reward prior"),
+@pytest.mark.parametrize("contrast, kwargs, match", [
+    ({"num_contrast_actions": 0}, {}, "num_contrast_actions"),
+    ({"kl_contrast_actions": -1}, {}, "kl_contrast_actions"),
+    ({"kl_contrast_weight": -0.5}, {}, "kl_contrast_weight"),
+    ({"kl_contrast_actions": 3}, {"prior_scale": lambda td: td["action"][..., 0].abs() + 1}, "constant reward prior"),
 ])
-def test_invalid_continuous_arguments(kwargs, match):
+def test_invalid_continuous_arguments(contrast, kwargs, match):
     with pytest.raises(ValueError, match=match):
-        QVIRLLoss(known_encoder(), action_spec=SPEC, **kwargs)
+        QVIRLLoss(known_encoder(), contrast=ContrastActions(action_spec=SPEC, **contrast), **kwargs)
 
 
 def test_contrast_action_kl_needs_continuous_actions():
     with pytest.raises(ValueError, match="continuous-action encoder"):
-        QVIRLLoss(QVIRLEncoder.mlp(OBS, 3, num_cells=(8,)), kl_contrast_actions=4)
+        QVIRLLoss(QVIRLEncoder.mlp(OBS, 3, num_cells=(8,)), contrast=ContrastActions(action_spec=SPEC, kl_contrast_actions=4))
 
 
 _Opaque = Opaque
@@ -172,8 +172,8 @@ def _grouped_vs_generic(kl, kl_contrast_actions):
     fast_enc = QVIRLEncoder.mlp(OBS, None, action_dim=ACT, num_cells=(16, 16), activation="relu", standardizer=std)
     assert fast_enc.module.scores_candidate_groups
     slow_enc = QVIRLEncoder(_Opaque(fast_enc.module), in_keys=("observation", "action"), num_actions=None)
-    kwargs = dict(action_spec=spec, num_contrast_actions=12, kl=kl, kl_contrast_actions=kl_contrast_actions)
-    fast, slow = QVIRLLoss(fast_enc, **kwargs), QVIRLLoss(slow_enc, **kwargs)
+    contrast = ContrastActions(action_spec=spec, num_contrast_actions=12, kl_contrast_actions=kl_contrast_actions)
+    fast, slow = QVIRLLoss(fast_enc, kl=kl, contrast=contrast), QVIRLLoss(slow_enc, kl=kl, contrast=contrast)
     data = TensorDict(expert=batch(8, seed=1), kl=batch(6, seed=2, terminated=False), batch_size=[])
     data["kl", "next", "terminated"][0] = True
     data = data.apply(lambda x: x.to(torch.get_default_dtype()) if x.is_floating_point() else x)
@@ -204,7 +204,7 @@ def test_bfloat16_encoder_matmuls_stay_close_and_train():
         assert b[key].dtype == torch.float32
         torch.testing.assert_close(b[key], a[key], rtol=5e-2, atol=5e-2)
     assert not torch.equal(a["q_loc"], b["q_loc"])  # bf16 did run
-    loss = QVIRLLoss(enc16, action_spec=SPEC, num_contrast_actions=10, kl="full")
+    loss = QVIRLLoss(enc16, contrast=ContrastActions(action_spec=SPEC, num_contrast_actions=10), kl="full")
     opt = torch.optim.Adam(loss.parameters(), lr=3e-3)
     first = None
     for _ in range(60):
@@ -231,16 +231,38 @@ def test_boundary_contrasts_put_the_next_state_argmax_on_the_box_vertices():
     vertices = torch.stack([torch.stack([x, y]) for x in (low[0], high[0]) for y in (low[1], high[1])])  # [4, 2]
     target = data["next", "observation"] @ _Known().weight.T
     max_vertex = (-(vertices[None] - target[:, None]).pow(2).sum(-1)).max(-1).values
-    loss = QVIRLLoss(known_encoder(), action_spec=SPEC, num_contrast_actions=4000, gamma=0.9,
-                     contrast_boundary_prob=1.0)
+    loss = QVIRLLoss(known_encoder(),
+                     contrast=ContrastActions(action_spec=SPEC, num_contrast_actions=4000, contrast_boundary_prob=1.0),
+                     gamma=0.9)
     torch.testing.assert_close(loss(data)["reward_loc_mean"], (mu - 0.9 * max_vertex).mean())
-    uniform = QVIRLLoss(known_encoder(), action_spec=SPEC, num_contrast_actions=4000, gamma=0.9)
+    uniform = QVIRLLoss(known_encoder(), contrast=ContrastActions(action_spec=SPEC, num_contrast_actions=4000),
+                        gamma=0.9)
     assert uniform(data)["reward_loc_mean"] < (mu - 0.9 * max_vertex).mean() - 1e-3  # the interior beats the vertices
 
 
 @pytest.mark.parametrize("value", [-0.1, 1.5, float("nan")])
 def test_contrast_boundary_prob_is_validated(value):
     with pytest.raises(ValueError, match="contrast_boundary_prob"):
-        QVIRLLoss(known_encoder(), action_spec=SPEC, contrast_boundary_prob=value)
+        QVIRLLoss(known_encoder(), contrast=ContrastActions(action_spec=SPEC, contrast_boundary_prob=value))
     with pytest.raises(ValueError, match="continuous-action encoder"):
-        QVIRLLoss(QVIRLEncoder.mlp(OBS, 3, num_cells=(8,)), contrast_boundary_prob=0.5)
+        QVIRLLoss(QVIRLEncoder.mlp(OBS, 3, num_cells=(8,)), contrast=ContrastActions(action_spec=SPEC, contrast_boundary_prob=0.5))
+
+
+@pytest.mark.parametrize("name", ["action_spec", "num_contrast_actions", "kl_contrast_actions", "kl_contrast_weight",
+                                  "kl_contrast_next", "proposal", "num_proposed_contrast", "num_next_candidates",
+                                  "contrast_boundary_prob"])
+def test_contrast_settings_are_one_grouped_argument(name):
+    """The App. B.3 settings are ContrastActions' fields, not keywords of the loss; the group is frozen and
+    checks its box."""
+    import dataclasses
+
+    assert name in {f.name for f in dataclasses.fields(ContrastActions)}
+    with pytest.raises(TypeError, match=name):
+        QVIRLLoss(known_encoder(), contrast=ContrastActions(action_spec=SPEC), **{name: None})
+    contrast = ContrastActions(action_spec=SPEC)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        setattr(contrast, name, None)
+    with pytest.raises(TypeError, match="Bounded"):
+        ContrastActions(action_spec=object())
+    with pytest.raises(TypeError, match="contrast must be a ContrastActions"):
+        QVIRLLoss(known_encoder(), contrast={"action_spec": SPEC})

@@ -12,7 +12,7 @@ from omegaconf import OmegaConf
 from tensordict import TensorDict
 from torchrl.data import Bounded
 
-from torchrl_qvirl import QVIRLEncoder, QVIRLLoss
+from torchrl_qvirl import ContrastActions, QVIRLEncoder, QVIRLLoss
 from torchrl_qvirl.data import (label_rewards, load_reward_labels, return_range_scale, save_reward_labels,
                                 top_return_trajectories, trajectory_returns)
 from torchrl_qvirl.envs import QVIRLReward, SEABOReward
@@ -38,7 +38,8 @@ def _continuous_loss():
     torch.manual_seed(0)
     spec = Bounded(-torch.ones(ACT), torch.ones(ACT), shape=(ACT,))
     encoder = QVIRLEncoder.mlp(OBS, None, action_dim=ACT, embedding_dim=3, num_cells=(8,))
-    return QVIRLLoss(encoder, gamma=0.9, num_expert=10, action_spec=spec, num_contrast_actions=5)
+    return QVIRLLoss(encoder, gamma=0.9, num_expert=10,
+                     contrast=ContrastActions(action_spec=spec, num_contrast_actions=5))
 
 
 @pytest.mark.parametrize("mode", ["mean", "lcb"])

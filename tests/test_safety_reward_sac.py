@@ -29,7 +29,7 @@ def _config(*overrides):
 def _save_untrained_posterior(folder: Path, seed: int, box: float | None = None):
     """A valid (untrained) continuous posterior over the task's specs, where safety_online saves one; ``box``:
     learned in [-box, box] (as safety_online's env.action_box=demonstrations), else in the env's box."""
-    from torchrl_qvirl import QVIRLEncoder, QVIRLLoss, save_model
+    from torchrl_qvirl import ContrastActions, QVIRLEncoder, QVIRLLoss, save_model
     from torchrl_qvirl.envs.safety import make_safety_env
     from torchrl_qvirl.modules.action_box import box_spec
 
@@ -37,7 +37,7 @@ def _save_untrained_posterior(folder: Path, seed: int, box: float | None = None)
     obs_dim, act_dim = env.observation_spec["observation"].shape[-1], env.action_spec.shape[-1]
     spec = env.action_spec if box is None else box_spec(-box * torch.ones(act_dim), box * torch.ones(act_dim), env.action_spec)
     loss = QVIRLLoss(QVIRLEncoder.mlp(obs_dim, None, action_dim=act_dim, num_cells=(16,)), gamma=0.99,
-                     action_spec=spec, num_contrast_actions=8, num_next_candidates=8)
+                     contrast=ContrastActions(action_spec=spec, num_contrast_actions=8, num_next_candidates=8))
     save_model(folder / TASK / f"seed{seed}" / "qvirl", loss, action_spec=env.action_spec)
     return loss
 

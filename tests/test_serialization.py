@@ -6,7 +6,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import Bounded
 
-from torchrl_qvirl import InputStandardizer, ModelSpecError, QVIRLEncoder, QVIRLLoss, load_model, save_model
+from torchrl_qvirl import ContrastActions, InputStandardizer, ModelSpecError, QVIRLEncoder, QVIRLLoss, load_model, save_model
 from torchrl_qvirl.envs import make_classic_env
 from torchrl_qvirl.trainers.ensemble import VmappedLoss
 
@@ -53,8 +53,8 @@ def test_discrete_round_trip_outputs_equal(tmp_path):
 def test_continuous_round_trip_keeps_box_and_sampler(tmp_path):
     torch.manual_seed(1)
     spec = Bounded(-torch.ones(2), torch.ones(2) * 2, shape=(2,))
-    loss = QVIRLLoss(QVIRLEncoder.mlp(3, None, action_dim=2, num_cells=(8,)), action_spec=spec,
-                     num_contrast_actions=7, contrast_boundary_prob=torch.tensor([0.5, 0.0]), num_expert=10)
+    contrast = ContrastActions(action_spec=spec, num_contrast_actions=7, contrast_boundary_prob=torch.tensor([0.5, 0.0]))
+    loss = QVIRLLoss(QVIRLEncoder.mlp(3, None, action_dim=2, num_cells=(8,)), contrast=contrast, num_expert=10)
     td = _transitions(6, 3, torch.rand(6, 2))
     save_model(tmp_path / "m", loss, action_spec=spec)
     loaded = load_model(tmp_path / "m")
@@ -66,6 +66,88 @@ def test_continuous_round_trip_keeps_box_and_sampler(tmp_path):
     torch.manual_seed(5)
     b = loaded(td)["loss_likelihood"]
     torch.testing.assert_close(a, b, rtol=0, atol=0)
+
+
+def test_new_saves_store_the_contrast_settings_as_one_entry(tmp_path):
+    from torchrl_qvirl import make_posterior_policy
+
+    spec = Bounded(-torch.ones(2), torch.ones(2), shape=(2,))
+    policy = make_posterior_policy(3, spec, num_cells=(8,))
+    contrast = ContrastActions(action_spec=spec, num_contrast_actions=6, kl_contrast_actions=2, proposal=policy,
+                               num_proposed_contrast=3, num_next_candidates=4, contrast_boundary_prob=0.25)
+    loss = QVIRLLoss(QVIRLEncoder.mlp(3, None, action_dim=2, num_cells=(8,)), contrast=contrast)
+    path = save_model(tmp_path / "m", loss)
+    saved = json.loads((path / "model.json").read_text())["loss"]
+    assert not {"action_spec", "num_contrast_actions", "proposal"} & set(saved)
+    assert saved["contrast"] == {"action_spec": {"kind": "BoundedContinuous", "shape": [2], "dtype": "float32",
+                                                 "low": [-1.0, -1.0], "high": [1.0, 1.0]},
+                                 "num_contrast_actions": 6, "kl_contrast_actions": 2, "kl_contrast_weight": 1.0,
+                                 "kl_contrast_next": "recorded", "num_proposed_contrast": 0, "num_next_candidates": 4,
+                                 "contrast_boundary_prob": 0.25}
+    loaded = load_model(path)  # the proposal is not saved: uniform contrasts, the same candidate counts
+    assert loaded._proposal == [None] and loaded.num_proposed_contrast == 0
+    assert (loaded.num_contrast_actions, loaded.num_next_candidates, loaded.kl_contrast_actions) == (6, 4, 2)
+    assert loaded.contrast_boundary_prob == 0.25
+    assert load_model(save_model(tmp_path / "d", _mlp_loss()))._init_args["contrast"] is None
+
+
+def _as_flat_layout(path):
+    """Rewrite a saved model into the layout of the saves made while QVIRLLoss took the continuous-action
+    settings as flat keywords: model.json's "loss" holds action_spec (a spec summary; None for discrete
+    actions), num_contrast_actions, ... beside gamma, and a tensor contrast_boundary_prob is init_tensors.pt's
+    "contrast_boundary_prob"; the digests are those of the rewritten files."""
+    from torchrl_qvirl.record.digests import file_sha256, write_manifest
+
+    meta = json.loads((path / "model.json").read_text())
+    group = meta["loss"].pop("contrast")
+    flat = group or {"action_spec": None, "num_contrast_actions": 100, "kl_contrast_actions": 0, "kl_contrast_weight": 1.0,
+                     "kl_contrast_next": "recorded", "num_proposed_contrast": 0, "num_next_candidates": None,
+                     "contrast_boundary_prob": 0.0}
+    tensors = torch.load(path / "init_tensors.pt", weights_only=True)
+    for key in [k for k in tensors if k.startswith("contrast.")]:
+        name = key.removeprefix("contrast.")
+        tensors[name] = tensors.pop(key)
+        flat.pop(name, None)
+    meta["loss"].update(flat)
+    torch.save(tensors, path / "init_tensors.pt")
+    meta["files_sha256"] = {name: file_sha256(path / name) for name in ("state_dict.pt", "init_tensors.pt")}
+    (path / "model.json").write_text(json.dumps(meta, indent=1))
+    write_manifest(path, "model")
+
+
+@pytest.mark.parametrize("kind", ["continuous", "continuous_tensor_faces", "discrete"])
+def test_a_model_saved_with_flat_contrast_arguments_loads(tmp_path, kind):
+    torch.manual_seed(2)
+    if kind == "discrete":
+        loss, td = _mlp_loss(), _transitions(6, 4, torch.randint(2, (6,)))
+    else:
+        spec = Bounded(-torch.ones(2), torch.ones(2) * 2, shape=(2,))
+        faces = torch.tensor([0.5, 0.0]) if kind == "continuous_tensor_faces" else 0.3
+        contrast = ContrastActions(action_spec=spec, num_contrast_actions=7, kl_contrast_actions=3, kl_contrast_weight=0.5,
+                                   num_next_candidates=5, contrast_boundary_prob=faces)
+        loss = QVIRLLoss(QVIRLEncoder.mlp(3, None, action_dim=2, num_cells=(8,)), contrast=contrast, num_expert=10)
+        td = _transitions(6, 3, torch.rand(6, 2))
+    _trained(loss, td, steps=3)
+    path = save_model(tmp_path / "m", loss)
+    _as_flat_layout(path)
+    saved = json.loads((path / "model.json").read_text())["loss"]
+    assert "contrast" not in saved and saved["num_contrast_actions"] == (100 if kind == "discrete" else 7)
+    assert ("contrast_boundary_prob" in torch.load(path / "init_tensors.pt")) == (kind == "continuous_tensor_faces")
+    loaded = load_model(path)
+    assert loaded.continuous == (kind != "discrete")
+    if kind != "discrete":
+        assert (loaded.num_contrast_actions, loaded.kl_contrast_actions, loaded.kl_contrast_weight,
+                loaded.num_next_candidates) == (7, 3, 0.5, 5)
+        torch.testing.assert_close(loaded.contrast_boundary_prob, loss.contrast_boundary_prob, rtol=0, atol=0)
+    torch.manual_seed(5)
+    a = loss(td)
+    torch.manual_seed(5)
+    b = loaded(td)
+    for key in ("loss_likelihood", "loss_kl", "reward_loc_mean"):
+        torch.testing.assert_close(a[key], b[key], rtol=0, atol=0)
+    # and it saves again in the grouped layout
+    again = json.loads((save_model(tmp_path / "again", loaded) / "model.json").read_text())["loss"]
+    assert ("contrast" in again) and "num_contrast_actions" not in again
 
 
 def test_tabular_round_trip(tmp_path):

@@ -10,7 +10,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import Bounded
 
-from torchrl_qvirl import QVIRLEncoder, QVIRLLoss
+from torchrl_qvirl import ContrastActions, QVIRLEncoder, QVIRLLoss
 from torchrl_qvirl.data import QVIRLReplay
 from torchrl_qvirl.envs import SimulatedContrastActions
 from torchrl_qvirl.envs.safety import make_safety_env
@@ -107,9 +107,10 @@ def test_replay_keeps_the_branches_beside_the_demonstration_rows():
 POINT = Bounded(low=torch.tensor([0.2, -0.1]), high=torch.tensor([0.2, -0.1]), shape=(2,))
 
 
-def _loss(**kw):
+def _loss(reduction="mean", **contrast):
     return QVIRLLoss(QVIRLEncoder(KnownPosterior(), in_keys=("observation", "action"), num_actions=None),
-                     action_spec=POINT, num_contrast_actions=3, kl="meanfield", gamma=0.9, num_expert=10, **kw)
+                     contrast=ContrastActions(action_spec=POINT, num_contrast_actions=3, **contrast), kl="meanfield",
+                     gamma=0.9, num_expert=10, reduction=reduction)
 
 
 def test_loss_contrast_term_is_the_kl_of_the_simulated_rewards():

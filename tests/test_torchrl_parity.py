@@ -12,7 +12,7 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.data import Bounded
 
-from torchrl_qvirl import DiscreteQVIRLActor, QVIRLEncoder, QVIRLLoss
+from torchrl_qvirl import ContrastActions, DiscreteQVIRLActor, QVIRLEncoder, QVIRLLoss
 from torchrl_qvirl.modules.action_box import scores_state_action_pairs
 from torchrl_qvirl.objectives.avril import AVRILLoss
 
@@ -108,7 +108,7 @@ def test_one_rule_for_continuous_actions():
         AVRILLoss(q_net, r_net)
     with pytest.raises(ValueError, match="a continuous-action encoder"):
         QVIRLLoss(QVIRLEncoder.mlp(OBS, None, action_dim=2, num_cells=(8,)))
-    assert AVRILLoss(q_net, r_net, action_spec=Bounded(-1.0, 1.0, shape=(2,))).continuous
+    assert AVRILLoss(q_net, r_net, contrast=ContrastActions(action_spec=Bounded(-1.0, 1.0, shape=(2,)))).continuous
 
 
 def test_plots_need_no_pyplot_and_leave_the_backend_alone(tmp_path):

@@ -20,7 +20,7 @@ from torchrl_qvirl.modules import (
     make_posterior_policy,
     risk_coefficient,
 )
-from torchrl_qvirl.objectives import PosteriorPolicyLoss, QVIRLLoss, RewardDistillationLoss
+from torchrl_qvirl.objectives import ContrastActions, PosteriorPolicyLoss, QVIRLLoss, RewardDistillationLoss
 from torchrl_qvirl.serialization import ModelSpecError, load_model, save_model
 
 __version__ = "0.1.0"
@@ -28,6 +28,7 @@ __version__ = "0.1.0"
 __all__ = [
     "THOMPSON_NUGGET",
     "ContinuousQVIRLActor",
+    "ContrastActions",
     "DiscreteQVIRLActor",
     "InputStandardizer",
     "ModelSpecError",

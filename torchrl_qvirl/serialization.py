@@ -5,7 +5,8 @@ needs: the encoder and its observation statistics, the kernel, α, γ, the rewar
 the sampling settings of App. B.3) plus the env's observation/action specs and the versions::
 
     <dir>/model.json       format version, library / torch / torchrl versions, the encoder's
-                           build_config, the loss's constructor arguments, the kernel, the specs,
+                           build_config, the loss's constructor arguments (its ContrastActions as
+                           one "contrast" entry, the box as a spec summary), the kernel, the specs,
                            user metadata (human-readable)
     <dir>/state_dict.pt    the loss's state_dict (encoder parameters, standardizer statistics,
                            kernel, dataset sizes, tensor priors and dynamics)
@@ -17,13 +18,16 @@ the sampling settings of App. B.3) plus the env's observation/action specs and t
 ``torch.save`` of the whole module would pickle code paths instead; this format loads with
 ``torch.load(weights_only=True)``. The directory is written atomically (a crash leaves the previous
 save whole), and only over a saved model (a folder of other files, or a file, is refused). A model
-saved before digests existed (no ``digests.json``, no ``files_sha256``) loads unverified. Not saved: a
+saved before digests existed (no ``digests.json``, no ``files_sha256``) loads unverified; one saved with
+the continuous-action settings as flat constructor arguments (``action_spec``, ``num_contrast_actions``, ...
+in model.json's ``"loss"``) loads into the same :class:`~torchrl_qvirl.objectives.ContrastActions`. Not saved: a
 ``proposal`` policy (trained by its own loss; pass it again), callable priors other than the library's
 (``StatePrior``, ``TiedStatePriorCovariance``; a clear error says so).
 """
 from __future__ import annotations
 
 import json
+from dataclasses import fields
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +36,7 @@ from torchrl.data import Bounded, Categorical, OneHot, TensorSpec
 
 from torchrl_qvirl.modules.encoder import QVIRLEncoder
 from torchrl_qvirl.modules.kernels import RBFKernel
+from torchrl_qvirl.objectives.contrast_actions import ContrastActions
 from torchrl_qvirl.objectives.qvirl import QVIRLLoss
 from torchrl_qvirl.record.atomic import atomic_directory
 from torchrl_qvirl.record.digests import DigestError, file_sha256, verify_folder
@@ -44,6 +49,8 @@ MODEL_KIND = "model"
 MODEL_FILE, STATE_FILE, INIT_FILE = "model.json", "state_dict.pt", "init_tensors.pt"
 #: The model.json entries load_model reads.
 _REQUIRED_ENTRIES = ("encoder", "kernel", "loss", "tensor_keys", "specs", "metadata")
+#: The loss's constructor argument holding its continuous-action settings (App. B.3).
+CONTRAST = "contrast"
 #: How many mismatched weights an architecture error lists.
 _MAX_SHOWN = 5
 
@@ -133,15 +140,56 @@ def _saved_callables() -> dict:
     return {cls.__name__: cls for cls in (StatePrior, TiedStatePriorCovariance)}
 
 
+def _contrast_to_json(contrast: ContrastActions | None) -> tuple[dict | None, dict]:
+    """A loss's :class:`ContrastActions` as (JSON-able fields, tensors keyed ``contrast.<field>``): the box
+    as its spec summary, no ``proposal`` (trained by its own loss, not part of the posterior), so no
+    proposed contrasts; None for a discrete-action loss."""
+    if contrast is None:
+        return None, {}
+    plain, tensors = {}, {}
+    for field in fields(ContrastActions):
+        value = getattr(contrast, field.name)
+        if field.name == "action_spec":
+            plain[field.name] = spec_summary(value)
+        elif field.name == "proposal":
+            continue
+        elif isinstance(value, torch.Tensor):
+            tensors[f"{CONTRAST}.{field.name}"] = value.detach().cpu().clone()
+        else:
+            plain[field.name] = value
+    plain["num_proposed_contrast"] = 0  # the proposal is not saved
+    return plain, tensors
+
+
+def _contrast_from_json(args: dict, tensors: dict) -> ContrastActions | None:
+    """The :class:`ContrastActions` of a saved loss, taken out of ``args`` (model.json's ``"loss"``) and
+    ``tensors`` (init_tensors.pt). A model saved with the settings as flat constructor arguments
+    (``action_spec``, ``num_contrast_actions``, ... beside ``gamma``; a tensor ``contrast_boundary_prob``
+    under its own name) is read the same way; its ``action_spec`` None was a discrete-action loss."""
+    names = [field.name for field in fields(ContrastActions)]
+    if CONTRAST in args:
+        saved = args.pop(CONTRAST)
+        group = {**(saved or {}), **{name: tensors.pop(f"{CONTRAST}.{name}") for name in names
+                                     if f"{CONTRAST}.{name}" in tensors}}
+    else:  # the flat layout
+        saved = args.get("action_spec")
+        group = {name: args.pop(name) for name in names if name in args}
+        group |= {name: tensors.pop(name) for name in names if name in tensors}
+    if saved is None:
+        return None
+    group.pop("proposal", None)
+    group["action_spec"] = _spec_from_summary(group["action_spec"])
+    return ContrastActions(**group)
+
+
 def _split_init_args(args: dict) -> tuple[dict, dict]:
     """The loss's constructor arguments as (JSON-able, tensors); unsupported ones raise."""
     plain, tensors = {}, {}
     known = _saved_callables()
     for name, value in args.items():
-        if name == "proposal":
-            continue  # trained by its own loss, not part of the posterior
-        if name == "action_spec":
-            plain[name] = spec_summary(value)
+        if name == CONTRAST:
+            plain[name], parts = _contrast_to_json(value)
+            tensors.update(parts)
         elif isinstance(value, torch.Tensor):
             tensors[name] = value.detach().cpu().clone()
         elif type(value).__name__ in known and isinstance(value, known[type(value).__name__]):
@@ -153,7 +201,6 @@ def _split_init_args(args: dict) -> tuple[dict, dict]:
                             f"use a number or a tensor, or save the state_dict yourself")
         else:
             plain[name] = value
-    plain["num_proposed_contrast"] = 0  # the proposal is not saved
     return plain, tensors
 
 
@@ -348,8 +395,8 @@ def load_model(path: str | Path, *, env=None, map_location: str | torch.device =
     build = {k: _key_from_json(v) if k.endswith("_key") else v for k, v in config["encoder"].items()}
     encoder = QVIRLEncoder.from_build_config(build)
     args = dict(config["loss"])
-    args["action_spec"] = _spec_from_summary(args.get("action_spec"))
     tensors = _load_tensors(path / INIT_FILE, config, map_location)
+    args[CONTRAST] = _contrast_from_json(args, tensors)
     known = _saved_callables()
     for name, value in list(args.items()):
         if isinstance(value, dict) and "callable" in value:  # a library prior saved by its tensors

@@ -28,7 +28,7 @@ import matplotlib.pyplot as plt
 import torch
 from tensordict import TensorDict
 
-from torchrl_qvirl import (InputStandardizer, PosteriorPolicyLoss, QVIRLEncoder, QVIRLLoss, make_posterior_policy,
+from torchrl_qvirl import (ContrastActions, InputStandardizer, PosteriorPolicyLoss, QVIRLEncoder, QVIRLLoss, make_posterior_policy,
                            risk_coefficient)
 from torchrl_qvirl.data import QVIRLReplay, load_demonstrations, trajectory_ids
 from torchrl_qvirl.envs.safety import make_safety_env
@@ -60,7 +60,8 @@ print(f"{trajectory_ids(demos).numel()} demonstrations, {demos.batch_size[0]} tr
 #
 # The expert's first action coordinate is often exactly on the box's face (the env clips actions), where
 # a uniform draw never lands; the loss's contrast actions are put on a face with the demonstrations' share
-# of face actions, per coordinate (``contrast_boundary_prob``).
+# of face actions, per coordinate (``contrast_boundary_prob`` of the loss's
+# :class:`~torchrl_qvirl.objectives.ContrastActions`, its sampled action sets of App. B.3).
 standardizer = InputStandardizer.from_data(demos["observation"])
 encoder = QVIRLEncoder.mlp(obs_dim, None, action_dim=action_spec.shape[-1], num_cells=(64, 64),
                            activation="relu", standardizer=standardizer)
@@ -72,9 +73,10 @@ on_face = (demos["action"].abs() - 1.0).abs() <= 1e-6
 face_share = on_face.float().mean(0)
 print("κ:", {name: round(kappa, 3) for name, kappa in kappas.items()}, "| share of face actions:",
       [round(share, 3) for share in face_share.tolist()])
-loss = QVIRLLoss(encoder, proposal=policies["QVIRL-mean"], num_next_candidates=100, alpha=1.0, gamma=0.99,
-                 prior_loc=0.0, prior_scale=1.0, num_expert=demos.batch_size[0], action_spec=action_spec,
-                 num_contrast_actions=100, kl="full", contrast_boundary_prob=face_share)
+contrast = ContrastActions(action_spec=action_spec, num_contrast_actions=100, proposal=policies["QVIRL-mean"],
+                           num_next_candidates=100, contrast_boundary_prob=face_share)
+loss = QVIRLLoss(encoder, alpha=1.0, gamma=0.99, prior_loc=0.0, prior_scale=1.0, num_expert=demos.batch_size[0],
+                 kl="full", contrast=contrast)
 
 # %%
 # Online training

@@ -17,7 +17,7 @@ the row of the transition that starts there):
 
 The branches keep the episode's task state (goal, hazards, step counter): a branch that would reach the
 goal sees the goal where it was (the real step re-samples it). Used by
-:class:`~torchrl_qvirl.objectives.QVIRLLoss` with ``kl_contrast_next="simulated"``.
+:class:`~torchrl_qvirl.objectives.QVIRLLoss` with ``contrast=ContrastActions(..., kl_contrast_next="simulated")``.
 """
 from __future__ import annotations
 

@@ -123,7 +123,7 @@ def make_continuous_avril_networks(
 ) -> tuple[TensorDictModule, TensorDictModule]:
     """Continuous-action AVRIL networks: Q over (s, a) (``action_value [*B, 1]``) and a state-only
     reward encoder (``reward_loc``, ``reward_log_scale`` ``[*B, 1]``), for
-    ``AVRILLoss(..., action_spec=...)``."""
+    ``AVRILLoss(..., contrast=ContrastActions(action_spec=...))``."""
     q_net = TensorDictModule(_ConcatInputs(_mlp(obs_dim + action_dim, 1, num_cells, activation), standardizer),
                              in_keys=[observation_key, action_key], out_keys=["action_value"])
     body = _mlp(obs_dim, 2, num_cells, activation)

@@ -13,6 +13,7 @@ from torchrl.objectives.common import LossModule
 
 from torchrl_qvirl.functional import gaussian_kl
 from torchrl_qvirl.modules.action_box import action_box, scores_state_action_pairs, uniform_box_actions
+from torchrl_qvirl.objectives.contrast_actions import ContrastActions
 from torchrl_qvirl.objectives.conventions import LossConventionsMixin, unique_keys
 
 __all__ = ["AVRILLoss", "add_next_action"]
@@ -85,11 +86,14 @@ class AVRILLoss(LossConventionsMixin, LossModule):
         reduction: over the rows of each term, as TorchRL's ``BCLoss``: ``"mean"`` (default),
             ``"sum"`` or ``"none"`` (``loss_likelihood [B_E]``, ``loss_kl`` / ``loss_td`` per TD row).
         next_action: ``"demonstrated"`` (default) or ``"max"``.
-        action_spec, num_contrast_actions: continuous actions (the QVIRL paper's App. B.3 applied to
-            AVRIL): ``q_network`` reads (s, a) and writes ``action_value [*B]`` or ``[*B, 1]``; the
-            action NLL is a softmax over the expert action and ``num_contrast_actions`` uniform
-            actions from the ``Bounded`` spec; argmax_a' Q(s', a') runs over as many uniform
-            candidates; the reward network is state-only (``[*B, 1]``).
+        contrast: continuous actions (the QVIRL paper's App. B.3 applied to AVRIL), required for a
+            ``q_network`` over (s, a) writing ``action_value [*B]`` or ``[*B, 1]``: a
+            :class:`~torchrl_qvirl.objectives.ContrastActions` whose ``action_spec`` is the box and
+            ``num_contrast_actions`` C the uniform contrasts: the action NLL is a softmax over the expert
+            action and C uniform actions; argmax_a' Q(s', a') runs over as many uniform candidates; the
+            reward network is state-only (``[*B, 1]``). Its other fields (KL contrasts, a proposal,
+            ``num_next_candidates``, face atoms) are QVIRL's and must keep their defaults here.
+            ``None`` (default): discrete actions.
 
     Examples:
         >>> import torch
@@ -142,8 +146,7 @@ class AVRILLoss(LossConventionsMixin, LossModule):
         lambda_td: float = 1.0,
         prior_scale: float = 1.0,
         next_action: Literal["demonstrated", "max"] = "demonstrated",
-        action_spec=None,
-        num_contrast_actions: int = 100,
+        contrast: ContrastActions | None = None,
         reduction: Literal["mean", "sum", "none"] = "mean",
     ):
         super().__init__()
@@ -159,21 +162,29 @@ class AVRILLoss(LossConventionsMixin, LossModule):
         if next_action not in ("demonstrated", "max"):
             raise ValueError(f"next_action must be 'demonstrated' or 'max', got {next_action!r}")
         self.continuous = scores_state_action_pairs(q_network, self.tensor_keys.action)
-        if action_spec is not None and not self.continuous:
+        if contrast is not None and not self.continuous:
             raise ValueError(f"continuous AVRIL needs a Q-network over (s, a): its in_keys {q_network.in_keys} "
                              f"lack the action key {self.tensor_keys.action!r}")
+        num_contrast_actions = 100
         if self.continuous:
-            if action_spec is None:
+            if contrast is None:
                 raise ValueError("a Q-network over (s, a) (continuous actions) needs action_spec=Bounded(...) "
-                                 "to draw the contrast actions")
-            space = getattr(action_spec, "space", None)
-            if not hasattr(space, "low"):
-                raise TypeError(f"action_spec must be a Bounded spec for continuous actions, got {type(action_spec).__name__}")
-            if num_contrast_actions < 1:
-                raise ValueError(f"num_contrast_actions must be >= 1, got {num_contrast_actions}")
-            low, high = action_box(action_spec)
+                                 "to draw the contrast actions: pass contrast=ContrastActions(action_spec=...)")
+            if not isinstance(contrast, ContrastActions):
+                raise TypeError(f"contrast must be a ContrastActions, got {type(contrast).__name__}")
+            prob = contrast.contrast_boundary_prob  # checked: a nonzero tensor, or a float
+            given = [name for name, set_ in (("kl_contrast_actions", bool(contrast.kl_contrast_actions)),
+                                             ("proposal", contrast.proposal is not None),
+                                             ("num_next_candidates", contrast.num_next_candidates is not None),
+                                             ("contrast_boundary_prob", isinstance(prob, torch.Tensor) or bool(prob)))
+                     if set_]
+            if given:
+                raise ValueError(f"AVRILLoss draws uniform contrasts only (ContrastActions' action_spec and "
+                                 f"num_contrast_actions); {', '.join(given)} are QVIRLLoss's")
+            low, high = action_box(contrast.action_spec)
             self.register_buffer("action_low", low)
             self.register_buffer("action_high", high)
+            num_contrast_actions = contrast.num_contrast_actions
         self.num_contrast_actions = int(num_contrast_actions)
         self.convert_to_functional(q_network, "q_network")
         self.convert_to_functional(reward_network, "reward_network")

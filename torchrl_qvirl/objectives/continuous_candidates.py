@@ -4,8 +4,9 @@ Eq. 9's contrast set, Eq. 6's next-state argmax over sampled candidates, and Eq.
 actions (their next states recorded or simulated) all replace "every action" by actions drawn from the
 box (:func:`~torchrl_qvirl.modules.action_box.uniform_box_actions`, or proposed by a policy). This mixin
 holds those draws and the grouped encoder calls that score them; :class:`~torchrl_qvirl.objectives.QVIRLLoss`
-uses it (its attributes: ``action_low/high``, ``num_contrast_actions``, ``num_next_candidates``,
-``kl_contrast_*``, ``contrast_boundary_prob``, ``_proposal``, ``kernel``, ``gamma``).
+uses it (its attributes, set from its :class:`~torchrl_qvirl.objectives.ContrastActions`: ``action_low/high``,
+``num_contrast_actions``, ``num_next_candidates``, ``kl_contrast_*``, ``contrast_boundary_prob``, ``_proposal``;
+and ``kernel``, ``gamma``).
 """
 from __future__ import annotations
 

@@ -5,7 +5,8 @@ import copy
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
+from types import SimpleNamespace
 from typing import Literal
 
 import torch
@@ -13,14 +14,13 @@ from tensordict import TensorDict, TensorDictBase, TensorDictParams
 from tensordict.nn import TensorDictModule, dispatch
 from tensordict.utils import NestedKey, unravel_key
 from torch import nn
-from torchrl.data.tensor_specs import Bounded
 from torchrl.objectives.common import LossModule
 
 from torchrl_qvirl.functional import gaussian_kl, meanfield_log_prob_at
-from torchrl_qvirl.modules.action_box import (action_box, canonical_action_space, check_boundary_prob,
-                                              scores_state_action_pairs, set_boundary_prob)
+from torchrl_qvirl.modules.action_box import action_box, canonical_action_space, scores_state_action_pairs, set_boundary_prob
 from torchrl_qvirl.modules.kernels import RBFKernel
 from torchrl_qvirl.objectives.continuous_candidates import ContinuousCandidatesMixin
+from torchrl_qvirl.objectives.contrast_actions import ContrastActions
 from torchrl_qvirl.objectives.conventions import LossConventionsMixin, under_sampling_mode, unique_keys
 from torchrl_qvirl.objectives.entries import get_entry as _get
 from torchrl_qvirl.objectives.inferred_alpha import ALPHA_DEFAULTS, ALPHA_INIT_SCALE, InferredAlphaMixin, _check_alpha
@@ -32,6 +32,8 @@ __all__ = ["QVIRLLoss", "PriorValue", "KERNEL_NUGGET"]
 #: KL-point TensorDict (with observation and action entries) to a ``[*B]`` tensor.
 PriorValue = float | torch.Tensor | Callable[[TensorDictBase], torch.Tensor]
 
+# A discrete-action loss's sampled-set attributes: ContrastActions' defaults (nothing is drawn).
+_DISCRETE = SimpleNamespace(**{f.name: f.default for f in fields(ContrastActions) if f.name != "action_spec"})
 
 
 class QVIRLLoss(LossConventionsMixin, RewardTermsMixin, ContinuousCandidatesMixin, InferredAlphaMixin, LossModule):
@@ -101,38 +103,14 @@ class QVIRLLoss(LossConventionsMixin, RewardTermsMixin, ContinuousCandidatesMixi
         action_space: ``"categorical"`` (integer ``[*B]`` or ``[*B, 1]``) or ``"one_hot"``
             (``[*B, A]``); ``None`` infers it from the action's shape.
         transition, terminal, state_observations: known finite dynamics (see above).
-        action_spec, num_contrast_actions: continuous actions (App. B.3), for an encoder over
-            (s, a) pairs: Eq. 9 runs over the expert action plus ``num_contrast_actions`` actions
-            drawn uniformly from the ``Bounded`` spec, and the next-state argmax of Eq. 6 over as
-            many uniform candidates (the paper uses 100).
-        kl_contrast_actions, kl_contrast_weight: continuous actions only. App. B.3 replaces the
-            action space by the sampled actions "in all equations", Eq. 10's KL over S×A included.
-            With ``kl_contrast_actions = M > 0`` each KL row (s, a, s') adds the mean-field KL of
-            R(s, a_m) ≈ Q(s, a_m) - γ Q(s', â') for M uniform actions a_m, the next state of the
-            recorded transition standing in for that of a_m (one short control step apart), weighted
-            ``kl_contrast_weight`` / M per row (so the M actions count as ``kl_contrast_weight``
-            extra actions of the state). Default 0: the KL runs over recorded (s, a) only.
-        kl_contrast_next: ``"recorded"`` (above: the row's next state stands in for each a_m's) or
-            ``"simulated"`` (simulated contrast actions): the M actions and the next state each reaches are
-            read from the KL rows' ``"contrast_action"`` ``[B, M, act]`` and
-            ``"contrast_next_observation"`` ``[B, M, obs]`` entries (recorded at collection time by
-            :class:`~torchrl_qvirl.envs.SimulatedContrastActions`), so R(s, a_m) = Q(s, a_m) − γ Q(s'_m, â'_m)
-            with â'_m the argmax of Eq. 6 at s'_m (branches are non-terminal). Rows without such entries
-            (``"contrast_valid"`` False, as :class:`~torchrl_qvirl.data.QVIRLReplay` pads the
-            demonstrations' rows; or a batch of expert rows only) add no contrast term.
-        proposal, num_proposed_contrast, num_next_candidates: continuous actions only (App. B.3's
-            suggested improvement). ``proposal``, a probabilistic actor (e.g. the mean apprentice of
-            :func:`~torchrl_qvirl.modules.make_posterior_policy`, trained by
-            :class:`~torchrl_qvirl.objectives.PosteriorPolicyLoss`), is called without autograd and
-            not registered as a submodule: ``num_proposed_contrast`` of the C contrast actions of
-            Eq. 9 are its samples at the expert state, and its deterministic action at s' is one of
-            the ``num_next_candidates`` (default C) candidates of Eq. 6's argmax.
-        contrast_boundary_prob: continuous actions only: each coordinate of every sampled action
-            (Eq. 9's contrasts, Eq. 6's candidates, the KL contrasts) sits on its nearer face of the
-            box with this probability (a number, or a tensor ``[act]``, e.g. the demonstrations'
-            :func:`~torchrl_qvirl.modules.action_box.face_share`) (:func:`~torchrl_qvirl.modules.action_box.uniform_box_actions`);
-            default 0, the paper's uniform draws. For envs that clip actions to the box, whose
-            experts saturate.
+        contrast: continuous actions (App. B.3), required for an encoder over (s, a) pairs: a
+            :class:`~torchrl_qvirl.objectives.ContrastActions` holding the ``Bounded`` action box and
+            the sampled action sets that stand in for "every action": Eq. 9 over the expert action
+            plus ``num_contrast_actions`` contrast actions (the paper uses 100), Eq. 6's next-state
+            argmax over ``num_next_candidates`` candidates, optionally Eq. 10's KL at
+            ``kl_contrast_actions`` sampled actions per KL row (their next states recorded or
+            simulated), a ``proposal`` policy and face atoms (``contrast_boundary_prob``); see its
+            fields. ``None`` (default): discrete actions (Eq. 9 over all of them).
         reduction: ``"mean"`` (default): ``loss_likelihood + loss_kl = -ELBO / N_E``; ``"sum"``: both
             times B_E (−ELBO's minibatch estimate over B_E rows); ``"none"``: ``loss_likelihood [B_E]``
             and ``loss_kl [B_KL]`` (``[S·A]`` with known dynamics), the per-row terms whose sums are
@@ -160,6 +138,13 @@ class QVIRLLoss(LossConventionsMixin, RewardTermsMixin, ContinuousCandidatesMixi
         ['loss_alpha_kl', 'loss_kl', 'loss_likelihood']
         >>> round(float(inferred.alpha_posterior().mean), 4)       # q(α) starts at LogNormal(0, 0.1²)
         1.005
+        >>> from torchrl.data import Bounded
+        >>> from torchrl_qvirl import ContrastActions
+        >>> box = Bounded(low=-1.0, high=1.0, shape=(2,))          # continuous actions: an encoder over (s, a)
+        >>> continuous = QVIRLLoss(QVIRLEncoder.mlp(4, None, action_dim=2, num_cells=(16,)),
+        ...                        contrast=ContrastActions(action_spec=box, num_contrast_actions=32))
+        >>> continuous.num_next_candidates                         # Eq. 6's argmax over as many draws
+        32
     """
 
     @dataclass
@@ -220,15 +205,7 @@ class QVIRLLoss(LossConventionsMixin, RewardTermsMixin, ContinuousCandidatesMixi
         transition: torch.Tensor | None = None,
         terminal: torch.Tensor | None = None,
         state_observations: torch.Tensor | None = None,
-        action_spec: Bounded | None = None,
-        num_contrast_actions: int = 100,
-        kl_contrast_actions: int = 0,
-        kl_contrast_weight: float = 1.0,
-        kl_contrast_next: Literal["recorded", "simulated"] = "recorded",
-        proposal: TensorDictModule | None = None,
-        num_proposed_contrast: int = 0,
-        num_next_candidates: int | None = None,
-        contrast_boundary_prob: float | torch.Tensor = 0.0,
+        contrast: ContrastActions | None = None,
         reduction: Literal["mean", "sum", "none"] = "mean",
     ):
         # the constructor's arguments, for save_model / load_model (torchrl_qvirl.serialization)
@@ -237,41 +214,20 @@ class QVIRLLoss(LossConventionsMixin, RewardTermsMixin, ContinuousCandidatesMixi
         self._init_args = init_args
         self.continuous = scores_state_action_pairs(encoder, self.tensor_keys.action)
         if self.continuous:
-            if not isinstance(action_spec, Bounded):
+            if contrast is None:
                 raise ValueError(
                     "a continuous-action encoder (scoring (s, a) pairs) needs action_spec=Bounded(...) "
-                    "to draw the contrast actions of App. B.3"
+                    "to draw the contrast actions of App. B.3: pass contrast=ContrastActions(action_spec=...)"
                 )
-            if num_contrast_actions < 1:
-                raise ValueError(f"num_contrast_actions must be >= 1, got {num_contrast_actions}")
+            if not isinstance(contrast, ContrastActions):
+                raise TypeError(f"contrast must be a ContrastActions, got {type(contrast).__name__}")
             if transition is not None:
                 raise ValueError("known tabular dynamics need a discrete-action encoder")
-        if kl_contrast_actions < 0:
-            raise ValueError(f"kl_contrast_actions must be >= 0, got {kl_contrast_actions}")
-        if kl_contrast_actions and not self.continuous:
-            raise ValueError("kl_contrast_actions needs a continuous-action encoder (discrete actions: use known dynamics)")
-        if proposal is not None or num_proposed_contrast or num_next_candidates is not None:
-            if not self.continuous:
-                raise ValueError("proposal / num_proposed_contrast / num_next_candidates need a continuous-action encoder")
-        if proposal is not None and not hasattr(proposal, "get_dist"):
-            raise TypeError(f"proposal must be a probabilistic actor with get_dist, got {type(proposal).__name__}")
-        if num_proposed_contrast and proposal is None:
-            raise ValueError("num_proposed_contrast > 0 needs a proposal policy")
-        if not 0 <= num_proposed_contrast <= num_contrast_actions:
-            raise ValueError(f"num_proposed_contrast must be in [0, num_contrast_actions={num_contrast_actions}], got {num_proposed_contrast}")
-        if num_next_candidates is not None and num_next_candidates < 1:
-            raise ValueError(f"num_next_candidates must be >= 1, got {num_next_candidates}")
-        contrast_boundary_prob = check_boundary_prob(contrast_boundary_prob, "contrast_boundary_prob")
-        if (isinstance(contrast_boundary_prob, torch.Tensor) or contrast_boundary_prob) and not self.continuous:
-            raise ValueError("contrast_boundary_prob needs a continuous-action encoder")
-        if kl_contrast_next not in ("recorded", "simulated"):
-            raise ValueError(f"kl_contrast_next must be 'recorded' or 'simulated', got {kl_contrast_next!r}")
-        if kl_contrast_next == "simulated" and not kl_contrast_actions:
-            raise ValueError("kl_contrast_next='simulated' needs kl_contrast_actions = M > 0 (the branches per state)")
-        if kl_contrast_weight < 0:
-            raise ValueError(f"kl_contrast_weight must be >= 0, got {kl_contrast_weight}")
-        if kl_contrast_actions and (callable(prior_loc) or callable(prior_scale)):
-            raise ValueError("kl_contrast_actions needs a constant reward prior (a callable prior sees only recorded actions)")
+            if contrast.kl_contrast_actions and (callable(prior_loc) or callable(prior_scale)):
+                raise ValueError("kl_contrast_actions needs a constant reward prior (a callable prior sees only recorded actions)")
+        elif contrast is not None:
+            raise ValueError("contrast=ContrastActions(...) needs a continuous-action encoder (scoring (s, a) pairs); "
+                             "with discrete actions Eq. 9 runs over all of them (for the KL at every action: use known dynamics)")
         alpha_kwargs = {"alpha_prior_loc": alpha_prior_loc, "alpha_prior_scale": alpha_prior_scale, "alpha_init": alpha_init}
         learn_alpha = _check_alpha(alpha, **alpha_kwargs)
         if not 0.0 <= gamma < 1.0:
@@ -292,18 +248,19 @@ class QVIRLLoss(LossConventionsMixin, RewardTermsMixin, ContinuousCandidatesMixi
             raise ValueError("reduction='none' needs per-point KL terms: kl='meanfield' (the full KL is one joint term)")
         self.reduction = reduction
         self.convert_to_functional(encoder, "encoder_network")
-        self.num_contrast_actions = int(num_contrast_actions)
-        self.kl_contrast_actions = int(kl_contrast_actions)
-        self.kl_contrast_weight = float(kl_contrast_weight)
-        self.kl_contrast_next = kl_contrast_next
-        self._proposal = [proposal]  # a reference, not a submodule: the policy is trained by its own loss
-        self.num_proposed_contrast = int(num_proposed_contrast)
-        self.num_next_candidates = int(num_next_candidates) if num_next_candidates is not None else self.num_contrast_actions
+        c = contrast if contrast is not None else _DISCRETE
+        self.num_contrast_actions = int(c.num_contrast_actions)
+        self.kl_contrast_actions = int(c.kl_contrast_actions)
+        self.kl_contrast_weight = float(c.kl_contrast_weight)
+        self.kl_contrast_next = c.kl_contrast_next
+        self._proposal = [c.proposal]  # a reference, not a submodule: the policy is trained by its own loss
+        self.num_proposed_contrast = int(c.num_proposed_contrast)
+        self.num_next_candidates = int(c.num_next_candidates) if c.num_next_candidates is not None else self.num_contrast_actions
         if self.continuous:
-            low, high = action_box(action_spec)  # one action's box (batched-env specs are [*B, act])
+            low, high = action_box(c.action_spec)  # one action's box (batched-env specs are [*B, act])
             self.register_buffer("action_low", low)
             self.register_buffer("action_high", high)
-            set_boundary_prob(self, "contrast_boundary_prob", contrast_boundary_prob, low)
+            set_boundary_prob(self, "contrast_boundary_prob", c.contrast_boundary_prob, low)
         else:
             self.contrast_boundary_prob = 0.0
         self.kernel = kernel if kernel is not None else RBFKernel()
