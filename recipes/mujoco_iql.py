@@ -28,8 +28,9 @@ from torchrl_qvirl.envs.mujoco import check_mujoco_env_name, make_mujoco_env
 from torchrl_qvirl.record.atomic import atomic_write_json
 from torchrl_qvirl.record.provenance import provenance
 from torchrl_qvirl.record.reward_recovery import reward_recovery
+from torchrl_qvirl.trainers import TrainingLoop
 from torchrl_qvirl.trainers.checkpoint import config_checkpointer
-from torchrl_qvirl.trainers.iql import train_iql
+from torchrl_qvirl.trainers.iql import make_iql_members, make_iql_update
 
 #: The config entries IQL's members depend on (their checkpoint's tag).
 IQL_KEYS = ("task", "dataset", "seeds", "rewards", "demonstration", "num_expert_trajectories", "lcb_quantile",
@@ -94,20 +95,30 @@ def main(cfg: DictConfig) -> dict:
         print(f"wrote {results} (iql.train=false: no IQL)")
         return out
     members = member_names(cfg)
-    replay = RelabelledReplay(dataset, torch.stack(columns), batch_size=cfg.iql.batch_size,
-                              seeds=[seed for _, seed in members], squeeze=len(members) == 1)
-    _, stats = train_iql(replay, info.obs_dim, env.action_spec, iql_config(cfg), seeds=[seed for _, seed in members],
-                         standardizer=observation_standardizer(cfg, dataset),
-                         checkpoint=config_checkpointer(cfg, f"{row}/{cfg.demonstration}/iql", keys=IQL_KEYS),
-                         evaluate=lambda losses, step: evaluate_members(cfg, losses, step),
-                         evaluate_every=cfg.eval.every, progress=cfg.progress)
+    seeds = [seed for _, seed in members]
+    replay = RelabelledReplay(dataset, torch.stack(columns), batch_size=cfg.iql.batch_size, seeds=seeds,
+                              squeeze=len(members) == 1)
+    iql = iql_config(cfg)
+    module = make_iql_members(info.obs_dim, env.action_spec, iql, seeds, standardizer=observation_standardizer(cfg, dataset))
+    update, optimizer, scheduler = make_iql_update(module, iql)  # IQL loss, Adam, Polyak targets, the actor's schedule
+    losses = lambda: [module.member(i) for i in range(len(members))] if len(members) > 1 else [module]  # noqa: E731
+    with TrainingLoop(iql.iterations, stateful={"loss": module, "optimizer": optimizer, "scheduler": scheduler, "replay": replay},
+                      checkpoint=config_checkpointer(cfg, f"{row}/{cfg.demonstration}/iql", keys=IQL_KEYS),
+                      evaluate=lambda step: evaluate_members(cfg, losses(), step), evaluate_every=cfg.eval.every,
+                      summarise=lambda it, out, extra: {k: v.detach().float().mean().item() for k, v in out.items()},
+                      log_every=5000, progress=cfg.progress, desc=f"iql x{len(members)}", prefix="iql") as loop:
+        for step in loop:
+            batch = replay.sample()      # a batch of every member's own reward column
+            loop.record(*update(batch))  # one vmapped step of all members; the evaluations run inside the loop
+    stats = loop.result()
     final = stats["evaluations"][-1]
     for reward, seed in members:
         key = f"{reward}/seed{seed}"
         out["iql"][key] = {"reward": reward, "seed": seed, "normalised": final[key], "returns": final["returns"][key],
                            "curve": [[e["iteration"], e[key]] for e in stats["evaluations"]]}
     out["iql_timing"] = {"members": len(members), "iterations": cfg.iql.iterations,
-                         "iterations_per_second": stats["iterations_per_second"], "resumed_from": stats["resumed_from"]}
+                         "iterations_per_second": (iql.iterations - (stats["resumed_from"] or 0)) / stats["seconds"],
+                         "resumed_from": stats["resumed_from"]}
     out["seconds"] = time.perf_counter() - start
     atomic_write_json(results, out)
     print(f"wrote {results}")
