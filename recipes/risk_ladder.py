@@ -6,6 +6,7 @@ every shortest path crosses it. Each rung is one command:
 
     python recipes/risk_ladder.py rung=exact              # known dynamics: NUTS reference and tabular QVIRL
     python recipes/risk_ladder.py rung=unknown_dynamics   # Eq. 15 on sampled transitions, KL on visited rows
+    python recipes/risk_ladder.py rung=function_approximation   # the same with an MLP encoder over (row, col)
 
 For each seed (its own demonstrations; the same for every method) and method, the mean and the
 risk-averse (μ − κσ, κ for the 0.1-quantile) apprentices are evaluated from the test starts:
@@ -13,9 +14,9 @@ hazard-visit rate and return. Writes ``<results_dir>/risk_ladder_<rung>.json`` a
 """
 from __future__ import annotations
 
+import json
 import shlex
 import sys
-import time
 from pathlib import Path
 
 import hydra
@@ -26,15 +27,18 @@ from tensordict import TensorDict
 from torchrl_qvirl import QVIRLEncoder, QVIRLLoss, risk_coefficient
 from torchrl_qvirl.data import QVIRLReplay
 from torchrl_qvirl.envs.hazard_gridworld import hazard_gridworld, perturbed_transitions
+from torchrl_qvirl.modules import TabularQPosterior
 from torchrl_qvirl.record.atomic import atomic_write_json
 from torchrl_qvirl.record.provenance import provenance
 from torchrl_qvirl.reference import nuts_reward_posterior
-from torchrl_qvirl.trainers import fit_tabular_qvirl
+from torchrl_qvirl.trainers import TrainingLoop, fit_tabular_qvirl, make_update
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # the recipe's utils (see classic_control.py)
 from risk_ladder_utils import (  # noqa: E402
+    RUNG_BELOW,
     PosteriorTables,
     apprentice_policies,
+    cell_coordinates,
     check_config,
     evaluate_policy,
     load_tables,
@@ -43,6 +47,7 @@ from risk_ladder_utils import (  # noqa: E402
     plot_maps,
     summarise_seeds,
     tables_to_json,
+    to_coordinates,
     uncertainty_diagnostics,
     visited_kl_rows,
 )
@@ -67,18 +72,28 @@ def fit_exact(method: str, exp, cfg: DictConfig, seed: int) -> PosteriorTables:
                            diagnostics={"final": fit.history[-1]})
 
 
-def q_table(loss: QVIRLLoss) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(μ_Q, σ_Q)`` ``[S, A]`` of a tabular encoder trained inside ``loss`` (its parameters live in the loss)."""
+def q_table(loss: QVIRLLoss, observations: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(μ_Q, σ_Q)`` ``[S, A]`` of the encoder trained inside ``loss`` (its parameters live in the loss): a
+    tabular encoder's table, or an MLP encoder evaluated on ``observations`` (``[S, obs_dim]``, one row per
+    state: the cells' coordinates)."""
     with loss.encoder_network_params.to_module(loss.encoder_network), torch.no_grad():
-        q_loc, q_scale, _ = loss.encoder_network.module.table()
+        module = loss.encoder_network.module
+        if isinstance(module, TabularQPosterior):
+            q_loc, q_scale, _ = module.table()
+        elif observations is None:
+            raise ValueError("q_table of an MLP encoder needs the states' observations [S, obs_dim]")
+        else:
+            q_loc, q_scale, _ = module(observations)
     return q_loc.detach().clone(), q_scale.detach().clone()
 
 
-def _collect(loss: QVIRLLoss, exp, cfg: DictConfig, generator: torch.Generator, keys) -> TensorDict:
-    """Transitions of the ε-perturbed mean apprentice (argmax μ_Q of the current table) from ``online.starts``."""
+def _collect(loss: QVIRLLoss, exp, cfg: DictConfig, generator: torch.Generator, keys,
+             observations: torch.Tensor | None = None) -> TensorDict:
+    """Transitions of the ε-perturbed mean apprentice (argmax μ_Q of the current table) from ``online.starts``
+    (one-hot observations)."""
     mdp = exp.mdp
     starts = exp.expert_starts if cfg.online.starts == "expert" else tuple(int(s) for s in (~mdp.terminal).nonzero().reshape(-1))
-    policy = q_table(loss)[0].argmax(-1)
+    policy = q_table(loss, observations)[0].argmax(-1)
     online = perturbed_transitions(mdp, policy, starts, cfg.online.episodes_per_start, epsilon=cfg.online.epsilon,
                                    max_steps=cfg.eval.max_steps, generator=generator)
     return online.select(*keys)
@@ -89,10 +104,19 @@ def _pairs(transitions: TensorDict, num_actions: int) -> int:
     return int(torch.unique(transitions.get("observation").argmax(-1) * num_actions + transitions.get("action")).numel())
 
 
+def _history_row(it: int, out, extra) -> dict:
+    """A logged row of :func:`fit_unknown_dynamics`: the total loss (−ELBO / N_E), its KL part, the expert accuracy."""
+    return {"loss": (out["loss_likelihood"] + out["loss_kl"]).item(), "loss_kl": out["loss_kl"].item(),
+            "expert_accuracy": out["expert_accuracy"].item()}
+
+
 def fit_unknown_dynamics(method: str, exp, cfg: DictConfig, seed: int) -> PosteriorTables:
-    """Tabular QVIRL without the dynamics (App. B.2): Eq. 15 on sampled transitions, the KL on the expert's
+    """QVIRL without the dynamics (App. B.2): Eq. 15 on sampled transitions, the KL on the expert's
     transitions and on those of the ε-perturbed mean apprentice, collected every ``online.collect_every``
-    steps. ``online.kl_set`` picks the KL set's weighting:
+    steps. The encoder: tabular (``rung=unknown_dynamics``) over the one-hot cell, or
+    (``rung=function_approximation``) :meth:`QVIRLEncoder.mlp` over the cell's coordinates in [−1, 1]
+    (:func:`cell_coordinates`), with the ``mlp`` settings. The transitions stay one-hot here (the KL rows, the
+    visited pairs); the loss's batches carry coordinates. ``online.kl_set`` picks the KL set's weighting:
 
     * ``replay``: the Safety recipe's mix (``recipes/safety_utils.py``): a :class:`QVIRLReplay` with expert and
       online storages, minibatches of ``online.batch_size`` expert rows and as many KL rows, a share
@@ -102,11 +126,22 @@ def fit_unknown_dynamics(method: str, exp, cfg: DictConfig, seed: int) -> Poster
       (s, a) (:func:`visited_kl_rows`).
     """
     kl = method.split("_", 1)[0]
-    mdp, q, o = exp.mdp, cfg.qvirl, cfg.online
+    mdp, o = exp.mdp, cfg.online
+    mlp = cfg.rung == "function_approximation"
+    q = cfg.mlp if mlp else cfg.qvirl
     generator = torch.Generator().manual_seed(seed)
     torch.manual_seed(seed)
-    encoder = QVIRLEncoder.tabular(mdp.num_states, mdp.num_actions, embedding_dim=q.embedding_dim,
-                                   init_scale=cfg.env.prior_scale, generator=generator)
+    if mlp:
+        observations = cell_coordinates(exp)
+        encoder = QVIRLEncoder.mlp(obs_dim=observations.shape[-1], num_actions=mdp.num_actions,
+                                   embedding_dim=q.embedding_dim, num_cells=list(q.num_cells),
+                                   init_scale=cfg.env.prior_scale)
+        inputs = lambda td: to_coordinates(td, observations)  # noqa: E731
+    else:
+        observations = None
+        encoder = QVIRLEncoder.tabular(mdp.num_states, mdp.num_actions, embedding_dim=q.embedding_dim,
+                                       init_scale=cfg.env.prior_scale, generator=generator)
+        inputs = lambda td: td  # noqa: E731
     expert = exp.demonstrations.select("observation", "action", ("next", "observation"), ("next", "terminated"))
     keys = list(expert.keys(include_nested=True, leaves_only=True))
     replay_mix = o.kl_set == "replay"
@@ -114,34 +149,31 @@ def fit_unknown_dynamics(method: str, exp, cfg: DictConfig, seed: int) -> Poster
                      num_expert=expert.shape[0] if replay_mix else None)
     optimizer = torch.optim.Adam(loss.parameters(), lr=q.lr)
     scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, q.iterations, eta_min=q.lr * 0.01)
+    update = make_update(loss, optimizer)
     if replay_mix:
         p = o.expert_kl_proportion
-        replay = QVIRLReplay(expert, online_capacity=o.online_capacity, batch_size=o.batch_size, kl_batch_size=o.batch_size,
-                             proportions={"expert": p, "online": 1.0 - p}, seed=seed)
-    transitions, kl_rows = expert, visited_kl_rows(expert)
-    history, start = [], time.perf_counter()
-    for it in range(q.iterations):
-        if it > 0 and it % o.collect_every == 0:  # the perturbed apprentice's rows join the KL set
-            online = _collect(loss, exp, cfg, generator, keys)
-            transitions = torch.cat([transitions, online])
-            if replay_mix:
-                replay.extend_online(online)
-            else:
-                kl_rows = visited_kl_rows(transitions)
-        batch = replay.sample() if replay_mix else TensorDict(expert=exp.demonstrations, kl=kl_rows)
-        out = loss(batch)
-        total = out["loss_likelihood"] + out["loss_kl"]
-        optimizer.zero_grad(set_to_none=True)
-        total.backward()
-        optimizer.step()
-        scheduler.step()
-        if it % max(1, q.iterations // 10) == 0 or it == q.iterations - 1:
-            history.append({"iteration": it, "loss": total.item(), "loss_kl": out["loss_kl"].item(),
-                            "expert_accuracy": out["expert_accuracy"].item()})
-    q_loc, q_scale = q_table(loss)
+        replay = QVIRLReplay(inputs(expert), online_capacity=o.online_capacity, batch_size=o.batch_size,
+                             kl_batch_size=o.batch_size, proportions={"expert": p, "online": 1.0 - p}, seed=seed)
+    demonstrations = inputs(exp.demonstrations)
+    transitions, kl_rows = expert, inputs(visited_kl_rows(expert))
+    with TrainingLoop(q.iterations, stateful={"loss": loss, "optimizer": optimizer, "scheduler": scheduler},
+                      summarise=_history_row, log_every=max(1, q.iterations // 10), progress=False) as loop:
+        for step in loop:
+            if step > 0 and step % o.collect_every == 0:  # the perturbed apprentice's rows join the KL set
+                online = _collect(loss, exp, cfg, generator, keys, observations)
+                transitions = torch.cat([transitions, online])
+                if replay_mix:
+                    replay.extend_online(inputs(online))
+                else:
+                    kl_rows = inputs(visited_kl_rows(transitions))
+            batch = replay.sample() if replay_mix else TensorDict(expert=demonstrations, kl=kl_rows)
+            loop.record(*update(batch))
+            scheduler.step()
+    result = loop.result()
+    q_loc, q_scale = q_table(loss, observations)
     online_rows = transitions.shape[0] - expert.shape[0]
-    return PosteriorTables(q_loc, q_scale, seconds=time.perf_counter() - start,
-                           diagnostics={"final": history[-1], "kl_set": o.kl_set, "online_transitions": online_rows,
+    return PosteriorTables(q_loc, q_scale, seconds=result["seconds"],
+                           diagnostics={"final": result["history"][-1], "kl_set": o.kl_set, "online_transitions": online_rows,
                                         "kl_set_transitions": transitions.shape[0],
                                         "visited_state_actions": _pairs(transitions, mdp.num_actions),
                                         "expert_state_actions": _pairs(expert, mdp.num_actions)})
@@ -155,10 +187,13 @@ def main(cfg: DictConfig) -> dict:
     fit = fit_exact if cfg.rung == "exact" else fit_unknown_dynamics
     results_dir = Path(cfg.results_dir)
     per_seed, exp = [], None
-    below = None
-    if cfg.rung != "exact" and cfg.compare_with != "none":
-        below_path = results_dir / "risk_ladder_exact.json" if cfg.compare_with == "auto" else Path(cfg.compare_with)
+    below, below_name = None, RUNG_BELOW.get(cfg.rung)
+    if below_name is not None and cfg.compare_with != "none":
+        auto = cfg.compare_with == "auto"
+        below_path = results_dir / f"risk_ladder_{below_name}.json" if auto else Path(cfg.compare_with)
         below = load_tables(below_path, q_only=True)
+        if not auto:  # the rung the given JSON holds
+            below_name = json.loads(below_path.read_text()).get("rung", below_name)
     for seed in cfg.seeds:
         exp = hazard_gridworld(seed, alpha=cfg.env.alpha, prior_scale=cfg.env.prior_scale,
                                runs_per_start=cfg.env.runs_per_start)
@@ -180,7 +215,7 @@ def main(cfg: DictConfig) -> dict:
             drawn = {}
             for method, t in tables.items():
                 if method in below.get(seed, {}):
-                    drawn[f"{method} (exact)"] = below[seed][method]
+                    drawn[f"{method} ({below_name})"] = below[seed][method]
                 drawn[f"{method} ({cfg.rung})"] = t
         plot_maps(plot, exp, drawn, kappa, f"{cfg.rung}, seed {seed}: risk-averse apprentices act on μ − {kappa:.2f}σ")
         per_seed.append({"seed": seed, "demonstration_transitions": exp.demonstrations.shape[0],

@@ -15,10 +15,15 @@ from torchrl_qvirl.envs.hazard_gridworld import HazardGridworldExperiment, episo
 from torchrl_qvirl.planning import value_iteration
 from torchrl_qvirl.record.plots import save_figure
 
-RUNGS = ("exact", "unknown_dynamics")
+RUNGS = ("exact", "unknown_dynamics", "function_approximation")
+#: The rung each rung's maps are drawn beside (``compare_with=auto``).
+RUNG_BELOW = {"unknown_dynamics": "exact", "function_approximation": "unknown_dynamics"}
 #: Methods of the exact rung: the NUTS reference and tabular QVIRL, each with its reward parameterisation.
 EXACT_METHODS = ("nuts_state", "nuts_state_action", "full_state", "full_state_action", "meanfield_state_action")
 UNKNOWN_DYNAMICS_METHODS = ("meanfield_state_action", "full_state_action")
+FUNCTION_APPROXIMATION_METHODS = ("meanfield_state_action", "full_state_action")
+METHODS = {"exact": EXACT_METHODS, "unknown_dynamics": UNKNOWN_DYNAMICS_METHODS,
+           "function_approximation": FUNCTION_APPROXIMATION_METHODS}
 ARROWS = {0: (0.0, 0.32), 1: (0.32, 0.0), 2: (0.0, -0.32), 3: (-0.32, 0.0)}  # (dx, dy) of up/right/down/left
 
 
@@ -33,13 +38,17 @@ def check_config(cfg) -> None:
     c.number("env.prior_scale", 0, open_min=True)
     c.integer("env.runs_per_start", 1)
     c.number("quantile", 0, 0.5, open_min=True, open_max=True)
-    for rung, methods in (("exact", EXACT_METHODS), ("unknown_dynamics", UNKNOWN_DYNAMICS_METHODS)):
+    for rung, methods in METHODS.items():
         c.entries(f"methods.{rung}", lambda m, methods=methods: None if m in methods else f"must be one of {list(methods)}")
     for key in ("nuts.num_samples", "nuts.num_chains", "nuts.max_tree_depth", "qvirl.iterations", "qvirl.embedding_dim",
                 "online.collect_every", "online.episodes_per_start", "eval.episodes_per_start", "eval.max_steps"):
         c.integer(key, 1)
     c.integer("nuts.warmup_steps", 0)
     c.number("qvirl.lr", 0, open_min=True)
+    c.int_entries("mlp.num_cells", 1)
+    c.integer("mlp.embedding_dim", 1)
+    c.integer("mlp.iterations", 1)
+    c.number("mlp.lr", 0, open_min=True)
     c.number("qvirl.tie_scale", 0, open_min=True)
     c.number("online.epsilon", 0, 1)
     c.choice("online.starts", ["expert", "all"])
@@ -55,7 +64,7 @@ def check_config(cfg) -> None:
 
 def _check_compare_with(value) -> None:
     if value not in ("auto", "none") and not Path(str(value)).is_file():
-        raise ValueError("must be auto, none or an existing result JSON of the exact rung")
+        raise ValueError("must be auto, none or an existing result JSON of the rung below")
 
 
 @dataclass
@@ -173,6 +182,23 @@ def uncertainty_diagnostics(exp: HazardGridworldExperiment, tables: PosteriorTab
     live = ~exp.mdp.terminal
     spread = lambda t: (t.amax(-1) - t.amin(-1))[live]  # noqa: E731
     out["sigma_over_mu_action_range_median"] = round(float((spread(tables.q_scale) / spread(tables.q_loc).clamp_min(1e-9)).median()), 4)
+    return out
+
+
+def cell_coordinates(exp: HazardGridworldExperiment) -> torch.Tensor:
+    """``[S, 2]`` continuous inputs of the function-approximation rung: cell s = (row, col) = divmod(s, size)
+    maps to (2 row / (size − 1) − 1, 2 col / (size − 1) − 1), so row and column 0 are −1, size − 1 are +1."""
+    size = exp.grid_size
+    rows, cols = torch.arange(size * size).div(size, rounding_mode="floor"), torch.arange(size * size) % size
+    return torch.stack([rows, cols], -1).float() * (2.0 / (size - 1)) - 1.0
+
+
+def to_coordinates(transitions: TensorDict, coordinates: torch.Tensor) -> TensorDict:
+    """``transitions`` with its one-hot ``observation`` and ``("next", "observation")`` replaced by the cells'
+    ``coordinates`` (``[S, 2]``, :func:`cell_coordinates`); every other entry as it is (a copy)."""
+    out = transitions.clone()
+    out.set("observation", coordinates[transitions.get("observation").argmax(-1)])
+    out.set(("next", "observation"), coordinates[transitions.get(("next", "observation")).argmax(-1)])
     return out
 
 

@@ -1,5 +1,6 @@
-"""The risk-ladder recipe's pieces (the KL set of the unknown-dynamics rung, the apprentices read from
-posterior tables, the evaluation from the test starts) and the recipe itself at tiny sizes."""
+"""The risk-ladder recipe's pieces (the KL set of the unknown-dynamics rung, the cells' coordinates and the
+MLP encoder's tables of the function-approximation rung, the apprentices read from posterior tables, the
+evaluation from the test starts) and the recipe itself at tiny sizes."""
 from __future__ import annotations
 
 import json
@@ -18,10 +19,12 @@ sys.path.insert(0, str(ROOT / "recipes"))
 from risk_ladder_utils import (  # noqa: E402
     PosteriorTables,
     apprentice_policies,
+    cell_coordinates,
     evaluate_policy,
     load_tables,
     summarise_seeds,
     tables_to_json,
+    to_coordinates,
     uncertainty_diagnostics,
     visited_kl_rows,
 )
@@ -59,6 +62,54 @@ def test_visited_kl_rows_give_each_visited_pair_one_unit_of_kl(experiment):
     chosen = (all_s == s[k]) & (all_a == a[k])
     expected = ((all_n == n[k]) & chosen).sum() / chosen.sum()
     assert rows.get("kl_weight")[k].item() == pytest.approx(float(expected))
+
+
+def test_cells_map_to_coordinates_in_the_unit_box(experiment):
+    exp = experiment
+    coords = cell_coordinates(exp)
+    assert coords.shape == (49, 2)
+    torch.testing.assert_close(coords[0], torch.tensor([-1.0, -1.0]))          # (0, 0)
+    torch.testing.assert_close(coords[6], torch.tensor([-1.0, 1.0]))           # (0, 6)
+    torch.testing.assert_close(coords[exp.goal], torch.tensor([0.0, 1.0]))     # (3, 6)
+    torch.testing.assert_close(coords[48], torch.tensor([1.0, 1.0]))           # (6, 6)
+    assert torch.unique(coords, dim=0).shape[0] == 49
+    demos = exp.demonstrations
+    mapped = to_coordinates(demos, coords)
+    torch.testing.assert_close(mapped.get("observation"), coords[demos.get("observation").argmax(-1)])
+    torch.testing.assert_close(mapped.get(("next", "observation")), coords[demos.get(("next", "observation")).argmax(-1)])
+    assert torch.equal(mapped.get("action"), demos.get("action"))
+    assert demos.get("observation").shape[-1] == 49                             # the input is left one-hot
+
+
+def test_q_table_of_an_mlp_encoder_is_the_encoder_at_every_cell(experiment):
+    from tensordict import TensorDict
+    from risk_ladder import q_table
+
+    from torchrl_qvirl import QVIRLEncoder, QVIRLLoss
+
+    exp = experiment
+    coords = cell_coordinates(exp)
+    torch.manual_seed(0)
+    encoder = QVIRLEncoder.mlp(obs_dim=2, num_actions=4, embedding_dim=3, num_cells=[16, 16])
+    loss = QVIRLLoss(encoder, alpha=exp.alpha, gamma=exp.mdp.gamma, kl="full")
+    optimizer = torch.optim.Adam(loss.parameters(), lr=1e-2)
+    batch = to_coordinates(exp.demonstrations, coords)
+    for _ in range(20):  # trained parameters, away from the encoder's initial ones
+        out = loss(batch)
+        optimizer.zero_grad()
+        (out["loss_likelihood"] + out["loss_kl"]).backward()
+        optimizer.step()
+    q_loc, q_scale = q_table(loss, coords)
+    assert q_loc.shape == q_scale.shape == (exp.mdp.num_states, 4)
+    trained = loss.standalone_encoder()
+    for s in range(exp.mdp.num_states):
+        cell = trained(TensorDict(observation=coords[s:s + 1], batch_size=[1]))
+        torch.testing.assert_close(q_loc[s], cell["q_loc"][0].detach())
+        torch.testing.assert_close(q_scale[s], cell["q_scale"][0].detach())
+    with pytest.raises(ValueError, match="needs the states' observations"):
+        q_table(loss)
+    tabular = QVIRLLoss(QVIRLEncoder.tabular(exp.mdp.num_states, 4), alpha=exp.alpha, gamma=exp.mdp.gamma)
+    torch.testing.assert_close(q_table(tabular)[1], torch.ones(exp.mdp.num_states, 4))  # the table, σ_Q at init_scale
 
 
 def test_perturbed_transitions_follow_the_policy_without_noise(experiment):
@@ -170,6 +221,41 @@ def test_risk_ladder_recipe_tiny(rung, tmp_path):
     assert "| rung | method | apprentice |" in proc.stdout
 
 
+def test_risk_ladder_function_approximation_tiny(tmp_path):
+    """One seed of the MLP rung, its maps drawn beside a result JSON of the rung below found by compare_with=auto."""
+    g = torch.Generator().manual_seed(0)
+    below = PosteriorTables(torch.randn(49, 4, generator=g), torch.rand(49, 4, generator=g))
+    (tmp_path / "risk_ladder_unknown_dynamics.json").write_text(json.dumps(
+        {"rung": "unknown_dynamics", "per_seed": [{"seed": 0, "tables": {"meanfield_state_action": tables_to_json(below)}}]}))
+    python = str(VENV_PYTHON) if VENV_PYTHON.exists() else sys.executable
+    rung = "function_approximation"
+    cmd = [python, "recipes/risk_ladder.py", f"rung={rung}", "seeds=[0]", "methods.function_approximation=[meanfield_state_action]",
+           "mlp.iterations=20", "mlp.num_cells=[16]", "online.collect_every=10", "eval.episodes_per_start=5",
+           f"results_dir={tmp_path}"]
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    out = json.loads((tmp_path / f"risk_ladder_{rung}.json").read_text())
+    assert out["rung"] == rung and [e["seed"] for e in out["per_seed"]] == [0]
+    table = out["per_seed"][0]["tables"]["meanfield_state_action"]
+    assert len(table["q_loc"]) == 49 and len(table["q_loc"][0]) == 4
+    d = out["per_seed"][0]["diagnostics"]["meanfield_state_action"]
+    assert d["kl_set"] == "replay" and d["online_transitions"] > 0
+    assert d["visited_state_actions"] > d["expert_state_actions"]
+    assert list(d["final"]) == ["iteration", "loss", "loss_kl", "expert_accuracy"] and d["final"]["iteration"] == 19
+    assert set(out["summary"]["meanfield_state_action"]) == {"mean_q", "risk_averse_q"}
+    assert out["per_seed"][0]["apprentices"]["meanfield_state_action"]["mean_q"]["episodes"] == 5 * 3  # 3 test starts
+    assert (tmp_path / f"risk_ladder_{rung}_seed0.png").stat().st_size > 10_000
+    alone = subprocess.run([*cmd[:-1], f"results_dir={tmp_path / 'alone'}", "compare_with=none"], cwd=ROOT,
+                           capture_output=True, text=True, timeout=600, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert alone.returncode == 0, alone.stdout[-3000:] + alone.stderr[-3000:]
+    # the same numbers without the rung below; its map has one method's row instead of two
+    assert json.loads((tmp_path / "alone" / f"risk_ladder_{rung}.json").read_text())["summary"] == out["summary"]
+    from matplotlib.image import imread
+
+    beside = imread(tmp_path / f"risk_ladder_{rung}_seed0.png").shape[0]
+    assert beside > 1.5 * imread(tmp_path / "alone" / f"risk_ladder_{rung}_seed0.png").shape[0]
+
+
 def _config(*overrides):
     from omegaconf import OmegaConf
 
@@ -185,6 +271,7 @@ def test_the_committed_config_passes(monkeypatch):
     monkeypatch.chdir(ROOT)
     check_config(_config())
     check_config(_config("rung=unknown_dynamics", "online.kl_set=visited_pairs"))
+    check_config(_config("rung=function_approximation"))
 
 
 def test_a_bad_config_is_refused_with_every_problem_at_once(tmp_path, monkeypatch):
@@ -195,10 +282,15 @@ def test_a_bad_config_is_refused_with_every_problem_at_once(tmp_path, monkeypatc
     a_file = tmp_path / "a_file"
     a_file.write_text("x")
     bad = {
-        "rung=tabular": "rung='tabular': must be one of ['exact', 'unknown_dynamics']",
+        "rung=tabular": "rung='tabular': must be one of ['exact', 'unknown_dynamics', 'function_approximation']",
         "quantile=0.9": "quantile=0.9: must be in (0, 0.5)",
         "methods.exact=[nuts_state,bogus]": "methods.exact[1]='bogus': must be one of",
         "methods.unknown_dynamics=[nuts_state]": "methods.unknown_dynamics[0]='nuts_state': must be one of",
+        "methods.function_approximation=[nuts_state]": "methods.function_approximation[0]='nuts_state': must be one of",
+        "mlp.lr=-0.001": "mlp.lr=-0.001: must be in (0, inf]",
+        "mlp.num_cells=[64,0]": "mlp.num_cells[1]=0",
+        "mlp.embedding_dim=0": "mlp.embedding_dim=0",
+        "mlp.iterations=1.5": "mlp.iterations=1.5: must be an integer",
         "seeds=[0,-1]": "seeds[1]=-1",
         "env.prior_scale=0": "env.prior_scale=0: must be in (0, inf]",
         "online.kl_set=everything": "online.kl_set='everything': must be one of ['replay', 'visited_pairs']",
@@ -222,6 +314,15 @@ def test_the_recipe_refuses_a_bad_config_before_any_work(tmp_path):
                           cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert proc.returncode != 0
     assert "quantile=0.9: must be in (0, 0.5)" in proc.stdout + proc.stderr
+    assert not list(tmp_path.iterdir())  # nothing was written
+
+
+def test_the_function_approximation_rung_refuses_a_bad_mlp_config_before_any_work(tmp_path):
+    python = str(VENV_PYTHON) if VENV_PYTHON.exists() else sys.executable
+    proc = subprocess.run([python, "recipes/risk_ladder.py", "rung=function_approximation", "mlp.lr=-0.003",
+                           f"results_dir={tmp_path}"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode != 0
+    assert "mlp.lr=-0.003: must be in (0, inf]" in proc.stdout + proc.stderr
     assert not list(tmp_path.iterdir())  # nothing was written
 
 

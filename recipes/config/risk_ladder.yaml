@@ -2,15 +2,18 @@
 # expert's absence reveals? One command per rung:
 #   python recipes/risk_ladder.py rung=exact
 #   python recipes/risk_ladder.py rung=unknown_dynamics
+#   python recipes/risk_ladder.py rung=function_approximation
 defaults:
   - _self_
   - override hydra/job_logging: stdout   # no <recipe>.log file in the working dir
 
-rung: exact                        # exact (known dynamics) | unknown_dynamics (Eq. 15 on sampled transitions)
+rung: exact                        # exact (known dynamics) | unknown_dynamics (Eq. 15 on sampled transitions) |
+                                   #   function_approximation (unknown_dynamics with an MLP encoder over the cell's coordinates)
 seeds: [0, 1, 2]                   # each seed: its own demonstrations (the slips), the same for every method
 methods:                           # per rung; each method is <kind>_<reward parameterisation>
   exact: [nuts_state, full_state, full_state_action, meanfield_state_action]   # or nuts_state_action
   unknown_dynamics: [meanfield_state_action, full_state_action]
+  function_approximation: [meanfield_state_action, full_state_action]
 quantile: 0.1                      # risk-averse apprentices act on mu - kappa sigma, kappa = -Phi^-1(quantile) = 1.28
 env:
   alpha: 10.0                      # the likelihood's Boltzmann rationality (true Q gaps ~0.1)
@@ -26,7 +29,12 @@ qvirl:
   lr: 0.05
   embedding_dim: 4
   tie_scale: 0.1                   # std of R(s,a) - R(s) for the state parameterisation (full KL)
-online:                            # unknown_dynamics only
+mlp:                               # function_approximation only: QVIRLEncoder.mlp over (row, col) mapped to [-1, 1]
+  num_cells: [64, 64]              # hidden layers (ELU)
+  embedding_dim: 4                 # the kernel embedding e(s, a)
+  lr: 0.003                        # Adam, cosine-annealed to 1 % (the tabular rungs: qvirl.lr)
+  iterations: 1500                 # gradient steps (online.collect_every applies as at unknown_dynamics)
+online:                            # unknown_dynamics and function_approximation
   collect_every: 150               # gradient steps between collections by the perturbed mean apprentice
   episodes_per_start: 4
   epsilon: 0.3                     # each step a uniform action with this probability
@@ -40,8 +48,9 @@ eval:
   episodes_per_start: 500          # test episodes from each test start
   max_steps: 50
   seed: 1000
-compare_with: auto                 # unknown_dynamics: draw each method's maps beside the exact rung's, same seed: auto
-                                   #   (<results_dir>/risk_ladder_exact.json, when there) | none | a path to that JSON
+compare_with: auto                 # above exact: draw each method's maps beside the rung below's, same seed: auto
+                                   #   (<results_dir>/risk_ladder_<rung below>.json, when there: exact for
+                                   #   unknown_dynamics, unknown_dynamics for function_approximation) | none | a path to a JSON
 results_dir: outputs/risk_ladder
 
 hydra:
