@@ -7,16 +7,25 @@ every shortest path crosses it. Each rung is one command:
     python recipes/risk_ladder.py rung=exact              # known dynamics: NUTS reference and tabular QVIRL
     python recipes/risk_ladder.py rung=unknown_dynamics   # Eq. 15 on sampled transitions, KL on visited rows
     python recipes/risk_ladder.py rung=function_approximation   # the same with an MLP encoder over (row, col)
+    python recipes/risk_ladder.py rung=continuous_control       # the layout as a point mass, actions in [-1, 1]^2
+
+``continuous_control`` runs on :class:`torchrl_qvirl.envs.PointMassHazardEnv` with the Safety recipe's pieces
+(``recipes/safety_online.py``): demonstrations of the scripted path follower
+(:class:`torchrl_qvirl.experts.PointMassHazardExpert`), an MLP encoder over (position, action), uniform contrast
+actions, a :class:`QVIRLReplay` of expert and online rows filled by an :class:`ApprenticeCollector`, candidate
+apprentices, the expert as the reference row.
 
 For each seed (its own demonstrations; the same for every method) and method, the mean and the
 risk-averse (μ − κσ, κ for the 0.1-quantile) apprentices are evaluated from the test starts:
-hazard-visit rate and return. Writes ``<results_dir>/risk_ladder_<rung>.json`` and one map per seed.
+hazard-visit rate and return. Writes ``<results_dir>/risk_ladder_<rung>.json`` and one figure per seed.
 """
 from __future__ import annotations
 
 import json
+import math
 import shlex
 import sys
+from functools import partial
 from pathlib import Path
 
 import hydra
@@ -24,27 +33,35 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict
 
-from torchrl_qvirl import QVIRLEncoder, QVIRLLoss, risk_coefficient
+from torchrl_qvirl import ContrastActions, QVIRLEncoder, QVIRLLoss, risk_coefficient
 from torchrl_qvirl.data import QVIRLReplay
+from torchrl_qvirl.envs import make_point_mass_hazard_env
+from torchrl_qvirl.experts import PointMassHazardExpert
+from torchrl_qvirl.modules import InputStandardizer, candidate_apprentices
 from torchrl_qvirl.envs.hazard_gridworld import hazard_gridworld, perturbed_transitions
 from torchrl_qvirl.modules import TabularQPosterior
 from torchrl_qvirl.record.atomic import atomic_write_json
 from torchrl_qvirl.record.provenance import provenance
 from torchrl_qvirl.reference import nuts_reward_posterior
-from torchrl_qvirl.trainers import TrainingLoop, fit_tabular_qvirl, make_update
+from torchrl_qvirl.trainers import ApprenticeCollector, TrainingLoop, fit_tabular_qvirl, make_update
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # the recipe's utils (see classic_control.py)
 from risk_ladder_utils import (  # noqa: E402
     RUNG_BELOW,
     PosteriorTables,
+    apprentice_maps,
     apprentice_policies,
     cell_coordinates,
     check_config,
+    evaluate_point_mass,
     evaluate_policy,
     load_tables,
     markdown_table,
     nuts_tables,
     plot_maps,
+    plot_point_mass,
+    point_mass_demonstrations,
+    point_mass_uncertainty,
     summarise_seeds,
     tables_to_json,
     to_coordinates,
@@ -179,11 +196,115 @@ def fit_unknown_dynamics(method: str, exp, cfg: DictConfig, seed: int) -> Poster
                                         "expert_state_actions": _pairs(expert, mdp.num_actions)})
 
 
+def fit_continuous(method: str, exp, demos: TensorDict, cfg: DictConfig, seed: int) -> dict:
+    """Continuous-action QVIRL on the point mass (``rung=continuous_control``), with the Safety recipe's pieces
+    (``recipes/safety_online.py::train_member``): :meth:`QVIRLEncoder.mlp` over the position (mapped to [−1, 1]²)
+    and the action, Eq. 9's softmax over the expert action and ``num_contrast_actions`` uniform contrasts, a
+    :class:`QVIRLReplay` mixing expert rows and the online rows that an :class:`ApprenticeCollector` gathers with
+    the perturbed mean candidate apprentice every ``collect_every`` steps. Returns the loss, the candidate
+    apprentices (``mean_q``: argmax μ_Q, ``risk_averse_q``: argmax μ_Q − κσ_Q over uniform candidates) and the
+    loop's result."""
+    cc, kl = cfg.continuous_control, method.split("_", 1)[0]
+    torch.manual_seed(seed)
+    env = make_point_mass_hazard_env(max_steps=cc.max_steps, slip_std=cc.slip_std)
+    action_spec = env.action_spec
+    encoder = QVIRLEncoder.mlp(2, None, action_dim=2, embedding_dim=cc.embedding_dim, num_cells=tuple(cc.num_cells),
+                               activation="elu", init_scale=cfg.env.prior_scale,
+                               standardizer=InputStandardizer(torch.full((2,), 0.5), torch.full((2,), 0.5)))
+    loss = QVIRLLoss(encoder, alpha=exp.alpha, gamma=exp.mdp.gamma, prior_loc=0.0, prior_scale=cfg.env.prior_scale,
+                     kl=kl, num_expert=demos.shape[0],
+                     contrast=ContrastActions(action_spec=action_spec, num_contrast_actions=cc.num_contrast_actions))
+    p = cc.expert_kl_proportion
+    replay = QVIRLReplay(demos, online_capacity=cc.online_capacity, batch_size=cc.batch_size,
+                         kl_batch_size=cc.kl_batch_size, proportions={"expert": p, "online": 1.0 - p}, seed=seed)
+    actors = candidate_apprentices(encoder, quantile=cfg.quantile, spec=action_spec, num_candidates=cc.num_candidates)
+    actors = {"mean_q": actors["QVIRL-mean"], "risk_averse_q": actors["QVIRL-RA"]}
+    starts = [exp.cell(s) for s in exp.expert_starts] if cc.collect_starts == "expert" else None
+    collector = ApprenticeCollector(partial(make_point_mass_hazard_env, starts, max_steps=cc.max_steps, slip_std=cc.slip_std),
+                                    actors["mean_q"], replay, frames_per_collect=cc.frames_per_collect,
+                                    action_noise=cc.action_noise, seed=seed, action_spec=action_spec)
+    optimizer = torch.optim.Adam(loss.parameters(), lr=cc.lr)
+    scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, cc.iterations, eta_min=cc.lr * 0.01)
+    update = make_update(loss, optimizer)
+    stateful = {"loss": loss, "optimizer": optimizer, "scheduler": scheduler, "replay": replay}
+    try:
+        with TrainingLoop(cc.iterations, stateful=stateful, summarise=_continuous_history_row,
+                          log_every=max(1, cc.iterations // 10), progress=False) as loop:
+            for step in loop:
+                if step % cc.collect_every == 0:
+                    loop.frames += collector.collect()  # the perturbed mean apprentice's frames, KL rows only
+                batch = replay.sample()                 # expert rows (likelihood + KL) and KL rows (expert + online)
+                loop.record(*update(batch))
+                scheduler.step()
+    finally:
+        collector.shutdown()
+    with torch.no_grad():  # the fit on all demonstrations, fresh contrasts
+        out = loss(demos)
+    fit = {"expert_accuracy": round(out["expert_accuracy"].item(), 4), "log_likelihood": round(out["log_likelihood"].item(), 4),
+           "log_uniform": round(-math.log(1 + cc.num_contrast_actions), 4)}
+    return {"loss": loss, "actors": actors, "train": loop.result(), "online_transitions": len(replay.sources["online"]),
+            "demonstration_fit": fit}
+
+
+def _continuous_history_row(it: int, out, extra) -> dict:
+    """A logged row of :func:`fit_continuous`: −ELBO / N_E, its KL part, the step's expert accuracy (the expert
+    action has the largest μ_Q among it and the contrasts) and mean log-likelihood."""
+    return {"loss": (out["loss_likelihood"] + out["loss_kl"]).item(), "loss_kl": out["loss_kl"].item(),
+            "expert_accuracy": out["expert_accuracy"].item(), "log_likelihood": out["log_likelihood"].item()}
+
+
+def run_continuous(cfg: DictConfig, kappa: float) -> tuple[list[dict], str]:
+    """``rung=continuous_control``: per seed, the scripted expert's demonstrations, each method's fit, the
+    apprentices and the expert evaluated from the test starts, one figure. Returns ``(per_seed, description)``."""
+    cc, results_dir = cfg.continuous_control, Path(cfg.results_dir)
+    per_seed = []
+    for seed in cfg.seeds:
+        exp = hazard_gridworld(seed, alpha=cfg.env.alpha, prior_scale=cfg.env.prior_scale)  # the layout, α, γ
+        demos, demo_stats = point_mass_demonstrations(exp, cc, seed)
+        evaluate = lambda policy, keep=0: evaluate_point_mass(exp, policy, cc, cfg.eval.seed, keep_positions=keep)  # noqa: E731
+        apprentices = {"expert": {"path_follower": evaluate(PointMassHazardExpert())}}
+        diagnostics, panels = {}, {}
+        for method in cfg.methods[cfg.rung]:
+            fit = fit_continuous(method, exp, demos, cfg, seed)
+            evaluations = {name: evaluate(actor, cc.trajectories_drawn) for name, actor in fit["actors"].items()}
+            maps = apprentice_maps(exp, fit["actors"])
+            panels[method] = {"maps": maps, "positions": {n: e.pop("positions") for n, e in evaluations.items()
+                                                          if "positions" in e}}
+            apprentices[method] = evaluations
+            result = fit["train"]
+            diagnostics[method] = {"seconds": round(result["seconds"], 2), "final": result["history"][-1],
+                                   "history": result["history"], "online_transitions": fit["online_transitions"],
+                                   "demonstration_fit": fit["demonstration_fit"],
+                                   "uncertainty": point_mass_uncertainty(exp, demos, maps),
+                                   "actions": {n: [[round(float(x), 3) for x in a] for a in m["action"]] for n, m in maps.items()}}
+            print(f"seed {seed} {method} ({result['seconds']:.0f} s, on the demonstrations: expert accuracy "
+                  f"{fit['demonstration_fit']['expert_accuracy']:.2f}, log-likelihood {fit['demonstration_fit']['log_likelihood']:.2f}): "
+                  + ", ".join(f"{n} hazard {s['hazard_rate']:.3f} return {s['return']:.3f}" for n, s in evaluations.items()))
+        plot = results_dir / f"risk_ladder_{cfg.rung}_seed{seed}.png"
+        if not cc.trajectories_drawn:
+            for p in panels.values():
+                p["positions"] = {n: torch.zeros(1, 0, 2) for n in p["maps"]}
+        plot_point_mass(plot, exp, demos, panels, kappa, f"{cfg.rung}, seed {seed}: risk-averse apprentices act on "
+                        f"μ − {kappa:.2f}σ; orange: test trajectories, white: demonstrations")
+        per_seed.append({"seed": seed, "demonstrations": demo_stats, "apprentices": apprentices,
+                         "diagnostics": diagnostics, "plot": str(plot)})
+    description = (f"Point mass in the unit square with the 7x7 hazard gridworld's layout (cells of side 1/7, x along the "
+                   f"columns, y along the rows), actions (dx, dy) in [-1, 1]^2 moving by 1/7 of the square each, slip "
+                   f"N(0, {cc.slip_std:g}^2) per coordinate, goal square (3, 6) +1 and terminal, -1 per step started in the "
+                   f"hazard block, -0.05 otherwise, gamma {exp.mdp.gamma:g}. Demonstrations: {cc.runs_per_start} runs of the "
+                   f"scripted path follower from each expert start's centre, kept when never in the hazard. Test starts: the "
+                   f"centres of (2, 0), (3, 0), (4, 0).")
+    return per_seed, description
+
+
 @hydra.main(config_path="config", config_name="risk_ladder", version_base="1.3")
 def main(cfg: DictConfig) -> dict:
     check_config(cfg)  # every problem at once, before any work
     torch.set_num_threads(1)  # tiny LAPACK calls (NUTS' solves, the full KL's Cholesky) are fastest on one thread
     kappa = risk_coefficient("quantile", quantile=cfg.quantile)
+    if cfg.rung == "continuous_control":
+        per_seed, description = run_continuous(cfg, kappa)
+        return write_results(cfg, per_seed, description, kappa)
     fit = fit_exact if cfg.rung == "exact" else fit_unknown_dynamics
     results_dir = Path(cfg.results_dir)
     per_seed, exp = [], None
@@ -221,9 +342,17 @@ def main(cfg: DictConfig) -> dict:
         per_seed.append({"seed": seed, "demonstration_transitions": exp.demonstrations.shape[0],
                          "apprentices": apprentices, "diagnostics": diagnostics, "plot": str(plot),
                          "tables": {method: tables_to_json(t) for method, t in tables.items()}})
+    return write_results(cfg, per_seed, exp.description, kappa)
+
+
+def write_results(cfg: DictConfig, per_seed: list[dict], description: str, kappa: float) -> dict:
+    """``<results_dir>/risk_ladder_<rung>.json``: the command, the summary over seeds, its table, the per-seed
+    entries, the config and the provenance."""
+    results_dir = Path(cfg.results_dir)
     summary = summarise_seeds(per_seed)
     table = markdown_table(cfg.rung, summary)
-    out = {"command": "python " + " ".join(shlex.quote(a) for a in sys.argv), "rung": cfg.rung, "description": exp.description, "kappa": kappa, "summary": summary, "table": table,
+    out = {"command": "python " + " ".join(shlex.quote(a) for a in sys.argv), "rung": cfg.rung, "description": description,
+           "kappa": kappa, "summary": summary, "table": table,
            "per_seed": per_seed, "config": OmegaConf.to_container(cfg, resolve=True), "provenance": provenance()}
     results_path = results_dir / f"risk_ladder_{cfg.rung}.json"
     atomic_write_json(results_path, out)

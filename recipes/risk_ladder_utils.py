@@ -15,15 +15,16 @@ from torchrl_qvirl.envs.hazard_gridworld import HazardGridworldExperiment, episo
 from torchrl_qvirl.planning import value_iteration
 from torchrl_qvirl.record.plots import save_figure
 
-RUNGS = ("exact", "unknown_dynamics", "function_approximation")
+RUNGS = ("exact", "unknown_dynamics", "function_approximation", "continuous_control")
 #: The rung each rung's maps are drawn beside (``compare_with=auto``).
 RUNG_BELOW = {"unknown_dynamics": "exact", "function_approximation": "unknown_dynamics"}
 #: Methods of the exact rung: the NUTS reference and tabular QVIRL, each with its reward parameterisation.
 EXACT_METHODS = ("nuts_state", "nuts_state_action", "full_state", "full_state_action", "meanfield_state_action")
 UNKNOWN_DYNAMICS_METHODS = ("meanfield_state_action", "full_state_action")
 FUNCTION_APPROXIMATION_METHODS = ("meanfield_state_action", "full_state_action")
+CONTINUOUS_CONTROL_METHODS = ("meanfield_state_action", "full_state_action")
 METHODS = {"exact": EXACT_METHODS, "unknown_dynamics": UNKNOWN_DYNAMICS_METHODS,
-           "function_approximation": FUNCTION_APPROXIMATION_METHODS}
+           "function_approximation": FUNCTION_APPROXIMATION_METHODS, "continuous_control": CONTINUOUS_CONTROL_METHODS}
 ARROWS = {0: (0.0, 0.32), 1: (0.32, 0.0), 2: (0.0, -0.32), 3: (-0.32, 0.0)}  # (dx, dy) of up/right/down/left
 
 
@@ -57,6 +58,18 @@ def check_config(cfg) -> None:
     c.integer("online.batch_size", 1)
     c.integer("online.online_capacity", 1)
     c.number("online.expert_kl_proportion", 0, 1, open_min=True)
+    cc = "continuous_control"
+    for key in ("runs_per_start", "max_steps", "embedding_dim", "iterations", "batch_size", "kl_batch_size",
+                "online_capacity", "collect_every", "frames_per_collect", "num_contrast_actions", "num_candidates",
+                "eval_episodes_per_start"):
+        c.integer(f"{cc}.{key}", 1)
+    c.integer(f"{cc}.trajectories_drawn", 0)
+    c.int_entries(f"{cc}.num_cells", 1)
+    c.number(f"{cc}.slip_std", 0)
+    c.number(f"{cc}.lr", 0, open_min=True)
+    c.number(f"{cc}.action_noise", 0)
+    c.number(f"{cc}.expert_kl_proportion", 0, 1, open_min=True)
+    c.choice(f"{cc}.collect_starts", ["expert", "all"])
     c.seed("eval.seed")
     c.output_dir("results_dir")
     c.raise_if_any()
@@ -307,3 +320,151 @@ def plot_maps(path: str | Path, exp: HazardGridworldExperiment, tables: dict[str
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     return save_figure(fig, path)
+
+
+# --- continuous_control: the point mass in the unit square (torchrl_qvirl.envs.PointMassHazardEnv) ---------------
+
+def point_mass_demonstrations(exp: HazardGridworldExperiment, cc, seed: int):
+    """``(demonstrations [N], stats)``: ``cc.runs_per_start`` runs of the scripted expert
+    (:class:`~torchrl_qvirl.experts.PointMassHazardExpert`) from each expert start's centre, each kept only when no
+    position of it lies in the hazard (:func:`~torchrl_qvirl.data.collect_demonstrations` with that filter); the
+    episodes of start i are seeded ``10000 seed + 1000 i + k``. Trajectory ids run over all starts."""
+    from functools import partial
+
+    from torchrl_qvirl.data import collect_demonstrations, concat_rollouts
+    from torchrl_qvirl.envs.point_mass_hazard import in_hazard, make_point_mass_hazard_env
+    from torchrl_qvirl.experts import PointMassHazardExpert
+
+    def keep(rollout) -> bool:
+        return not (in_hazard(rollout["observation"]).any() or in_hazard(rollout["next", "observation"]).any())
+
+    expert, runs, tried = PointMassHazardExpert(), [], 0
+    for i, start in enumerate(exp.expert_starts):
+        make_env = partial(make_point_mass_hazard_env, [exp.cell(start)], max_steps=cc.max_steps, slip_std=cc.slip_std)
+        pool, stats = collect_demonstrations(make_env, expert, cc.runs_per_start, seed=10000 * seed + 1000 * i,
+                                             max_steps=cc.max_steps, keep=keep, progress=False)
+        runs += [pool[pool["traj_id"] == t].exclude("traj_id", "step") for t in pool["traj_id"].unique().tolist()]
+        tried += stats["episodes_tried"]
+    demos = concat_rollouts(runs)
+    return demos, {"num_trajectories": len(runs), "episodes_tried": tried, "transitions": demos.shape[0]}
+
+
+def cell_centres(exp: HazardGridworldExperiment) -> torch.Tensor:
+    """``[S, 2]`` the centre ``(x, y)`` of every cell s = (row, col) = divmod(s, size) in the unit square."""
+    from torchrl_qvirl.envs.point_mass_hazard import cell_centre
+
+    return torch.stack([cell_centre(*exp.cell(s)) for s in range(exp.grid_size ** 2)])
+
+
+def evaluate_point_mass(exp: HazardGridworldExperiment, policy, cc, seed: int, *, keep_positions: int = 0) -> dict:
+    """Hazard-visit rate and return of ``policy`` over ``cc.eval_episodes_per_start`` episodes from each test
+    start's centre (:func:`~torchrl_qvirl.envs.simulate_point_mass`, slips from generator ``seed + start index``,
+    torch's global seed set to ``seed`` first for any random draw of the policy), pooled; per start too.
+    ``keep_positions``: the first that many trajectories per start come back under ``"positions"``."""
+    from torchrl_qvirl.envs.point_mass_hazard import cell_centre, simulate_point_mass
+
+    torch.manual_seed(seed)
+    per_start, rates, returns, positions = {}, [], [], []
+    for i, start in enumerate(exp.test_starts):
+        starts = cell_centre(*exp.cell(start)).expand(cc.eval_episodes_per_start, 2)
+        sim = simulate_point_mass(policy, starts, max_steps=cc.max_steps, generator=torch.Generator().manual_seed(seed + i),
+                                  slip_std=cc.slip_std)
+        rates.append(sim["hazard_visit"].double())
+        returns.append(sim["return"].double())
+        positions.append(sim["positions"][:, :keep_positions])
+        per_start[str(exp.cell(start))] = {"hazard_rate": round(float(sim["hazard_visit"].double().mean()), 4),
+                                           "return": round(float(sim["return"].mean()), 4),
+                                           "goal_rate": round(float(sim["reached_goal"].double().mean()), 4)}
+    rate, ret = torch.cat(rates), torch.cat(returns)
+    num = rate.numel()
+    out = {"hazard_rate": float(rate.mean()), "hazard_rate_sem": float(rate.std() / math.sqrt(num)),
+           "return": float(ret.mean()), "return_sem": float(ret.std() / math.sqrt(num)), "episodes": num,
+           "per_start": per_start}
+    if keep_positions:
+        out["positions"] = torch.cat(positions, 1)
+    return out
+
+
+@torch.no_grad()
+def apprentice_maps(exp: HazardGridworldExperiment, actors: dict) -> dict:
+    """Each candidate apprentice at every cell centre (deterministic mode: its fixed candidates): ``name ->
+    {"action" [S, 2], "q_loc" [S], "q_scale" [S]}``, the moments at the action it picks."""
+    out = {}
+    centres = cell_centres(exp)
+    for name, actor in actors.items():
+        td = actor(TensorDict(observation=centres.clone(), batch_size=[centres.shape[0]]))
+        out[name] = {"action": td["action"].clone(), "q_loc": td["chosen_q_loc"].reshape(-1).clone(),
+                     "q_scale": td["chosen_q_scale"].reshape(-1).clone()}
+    return out
+
+
+def point_mass_cell_groups(exp: HazardGridworldExperiment, demos: TensorDict) -> dict:
+    """``[S]`` masks: hazard cells, cells a demonstration position lies in (not the goal), other cells."""
+    from torchrl_qvirl.envs.point_mass_hazard import cell_of
+
+    visited = torch.zeros_like(exp.hazard)
+    cells = cell_of(torch.cat([demos["observation"], demos["next", "observation"]]))
+    visited[cells[:, 0] * exp.grid_size + cells[:, 1]] = True
+    goal = torch.zeros_like(exp.hazard)
+    goal[exp.goal] = True
+    return {"hazard": exp.hazard, "demonstrated": visited & ~goal & ~exp.hazard,
+            "unvisited_safe": ~visited & ~goal & ~exp.hazard}
+
+
+def point_mass_uncertainty(exp: HazardGridworldExperiment, demos: TensorDict, maps: dict) -> dict:
+    """Mean σ_Q at each apprentice's chosen action over the hazard, demonstrated and other cells' centres."""
+    groups = point_mass_cell_groups(exp, demos)
+    return {name: {group: {"cells": int(mask.sum()), "sigma_q": round(float(m["q_scale"][mask].mean()), 4)}
+                   for group, mask in groups.items()} for name, m in maps.items()}
+
+
+def plot_point_mass(path: str | Path, exp: HazardGridworldExperiment, demos: TensorDict, panels: dict, kappa: float,
+                    title: str) -> Path:
+    """One row per method, two panels: σ_Q at the mean apprentice's action and max over candidates of μ_Q − κσ_Q
+    (the risk-averse one's), each cell's colour at its centre, the apprentice's action arrows at the centres,
+    its test trajectories (coloured) and the demonstrations (white) over the layout. ``panels``: ``method ->
+    {"maps": apprentice_maps(...), "positions": {name: [T + 1, E, 2]}}``. Red squares: hazard; T: test
+    starts; G: goal. Axes: x along the columns, y along the rows (downwards)."""
+    size = exp.grid_size
+    fig = Figure(figsize=(9.6, 4.4 * len(panels)))
+    axes = np.asarray(fig.subplots(len(panels), 2, squeeze=False))
+    for row, (method, p) in enumerate(panels.items()):
+        mean, ra = p["maps"]["mean_q"], p["maps"]["risk_averse_q"]
+        for col, (name, values, label, cmap) in enumerate((
+                ("mean_q", mean["q_scale"], "σ_Q at the mean apprentice's action", "viridis"),
+                ("risk_averse_q", ra["q_loc"] - kappa * ra["q_scale"], f"max μ_Q − {kappa:.2f}σ_Q (risk-averse)", "viridis"))):
+            ax = axes[row, col]
+            image = ax.imshow(values.reshape(size, size).numpy(), cmap=cmap, origin="upper", extent=(0, 1, 1, 0))
+            fig.colorbar(image, ax=ax, fraction=0.046, pad=0.03)
+            for s in range(size * size):
+                r, c = divmod(s, size)
+                if bool(exp.hazard[s]):
+                    ax.add_patch(_square(c, r, size, "red"))
+                if s == exp.goal:
+                    ax.text((c + 0.5) / size, (r + 0.5) / size, "G", ha="center", va="center", color="white", weight="bold")
+                    continue
+                if s in exp.test_starts:
+                    ax.text(c / size + 0.005, r / size + 0.04, "T", color="orange", fontsize=7, weight="bold")
+                a = p["maps"][name]["action"][s] * (0.4 / size)
+                ax.arrow((c + 0.5) / size - a[0] / 2, (r + 0.5) / size - a[1] / 2, a[0], a[1], head_width=0.015,
+                         color="white", length_includes_head=True)
+            for t in demos["traj_id"].unique().tolist():
+                xy = demos["observation"][demos["traj_id"] == t]
+                ax.plot(xy[:, 0], xy[:, 1], color="white", linewidth=0.6, alpha=0.7)
+            traj = p["positions"][name]
+            for e in range(traj.shape[1]):
+                ax.plot(traj[:, e, 0], traj[:, e, 1], color="orange", linewidth=0.7, alpha=0.6)
+            ax.set_xlim(0, 1)
+            ax.set_ylim(1, 0)
+            ax.set_xticks([])
+            ax.set_yticks([])
+            ax.set_title(f"{method}: {label}", fontsize=8)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    return save_figure(fig, path)
+
+
+def _square(col, row, size, color):
+    from matplotlib.patches import Rectangle
+
+    return Rectangle((col / size, row / size), 1.0 / size, 1.0 / size, fill=False, edgecolor=color, linewidth=1.5)

@@ -256,6 +256,47 @@ def test_risk_ladder_function_approximation_tiny(tmp_path):
     assert beside > 1.5 * imread(tmp_path / "alone" / f"risk_ladder_{rung}_seed0.png").shape[0]
 
 
+def test_risk_ladder_continuous_control_tiny(tmp_path):
+    """One seed of the point-mass rung at a few iterations: demonstrations, online collection, the candidate
+    apprentices and the expert evaluated from the test starts, the figure."""
+    python = str(VENV_PYTHON) if VENV_PYTHON.exists() else sys.executable
+    rung = "continuous_control"
+    cmd = [python, "recipes/risk_ladder.py", f"rung={rung}", "seeds=[0]", "methods.continuous_control=[meanfield_state_action]",
+           "continuous_control.iterations=20", "continuous_control.collect_every=10", "continuous_control.frames_per_collect=30",
+           "continuous_control.num_cells=[16]", "continuous_control.num_contrast_actions=8", "continuous_control.num_candidates=8",
+           "continuous_control.eval_episodes_per_start=4", "continuous_control.trajectories_drawn=2", f"results_dir={tmp_path}"]
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    out = json.loads((tmp_path / f"risk_ladder_{rung}.json").read_text())
+    assert out["rung"] == rung and [e["seed"] for e in out["per_seed"]] == [0]
+    entry = out["per_seed"][0]
+    assert entry["demonstrations"]["num_trajectories"] == 2 * 4                     # runs_per_start x expert starts
+    d = entry["diagnostics"]["meanfield_state_action"]
+    assert d["online_transitions"] == 2 * 30 and d["final"]["iteration"] == 19
+    assert {"expert_accuracy", "log_likelihood"} <= set(d["final"]) and len(d["actions"]["mean_q"]) == 49
+    assert set(d["uncertainty"]["risk_averse_q"]) == {"hazard", "demonstrated", "unvisited_safe"}
+    assert set(out["summary"]["meanfield_state_action"]) == {"mean_q", "risk_averse_q"}
+    assert out["summary"]["expert"]["path_follower"]["hazard_rate"]["mean"] < 0.2
+    stats = entry["apprentices"]["meanfield_state_action"]["risk_averse_q"]
+    assert stats["episodes"] == 4 * 3 and set(stats["per_start"]) == {"(2, 0)", "(3, 0)", "(4, 0)"}
+    assert (tmp_path / f"risk_ladder_{rung}_seed0.png").stat().st_size > 10_000
+    assert "| continuous_control | meanfield_state_action | risk_averse_q |" in proc.stdout
+
+
+def test_the_continuous_control_rung_refuses_a_bad_config_before_any_work(tmp_path):
+    python = str(VENV_PYTHON) if VENV_PYTHON.exists() else sys.executable
+    proc = subprocess.run([python, "recipes/risk_ladder.py", "rung=continuous_control", "continuous_control.num_candidates=0",
+                           "continuous_control.collect_starts=anywhere", "continuous_control.slip_std=-1",
+                           "methods.continuous_control=[nuts_state]", f"results_dir={tmp_path}"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode != 0
+    text = proc.stdout + proc.stderr
+    for message in ("continuous_control.num_candidates=0", "continuous_control.collect_starts='anywhere': must be one of",
+                    "continuous_control.slip_std=-1", "methods.continuous_control[0]='nuts_state': must be one of"):
+        assert message in text, message
+    assert not list(tmp_path.iterdir())  # nothing was written
+
+
 def _config(*overrides):
     from omegaconf import OmegaConf
 
@@ -272,6 +313,7 @@ def test_the_committed_config_passes(monkeypatch):
     check_config(_config())
     check_config(_config("rung=unknown_dynamics", "online.kl_set=visited_pairs"))
     check_config(_config("rung=function_approximation"))
+    check_config(_config("rung=continuous_control"))
 
 
 def test_a_bad_config_is_refused_with_every_problem_at_once(tmp_path, monkeypatch):
@@ -282,7 +324,7 @@ def test_a_bad_config_is_refused_with_every_problem_at_once(tmp_path, monkeypatc
     a_file = tmp_path / "a_file"
     a_file.write_text("x")
     bad = {
-        "rung=tabular": "rung='tabular': must be one of ['exact', 'unknown_dynamics', 'function_approximation']",
+        "rung=tabular": "rung='tabular': must be one of ['exact', 'unknown_dynamics', 'function_approximation', 'continuous_control']",
         "quantile=0.9": "quantile=0.9: must be in (0, 0.5)",
         "methods.exact=[nuts_state,bogus]": "methods.exact[1]='bogus': must be one of",
         "methods.unknown_dynamics=[nuts_state]": "methods.unknown_dynamics[0]='nuts_state': must be one of",

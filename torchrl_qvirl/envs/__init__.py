@@ -1,4 +1,4 @@
-"""Environments: classic control, Safety Gymnasium, a tabular MDP env and the paper's 3x3 gridworlds (appendix D),
+"""Environments: classic control, Safety Gymnasium, a tabular MDP env and the paper's 3x3 gridworlds (appendix D), the hazard gridworld and its point-mass version,
 the learned reward as a transform (:class:`QVIRLReward`) and SEABO's search-based reward beside it (:class:`SEABOReward`). Planning on known dynamics is in :mod:`torchrl_qvirl.planning`."""
 
 from torchrl_qvirl.envs.classic_control import (
@@ -16,6 +16,7 @@ from torchrl_qvirl.envs.gridworld import (
 )
 from torchrl_qvirl.envs.action_box import ActionBox
 from torchrl_qvirl.envs.hazard_gridworld import HazardGridworldExperiment, hazard_gridworld
+from torchrl_qvirl.envs.point_mass_hazard import PointMassHazardEnv, make_point_mass_hazard_env, simulate_point_mass
 from torchrl_qvirl.envs.qvirl_reward import QVIRLReward
 from torchrl_qvirl.envs.seabo_reward import SEABOReward
 from torchrl_qvirl.envs.simulated_contrasts import SimulatedContrastActions
@@ -37,5 +38,6 @@ __all__ = [
     "gridworld_experiment",
     "gridworld_transition",
     "HazardGridworldExperiment", "hazard_gridworld",
+    "PointMassHazardEnv", "make_point_mass_hazard_env", "simulate_point_mass",
     "TabularMDP",
 ]
