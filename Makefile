@@ -118,7 +118,7 @@ reproduce-reward-transfer: $(STAMP)  ## DQN on the learned reward (CartPole, Acr
 reproduce-inferred-alpha: $(STAMP)  ## alpha inferred with the reward (Sec. 5.1)
 	$(PY) scripts/inferred_alpha.py
 
-reproduce-risk-ladder: $(STAMP)  ## the risk ladder on the 7x7 hazard gridworld: known dynamics (NUTS + QVIRL), then Eq. 15, then an MLP encoder
+reproduce-risk-ladder: $(STAMP)  ## the risk ladder on the 7x7 hazard gridworld: known dynamics (NUTS + QVIRL), then Eq. 15, then an MLP encoder, then the point mass
 	OMP_NUM_THREADS=1 $(PY) recipes/risk_ladder.py rung=exact "seeds=[$(shell echo $(SEEDS) | tr ' ' ',')]" \
 		results_dir=results/risk_ladder
 	OMP_NUM_THREADS=1 $(PY) recipes/risk_ladder.py rung=unknown_dynamics "seeds=[$(shell echo $(SEEDS) | tr ' ' ',')]" \
@@ -127,4 +127,6 @@ reproduce-risk-ladder: $(STAMP)  ## the risk ladder on the 7x7 hazard gridworld:
 		online.kl_set=visited_pairs results_dir=results/risk_ladder/variants/unknown_dynamics_visited_pairs \
 		compare_with=results/risk_ladder/risk_ladder_exact.json
 	OMP_NUM_THREADS=1 $(PY) recipes/risk_ladder.py rung=function_approximation "seeds=[$(shell echo $(SEEDS) | tr ' ' ',')]" \
+		results_dir=results/risk_ladder
+	OMP_NUM_THREADS=1 $(PY) recipes/risk_ladder.py rung=continuous_control "seeds=[$(shell echo $(SEEDS) | tr ' ' ',')]" \
 		results_dir=results/risk_ladder

@@ -51,6 +51,7 @@ from risk_ladder_utils import (  # noqa: E402
     PosteriorTables,
     apprentice_maps,
     apprentice_policies,
+    candidate_spread,
     cell_coordinates,
     check_config,
     evaluate_point_mass,
@@ -276,6 +277,7 @@ def run_continuous(cfg: DictConfig, kappa: float) -> tuple[list[dict], str]:
                                    "history": result["history"], "online_transitions": fit["online_transitions"],
                                    "demonstration_fit": fit["demonstration_fit"],
                                    "uncertainty": point_mass_uncertainty(exp, demos, maps),
+                                   "action_spread": candidate_spread(exp, fit["actors"]["mean_q"]),
                                    "actions": {n: [[round(float(x), 3) for x in a] for a in m["action"]] for n, m in maps.items()}}
             print(f"seed {seed} {method} ({result['seconds']:.0f} s, on the demonstrations: expert accuracy "
                   f"{fit['demonstration_fit']['expert_accuracy']:.2f}, log-likelihood {fit['demonstration_fit']['log_likelihood']:.2f}): "

@@ -398,6 +398,25 @@ def apprentice_maps(exp: HazardGridworldExperiment, actors: dict) -> dict:
     return out
 
 
+@torch.no_grad()
+def candidate_spread(exp: HazardGridworldExperiment, actor) -> dict:
+    """How much σ_Q varies across a state's candidate actions relative to μ_Q (the gridworld rungs' diagnostic):
+    at every non-goal cell centre, range over the actor's fixed candidates of σ_Q / range of μ_Q; the median over
+    cells, and the mean ranges."""
+    centres = cell_centres(exp)
+    candidates = actor.module[0].fixed_candidates  # the deterministic actor's candidates (ContinuousQVIRLActor)
+    s, n = centres.shape[0], candidates.shape[0]
+    td = TensorDict(observation=centres[:, None].expand(s, n, 2).clone(), action=candidates.expand(s, n, -1).clone(),
+                    batch_size=[s, n])
+    td = actor.encoder(td)
+    loc, scale = td.get(actor.encoder.out_keys[0]), td.get(actor.encoder.out_keys[1])
+    live = torch.ones(s, dtype=torch.bool)
+    live[exp.goal] = False
+    spread = lambda t: (t.amax(-1) - t.amin(-1))[live]  # noqa: E731
+    return {"sigma_over_mu_action_range_median": round(float((spread(scale) / spread(loc).clamp_min(1e-9)).median()), 4),
+            "mu_action_range_mean": round(float(spread(loc).mean()), 4), "sigma_action_range_mean": round(float(spread(scale).mean()), 4)}
+
+
 def point_mass_cell_groups(exp: HazardGridworldExperiment, demos: TensorDict) -> dict:
     """``[S]`` masks: hazard cells, cells a demonstration position lies in (not the goal), other cells."""
     from torchrl_qvirl.envs.point_mass_hazard import cell_of

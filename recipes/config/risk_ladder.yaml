@@ -53,7 +53,7 @@ continuous_control:                # torchrl_qvirl.envs.PointMassHazardEnv: x al
   max_steps: 50                    # StepCounter cut of every episode (demonstrations, collection, evaluation)
   num_cells: [64, 64]              # QVIRLEncoder.mlp(2, None, action_dim=2) hidden layers (ELU); positions mapped to [-1, 1]
   embedding_dim: 4
-  lr: 0.003                        # Adam, cosine-annealed to 1 %
+  lr: 0.01                         # Adam, cosine-annealed to 1 % (best seed-0 fit of 0.001, 0.003, 0.01, 0.03)
   iterations: 1500                 # gradient steps
   batch_size: 64                   # expert rows per minibatch (QVIRLReplay)
   kl_batch_size: 64                # KL rows per minibatch
