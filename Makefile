@@ -130,3 +130,5 @@ reproduce-risk-ladder: $(STAMP)  ## the risk ladder on the 7x7 hazard gridworld:
 		results_dir=results/risk_ladder
 	OMP_NUM_THREADS=1 $(PY) recipes/risk_ladder.py rung=continuous_control "seeds=[$(shell echo $(SEEDS) | tr ' ' ',')]" \
 		results_dir=results/risk_ladder
+	OMP_NUM_THREADS=1 $(PY) recipes/risk_ladder.py rung=continuous_control "seeds=[$(shell echo $(SEEDS) | tr ' ' ',')]" \
+		continuous_control.policies=true results_dir=results/risk_ladder/variants/continuous_control_policies

@@ -37,13 +37,13 @@ from torchrl_qvirl import ContrastActions, QVIRLEncoder, QVIRLLoss, risk_coeffic
 from torchrl_qvirl.data import QVIRLReplay
 from torchrl_qvirl.envs import make_point_mass_hazard_env
 from torchrl_qvirl.experts import PointMassHazardExpert
-from torchrl_qvirl.modules import InputStandardizer, candidate_apprentices
+from torchrl_qvirl.modules import InputStandardizer, candidate_apprentices, policy_apprentices
 from torchrl_qvirl.envs.hazard_gridworld import hazard_gridworld, perturbed_transitions
 from torchrl_qvirl.modules import TabularQPosterior
 from torchrl_qvirl.record.atomic import atomic_write_json
 from torchrl_qvirl.record.provenance import provenance
 from torchrl_qvirl.reference import nuts_reward_posterior
-from torchrl_qvirl.trainers import ApprenticeCollector, TrainingLoop, fit_tabular_qvirl, make_update
+from torchrl_qvirl.trainers import ApprenticeCollector, TrainingLoop, fit_tabular_qvirl, make_optimizer, make_update
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # the recipe's utils (see classic_control.py)
 from risk_ladder_utils import (  # noqa: E402
@@ -203,8 +203,9 @@ def fit_continuous(method: str, exp, demos: TensorDict, cfg: DictConfig, seed: i
     and the action, Eq. 9's softmax over the expert action and ``num_contrast_actions`` uniform contrasts, a
     :class:`QVIRLReplay` mixing expert rows and the online rows that an :class:`ApprenticeCollector` gathers with
     the perturbed mean candidate apprentice every ``collect_every`` steps. Returns the loss, the candidate
-    apprentices (``mean_q``: argmax μ_Q, ``risk_averse_q``: argmax μ_Q − κσ_Q over uniform candidates) and the
-    loop's result."""
+    apprentices (``mean_q``: argmax μ_Q, ``risk_averse_q``: argmax μ_Q − κσ_Q over uniform candidates; with
+    ``policies``, also the policy apprentices ``mean_policy`` and ``risk_averse_policy`` trained in the same
+    update, as ``train_member`` does) and the loop's result."""
     cc, kl = cfg.continuous_control, method.split("_", 1)[0]
     torch.manual_seed(seed)
     env = make_point_mass_hazard_env(max_steps=cc.max_steps, slip_std=cc.slip_std)
@@ -220,14 +221,21 @@ def fit_continuous(method: str, exp, demos: TensorDict, cfg: DictConfig, seed: i
                          kl_batch_size=cc.kl_batch_size, proportions={"expert": p, "online": 1.0 - p}, seed=seed)
     actors = candidate_apprentices(encoder, quantile=cfg.quantile, spec=action_spec, num_candidates=cc.num_candidates)
     actors = {"mean_q": actors["QVIRL-mean"], "risk_averse_q": actors["QVIRL-RA"]}
+    policy_losses = {}
+    if cc.policies:  # TanhNormal apprentices on E_π[μ_Q − κσ_Q] + entropy, trained beside the posterior
+        policies, policy_losses = policy_apprentices(2, action_spec, encoder, quantile=cfg.quantile,
+                                                     num_cells=tuple(cc.num_cells), activation="elu",
+                                                     standardizer=InputStandardizer(torch.full((2,), 0.5), torch.full((2,), 0.5)))
+        actors |= {"mean_policy": policies["QVIRL-mean"], "risk_averse_policy": policies["QVIRL-RA"]}
     starts = [exp.cell(s) for s in exp.expert_starts] if cc.collect_starts == "expert" else None
     collector = ApprenticeCollector(partial(make_point_mass_hazard_env, starts, max_steps=cc.max_steps, slip_std=cc.slip_std),
                                     actors["mean_q"], replay, frames_per_collect=cc.frames_per_collect,
                                     action_noise=cc.action_noise, seed=seed, action_spec=action_spec)
-    optimizer = torch.optim.Adam(loss.parameters(), lr=cc.lr)
+    optimizer = make_optimizer(loss, policy_losses, lr=cc.lr, policy_lr=cc.policy_lr)
     scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, cc.iterations, eta_min=cc.lr * 0.01)
-    update = make_update(loss, optimizer)
-    stateful = {"loss": loss, "optimizer": optimizer, "scheduler": scheduler, "replay": replay}
+    update = make_update(loss, optimizer, extra_losses=policy_losses)  # Σ loss_* terms, one backward, one step
+    stateful = {"loss": loss, "optimizer": optimizer, "scheduler": scheduler, "replay": replay,
+                **{f"policy/{k}": p for k, p in policy_losses.items()}}
     try:
         with TrainingLoop(cc.iterations, stateful=stateful, summarise=_continuous_history_row,
                           log_every=max(1, cc.iterations // 10), progress=False) as loop:
@@ -268,7 +276,7 @@ def run_continuous(cfg: DictConfig, kappa: float) -> tuple[list[dict], str]:
         for method in cfg.methods[cfg.rung]:
             fit = fit_continuous(method, exp, demos, cfg, seed)
             evaluations = {name: evaluate(actor, cc.trajectories_drawn) for name, actor in fit["actors"].items()}
-            maps = apprentice_maps(exp, fit["actors"])
+            maps = apprentice_maps(exp, {n: fit["actors"][n] for n in ("mean_q", "risk_averse_q")})
             panels[method] = {"maps": maps, "positions": {n: e.pop("positions") for n, e in evaluations.items()
                                                           if "positions" in e}}
             apprentices[method] = evaluations

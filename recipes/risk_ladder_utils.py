@@ -68,6 +68,8 @@ def check_config(cfg) -> None:
     c.number(f"{cc}.slip_std", 0)
     c.number(f"{cc}.lr", 0, open_min=True)
     c.number(f"{cc}.action_noise", 0)
+    c.boolean(f"{cc}.policies")
+    c.number(f"{cc}.policy_lr", 0, open_min=True)
     c.number(f"{cc}.expert_kl_proportion", 0, 1, open_min=True)
     c.choice(f"{cc}.collect_starts", ["expert", "all"])
     c.seed("eval.seed")
@@ -361,14 +363,17 @@ def evaluate_point_mass(exp: HazardGridworldExperiment, policy, cc, seed: int, *
     start's centre (:func:`~torchrl_qvirl.envs.simulate_point_mass`, slips from generator ``seed + start index``,
     torch's global seed set to ``seed`` first for any random draw of the policy), pooled; per start too.
     ``keep_positions``: the first that many trajectories per start come back under ``"positions"``."""
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
     from torchrl_qvirl.envs.point_mass_hazard import cell_centre, simulate_point_mass
 
     torch.manual_seed(seed)
     per_start, rates, returns, positions = {}, [], [], []
     for i, start in enumerate(exp.test_starts):
         starts = cell_centre(*exp.cell(start)).expand(cc.eval_episodes_per_start, 2)
-        sim = simulate_point_mass(policy, starts, max_steps=cc.max_steps, generator=torch.Generator().manual_seed(seed + i),
-                                  slip_std=cc.slip_std)
+        with set_exploration_type(ExplorationType.DETERMINISTIC):  # a policy apprentice's mode; the candidates' fixed set
+            sim = simulate_point_mass(policy, starts, max_steps=cc.max_steps, generator=torch.Generator().manual_seed(seed + i),
+                                      slip_std=cc.slip_std)
         rates.append(sim["hazard_visit"].double())
         returns.append(sim["return"].double())
         positions.append(sim["positions"][:, :keep_positions])

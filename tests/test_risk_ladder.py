@@ -257,14 +257,15 @@ def test_risk_ladder_function_approximation_tiny(tmp_path):
 
 
 def test_risk_ladder_continuous_control_tiny(tmp_path):
-    """One seed of the point-mass rung at a few iterations: demonstrations, online collection, the candidate
-    apprentices and the expert evaluated from the test starts, the figure."""
+    """One seed of the point-mass rung at a few iterations: demonstrations, online collection, the candidate and
+    policy apprentices and the expert evaluated from the test starts, the figure."""
     python = str(VENV_PYTHON) if VENV_PYTHON.exists() else sys.executable
     rung = "continuous_control"
     cmd = [python, "recipes/risk_ladder.py", f"rung={rung}", "seeds=[0]", "methods.continuous_control=[meanfield_state_action]",
            "continuous_control.iterations=20", "continuous_control.collect_every=10", "continuous_control.frames_per_collect=30",
            "continuous_control.num_cells=[16]", "continuous_control.num_contrast_actions=8", "continuous_control.num_candidates=8",
-           "continuous_control.eval_episodes_per_start=4", "continuous_control.trajectories_drawn=2", f"results_dir={tmp_path}"]
+           "continuous_control.eval_episodes_per_start=4", "continuous_control.trajectories_drawn=2",
+           "continuous_control.policies=true", f"results_dir={tmp_path}"]
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600, env={**os.environ, "OMP_NUM_THREADS": "1"})
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     out = json.loads((tmp_path / f"risk_ladder_{rung}.json").read_text())
@@ -275,7 +276,7 @@ def test_risk_ladder_continuous_control_tiny(tmp_path):
     assert d["online_transitions"] == 2 * 30 and d["final"]["iteration"] == 19
     assert {"expert_accuracy", "log_likelihood"} <= set(d["final"]) and len(d["actions"]["mean_q"]) == 49
     assert set(d["uncertainty"]["risk_averse_q"]) == {"hazard", "demonstrated", "unvisited_safe"}
-    assert set(out["summary"]["meanfield_state_action"]) == {"mean_q", "risk_averse_q"}
+    assert set(out["summary"]["meanfield_state_action"]) == {"mean_q", "risk_averse_q", "mean_policy", "risk_averse_policy"}
     assert out["summary"]["expert"]["path_follower"]["hazard_rate"]["mean"] < 0.2
     stats = entry["apprentices"]["meanfield_state_action"]["risk_averse_q"]
     assert stats["episodes"] == 4 * 3 and set(stats["per_start"]) == {"(2, 0)", "(3, 0)", "(4, 0)"}

@@ -65,6 +65,8 @@ continuous_control:                # torchrl_qvirl.envs.PointMassHazardEnv: x al
   collect_starts: expert           # expert (resets at the expert starts' centres) | all (every non-goal, non-hazard cell)
   num_contrast_actions: 100        # ContrastActions: uniform contrasts of Eq. 9 (and Eq. 6's next-state candidates)
   num_candidates: 100              # the candidate apprentices' uniform candidates (argmax of mu_Q or mu_Q - kappa sigma_Q)
+  policies: false                  # true: also the policy apprentices (TanhNormal on E[mu_Q - kappa sigma_Q] + entropy), same update
+  policy_lr: 3.0e-4                # their Adam lr (annealed with the rest)
   eval_episodes_per_start: 200     # test episodes from each test start's centre (the same slips for every apprentice)
   trajectories_drawn: 10           # test trajectories per start drawn on the maps
 eval:
