@@ -194,7 +194,31 @@ def fit_unknown_dynamics(method: str, exp, cfg: DictConfig, seed: int) -> Poster
                            diagnostics={"final": result["history"][-1], "kl_set": o.kl_set, "online_transitions": online_rows,
                                         "kl_set_transitions": transitions.shape[0],
                                         "visited_state_actions": _pairs(transitions, mdp.num_actions),
-                                        "expert_state_actions": _pairs(expert, mdp.num_actions)})
+                                        "expert_state_actions": _pairs(expert, mdp.num_actions),
+                                        "sigma_q_by_visits": sigma_q_by_visits(q_scale, transitions, mdp.num_actions)})
+
+
+#: Bins of a pair's visits in the KL set (expert and online transitions), for :func:`sigma_q_by_visits`.
+VISIT_BINS = ((1, 2), (2, 10), (10, 100), (100, None))
+
+
+def sigma_q_by_visits(q_scale: torch.Tensor, transitions: TensorDict, num_actions: int) -> dict:
+    """How σ_Q(s, a) follows the visits n(s, a) of the KL set's transitions: Spearman's ρ over the visited
+    pairs, and the mean σ_Q of the unvisited pairs and of each bin of :data:`VISIT_BINS` (``[pairs, mean σ_Q]``).
+    Under ``online.kl_set=replay`` a pair carries n units of KL (the KL is summed over every stored transition),
+    under ``visited_pairs`` one."""
+    pair = transitions.get("observation").argmax(-1) * num_actions + transitions.get("action")
+    visits = torch.bincount(pair, minlength=q_scale.numel()).reshape(q_scale.shape).float()
+    visited = visits > 0
+    ranks = lambda v: v.argsort().argsort().float()  # noqa: E731
+    rho = torch.corrcoef(torch.stack([ranks(visits[visited]), ranks(q_scale[visited])]))[0, 1]
+    bins = {}
+    for low, high in VISIT_BINS:
+        inside = (visits >= low) & ((visits < high) if high is not None else True)
+        if inside.any():
+            bins[f"{low}-{high if high is not None else 'inf'}"] = [int(inside.sum()), round(float(q_scale[inside].mean()), 4)]
+    return {"spearman_visits": round(float(rho), 4), "unvisited": [int((~visited).sum()), round(float(q_scale[~visited].mean()), 4)]
+            if (~visited).any() else [0, None], "bins": bins}
 
 
 def fit_continuous(method: str, exp, demos: TensorDict, cfg: DictConfig, seed: int) -> dict:
