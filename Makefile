@@ -89,7 +89,7 @@ reproduce-mujoco-iql: reproduce-mujoco-datasets  ## Table 1 with SEABO's protoco
 	for t in $(MUJOCO_TASKS); do for d in $(MUJOCO_DATASETS); do $(PY) recipes/mujoco_iql.py task=$$t dataset=$$d \
 		"seeds=[$(shell echo $(SEEDS) | tr ' ' ',')]" progress=false checkpoint.dir=ckpt/mujoco_iql \
 		results_dir=results/mujoco_iql; done; done
-	$(PY) scripts/make_mujoco_iql_table.py results/mujoco_iql/*.json --out results/mujoco_iql.md
+	$(PY) scripts/make_mujoco_iql_table.py results/mujoco_iql/*.json --into results/mujoco_iql.md
 
 reproduce-safety: $(STAMP)  ## Table 2's imitation and safety claims: the default main job, 3 seeds, both tasks
 	for k in $(SEEDS); do $(PY) recipes/safety_online.py $(NOLOG) seed=$$k results_dir=results \
