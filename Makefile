@@ -52,7 +52,7 @@ MUJOCO_DATASETS ?= medium medium-replay medium-expert
 SAFETY_PAPER_TASKS ?= SafetyCarGoal1-v0 SafetyPointPush1-v0 SafetyRacecarCircle1-v0
 NOLOG := progress=false logger.backend=none
 
-.PHONY: reproduce-gridworld reproduce-classic-control reproduce-mujoco-datasets reproduce-mujoco-table \
+.PHONY: reproduce-gridworld reproduce-classic-control reproduce-classic-control-200k reproduce-mujoco-datasets reproduce-mujoco-table \
 	reproduce-mujoco-iql reproduce-safety reproduce-safety-paper-tasks reproduce-safety-reward-sac \
 	reproduce-reward-transfer reproduce-inferred-alpha reproduce-risk-ladder
 
@@ -73,6 +73,22 @@ reproduce-classic-control: $(STAMP)  ## Fig. 2: CartPole, Acrobot (3k iterations
 	$(PY) scripts/replot_classic_control.py results/classic_control_cartpole_acrobot.json \
 		results/classic_control_lunarlander.json --out results/classic_control.png --json results/classic_control.json \
 		--table results/classic_control.md
+
+# Fig. 2 at the paper's length (App. C: 200k iterations, batch 64), one protocol for every method: one file per
+# (env, method, trajectory count) in results/classic_control_200k/, 10 draws vmapped in one process; a cell whose
+# file exists is kept, so the sweep can be stopped and resumed cell by cell (and within a cell from ckpt/).
+CLASSIC_ENVS ?= LunarLander-v2 CartPole-v1 Acrobot-v1
+CLASSIC_METHODS ?= qvirl bc avril
+CLASSIC_SIZES ?= 1 3 7 10 15
+CLASSIC_200K := results/classic_control_200k
+reproduce-classic-control-200k: $(STAMP)  ## Fig. 2 at 200k iterations, cell by cell (~30 min a QVIRL cell on one core)
+	for e in $(CLASSIC_ENVS); do for m in $(CLASSIC_METHODS); do for n in $(CLASSIC_SIZES); do \
+		f=$(CLASSIC_200K)/$$e-$$m-$${n}traj.json; test -f $$f || OMP_NUM_THREADS=1 $(PY) recipes/classic_control.py \
+		"envs=[$$e]" "methods=[$$m]" "num_trajectories=[$$n]" seeds=10 train.iterations=200000 eval_episodes=300 \
+		progress=false checkpoint.dir=ckpt/classic_control_200k results_path=$$f \
+		plot_path=outputs/classic_control_200k/$$e-$$m-$${n}traj.png || exit 1; done; done; done
+	$(PY) scripts/replot_classic_control.py $(CLASSIC_200K)/*.json --out results/classic_control_200k.png \
+		--json results/classic_control_200k.json --table results/classic_control_200k.md
 
 reproduce-mujoco-datasets: $(STAMP)  ## the D4RL-style datasets (git-ignored) from the committed experts and snapshots
 	for t in $(MUJOCO_TASKS); do OMP_NUM_THREADS=1 $(PY) recipes/make_demos.py "envs=[$$t]" mujoco.dataset_steps=300000 \
