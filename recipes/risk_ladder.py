@@ -34,6 +34,7 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict
 
 from torchrl_qvirl import ContrastActions, QVIRLEncoder, QVIRLLoss, risk_coefficient
+from torchrl_qvirl.functional import reward_moments
 from torchrl_qvirl.data import QVIRLReplay
 from torchrl_qvirl.envs import make_point_mass_hazard_env
 from torchrl_qvirl.experts import PointMassHazardExpert
@@ -90,19 +91,32 @@ def fit_exact(method: str, exp, cfg: DictConfig, seed: int) -> PosteriorTables:
                            diagnostics={"final": fit.history[-1]})
 
 
-def q_table(loss: QVIRLLoss, observations: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+def q_table(loss: QVIRLLoss, observations: torch.Tensor | None = None, embeddings: bool = False):
     """``(μ_Q, σ_Q)`` ``[S, A]`` of the encoder trained inside ``loss`` (its parameters live in the loss): a
     tabular encoder's table, or an MLP encoder evaluated on ``observations`` (``[S, obs_dim]``, one row per
-    state: the cells' coordinates)."""
+    state: the cells' coordinates). With ``embeddings``, also the kernel embeddings ``[S, A, E]``."""
     with loss.encoder_network_params.to_module(loss.encoder_network), torch.no_grad():
         module = loss.encoder_network.module
         if isinstance(module, TabularQPosterior):
-            q_loc, q_scale, _ = module.table()
+            q_loc, q_scale, emb = module.table()
         elif observations is None:
             raise ValueError("q_table of an MLP encoder needs the states' observations [S, obs_dim]")
         else:
-            q_loc, q_scale, _ = module(observations)
-    return q_loc.detach().clone(), q_scale.detach().clone()
+            q_loc, q_scale, emb = module(observations)
+    out = (q_loc.detach().clone(), q_scale.detach().clone())
+    return (*out, emb.detach().clone()) if embeddings else out
+
+
+def q_init_scale(cfg: DictConfig) -> float:
+    """The initial σ_Q of the rungs' encoders (``env.q_init_scale``): ``prior``, the reward prior's scale σ_p (the
+    encoders' default); ``horizon``, σ_p / (1 − γ), the largest σ_Q that N(0, σ_p²) rewards imply along a chain of
+    perfectly correlated steps (R = Q − γQ' with k = 1 gives σ_R = σ − γσ'); or a positive number."""
+    value = cfg.env.q_init_scale
+    if value == "prior":
+        return float(cfg.env.prior_scale)
+    if value == "horizon":
+        return float(cfg.env.prior_scale) / (1.0 - hazard_gridworld().mdp.gamma)
+    return float(value)
 
 
 def _collect(loss: QVIRLLoss, exp, cfg: DictConfig, generator: torch.Generator, keys,
@@ -153,12 +167,12 @@ def fit_unknown_dynamics(method: str, exp, cfg: DictConfig, seed: int) -> Poster
         observations = cell_coordinates(exp)
         encoder = QVIRLEncoder.mlp(obs_dim=observations.shape[-1], num_actions=mdp.num_actions,
                                    embedding_dim=q.embedding_dim, num_cells=list(q.num_cells),
-                                   init_scale=cfg.env.prior_scale)
+                                   init_scale=q_init_scale(cfg))
         inputs = lambda td: to_coordinates(td, observations)  # noqa: E731
     else:
         observations = None
         encoder = QVIRLEncoder.tabular(mdp.num_states, mdp.num_actions, embedding_dim=q.embedding_dim,
-                                       init_scale=cfg.env.prior_scale, generator=generator)
+                                       init_scale=q_init_scale(cfg), generator=generator)
         inputs = lambda td: td  # noqa: E731
     expert = exp.demonstrations.select("observation", "action", ("next", "observation"), ("next", "terminated"))
     keys = list(expert.keys(include_nested=True, leaves_only=True))
@@ -188,14 +202,16 @@ def fit_unknown_dynamics(method: str, exp, cfg: DictConfig, seed: int) -> Poster
             loop.record(*update(batch))
             scheduler.step()
     result = loop.result()
-    q_loc, q_scale = q_table(loss, observations)
+    q_loc, q_scale, emb = q_table(loss, observations, embeddings=True)
     online_rows = transitions.shape[0] - expert.shape[0]
     return PosteriorTables(q_loc, q_scale, seconds=result["seconds"],
                            diagnostics={"final": result["history"][-1], "kl_set": o.kl_set, "online_transitions": online_rows,
                                         "kl_set_transitions": transitions.shape[0],
                                         "visited_state_actions": _pairs(transitions, mdp.num_actions),
                                         "expert_state_actions": _pairs(expert, mdp.num_actions),
-                                        "sigma_q_by_visits": sigma_q_by_visits(q_scale, transitions, mdp.num_actions)})
+                                        "sigma_q_by_visits": sigma_q_by_visits(q_scale, transitions, mdp.num_actions),
+                                        "reward_by_visits": reward_by_visits(loss, q_loc, q_scale, emb, transitions,
+                                                                             mdp.gamma)})
 
 
 #: Bins of a pair's visits in the KL set (expert and online transitions), for :func:`sigma_q_by_visits`.
@@ -221,6 +237,40 @@ def sigma_q_by_visits(q_scale: torch.Tensor, transitions: TensorDict, num_action
             if (~visited).any() else [0, None], "bins": bins}
 
 
+def reward_by_visits(loss: QVIRLLoss, q_loc: torch.Tensor, q_scale: torch.Tensor, emb: torch.Tensor,
+                     transitions: TensorDict, gamma: float) -> dict:
+    """What the KL sees of each visited pair: over the KL set's transitions (s, a, s'), the reward moments of Eq. 15
+    (σ_R² = σ² − 2γσσ'k + γ²σ'², at the greedy â' = argmax μ_Q(s', ·)) and the kernel correlation k between
+    (s, a) and (s', â'), averaged per pair, then per bin of :data:`VISIT_BINS`: ``[pairs, mean σ_R, mean k,
+    mean σ_Q]``. Under ``online.kl_set=replay`` the KL pulls each transition's σ_R towards the prior's scale with
+    the pair's weight n; with k near 1, σ_R = |σ − γσ'| reaches it only with σ_Q = σ_R + γσ', so σ_Q grows where
+    the KL counts most."""
+    num_actions = q_loc.shape[-1]
+    s = transitions.get("observation").argmax(-1)
+    s_next = transitions.get(("next", "observation")).argmax(-1)
+    a = transitions.get("action").reshape(-1).long()
+    done = transitions.get(("next", "terminated")).reshape(-1)
+    a_next = q_loc[s_next].argmax(-1)
+    k = loss.kernel(emb[s, a].unsqueeze(-2), emb[s_next, a_next].unsqueeze(-2)).reshape(-1)
+    _, r_scale = reward_moments(q_loc[s, a], q_scale[s, a], q_loc[s_next, a_next], q_scale[s_next, a_next], k,
+                                gamma, done)
+    pair = s * num_actions + a
+    visits = torch.bincount(pair, minlength=q_loc.numel()).float()
+    per_pair = lambda x: torch.bincount(pair, weights=x, minlength=q_loc.numel()) / visits.clamp_min(1)  # noqa: E731
+    pair_r, pair_k = per_pair(r_scale), per_pair(k)
+    visited = visits > 0
+    ranks = lambda v: v.argsort().argsort().float()  # noqa: E731
+    rho = torch.corrcoef(torch.stack([ranks(visits[visited]), ranks(pair_r[visited])]))[0, 1]
+    bins = {}
+    for low, high in VISIT_BINS:
+        inside = (visits >= low) & ((visits < high) if high is not None else True)
+        if inside.any():
+            bins[f"{low}-{high if high is not None else 'inf'}"] = [
+                int(inside.sum()), round(float(pair_r[inside].mean()), 4), round(float(pair_k[inside].mean()), 4),
+                round(float(q_scale.reshape(-1)[inside].mean()), 4)]
+    return {"spearman_sigma_r_visits": round(float(rho), 4), "bins": bins}
+
+
 def fit_continuous(method: str, exp, demos: TensorDict, cfg: DictConfig, seed: int) -> dict:
     """Continuous-action QVIRL on the point mass (``rung=continuous_control``), with the Safety recipe's pieces
     (``recipes/safety_online.py::train_member``): :meth:`QVIRLEncoder.mlp` over the position (mapped to [−1, 1]²)
@@ -235,7 +285,7 @@ def fit_continuous(method: str, exp, demos: TensorDict, cfg: DictConfig, seed: i
     env = make_point_mass_hazard_env(max_steps=cc.max_steps, slip_std=cc.slip_std)
     action_spec = env.action_spec
     encoder = QVIRLEncoder.mlp(2, None, action_dim=2, embedding_dim=cc.embedding_dim, num_cells=tuple(cc.num_cells),
-                               activation="elu", init_scale=cfg.env.prior_scale,
+                               activation="elu", init_scale=q_init_scale(cfg),
                                standardizer=InputStandardizer(torch.full((2,), 0.5), torch.full((2,), 0.5)))
     loss = QVIRLLoss(encoder, alpha=exp.alpha, gamma=exp.mdp.gamma, prior_loc=0.0, prior_scale=cfg.env.prior_scale,
                      kl=kl, num_expert=demos.shape[0],

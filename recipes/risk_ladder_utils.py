@@ -37,6 +37,7 @@ def check_config(cfg) -> None:
     c.seed_entries("seeds")
     c.number("env.alpha", 0, open_min=True)
     c.number("env.prior_scale", 0, open_min=True)
+    c.valid("env.q_init_scale", _check_q_init_scale)
     c.integer("env.runs_per_start", 1)
     c.number("quantile", 0, 0.5, open_min=True, open_max=True)
     for rung, methods in METHODS.items():
@@ -75,6 +76,13 @@ def check_config(cfg) -> None:
     c.seed("eval.seed")
     c.output_dir("results_dir")
     c.raise_if_any()
+
+
+def _check_q_init_scale(value) -> None:
+    if value in ("prior", "horizon"):
+        return
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0 or value == float("inf"):
+        raise ValueError("must be prior, horizon or a positive finite number")
 
 
 def _check_compare_with(value) -> None:

@@ -112,6 +112,46 @@ def test_q_table_of_an_mlp_encoder_is_the_encoder_at_every_cell(experiment):
     torch.testing.assert_close(q_table(tabular)[1], torch.ones(exp.mdp.num_states, 4))  # the table, σ_Q at init_scale
 
 
+def test_reward_by_visits_is_eq_15_per_pair_and_the_initial_scale_follows_the_config(experiment):
+    from omegaconf import OmegaConf
+    from risk_ladder import q_init_scale, reward_by_visits
+    from tensordict import TensorDict
+
+    from torchrl_qvirl import QVIRLEncoder, QVIRLLoss
+
+    exp = experiment
+    mdp = exp.mdp
+    cfg = lambda v: OmegaConf.create({"env": {"prior_scale": 2.0, "q_init_scale": v}})  # noqa: E731
+    assert q_init_scale(cfg("prior")) == 2.0 and q_init_scale(cfg(3.5)) == 3.5
+    assert q_init_scale(cfg("horizon")) == pytest.approx(2.0 / (1.0 - mdp.gamma))
+    encoder = QVIRLEncoder.tabular(mdp.num_states, mdp.num_actions, embedding_dim=3, generator=torch.Generator().manual_seed(0))
+    loss = QVIRLLoss(encoder, alpha=exp.alpha, gamma=mdp.gamma)
+    g = torch.Generator().manual_seed(1)
+    q_loc = torch.randn(mdp.num_states, mdp.num_actions, generator=g)
+    q_scale = torch.rand(mdp.num_states, mdp.num_actions, generator=g) + 0.5
+    emb = torch.randn(mdp.num_states, mdp.num_actions, 3, generator=g)
+    eye = torch.eye(mdp.num_states)
+    # pair (0, right) twice (to s' 1 and s' 7), pair (1, up) once (terminated)
+    s, a, s_next, done = [0, 0, 1], [1, 1, 0], [1, 7, 2], [False, False, True]
+    transitions = TensorDict(observation=eye[s], action=torch.tensor(a), next=TensorDict(
+        observation=eye[s_next], terminated=torch.tensor(done).unsqueeze(-1), batch_size=[3]), batch_size=[3])
+    out = reward_by_visits(loss, q_loc, q_scale, emb, transitions, mdp.gamma)
+
+    def by_hand(i):
+        a_next = int(q_loc[s_next[i]].argmax())
+        k = float(torch.exp(-0.5 * (emb[s[i], a[i]] - emb[s_next[i], a_next]).pow(2).sum()))
+        c = 0.0 if done[i] else mdp.gamma
+        sigma, sigma_next = float(q_scale[s[i], a[i]]), float(q_scale[s_next[i], a_next])
+        return (sigma**2 - 2 * c * sigma * sigma_next * k + c**2 * sigma_next**2) ** 0.5, k
+
+    (r0, k0), (r1, k1), (r2, k2) = by_hand(0), by_hand(1), by_hand(2)
+    pairs, sigma_r, k, sigma_q = out["bins"]["1-2"]  # pair (1, up): one visit
+    assert pairs == 1 and sigma_r == pytest.approx(r2, abs=1e-4) and k == pytest.approx(k2, abs=1e-4)
+    assert sigma_q == pytest.approx(float(q_scale[1, 0]), abs=1e-4)
+    pairs, sigma_r, k, _ = out["bins"]["2-10"]  # pair (0, right): the mean over its two transitions
+    assert pairs == 1 and sigma_r == pytest.approx((r0 + r1) / 2, abs=1e-4) and k == pytest.approx((k0 + k1) / 2, abs=1e-4)
+
+
 def test_perturbed_transitions_follow_the_policy_without_noise(experiment):
     exp = experiment
     policy = exp.mdp.optimal_q().argmax(-1)
@@ -336,6 +376,7 @@ def test_a_bad_config_is_refused_with_every_problem_at_once(tmp_path, monkeypatc
         "mlp.iterations=1.5": "mlp.iterations=1.5: must be an integer",
         "seeds=[0,-1]": "seeds[1]=-1",
         "env.prior_scale=0": "env.prior_scale=0: must be in (0, inf]",
+        "env.q_init_scale=wide": "env.q_init_scale='wide': must be prior, horizon or a positive finite number",
         "online.kl_set=everything": "online.kl_set='everything': must be one of ['replay', 'visited_pairs']",
         "online.expert_kl_proportion=0": "online.expert_kl_proportion=0: must be in (0, 1]",
         "online.epsilon=1.5": "online.epsilon=1.5",

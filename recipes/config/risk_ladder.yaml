@@ -21,6 +21,8 @@ quantile: 0.1                      # risk-averse apprentices act on mu - kappa s
 env:
   alpha: 10.0                      # the likelihood's Boltzmann rationality (true Q gaps ~0.1)
   prior_scale: 1.0                 # N(0, prior_scale^2) on every reward
+  q_init_scale: prior              # the QVIRL encoders' initial sigma_Q above exact: prior (prior_scale) | horizon
+                                   #   (prior_scale / (1 - gamma), the largest sigma_Q the prior implies) | a number
   runs_per_start: 2                # demonstration runs from each of the 4 expert starts
 nuts:                              # the reference posterior (torchrl_qvirl.reference.nuts_reward_posterior)
   num_samples: 500                 # per chain
