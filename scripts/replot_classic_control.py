@@ -5,9 +5,8 @@ write the table of mean returns beside the paper's targets.
         --out results/classic_control.png --json results/classic_control.json --table results/classic_control.md
 """
 import argparse
-import json
-from pathlib import Path
 
+from torchrl_qvirl.record import merge_results
 from torchrl_qvirl.record.atomic import atomic_write_json, atomic_write_text
 from torchrl_qvirl.paper import classic_control_markdown, classic_control_references, plot_classic_control
 from torchrl_qvirl.paper.tables import PAPER_TARGETS
@@ -18,14 +17,11 @@ parser.add_argument("--out", required=True, help="PNG path")
 parser.add_argument("--json", help="write the merged results here (mean return per model, no per-episode returns)")
 parser.add_argument("--table", help="write the markdown table here")
 args = parser.parse_args()
-merged = {"parts": [], "records": [], "runs": [], "references": {}, "paper_targets": PAPER_TARGETS}
-for path in args.results:
-    data = json.loads(Path(path).read_text())
-    merged["parts"].append({"file": path, "config": data.get("config")})
-    merged["records"] += data["records"]
-    merged["runs"] += data.get("runs", [])
-    for env in data["references"]:
-        merged["references"][env] = classic_control_references(env)
+merged = merge_results(args.results)  # the parts' records and runs, in the order given
+merged.pop("rows")  # the MuJoCo recipe's key, empty here
+# the reference returns as measured today (the parts may carry older copies) and the paper's targets
+merged["references"] = {env: classic_control_references(env) for env in merged["references"]}
+merged["paper_targets"] = PAPER_TARGETS
 plot_classic_control(merged, args.out)
 print(f"wrote {args.out} ({len(merged['records'])} trained models)")
 table = classic_control_markdown(merged)
