@@ -218,33 +218,45 @@ def fit_unknown_dynamics(method: str, exp, cfg: DictConfig, seed: int) -> Poster
 VISIT_BINS = ((1, 2), (2, 10), (10, 100), (100, None))
 
 
+def _spearman(visits: torch.Tensor, values: torch.Tensor) -> float:
+    """Spearman's ρ between the visits and ``values`` over the visited pairs (flat ``[S·A]`` each)."""
+    visited = visits > 0
+    ranks = lambda v: v.argsort().argsort().float()  # noqa: E731
+    return round(float(torch.corrcoef(torch.stack([ranks(visits[visited]), ranks(values[visited])]))[0, 1]), 4)
+
+
+def _visit_bins(visits: torch.Tensor, *values: torch.Tensor) -> dict:
+    """Per bin of :data:`VISIT_BINS` that holds a pair: ``[pairs, mean of each of values]`` (flat ``[S·A]`` each)."""
+    bins = {}
+    for low, high in VISIT_BINS:
+        inside = (visits >= low) & ((visits < high) if high is not None else True)
+        if inside.any():
+            bins[f"{low}-{high if high is not None else 'inf'}"] = [
+                int(inside.sum()), *(round(float(v[inside].mean()), 4) for v in values)]
+    return bins
+
+
 def sigma_q_by_visits(q_scale: torch.Tensor, transitions: TensorDict, num_actions: int) -> dict:
     """How σ_Q(s, a) follows the visits n(s, a) of the KL set's transitions: Spearman's ρ over the visited
     pairs, and the mean σ_Q of the unvisited pairs and of each bin of :data:`VISIT_BINS` (``[pairs, mean σ_Q]``).
     Under ``online.kl_set=replay`` a pair carries n units of KL (the KL is summed over every stored transition),
     under ``visited_pairs`` one."""
     pair = transitions.get("observation").argmax(-1) * num_actions + transitions.get("action")
-    visits = torch.bincount(pair, minlength=q_scale.numel()).reshape(q_scale.shape).float()
-    visited = visits > 0
-    ranks = lambda v: v.argsort().argsort().float()  # noqa: E731
-    rho = torch.corrcoef(torch.stack([ranks(visits[visited]), ranks(q_scale[visited])]))[0, 1]
-    bins = {}
-    for low, high in VISIT_BINS:
-        inside = (visits >= low) & ((visits < high) if high is not None else True)
-        if inside.any():
-            bins[f"{low}-{high if high is not None else 'inf'}"] = [int(inside.sum()), round(float(q_scale[inside].mean()), 4)]
-    return {"spearman_visits": round(float(rho), 4), "unvisited": [int((~visited).sum()), round(float(q_scale[~visited].mean()), 4)]
-            if (~visited).any() else [0, None], "bins": bins}
+    visits = torch.bincount(pair, minlength=q_scale.numel()).float()
+    flat = q_scale.reshape(-1)
+    unvisited = visits == 0
+    return {"spearman_visits": _spearman(visits, flat),
+            "unvisited": [int(unvisited.sum()), round(float(flat[unvisited].mean()), 4)] if unvisited.any() else [0, None],
+            "bins": _visit_bins(visits, flat)}
 
 
 def reward_by_visits(loss: QVIRLLoss, q_loc: torch.Tensor, q_scale: torch.Tensor, emb: torch.Tensor,
                      transitions: TensorDict, gamma: float) -> dict:
-    """What the KL sees of each visited pair: over the KL set's transitions (s, a, s'), the reward moments of Eq. 15
+    """What the KL sees of each visited pair: over the KL set's transitions (s, a, s'), the reward scale of Eq. 15
     (σ_R² = σ² − 2γσσ'k + γ²σ'², at the greedy â' = argmax μ_Q(s', ·)) and the kernel correlation k between
-    (s, a) and (s', â'), averaged per pair, then per bin of :data:`VISIT_BINS`: ``[pairs, mean σ_R, mean k,
-    mean σ_Q]``. Under ``online.kl_set=replay`` the KL pulls each transition's σ_R towards the prior's scale with
-    the pair's weight n; with k near 1, σ_R = |σ − γσ'| reaches it only with σ_Q = σ_R + γσ', so σ_Q grows where
-    the KL counts most."""
+    (s, a) and (s', â'), averaged per pair; Spearman's ρ of σ_R with the visits, and per bin of
+    :data:`VISIT_BINS` ``[pairs, mean σ_R, mean k, mean σ_Q]``. With σ_R held at the prior's scale σ_p and
+    σ = σ', σ_Q = σ_p / sqrt(1 + γ² − 2γk): a pair more correlated with its successor needs a larger σ_Q."""
     num_actions = q_loc.shape[-1]
     s = transitions.get("observation").argmax(-1)
     s_next = transitions.get(("next", "observation")).argmax(-1)
@@ -257,18 +269,9 @@ def reward_by_visits(loss: QVIRLLoss, q_loc: torch.Tensor, q_scale: torch.Tensor
     pair = s * num_actions + a
     visits = torch.bincount(pair, minlength=q_loc.numel()).float()
     per_pair = lambda x: torch.bincount(pair, weights=x, minlength=q_loc.numel()) / visits.clamp_min(1)  # noqa: E731
-    pair_r, pair_k = per_pair(r_scale), per_pair(k)
-    visited = visits > 0
-    ranks = lambda v: v.argsort().argsort().float()  # noqa: E731
-    rho = torch.corrcoef(torch.stack([ranks(visits[visited]), ranks(pair_r[visited])]))[0, 1]
-    bins = {}
-    for low, high in VISIT_BINS:
-        inside = (visits >= low) & ((visits < high) if high is not None else True)
-        if inside.any():
-            bins[f"{low}-{high if high is not None else 'inf'}"] = [
-                int(inside.sum()), round(float(pair_r[inside].mean()), 4), round(float(pair_k[inside].mean()), 4),
-                round(float(q_scale.reshape(-1)[inside].mean()), 4)]
-    return {"spearman_sigma_r_visits": round(float(rho), 4), "bins": bins}
+    pair_r = per_pair(r_scale)
+    return {"spearman_sigma_r_visits": _spearman(visits, pair_r),
+            "bins": _visit_bins(visits, pair_r, per_pair(k), q_scale.reshape(-1))}
 
 
 def fit_continuous(method: str, exp, demos: TensorDict, cfg: DictConfig, seed: int) -> dict:
