@@ -85,6 +85,7 @@ reproduce-classic-control-200k: $(STAMP)  ## Fig. 2 at 200k iterations, cell by 
 	for e in $(CLASSIC_ENVS); do for m in $(CLASSIC_METHODS); do for n in $(CLASSIC_SIZES); do \
 		f=$(CLASSIC_200K)/$$e-$$m-$${n}traj.json; test -f $$f || OMP_NUM_THREADS=1 $(PY) recipes/classic_control.py \
 		"envs=[$$e]" "methods=[$$m]" "num_trajectories=[$$n]" seeds=10 train.iterations=200000 eval_episodes=300 \
+		held_out.trajectories=10 held_out.every=10000 \
 		progress=false checkpoint.dir=ckpt/classic_control_200k results_path=$$f \
 		plot_path=outputs/classic_control_200k/$$e-$$m-$${n}traj.png || exit 1; done; done; done
 	$(PY) scripts/replot_classic_control.py $(CLASSIC_200K)/*.json --out results/classic_control_200k.png \

@@ -27,7 +27,7 @@ def main(cfg: DictConfig) -> dict:
     # imported here, not at the top: a launcher that ships main() to another process (submitit)
     # unpickles it where recipes/ is not on sys.path
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from classic_control_utils import check_config, checkpointer
+    from classic_control_utils import check_config, checkpointer, held_out_draw
 
     check_config(cfg)  # every problem at once, before any work
     torch.set_num_threads(cfg.threads)
@@ -42,27 +42,38 @@ def main(cfg: DictConfig) -> dict:
         for n_traj in cfg.num_trajectories:
             demos = [sample_trajectories(pool, n_traj, seed=s) for s in range(cfg.seeds)]
             for method in cfg.methods:
+                select = cfg.held_out.trajectories > 0 and method in cfg.held_out.methods
+                held_out = [held_out_draw(pool, d, cfg.held_out.trajectories, seed=10_000 + s) for s, d in enumerate(demos)] if select else None
                 members, stats = train_offline(method, demos, info.obs_dim, info.num_actions, train_cfg,
                                                seed=n_traj, progress=cfg.progress,
-                                               checkpoint=checkpointer(cfg, f"{env_name}/{method}-{n_traj}traj"))
+                                               checkpoint=checkpointer(cfg, f"{env_name}/{method}-{n_traj}traj"),
+                                               held_out=held_out, held_out_every=cfg.held_out.every)
                 runs.append({"env": env_name, "method": method, "n_traj": n_traj, **{k: stats[k] for k in ("seconds", "iterations_per_second")}})
-                for seed, member in enumerate(members):
-                    model_path = Path(cfg.models_dir) / env_name / f"{method}-{n_traj}traj" / f"seed{seed}"
-                    if method == "qvirl":  # the posterior, reloadable with load_model(path, env=...)
-                        save_model(model_path, member, env=env, metadata={"env": env_name, "n_traj": n_traj, "seed": seed})
-                    else:
-                        atomic_torch_save(member.state_dict(), model_path.with_suffix(".pt"))
-                    start = time.perf_counter()
-                    ev = evaluate_policy(env_name, apprentice_actor(method, member, spec=env.action_spec),
-                                         cfg.eval_episodes, seed=cfg.eval_seed + 1000 * seed)
-                    records.append({
-                        "env": env_name, "method": method, "n_traj": n_traj, "seed": seed,
-                        "mean_return": ev["mean_reward"], "returns": ev["episode_reward"],
-                        "train_seconds": stats["seconds"] / len(members), "eval_seconds": time.perf_counter() - start,
-                    })
-                means = [r["mean_return"] for r in records[-len(members):]]
-                print(f"{env_name} {method} n_traj={n_traj}: mean return {sum(means) / len(means):.1f} "
-                      f"({stats['iterations_per_second']:.0f} vmapped it/s over {len(members)} seeds)")
+                variants = [(method, members, [cfg.train.iterations] * len(members))]
+                if select:  # the same run's members at their best held-out score, evaluated on the same test episodes
+                    h = stats["held_out"]
+                    variants.append((f"{method}-held-out", h["members"], h["best_step"]))
+                    runs[-1]["held_out"] = {k: h[k] for k in ("best_step", "best_accuracy", "curve")}
+                for label, trained, lengths in variants:
+                    for seed, member in enumerate(trained):
+                        model_path = Path(cfg.models_dir) / env_name / f"{label}-{n_traj}traj" / f"seed{seed}"
+                        if method == "qvirl":  # the posterior, reloadable with load_model(path, env=...)
+                            save_model(model_path, member, env=env, metadata={"env": env_name, "n_traj": n_traj, "seed": seed})
+                        else:
+                            atomic_torch_save(member.state_dict(), model_path.with_suffix(".pt"))
+                        start = time.perf_counter()
+                        ev = evaluate_policy(env_name, apprentice_actor(method, member, spec=env.action_spec),
+                                             cfg.eval_episodes, seed=cfg.eval_seed + 1000 * seed)
+                        records.append({
+                            "env": env_name, "method": label, "n_traj": n_traj, "seed": seed, "iterations": lengths[seed],
+                            "mean_return": ev["mean_reward"], "returns": ev["episode_reward"],
+                            "train_seconds": stats["seconds"] / len(members), "eval_seconds": time.perf_counter() - start,
+                        })
+                for label, _, lengths in variants:
+                    means = [r["mean_return"] for r in records if (r["env"], r["method"], r["n_traj"]) == (env_name, label, n_traj)]
+                    print(f"{env_name} {label} n_traj={n_traj}: mean return {sum(means) / len(means):.1f} "
+                          f"at {min(lengths)}-{max(lengths)} iterations "
+                          f"({stats['iterations_per_second']:.0f} vmapped it/s over {len(members)} seeds)")
     out = {
         "config": OmegaConf.to_container(cfg, resolve=True),
         "references": {name: classic_control_references(name) for name in cfg.envs},

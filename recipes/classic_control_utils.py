@@ -4,6 +4,9 @@ from __future__ import annotations
 from dataclasses import fields
 
 from config_checks import classic_env_problem
+import torch
+
+from torchrl_qvirl.data import sample_trajectories
 from torchrl_qvirl.trainers.checkpoint import config_checkpointer
 from torchrl_qvirl.trainers.offline import METHODS, OfflineConfig
 
@@ -14,7 +17,17 @@ def checkpointer(cfg, part: str):
     """One checkpoint per env, method and trajectory count under ``checkpoint.dir`` (None without it),
     tagged with the training settings so only the same command resumes (a finished part is restored
     without training)."""
-    return config_checkpointer(cfg, part, keys=("train", "seeds", "demo_dir"))
+    return config_checkpointer(cfg, part, keys=("train", "seeds", "demo_dir", "held_out"))
+
+def held_out_draw(pool, demos, num_trajectories: int, seed: int):
+    """``num_trajectories`` pool trajectories outside ``demos`` (seeded; a clear error when the pool is too small)."""
+    outside = pool[~torch.isin(pool.get("traj_id").reshape(-1), demos.get("traj_id").reshape(-1).unique())]
+    available = int(outside.get("traj_id").unique().numel())
+    if available < num_trajectories:
+        raise ValueError(f"held_out.trajectories={num_trajectories}: the pool has only {available} trajectories "
+                         f"outside a draw of {int(demos.get('traj_id').unique().numel())}")
+    return sample_trajectories(outside, num_trajectories, seed=seed)
+
 
 def check_config(cfg) -> None:
     """Every problem of a ``recipes/config/classic_control.yaml`` config at once (a ``ConfigError``),
@@ -46,6 +59,9 @@ def check_config(cfg) -> None:
     unknown = sorted(set(cfg.get("train", {}) or {}) - known)
     if unknown:
         c.problem(f"train: unknown keys {unknown} (known: {sorted(known)})")
+    c.integer("held_out.trajectories", 0)
+    c.integer("held_out.every", 1)
+    c.entries("held_out.methods", lambda m: None if m in METHODS else f"must be one of {list(METHODS)}")
     c.integer("threads", 1)
     c.boolean("progress")
     c.output_dir("models_dir")

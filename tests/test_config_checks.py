@@ -68,6 +68,8 @@ def test_classic_config_lists_every_problem_at_once(tmp_path, monkeypatch):
         "train.iterations=-5": "train.iterations=-5", "train.lr=abc": "train.lr='abc'",
         "results_path=README.md/out.json": "README.md is a file", "train.gamma=1.0": "train.gamma=1.0: must be in [0, 1)",
         "train.iteration=5": "train: unknown keys ['iteration']",
+        "held_out.trajectories=-1": "held_out.trajectories=-1", "held_out.every=0": "held_out.every=0",
+        "held_out.methods=[bc,dqn]": "held_out.methods[1]='dqn': must be one of",
     }
     with pytest.raises(ConfigError) as err:
         classic_control_utils.check_config(_config("classic_control", *bad))

@@ -20,6 +20,7 @@ from torchrl_qvirl.objectives import QVIRLLoss
 from torchrl_qvirl.trainers.offline import METHODS, OfflineConfig, apprentice_actor, train_offline
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "recipes"))  # the recipe's utils
 VENV_PYTHON = ROOT / ".venv" / "bin" / "python"
 EVAL_SEED = 1_000_000  # disjoint from the demonstration seeds, as in the recipe
 
@@ -81,6 +82,39 @@ def test_classic_control_recipe_tiny_sweep(tmp_path):
 
     data = plot.read_bytes()
     assert len(data) > 1000 and data[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_classic_control_recipe_reports_bc_at_its_held_out_length(tmp_path):
+    python = str(VENV_PYTHON) if VENV_PYTHON.exists() else sys.executable
+    cmd = [python, "recipes/classic_control.py", "envs=[CartPole-v1]", "methods=[bc]", "num_trajectories=[1]", "seeds=2",
+           "train.iterations=100", "eval_episodes=2", "progress=false", "held_out.trajectories=3", "held_out.every=25",
+           f"results_path={tmp_path / 'cc.json'}", f"plot_path={tmp_path / 'cc.png'}", f"models_dir={tmp_path / 'models'}"]
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    out = json.loads((tmp_path / "cc.json").read_text())
+    (run,) = out["runs"]
+    curve = run["held_out"]["curve"]
+    assert [step for step, _ in curve] == [25, 50, 75, 100]
+    by_label = {}
+    for r in out["records"]:
+        by_label.setdefault(r["method"], {})[r["seed"]] = r
+    assert set(by_label) == {"bc", "bc-held-out"}
+    for seed in range(2):
+        scores = [row[seed] for _, row in curve]
+        best = curve[scores.index(max(scores))][0]
+        assert run["held_out"]["best_step"][seed] == best == by_label["bc-held-out"][seed]["iterations"]
+        assert by_label["bc"][seed]["iterations"] == 100
+        assert (tmp_path / "models" / "CartPole-v1" / "bc-held-out-1traj" / f"seed{seed}.pt").exists()
+    # the held-out trajectories lie outside each draw
+    from classic_control_utils import held_out_draw
+
+    pool = load_demonstrations(ROOT / "demos" / "CartPole-v1")
+    draw = sample_trajectories(pool, 1, seed=0)
+    held = held_out_draw(pool, draw, 3, seed=10_000)
+    assert not set(trajectory_ids(held).tolist()) & set(trajectory_ids(draw).tolist())
+    assert len(trajectory_ids(held)) == 3
+    with pytest.raises(ValueError, match="outside a draw of 1"):
+        held_out_draw(pool, draw, 10_000, seed=0)
 
 
 def test_qvirl_imitates_cartpole_expert_from_one_trajectory():

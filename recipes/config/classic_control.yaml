@@ -26,6 +26,12 @@ train:
   gamma: 0.99
   avril_gamma: 1.0         # AVRIL reference code: no discount in the TD term
   avril_lambda: 1.0
+held_out:                  # the training length chosen on demonstrations only (never on test episodes)
+  trajectories: 0          # > 0: per draw, this many pool trajectories outside the draw are held out; every `every`
+                           #   steps each member of `methods` is scored on them (greedy action accuracy), and the
+                           #   member at its best score is also evaluated, as "<method>-held-out" with its length
+  every: 10000
+  methods: [bc]
 checkpoint:
   dir: null                # DIR: each (env, method, trajectory count) checkpoints under DIR; the same command resumes
   every: 5000

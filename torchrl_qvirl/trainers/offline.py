@@ -9,6 +9,7 @@ from __future__ import annotations
 import copy
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import partial
 from typing import Literal
 
 import torch
@@ -24,6 +25,7 @@ from torchrl_qvirl.objectives.avril import AVRILLoss, add_next_action
 from torchrl_qvirl.objectives.qvirl import QVIRLLoss
 from torchrl_qvirl.trainers.checkpoint import Checkpointer
 from torchrl_qvirl.trainers.ensemble import VmappedLoss
+from torchrl_qvirl.trainers.held_out import HeldOutSelection
 from torchrl_qvirl.trainers.loop import run_loop
 from torchrl_qvirl.trainers.update import make_update
 
@@ -91,15 +93,25 @@ def train_offline(
     progress: bool = True,
     log_every: int = 1000,
     checkpoint: Checkpointer | None = None,
+    held_out: Sequence[TensorDictBase] | None = None,
+    held_out_every: int = 10_000,
 ) -> tuple[list[nn.Module], dict]:
     """Train one member per demonstration set with one vmapped update per iteration (K = 1: the plain loss)
     (:func:`~torchrl_qvirl.trainers.loop.run_loop`; ``checkpoint`` saves and resumes the members,
     the optimiser, every replay and the RNGs).
 
-    Returns the K trained loss modules and ``{"seconds", "iterations_per_second", "history"}``.
+    With ``held_out`` (one demonstration set per member, disjoint from its training set), every
+    ``held_out_every`` steps and after the last, a :class:`~torchrl_qvirl.trainers.HeldOutSelection` scores each
+    member's greedy apprentice on its held-out set and keeps its parameters at the best score.
+
+    Returns the K trained loss modules and ``{"seconds", "iterations_per_second", "history", "resumed_from"}``;
+    with ``held_out`` also ``"held_out"``: ``{"members"`` (the K members at their best length), ``"best_step"``,
+    ``"best_accuracy"``, ``"curve"`` (``[step, [K accuracies]]``)``}``.
     """
     if len(demonstrations) == 0:
         raise ValueError("train_offline needs at least one demonstration set")
+    if held_out is not None and len(held_out) != len(demonstrations):
+        raise ValueError(f"held_out needs one set per member: {len(held_out)} for {len(demonstrations)} members")
     torch.manual_seed(seed)
     demos = [add_next_action(d.clone()) if method == "avril" else d for d in demonstrations]
     losses = [make_offline_loss(method, obs_dim, num_actions, cfg, d.batch_size[0]) for d in demos]
@@ -117,9 +129,14 @@ def train_offline(
         return batch if method == "qvirl" else batch.get("expert")
 
     stateful = {"loss": module, "optimizer": optimizer, "replay": replay}
+    selection = None
+    if held_out is not None:
+        selection = HeldOutSelection(module, held_out, partial(apprentice_actor, method))
+        stateful["held_out"] = selection
     stats = run_loop(update, sample, cfg.iterations, stateful=stateful, checkpoint=checkpoint,
                      summarise=lambda it, out, extra: {k: v.detach().mean().item() for k, v in out.items()},
-                     log_every=log_every, progress=progress, desc=f"{method} x{len(demos)}")
+                     log_every=log_every, progress=progress, desc=f"{method} x{len(demos)}",
+                     evaluate=selection, evaluate_every=held_out_every if selection is not None else None)
     seconds = stats["seconds"]
     members = [module.member(k) for k in range(len(demos))] if len(losses) > 1 else [module]
     return members, {
@@ -127,4 +144,8 @@ def train_offline(
         "iterations_per_second": (cfg.iterations - (stats["resumed_from"] or 0)) / seconds,
         "history": stats["history"],
         "resumed_from": stats["resumed_from"],
+        **({"held_out": {"members": selection.best_members(), "best_step": list(selection.best_step),
+                         "best_accuracy": list(selection.best_accuracy),
+                         "curve": [[row["iteration"], row["held_out_accuracy"]] for row in stats["evaluations"]]}}
+           if selection is not None else {}),
     }
