@@ -4,6 +4,7 @@
 """
 from __future__ import annotations
 
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -14,6 +15,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from torchrl_qvirl import save_model
 from torchrl_qvirl.record.atomic import atomic_torch_save, atomic_write_json
+from torchrl_qvirl.record.provenance import provenance
 from torchrl_qvirl.data import load_demonstrations, sample_trajectories
 from torchrl_qvirl.experts.classic import evaluate_policy
 from torchrl_qvirl.envs.classic_control import check_classic_env_name, make_classic_env
@@ -75,6 +77,8 @@ def main(cfg: DictConfig) -> dict:
                           f"at {min(lengths)}-{max(lengths)} iterations "
                           f"({stats['iterations_per_second']:.0f} vmapped it/s over {len(members)} seeds)")
     out = {
+        "command": "python " + " ".join(shlex.quote(a) for a in sys.argv),
+        "provenance": provenance(),
         "config": OmegaConf.to_container(cfg, resolve=True),
         "references": {name: classic_control_references(name) for name in cfg.envs},
         "paper_targets": PAPER_TARGETS,

@@ -42,7 +42,9 @@ def test_classic_control_recipe_tiny_sweep(tmp_path):
         assert f"CartPole-v1 {method} n_traj=1: mean return" in proc.stdout
 
     out = json.loads(results.read_text())
-    assert set(out) == {"config", "references", "paper_targets", "runs", "records"}
+    assert set(out) == {"command", "provenance", "config", "references", "paper_targets", "runs", "records"}
+    assert out["command"].startswith("python ") and "train.iterations=100" in out["command"]
+    assert {"commit", "date", "cpu"} <= set(out["provenance"])
     assert out["config"]["train"]["iterations"] == 100 and out["config"]["seeds"] == 2
 
     records = out["records"]
@@ -163,7 +165,7 @@ def test_classic_control_markdown_table():
     assert qvirl.count("402 [") == 2 and qvirl.count("(3)") == 2  # mean of 400..404 over 3 models
     assert "102 [" in next(line for line in lines if "| BC |" in line)
     assert "| CartPole-v1 | expert / random return | 500.0 / 21.7 |" in lines
-    assert "| CartPole-v1 | target: bc | 175 | 311 | 412 | 466 | 499 |" in lines
+    assert "| CartPole-v1 | target: bc | 175 | 311 |" in lines  # the paper's values under the columns shown
 
 
 @pytest.mark.parametrize("method", ["qvirl", "bc"])

@@ -7,7 +7,7 @@ from pathlib import Path
 from matplotlib.figure import Figure  # no pyplot: no global backend or figure state
 
 from torchrl_qvirl.envs.classic_control import check_classic_env_name
-from torchrl_qvirl.paper.tables import PAPER_TARGETS
+from torchrl_qvirl.paper.tables import PAPER_TARGETS, PAPER_TRAJECTORY_COUNTS
 from torchrl_qvirl.record.plots import save_figure
 from torchrl_qvirl.record.stats import nested_bootstrap_ci
 
@@ -80,6 +80,8 @@ def classic_control_markdown(results: dict, level: float = 0.9) -> str:
         '| env | method | 1 traj | 3 traj |'
         >>> "| CartPole-v1 | expert / random return | 500.0 / 22.0 |" in table
         True
+        >>> "| CartPole-v1 | target: bc | 175 | 311 |" in table      # the paper's values under the columns shown
+        True
     """
     summary = summarise_classic_control(results, level=level)
     counts = defaultdict(int)
@@ -94,8 +96,9 @@ def classic_control_markdown(results: dict, level: float = 0.9) -> str:
         ref = results.get("references", {}).get(env, {})
         if ref.get("expert_return") is not None:
             lines.append(f"| {env} | expert / random return | {ref['expert_return']:.1f} / {ref.get('random_return', float('nan')):.1f} |")
-        for name, target in PAPER_TARGETS.get(env, {}).items():
-            values = " | ".join(str(v) for v in target) if isinstance(target, list) else target
+        for name, target in PAPER_TARGETS.get(env, {}).items():  # a list: one value per Fig. 2 count, under its column
+            by_count = dict(zip(PAPER_TRAJECTORY_COUNTS, target)) if isinstance(target, list) else None
+            values = " | ".join(str(by_count.get(n, "–")) for n in sizes) if by_count is not None else target
             lines.append(f"| {env} | target: {name} | {values} |")
     return "\n".join(lines) + f"\n\nCells: mean return [{level:.0%} nested bootstrap] (trained models).\n"
 

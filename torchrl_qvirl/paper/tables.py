@@ -1,7 +1,10 @@
 """The paper's reference numbers that our results are compared with (its Fig. 2 read-outs and Table 3).
 Numbers quoted from the paper, not measured here."""
 
-__all__ = ["PAPER_TABLE1", "PAPER_TABLE1_TOTALS", "PAPER_TABLE3", "PAPER_TARGETS"]
+__all__ = ["PAPER_TABLE1", "PAPER_TABLE1_TOTALS", "PAPER_TABLE3", "PAPER_TARGETS", "PAPER_TRAJECTORY_COUNTS"]
+
+#: The trajectory counts of Fig. 2, the positions of :data:`PAPER_TARGETS`' lists.
+PAPER_TRAJECTORY_COUNTS = (1, 3, 7, 10, 15)
 
 #: Fig. 2 (classic control, returns by number of demonstration trajectories 1, 3, 7, 10, 15), as read
 #: from the paper's figure and text.

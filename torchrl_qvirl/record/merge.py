@@ -14,8 +14,8 @@ def merge_results(parts: Iterable[str | Path | Mapping]) -> dict:
 
     ``records``, ``runs`` and ``rows`` (the MuJoCo recipe's, ``recipes/mujoco_offline.py``) are
     concatenated in the order given, ``references`` and ``paper_targets`` are united (the parts of one
-    recipe agree on them), and ``parts`` lists each part's ``file`` (``None`` for a dict), ``command``
-    and ``config``. The classic-control output (``recipes/classic_control.py``) merges into the shape
+    recipe agree on them), and ``parts`` lists each part's ``file`` (``None`` for a dict), ``command``,
+    ``config`` and ``provenance``. The classic-control output (``recipes/classic_control.py``) merges into the shape
     :func:`~torchrl_qvirl.paper.classic_control_markdown` and :func:`~torchrl_qvirl.paper.plot_classic_control` take, as
     ``scripts/replot_classic_control.py`` does for its inputs; the MuJoCo output into the shape
     :func:`~torchrl_qvirl.paper.mujoco.mujoco_table_markdown` takes.
@@ -38,7 +38,8 @@ def merge_results(parts: Iterable[str | Path | Mapping]) -> dict:
             file, part = str(part), json.loads(Path(part).read_text())
         if "records" not in part and "rows" not in part:
             raise KeyError(f"not a results file (no 'records' or 'rows'): {file or sorted(part)}")
-        merged["parts"].append({"file": file, "command": part.get("command"), "config": part.get("config")})
+        merged["parts"].append({"file": file, "command": part.get("command"), "config": part.get("config"),
+                                "provenance": part.get("provenance")})
         for key in ("records", "runs", "rows"):
             merged[key] += part.get(key, [])
         merged["references"].update(part.get("references", {}))
