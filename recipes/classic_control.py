@@ -73,9 +73,10 @@ def main(cfg: DictConfig) -> dict:
                         })
                 for label, _, lengths in variants:
                     means = [r["mean_return"] for r in records if (r["env"], r["method"], r["n_traj"]) == (env_name, label, n_traj)]
+                    speed = ("restored from its checkpoint" if stats["resumed_from"] == cfg.train.iterations
+                             else f"{stats['iterations_per_second']:.0f} vmapped it/s")
                     print(f"{env_name} {label} n_traj={n_traj}: mean return {sum(means) / len(means):.1f} "
-                          f"at {min(lengths)}-{max(lengths)} iterations "
-                          f"({stats['iterations_per_second']:.0f} vmapped it/s over {len(members)} seeds)")
+                          f"at {min(lengths)}-{max(lengths)} iterations ({speed} over {len(members)} seeds)")
     out = {
         "command": "python " + " ".join(shlex.quote(a) for a in sys.argv),
         "provenance": provenance(),
