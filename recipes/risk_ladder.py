@@ -107,7 +107,7 @@ def q_table(loss: QVIRLLoss, observations: torch.Tensor | None = None, embedding
     return (*out, emb.detach().clone()) if embeddings else out
 
 
-def q_init_scale(cfg: DictConfig) -> float:
+def q_init_scale(cfg: DictConfig, gamma: float) -> float:
     """The initial σ_Q of the rungs' encoders (``env.q_init_scale``): ``prior``, the reward prior's scale σ_p (the
     encoders' default); ``horizon``, σ_p / (1 − γ), the largest σ_Q that N(0, σ_p²) rewards imply along a chain of
     perfectly correlated steps (R = Q − γQ' with k = 1 gives σ_R = σ − γσ'); or a positive number."""
@@ -115,7 +115,7 @@ def q_init_scale(cfg: DictConfig) -> float:
     if value == "prior":
         return float(cfg.env.prior_scale)
     if value == "horizon":
-        return float(cfg.env.prior_scale) / (1.0 - hazard_gridworld().mdp.gamma)
+        return float(cfg.env.prior_scale) / (1.0 - gamma)
     return float(value)
 
 
@@ -167,12 +167,12 @@ def fit_unknown_dynamics(method: str, exp, cfg: DictConfig, seed: int) -> Poster
         observations = cell_coordinates(exp)
         encoder = QVIRLEncoder.mlp(obs_dim=observations.shape[-1], num_actions=mdp.num_actions,
                                    embedding_dim=q.embedding_dim, num_cells=list(q.num_cells),
-                                   init_scale=q_init_scale(cfg))
+                                   init_scale=q_init_scale(cfg, mdp.gamma))
         inputs = lambda td: to_coordinates(td, observations)  # noqa: E731
     else:
         observations = None
         encoder = QVIRLEncoder.tabular(mdp.num_states, mdp.num_actions, embedding_dim=q.embedding_dim,
-                                       init_scale=q_init_scale(cfg), generator=generator)
+                                       init_scale=q_init_scale(cfg, mdp.gamma), generator=generator)
         inputs = lambda td: td  # noqa: E731
     expert = exp.demonstrations.select("observation", "action", ("next", "observation"), ("next", "terminated"))
     keys = list(expert.keys(include_nested=True, leaves_only=True))
@@ -288,7 +288,7 @@ def fit_continuous(method: str, exp, demos: TensorDict, cfg: DictConfig, seed: i
     env = make_point_mass_hazard_env(max_steps=cc.max_steps, slip_std=cc.slip_std)
     action_spec = env.action_spec
     encoder = QVIRLEncoder.mlp(2, None, action_dim=2, embedding_dim=cc.embedding_dim, num_cells=tuple(cc.num_cells),
-                               activation="elu", init_scale=q_init_scale(cfg),
+                               activation="elu", init_scale=q_init_scale(cfg, exp.mdp.gamma),
                                standardizer=InputStandardizer(torch.full((2,), 0.5), torch.full((2,), 0.5)))
     loss = QVIRLLoss(encoder, alpha=exp.alpha, gamma=exp.mdp.gamma, prior_loc=0.0, prior_scale=cfg.env.prior_scale,
                      kl=kl, num_expert=demos.shape[0],

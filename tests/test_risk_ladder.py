@@ -122,8 +122,8 @@ def test_reward_by_visits_is_eq_15_per_pair_and_the_initial_scale_follows_the_co
     exp = experiment
     mdp = exp.mdp
     cfg = lambda v: OmegaConf.create({"env": {"prior_scale": 2.0, "q_init_scale": v}})  # noqa: E731
-    assert q_init_scale(cfg("prior")) == 2.0 and q_init_scale(cfg(3.5)) == 3.5
-    assert q_init_scale(cfg("horizon")) == pytest.approx(2.0 / (1.0 - mdp.gamma))
+    assert q_init_scale(cfg("prior"), mdp.gamma) == 2.0 and q_init_scale(cfg(3.5), mdp.gamma) == 3.5
+    assert q_init_scale(cfg("horizon"), 0.5) == pytest.approx(4.0)
     encoder = QVIRLEncoder.tabular(mdp.num_states, mdp.num_actions, embedding_dim=3, generator=torch.Generator().manual_seed(0))
     loss = QVIRLLoss(encoder, alpha=exp.alpha, gamma=mdp.gamma)
     g = torch.Generator().manual_seed(1)
